@@ -13,3 +13,22 @@ try:
     __version__ = _version("vsa_jax")
 except PackageNotFoundError:  # running from a source tree without installation
     __version__ = "0.0.0"
+
+from . import integrators  # noqa: E402
+from .ilqr import (  # noqa: E402
+    BoundsMode,
+    ILQROptions,
+    Solution,
+    Status,
+    backward_pass,
+    closed_loop_rollout,
+    linearize,
+    line_search,
+    policy,
+    rollout,
+    solve,
+    status_name,
+    trajectory_cost,
+)
+from .integrators import RK4, Euler, SemiImplicitEuler, euler, rk4  # noqa: E402
+from .problem import HybridProblem, Phase, single_phase_problem  # noqa: E402

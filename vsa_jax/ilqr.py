@@ -1,0 +1,630 @@
+"""Iterative LQR for hybrid systems with time-based switching (SPEC 1.2-1.3).
+
+Building blocks, each usable and tested on its own:
+
+- :func:`rollout` / :func:`closed_loop_rollout` — simulate the discretised phases with
+  their transition maps, returning states and the composite cost (4.9);
+- :func:`linearize` — A_k = d x_{k+1}/d x_k, B_k = d x_{k+1}/d u_k (4.12), the transition
+  Jacobians Gamma_j (4.13) and the cost derivatives, all by ``jax.jacfwd``/``jax.hessian``
+  vmapped over the horizon;
+- :func:`backward_pass` — the Riccati recursion (4.18)-(4.22) in one ``lax.scan`` per
+  phase with the transition update (4.23)-(4.24) between phases, Levenberg-Marquardt
+  regularisation with the eigenvalue clamp (2.30) and either box-constrained QP steps
+  (default) or the thesis' clamp-and-zero-gains;
+- :func:`line_search` — the forward pass for a batch of step sizes alpha;
+- :func:`solve` — the whole algorithm (Algorithm 1 of the thesis with the adaptive
+  regularisation schedule of Tassa et al.), one ``lax.while_loop`` under ``jax.jit``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .boxqp import solve_box_qp
+from .problem import HybridProblem
+from .smallmat import clamp_eigenvalues, inverse_spd
+
+
+class Status(enum.IntEnum):
+    """Why the solver stopped (``Solution.status``)."""
+
+    RUNNING = 0
+    CONVERGED = 1
+    MAX_ITER = 2
+    REGULARISATION_LIMIT = 3
+    NON_FINITE = 4
+
+
+class BoundsMode(enum.Enum):
+    """How control bounds enter the backward pass."""
+
+    BOX_QP = "box_qp"  # projected-Newton box QP per step, gains on the free subspace
+    CLAMP = "clamp"  # the thesis: unconstrained step, clamp u, zero gains of clamped u
+
+
+@dataclasses.dataclass(frozen=True)
+class ILQROptions:
+    """Solver settings (static: a new value compiles a new program).
+
+    Attributes:
+        max_iter: iteration limit.
+        tol: stop when an accepted step changes the cost by less than ``tol`` relative,
+            or when the expected reduction of a full step is below ``tol`` relative.
+        bounds: :class:`BoundsMode`.
+        beta_init, beta_min, beta_max, beta_factor: Levenberg-Marquardt regularisation
+            beta of (2.30) and its schedule (decrease on success, increase on failure;
+            below beta_min it is set to 0; above beta_max the solver stops).
+        alphas: step sizes tried by the line search (the forward pass), largest first.
+        parallel_line_search: evaluate all alphas at once with ``vmap`` and keep the best
+            acceptable one; otherwise backtrack one alpha at a time.
+        accept_ratio: minimum ratio of actual to expected cost reduction (sufficient
+            decrease condition).
+        qp_iterations: projected-Newton iterations of the box QP.
+        final_gains: after convergence recompute the gains at the final trajectory, so
+            that the feedback law u_opt + L (x - x_opt) is expanded about x_opt itself.
+    """
+
+    max_iter: int = 100
+    tol: float = 1e-7
+    bounds: BoundsMode = BoundsMode.BOX_QP
+    beta_init: float = 1.0
+    beta_min: float = 1e-6
+    beta_max: float = 1e10
+    beta_factor: float = 1.6
+    alphas: tuple = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.01, 0.001)
+    parallel_line_search: bool = True
+    accept_ratio: float = 1e-4
+    qp_iterations: int = 8
+    final_gains: bool = True
+
+    def __post_init__(self):
+        if self.max_iter < 1:
+            raise ValueError("max_iter must be >= 1")
+        if not self.alphas or any(a <= 0 for a in self.alphas):
+            raise ValueError("alphas must be a non-empty tuple of positive step sizes")
+        if not isinstance(self.bounds, BoundsMode):
+            raise ValueError(f"bounds must be a BoundsMode, got {self.bounds!r}")
+        if not (0 <= self.beta_min <= self.beta_max) or self.beta_factor <= 1:
+            raise ValueError("need 0 <= beta_min <= beta_max and beta_factor > 1")
+        object.__setattr__(self, "alphas", tuple(float(a) for a in self.alphas))
+
+
+class History(NamedTuple):
+    """Per-iteration record, fixed size ``max_iter`` (NaN after the last iteration)."""
+
+    cost: jax.Array  # cost after the iteration
+    beta: jax.Array  # regularisation used in the iteration
+    alpha: jax.Array  # accepted step size (NaN if rejected)
+    expected: jax.Array  # expected reduction of the accepted (or best) step
+    actual: jax.Array  # actual reduction
+    accepted: jax.Array  # bool
+
+
+class Solution(NamedTuple):
+    """Result of :func:`solve` (a pytree: it vmaps and saves).
+
+    u: (N, m) optimal controls. x: (N+1, n) states (post-transition at phase starts).
+    x_pre: (K, n) pre-transition states. gains: (N, m, n) feedback gains L. feedforward:
+    (N, m) last feedforward step l. cost: J (4.9). status: :class:`Status` code.
+    iterations: iterations run. beta: final regularisation. durations: (K+1,) phase
+    durations used. history: :class:`History`.
+    """
+
+    u: jax.Array
+    x: jax.Array
+    x_pre: jax.Array
+    gains: jax.Array
+    feedforward: jax.Array
+    cost: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+    beta: jax.Array
+    durations: jax.Array
+    history: History
+
+
+class Derivatives(NamedTuple):
+    """Local model of the problem about a trajectory (all flat over the N steps)."""
+
+    A: jax.Array  # (N, n, n)
+    B: jax.Array  # (N, n, m)
+    lx: jax.Array  # (N, n)     running-cost derivatives, already multiplied by dt
+    lu: jax.Array  # (N, m)
+    lxx: jax.Array  # (N, n, n)
+    luu: jax.Array  # (N, m, m)
+    lux: jax.Array  # (N, m, n)
+    Gamma: jax.Array  # (K, n, n)  transition Jacobians (4.13)
+    psi_x: jax.Array  # (K, n)     via-point cost derivatives at x^-
+    psi_xx: jax.Array  # (K, n, n)
+    phi_x: jax.Array  # (n,)       terminal cost derivatives
+    phi_xx: jax.Array  # (n, n)
+
+
+# --------------------------------------------------------------------------------------
+# Rollouts and the composite cost
+# --------------------------------------------------------------------------------------
+
+
+def phase_dts(problem: HybridProblem, durations):
+    """dt_j = T_j / N_j for each phase, shape (K+1,)."""
+    return durations / jnp.asarray(problem.steps, dtype=durations.dtype)
+
+
+def _step_fn(problem, phase):
+    integrator = problem.integrator
+
+    def step(x, u, dt, params):
+        return integrator(phase.dynamics, x, u, dt, params)
+
+    return step
+
+
+def _run(problem: HybridProblem, x0, params, durations, control_law):
+    """Shared forward simulation; ``control_law(k, x) -> u`` for the global step k.
+
+    Returns (x (N+1, n), x_pre (K, n), u (N, m), cost).
+    """
+    dts = phase_dts(problem, durations)
+    xs, us, x_pres = [], [], []
+    cost = jnp.zeros((), x0.dtype)
+    x_start = x0
+    for j, phase in enumerate(problem.phases):
+        step = _step_fn(problem, phase)
+        dt = dts[j]
+        ks = problem.offsets[j] + jnp.arange(phase.num_steps)
+
+        def body(carry, k, step=step, dt=dt, phase=phase):
+            x, c = carry
+            u = control_law(k, x)
+            x_next = step(x, u, dt, params)
+            return (x_next, c + phase.running_cost(x, u, params) * dt), (x, u)
+
+        (x_end, cost), (x_phase, u_phase) = jax.lax.scan(body, (x_start, cost), ks)
+        xs.append(x_phase)
+        us.append(u_phase)
+        if j < problem.num_phases - 1:
+            if phase.via_cost is not None:
+                cost = cost + phase.via_cost(x_end, params)
+            x_pres.append(x_end)
+            x_start = x_end if phase.transition is None else phase.transition(x_end, params)
+        else:
+            if phase.via_cost is not None:
+                cost = cost + phase.via_cost(x_end, params)
+            cost = cost + problem.terminal_cost(x_end, params)
+            xs.append(x_end[None])
+    if problem.duration_cost is not None:
+        cost = cost + problem.duration_cost(durations, params)
+    n = x0.shape[0]
+    x_pre = jnp.stack(x_pres) if x_pres else jnp.zeros((0, n), x0.dtype)
+    return jnp.concatenate(xs), x_pre, jnp.concatenate(us), cost
+
+
+def rollout(problem: HybridProblem, x0, u, params, durations):
+    """Open-loop rollout of controls u (N, m). Returns (x, x_pre, cost)."""
+    x, x_pre, _, cost = _run(problem, x0, params, durations, lambda k, _x: u[k])
+    return x, x_pre, cost
+
+
+def closed_loop_rollout(problem: HybridProblem, x0, u_bar, x_bar, gains, params, durations,
+                        feedforward=None, alpha=1.0):
+    """Rollout of the feedback law u_k = clip(u_bar_k + alpha l_k + L_k (x_k - x_bar_k)).
+
+    This is the forward pass of iLQR (with ``feedforward`` l) and, with l = None, the
+    execution of a time-indexed feedback policy. Returns (x, x_pre, u, cost).
+    """
+    lower, upper = jnp.asarray(problem.lower), jnp.asarray(problem.upper)
+
+    def law(k, x):
+        u = u_bar[k] + gains[k] @ (x - x_bar[k])
+        if feedforward is not None:
+            u = u + alpha * feedforward[k]
+        return jnp.clip(u, lower[k], upper[k])
+
+    return _run(problem, x0, params, durations, law)
+
+
+def trajectory_cost(problem: HybridProblem, x, x_pre, u, params, durations):
+    """The composite cost (4.9) of a given trajectory (no simulation)."""
+    dts = phase_dts(problem, durations)
+    cost = jnp.zeros((), x.dtype)
+    for j, phase in enumerate(problem.phases):
+        sl = problem.phase_slice(j)
+        rates = jax.vmap(phase.running_cost, in_axes=(0, 0, None))(x[sl], u[sl], params)
+        cost = cost + jnp.sum(rates) * dts[j]
+        x_end = x_pre[j] if j < problem.num_phases - 1 else x[-1]
+        if phase.via_cost is not None:
+            cost = cost + phase.via_cost(x_end, params)
+    cost = cost + problem.terminal_cost(x[-1], params)
+    if problem.duration_cost is not None:
+        cost = cost + problem.duration_cost(durations, params)
+    return cost
+
+
+# --------------------------------------------------------------------------------------
+# Linearisation (4.12)-(4.13)
+# --------------------------------------------------------------------------------------
+
+
+def linearize(problem: HybridProblem, x, x_pre, u, params, durations) -> Derivatives:
+    """Jacobians of the discrete dynamics and derivatives of the costs along (x, u)."""
+    n, m = problem.state_dim, problem.control_dim
+    dts = phase_dts(problem, durations)
+    parts = {k: [] for k in ("A", "B", "lx", "lu", "lxx", "luu", "lux")}
+    gammas, psi_x, psi_xx = [], [], []
+    zero_cost = lambda x_, p_: jnp.zeros((), x_.dtype)  # noqa: E731
+    for j, phase in enumerate(problem.phases):
+        sl = problem.phase_slice(j)
+        step = _step_fn(problem, phase)
+        jac = jax.jacfwd(step, argnums=(0, 1))
+        A, B = jax.vmap(jac, in_axes=(0, 0, None, None))(x[sl], u[sl], dts[j], params)
+
+        def stage(xu, phase=phase):
+            return phase.running_cost(xu[:n], xu[n:], params)
+
+        xu = jnp.concatenate([x[sl], u[sl]], axis=1)
+        grad = jax.vmap(jax.grad(stage))(xu) * dts[j]
+        hess = jax.vmap(jax.hessian(stage))(xu) * dts[j]
+        parts["A"].append(A)
+        parts["B"].append(B)
+        parts["lx"].append(grad[:, :n])
+        parts["lu"].append(grad[:, n:])
+        parts["lxx"].append(hess[:, :n, :n])
+        parts["luu"].append(hess[:, n:, n:])
+        parts["lux"].append(hess[:, n:, :n])
+        if j < problem.num_phases - 1:
+            xm = x_pre[j]
+            if phase.transition is None:
+                gammas.append(jnp.eye(n, dtype=x.dtype))
+            else:
+                gammas.append(jax.jacfwd(phase.transition)(xm, params))
+            via = phase.via_cost or zero_cost
+            psi_x.append(jax.grad(via)(xm, params))
+            psi_xx.append(jax.hessian(via)(xm, params))
+    last = problem.phases[-1]
+
+    def end_cost(xf):
+        c = problem.terminal_cost(xf, params)
+        return c if last.via_cost is None else c + last.via_cost(xf, params)
+
+    stack = lambda seq, shape: jnp.stack(seq) if seq else jnp.zeros((0,) + shape, x.dtype)  # noqa: E731
+    return Derivatives(
+        **{k: jnp.concatenate(v) for k, v in parts.items()},
+        Gamma=stack(gammas, (n, n)),
+        psi_x=stack(psi_x, (n,)),
+        psi_xx=stack(psi_xx, (n, n)),
+        phi_x=jax.grad(end_cost)(x[-1]),
+        phi_xx=jax.hessian(end_cost)(x[-1]),
+    )
+
+
+# --------------------------------------------------------------------------------------
+# Backward pass (4.18)-(4.24)
+# --------------------------------------------------------------------------------------
+
+
+class BackwardResult(NamedTuple):
+    feedforward: jax.Array  # l (N, m)
+    gains: jax.Array  # L (N, m, n)
+    dV1: jax.Array  # sum_k l' g            (expected change is alpha dV1 + alpha^2 dV2)
+    dV2: jax.Array  # sum_k 1/2 l' H l
+    ok: jax.Array  # all gains finite
+
+
+def _control_step(H, g, G, lo, hi, l_warm, beta, bounds: BoundsMode, qp_iterations: int):
+    """The per-step control update du = l + L dx for one stage."""
+    m = H.shape[0]
+    H_reg = clamp_eigenvalues(H) + beta * jnp.eye(m, dtype=H.dtype)
+    if bounds is BoundsMode.BOX_QP:
+        l, _free, H_inv = solve_box_qp(H_reg, g, lo, hi, l_warm, qp_iterations)
+        L = -H_inv @ G
+    else:
+        H_inv = inverse_spd(H_reg)
+        l_free = -H_inv @ g
+        l = jnp.clip(l_free, lo, hi)
+        clamped = (l_free < lo) | (l_free > hi)
+        L = jnp.where(clamped[:, None], 0.0, -H_inv @ G)
+    return l, L, H_reg
+
+
+def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, beta,
+                  options: ILQROptions) -> BackwardResult:
+    """Riccati recursion with box-constrained steps; the value function is
+    v_k(dx) = 1/2 dx' S_k dx + dx' s_k, S_N = phi_xx, s_N = phi_x.
+
+    Across the switch at the end of phase j (going backwards):
+    S^- = psi_xx + Gamma' S^+ Gamma, s^- = psi_x + Gamma' s^+ (4.23)-(4.24).
+    """
+    lower = jnp.asarray(problem.lower) - u
+    upper = jnp.asarray(problem.upper) - u
+
+    def body(carry, inp):
+        S, s = carry
+        A, B, lx, lu, lxx, luu, lux, lo, hi, lw = inp
+        SA = S @ A
+        SB = S @ B
+        H = luu + B.T @ SB
+        G = lux + B.T @ SA
+        g = lu + B.T @ s
+        l, L, H_reg = _control_step(H, g, G, lo, hi, lw, beta, options.bounds, options.qp_iterations)
+        LH = L.T @ H
+        S_new = lxx + A.T @ SA + LH @ L + L.T @ G + G.T @ L
+        s_new = lx + A.T @ s + LH @ l + L.T @ g + G.T @ l
+        S_new = 0.5 * (S_new + S_new.T)
+        return (S_new, s_new), (l, L, l @ g, 0.5 * l @ (H_reg @ l))
+
+    S, s = d.phi_xx, d.phi_x
+    ls, Ls, dv1, dv2 = [], [], [], []
+    for j in reversed(range(problem.num_phases)):
+        if j < problem.num_phases - 1:
+            Gm = d.Gamma[j]
+            S = d.psi_xx[j] + Gm.T @ S @ Gm
+            s = d.psi_x[j] + Gm.T @ s
+        sl = problem.phase_slice(j)
+        inputs = (d.A[sl], d.B[sl], d.lx[sl], d.lu[sl], d.lxx[sl], d.luu[sl], d.lux[sl],
+                  lower[sl], upper[sl], l_warm[sl])
+        (S, s), (l, L, a1, a2) = jax.lax.scan(body, (S, s), inputs, reverse=True)
+        ls.insert(0, l)
+        Ls.insert(0, L)
+        dv1.append(jnp.sum(a1))
+        dv2.append(jnp.sum(a2))
+    l, L = jnp.concatenate(ls), jnp.concatenate(Ls)
+    ok = jnp.all(jnp.isfinite(l)) & jnp.all(jnp.isfinite(L))
+    return BackwardResult(l, L, sum(dv1), sum(dv2), ok)
+
+
+# --------------------------------------------------------------------------------------
+# Forward pass with line search
+# --------------------------------------------------------------------------------------
+
+
+class LineSearchResult(NamedTuple):
+    x: jax.Array
+    x_pre: jax.Array
+    u: jax.Array
+    cost: jax.Array
+    alpha: jax.Array
+    expected: jax.Array  # expected reduction (positive) for the chosen alpha
+    accepted: jax.Array
+
+
+def _sanitise(cost):
+    return jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+
+
+def line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardResult, cost, params, durations,
+                options: ILQROptions) -> LineSearchResult:
+    """Forward passes u = u_bar + alpha l + L (x - x_bar) for the alphas of ``options``.
+
+    A step is acceptable when its rollout is finite and the actual reduction is at least
+    ``accept_ratio`` times the expected one, -(alpha dV1 + alpha^2 dV2).
+    """
+    alphas = jnp.asarray(options.alphas, dtype=x.dtype)
+
+    def attempt(alpha):
+        xn, xpn, un, cn = closed_loop_rollout(problem, x0, u, x, bw.gains, params, durations,
+                                              feedforward=bw.feedforward, alpha=alpha)
+        # A rollout that leaves the finite numbers anywhere is rejected, even where the
+        # cost happens not to look at the offending component.
+        finite = jnp.all(jnp.isfinite(xn)) & jnp.all(jnp.isfinite(xpn))
+        return xn, xpn, un, jnp.where(finite, _sanitise(cn), jnp.inf)
+
+    def acceptable(alpha, c_new):
+        expected = -(alpha * bw.dV1 + alpha**2 * bw.dV2)
+        ratio = (cost - c_new) / jnp.where(expected > 0, expected, 1.0)
+        ok = jnp.where(expected > 0, ratio > options.accept_ratio, c_new < cost)
+        return ok & jnp.isfinite(c_new), expected
+
+    if options.parallel_line_search:
+        xs, xps, us, cs = jax.vmap(attempt)(alphas)
+        ok, expected = jax.vmap(acceptable)(alphas, cs)
+        best = jnp.argmin(jnp.where(ok, cs, jnp.inf))
+        return LineSearchResult(xs[best], xps[best], us[best], cs[best], alphas[best],
+                                expected[best], ok[best])
+
+    def cond(state):
+        i, found = state[0], state[1]
+        return (~found) & (i < alphas.shape[0])
+
+    def body(state):
+        i = state[0]
+        xn, xpn, un, cn = attempt(alphas[i])
+        ok, expected = acceptable(alphas[i], cn)
+        return (i + 1, ok, LineSearchResult(xn, xpn, un, cn, alphas[i], expected, ok))
+
+    zero = jnp.zeros((), x.dtype)
+    init = LineSearchResult(x, x_pre, u, cost, zero, zero, jnp.asarray(False))
+    _, _, res = jax.lax.while_loop(cond, body, (0, jnp.asarray(False), init))
+    return res
+
+
+# --------------------------------------------------------------------------------------
+# The solver
+# --------------------------------------------------------------------------------------
+
+
+class _Carry(NamedTuple):
+    u: jax.Array
+    x: jax.Array
+    x_pre: jax.Array
+    cost: jax.Array
+    l: jax.Array
+    L: jax.Array
+    beta: jax.Array
+    dbeta: jax.Array
+    it: jax.Array
+    status: jax.Array
+    history: History
+
+
+def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, durations):
+    dtype = x0.dtype
+    x, x_pre, cost = rollout(problem, x0, u_init, params, durations)
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
+    nan = jnp.full((options.max_iter,), jnp.nan, dtype)
+    n, m, N = problem.state_dim, problem.control_dim, problem.num_steps
+    carry = _Carry(
+        u=u_init, x=x, x_pre=x_pre, cost=cost,
+        l=jnp.zeros((N, m), dtype), L=jnp.zeros((N, m, n), dtype),
+        beta=jnp.asarray(options.beta_init, dtype), dbeta=jnp.asarray(1.0, dtype),
+        it=jnp.asarray(0), status=jnp.where(finite, Status.RUNNING, Status.NON_FINITE),
+        history=History(nan, nan, nan, nan, nan, jnp.zeros((options.max_iter,), bool)),
+    )
+    f = options.beta_factor
+
+    def iteration(c: _Carry) -> _Carry:
+        d = linearize(problem, c.x, c.x_pre, c.u, params, durations)
+        bw = backward_pass(problem, d, c.u, c.l, c.beta, options)
+        safe = bw._replace(
+            feedforward=jnp.where(bw.ok, bw.feedforward, 0.0),
+            gains=jnp.where(bw.ok, bw.gains, 0.0),
+            dV1=jnp.where(bw.ok, bw.dV1, 0.0), dV2=jnp.where(bw.ok, bw.dV2, 0.0))
+        full_expected = -(safe.dV1 + safe.dV2)
+        # Nothing left to gain: the full step promises less than tol relative.
+        stationary = bw.ok & (full_expected < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12))
+        ls = line_search(problem, x0, c.x, c.x_pre, c.u, safe, c.cost, params, durations, options)
+        accepted = bw.ok & ls.accepted & ~stationary
+        reduction = c.cost - ls.cost
+        # Tassa's schedule: shrink beta geometrically faster on repeated success.
+        dbeta_ok = jnp.minimum(c.dbeta / f, 1.0 / f)
+        beta_ok = c.beta * dbeta_ok
+        beta_ok = jnp.where(beta_ok < options.beta_min, 0.0, beta_ok)
+        dbeta_bad = jnp.maximum(c.dbeta * f, f)
+        beta_bad = jnp.maximum(c.beta * dbeta_bad, options.beta_min)
+        new_beta = jnp.where(accepted | stationary, beta_ok, beta_bad)
+        new_dbeta = jnp.where(accepted | stationary, dbeta_ok, dbeta_bad)
+        new_cost = jnp.where(accepted, ls.cost, c.cost)
+        small = reduction < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12)
+        it = c.it + 1
+        status = jnp.where(
+            stationary | (accepted & small), Status.CONVERGED,
+            jnp.where(~accepted & (new_beta > options.beta_max), Status.REGULARISATION_LIMIT,
+                      jnp.where(it >= options.max_iter, Status.MAX_ITER, Status.RUNNING)))
+        h = c.history
+        i = c.it
+        history = History(
+            cost=h.cost.at[i].set(new_cost),
+            beta=h.beta.at[i].set(c.beta),
+            alpha=h.alpha.at[i].set(jnp.where(accepted, ls.alpha, jnp.nan)),
+            expected=h.expected.at[i].set(jnp.where(stationary, full_expected, ls.expected)),
+            actual=h.actual.at[i].set(jnp.where(stationary, 0.0, reduction)),
+            accepted=h.accepted.at[i].set(accepted),
+        )
+        pick = lambda new, old: jnp.where(accepted, new, old)  # noqa: E731
+        return _Carry(
+            u=pick(ls.u, c.u), x=pick(ls.x, c.x), x_pre=pick(ls.x_pre, c.x_pre), cost=new_cost,
+            l=jnp.where(bw.ok, bw.feedforward, c.l), L=jnp.where(bw.ok, bw.gains, c.L),
+            beta=new_beta, dbeta=new_dbeta, it=it, status=status, history=history)
+
+    c = jax.lax.while_loop(lambda c: c.status == Status.RUNNING, iteration, carry)
+    L, l = c.L, c.l
+    if options.final_gains:
+        d = linearize(problem, c.x, c.x_pre, c.u, params, durations)
+        bw = backward_pass(problem, d, c.u, jnp.zeros_like(c.l), c.beta, options)
+        keep = bw.ok & (c.status != Status.NON_FINITE)
+        L = jnp.where(keep, bw.gains, L)
+        l = jnp.where(keep, bw.feedforward, l)
+    return Solution(u=c.u, x=c.x, x_pre=c.x_pre, gains=L, feedforward=l, cost=c.cost,
+                    status=c.status, iterations=c.it, beta=c.beta, durations=durations,
+                    history=c.history)
+
+
+_solve_jit = jax.jit(_solve, static_argnums=(0, 1))
+
+
+# --------------------------------------------------------------------------------------
+# Public entry point with input validation
+# --------------------------------------------------------------------------------------
+
+
+def _check_finite_tree(tree, name):
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        arr = np.asarray(leaf) if not isinstance(leaf, jax.core.Tracer) else None
+        if arr is not None and arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+            where = jax.tree_util.keystr(path)
+            raise ValueError(f"{name}{where} contains non-finite values")
+
+
+def validate_inputs(problem: HybridProblem, x0, u_init, params, durations):
+    """Check shapes and values before anything is compiled; returns cleaned arrays.
+
+    Controls outside the bounds are clipped into them (the solver only ever evaluates
+    admissible controls).
+    """
+    if not isinstance(problem, HybridProblem):
+        raise ValueError("problem must be a HybridProblem")
+    n, m, N, K1 = problem.state_dim, problem.control_dim, problem.num_steps, problem.num_phases
+    is_tracer = lambda a: isinstance(a, jax.core.Tracer)  # noqa: E731
+    x0 = jnp.asarray(x0, dtype=jnp.float64)
+    if x0.shape != (n,):
+        raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
+    u_init = jnp.asarray(u_init, dtype=jnp.float64)
+    if u_init.ndim == 1 and u_init.shape == (m,):
+        u_init = jnp.broadcast_to(u_init, (N, m))
+    if u_init.shape != (N, m):
+        raise ValueError(f"u_init must have shape ({N}, {m}) (or ({m},)), got {u_init.shape}")
+    durations = jnp.asarray(durations, dtype=jnp.float64)
+    if durations.ndim == 0 and K1 == 1:
+        durations = durations[None]
+    if durations.shape != (K1,):
+        raise ValueError(f"durations must have shape ({K1},), one per phase, got {durations.shape}")
+    for name, arr in (("x0", x0), ("u_init", u_init), ("durations", durations)):
+        if not is_tracer(arr) and not bool(jnp.all(jnp.isfinite(arr))):
+            raise ValueError(f"{name} contains non-finite values")
+    if not is_tracer(durations) and bool(jnp.any(durations <= 0)):
+        raise ValueError(f"durations must be positive, got {np.asarray(durations).tolist()}")
+    _check_finite_tree(params, "params")
+    u_init = jnp.clip(u_init, problem.lower, problem.upper)
+    return x0, u_init, durations
+
+
+def solve(problem: HybridProblem, x0, u_init, params, durations, options: ILQROptions = ILQROptions(),
+          warm_start: Solution | None = None) -> Solution:
+    """Solve the hybrid optimal-control problem with iLQR.
+
+    Args:
+        problem: the static task structure (:class:`~vsa_jax.problem.HybridProblem`).
+        x0: (n,) initial state.
+        u_init: (N, m) initial controls (or (m,) held constant); ignored if ``warm_start``.
+        params: the model/cost parameter pytree handed to every problem function.
+        durations: (K+1,) phase durations T_j in seconds (a scalar for one phase).
+        options: :class:`ILQROptions`.
+        warm_start: a previous :class:`Solution` whose controls start this solve.
+
+    Returns:
+        :class:`Solution`. ``status`` says why it stopped; the returned iterate is always
+        the last one with a finite cost (unless the initial rollout itself was not finite,
+        then ``status == Status.NON_FINITE`` and the initial rollout is returned).
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from vsa_jax import Phase, HybridProblem, solve
+        >>> f = lambda x, u, p: jnp.array([x[1], u[0]])           # double integrator
+        >>> r = lambda x, u, p: 1e-2 * u @ u
+        >>> phi = lambda x, p: 100.0 * jnp.sum((x - p["target"]) ** 2)
+        >>> prob = HybridProblem((Phase(f, 100, r, -1.0, 1.0),), phi, 2, 1)
+        >>> sol = solve(prob, jnp.zeros(2), jnp.zeros((100, 1)), {"target": jnp.array([1.0, 0.0])}, 2.0)
+        >>> int(sol.status)
+        1
+    """
+    if warm_start is not None:
+        u_init = warm_start.u
+    x0, u_init, durations = validate_inputs(problem, x0, u_init, params, durations)
+    if not isinstance(options, ILQROptions):
+        raise ValueError("options must be an ILQROptions")
+    return _solve_jit(problem, options, x0, u_init, params, durations)
+
+
+def policy(problem: HybridProblem, solution: Solution, x, k):
+    """Time-indexed feedback law u = clip(u_opt[k] + L[k] (x - x_opt[k])) at global step k."""
+    u = solution.u[k] + solution.gains[k] @ (x - solution.x[k])
+    return jnp.clip(u, jnp.asarray(problem.lower)[k], jnp.asarray(problem.upper)[k])
+
+
+def status_name(code) -> str:
+    return Status(int(code)).name.lower()
