@@ -32,3 +32,11 @@ from .ilqr import (  # noqa: E402
 )
 from .integrators import RK4, Euler, SemiImplicitEuler, euler, rk4  # noqa: E402
 from .problem import HybridProblem, Phase, single_phase_problem  # noqa: E402
+from .timing import (  # noqa: E402
+    TimingMethod,
+    TimingOptions,
+    TimingResult,
+    duration_derivatives,
+    optimise_durations,
+    policy_cost,
+)
