@@ -1,0 +1,57 @@
+"""`vsa-bench`: reproduce the thesis' results (SPEC.md section 5) and time the solver.
+
+    vsa-bench [EXPERIMENT] [--quick] [--out DIR] [--seed N]
+
+Each experiment prints our numbers next to the thesis', writes DIR/EXPERIMENT.json and
+PNG figures (and the solutions behind the numbers as .npz). Without an experiment name
+the single brachiation swing (R3, R4, R6) runs: a few minutes on two CPU cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import time
+from pathlib import Path
+
+# name -> (module, one-line description); each module has run(out_dir, quick, seed) -> dict
+EXPERIMENTS = {
+    "swing": ("vsa_jax.experiments.swing", "R3, R4, R6: single brachiation swing, temporal optimisation"),
+    "reach-range": ("vsa_jax.experiments.reach_range", "R5: reachable bar distances, variable vs constant stiffness"),
+    "multiphase": ("vsa_jax.experiments.multiphase", "R7, R8: swing-up and two swings, joint vs sequential"),
+    "reaching": ("vsa_jax.experiments.reaching", "R1, R2: one-link MACCEPA-VD rapid reaching, variable damping"),
+    "hopper": ("vsa_jax.experiments.hopper", "R9-R11: monopod hopping, joint vs individual phases, pushes"),
+    "learning": ("vsa_jax.experiments.learning", "R12-R15: iLQG with learned dynamics"),
+    "speed": ("vsa_jax.experiments.speed", "solver speed: acrobot, swing, multi-phase, batched multi-start"),
+}
+DEFAULT = "swing"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="vsa-bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("experiment", nargs="?", default=DEFAULT,
+                        choices=sorted(EXPERIMENTS) + ["all"],
+                        help=f"what to run (default: {DEFAULT}); 'all' runs every experiment")
+    parser.add_argument("--quick", action="store_true", help="small settings (seconds to a minute)")
+    parser.add_argument("--out", default="results", help="output directory (default: results/)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--list", action="store_true", help="list the experiments and exit")
+    args = parser.parse_args(argv)
+    if args.list:
+        for name, (_, desc) in EXPERIMENTS.items():
+            print(f"{name:12s} {desc}")
+        return 0
+    names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+    out = Path(args.out)
+    for name in names:
+        module, desc = EXPERIMENTS[name]
+        print(f"== {name}: {desc}{' (quick)' if args.quick else ''}", flush=True)
+        t0 = time.perf_counter()
+        importlib.import_module(module).run(out, quick=args.quick, seed=args.seed)
+        print(f"== {name} finished in {time.perf_counter() - t0:.1f} s; results in {out}/", flush=True)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,71 @@
+"""Shared plumbing of the experiments: result files, comparison tables, progress."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+
+def to_jsonable(obj):
+    """Convert numpy/JAX scalars and arrays (nested in dicts/lists) to plain JSON types."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return to_jsonable(np.asarray(obj).tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json(out_dir: Path, name: str, data: dict) -> Path:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}.json"
+    path.write_text(json.dumps(to_jsonable(data), indent=2) + "\n")
+    return path
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        a = abs(float(v))
+        if a != 0 and (a < 1e-3 or a >= 1e5):
+            return f"{float(v):.3e}"
+        return f"{float(v):.4g}"
+    return str(v)
+
+
+def comparison_table(rows: Sequence[Sequence], header=("quantity", "ours", "thesis")) -> str:
+    """A plain-text table; each row is (label, ours, thesis[, more...])."""
+    cells = [list(map(str, header))] + [[_fmt(c) if i else str(c) for i, c in enumerate(r)] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    line = lambda r: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+    sep = "  ".join("-" * w for w in widths)
+    return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]])
+
+
+def progress(iterable: Iterable, desc: str, total=None, enabled: bool = True):
+    """A tqdm progress bar on stderr (plain iteration when disabled or not installed)."""
+    if not enabled:
+        return iterable
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        return iterable
+    return tqdm(iterable, desc=desc, total=total, file=sys.stderr, leave=False)
+
+
+def relative_gap(ours, thesis) -> float:
+    return (float(ours) - float(thesis)) / abs(float(thesis))
