@@ -36,7 +36,10 @@ Assumptions
   most one event per step (the rest of an event step is integrated without event
   detection); events are located inside a step by Newton iterations on the sub-step
   length; lift-off happens only at r = r0 (a negative normal force before that does not
-  end the stance, but may count as a fall, see ``FallLimits``).
+  end the stance, but may count as a fall, see ``FallLimits``). A touch-down after which
+  the leg would already extend (r'+ > 0: the hip moves away from the foot along the
+  leg, e.g. the foot strikes far behind the hip) is a "bounce": the lift-off map follows
+  at once and both events are recorded at the same time (a stance of zero length).
 - Fall conditions: see ``FallLimits``; once fallen the state is frozen.
 """
 
@@ -302,7 +305,11 @@ def _event_function(x, mode, p):
 def _fell(x, u, mode, p, f_ext, limits: FallLimits):
     grf = ground_reaction_force(x, u, p, f_ext)
     in_stance = mode == STANCE
-    slip = in_stance & (jnp.abs(grf[0]) > limits.friction_coefficient * grf[1])
+    slip = (
+        in_stance
+        & jnp.isfinite(limits.friction_coefficient)
+        & (jnp.abs(grf[0]) > limits.friction_coefficient * grf[1])
+    )
     pulling = in_stance & (grf[1] < limits.min_normal_force)
     penetrated = (mode == FLIGHT) & (foot_position(x)[1] < -limits.max_penetration)
     return (
@@ -357,22 +364,27 @@ def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, 
 
             s = lax.fori_loop(0, newton_iterations, newton, e0 / (e0 - e1))
             x_ev = rk4(f, x, u, s * dt, p)
-            new_mode = 1 - mode
-            x_plus = jnp.where(mode == FLIGHT, touchdown(x_ev, p), liftoff(x_ev, p))
+            x_td = touchdown(x_ev, p)
+            # the leg already extending after the impact cannot load: immediate lift-off
+            bounce = (mode == FLIGHT) & (x_td[9] > 0.0)
+            x_plus = jnp.where(mode == FLIGHT, x_td, x_ev)
+            x_plus = jnp.where((mode == STANCE) | bounce, liftoff(x_plus, p), x_plus)
+            new_mode = jnp.where(bounce, FLIGHT, 1 - mode)
             u_plus = control(x_plus, new_mode, 0.0)
             x_next = rk4(
                 lambda xx, uu, pp: _mode_dynamics(xx, uu, new_mode, pp, f_ext),
                 x_plus, u_plus, (1.0 - s) * dt, p,
             )
-            return x_next, t + s * dt, foot_position(x_plus)[0]
+            return x_next, new_mode, bounce, t + s * dt, foot_position(x_plus)[0]
 
         def without_event(_):
-            return x_full, carry.t_event, carry.x_f
+            return x_full, mode, jnp.asarray(False), carry.t_event, carry.x_f
 
-        x_next, t_event, x_f = lax.cond(event, with_event, without_event, None)
-        mode_next = jnp.where(event, 1 - mode, mode)
+        x_next, mode_next, bounce, t_event, x_f = lax.cond(
+            event, with_event, without_event, None
+        )
         is_td = event & (mode == FLIGHT)
-        is_lo = event & (mode == STANCE)
+        is_lo = (event & (mode == STANCE)) | bounce
         td_idx = jnp.where(is_td, carry.n_td, max_events)
         lo_idx = jnp.where(is_lo, carry.n_lo, max_events)
 

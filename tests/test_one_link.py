@@ -1,0 +1,115 @@
+"""Tests for vsa_jax.models.one_link (SPEC 3.1)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsa_jax import actuators as act
+from vsa_jax.integrators import rk4
+from vsa_jax.models import one_link as ol
+
+P = ol.OneLinkParams()
+
+
+@functools.cache
+def _perturbed(fun, argnum, nargs):
+    def g(z, *args):
+        return fun(*args[:argnum], z, *args[argnum + 1 :])
+
+    return jax.jit(jax.vmap(g, in_axes=(0,) + (None,) * nargs))
+
+
+def _central_jacobian(fun, argnum, *args, eps=1e-6):
+    """Central differences of fun(*args) w.r.t. args[argnum], (m, n); compiled once per fun."""
+    z = args[argnum]
+    steps = eps * jnp.eye(z.shape[0])
+    batched = _perturbed(fun, argnum, len(args))
+    return np.asarray((batched(z + steps, *args) - batched(z - steps, *args)) / (2 * eps)).T
+
+
+def _random_inputs(rng, n_state):
+    x = rng.uniform(-1.0, 1.0, n_state)
+    u = rng.uniform(ol.U_MIN, ol.U_MAX)
+    return jnp.asarray(x), jnp.asarray(u)
+
+
+def test_defaults_and_bounds():
+    assert P.maccepa == act.MaccepaParams(kappa_s=566.0, B=0.03, C=0.13, r_d=0.01)
+    assert (P.M, P.damping.b_min, P.damping.b_max) == (0.00545, 0.0, 0.06)
+    np.testing.assert_allclose(ol.U_MIN, [-np.pi / 2, 0, 0])
+    np.testing.assert_allclose(ol.U_MAX, [np.pi / 2, np.pi / 2, 1])
+
+
+def test_dynamics_equation():
+    x, u = jnp.array([0.2, -1.5]), jnp.array([0.5, 0.3, 0.7])
+    tau = act.maccepa_torque(0.2, 0.5, 0.3, P.maccepa) - 0.7 * 0.06 * -1.5
+    np.testing.assert_allclose(ol.dynamics(x, u, P), [-1.5, tau / P.M], rtol=1e-13)
+
+
+def test_servo_variant_matches_ideal_when_motors_at_command():
+    rng = np.random.default_rng(3)
+    x, u = _random_inputs(rng, 2)
+    xs = jnp.concatenate([x, u[:2], jnp.zeros(2)])
+    xd = ol.dynamics_servo(xs, u, P)
+    np.testing.assert_allclose(xd[:2], ol.dynamics(x, u, P), rtol=1e-13)
+    np.testing.assert_allclose(xd[2:], 0.0, atol=1e-13)
+    # motors accelerate towards the command
+    xd2 = ol.dynamics_servo(xs.at[2].add(-0.1), u, P)
+    np.testing.assert_allclose(xd2[4], P.servo_a**2 * 0.1, rtol=1e-13)
+
+
+def test_jacobians_match_finite_differences():
+    rng = np.random.default_rng(4)
+    for fun, n in ((ol.dynamics, 2), (ol.dynamics_servo, 6)):
+        jac = jax.jit(jax.jacfwd(fun, argnums=(0, 1)))
+        for _ in range(3):
+            x, u = _random_inputs(rng, n)
+            jx, ju = jac(x, u, P)
+            np.testing.assert_allclose(jx, _central_jacobian(fun, 0, x, u, P), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(ju, _central_jacobian(fun, 1, x, u, P), rtol=1e-6, atol=1e-6)
+
+
+def test_damping_ratio_and_coupled_command():
+    x = jnp.array([0.1, 0.0])
+    u = jnp.array([np.pi / 6, np.pi / 8, 0.3])
+    k = ol.joint_stiffness(x, u, P)
+    np.testing.assert_allclose(k, act.maccepa_stiffness(0.1, np.pi / 6, np.pi / 8, P.maccepa))
+    np.testing.assert_allclose(ol.damping_ratio(x, u, P), 0.3 * 0.06 / (2 * np.sqrt(k * P.M)), rtol=1e-13)
+    u3 = ol.coupled_damping_command(x, u, P, xi=0.5)
+    assert 0.0 < u3 < 1.0
+    np.testing.assert_allclose(ol.damping_ratio(x, u.at[2].set(u3), P), 0.5, rtol=1e-12)
+    # clipped at the damping range; zero damping where the joint has no stiffness
+    np.testing.assert_allclose(ol.coupled_damping_command(x, u, P, xi=5.0), 1.0)
+    x_far, u_far = jnp.array([-2.8, 0.0]), jnp.array([0.0, 0.0, 0.4])  # alpha = 2.8: k < 0
+    assert ol.joint_stiffness(x_far, u_far, P) < 0.0
+    np.testing.assert_allclose(ol.coupled_damping_command(x_far, u_far, P), 0.0)
+    assert np.isinf(ol.damping_ratio(x_far, u_far, P))
+    grad = jax.grad(ol.coupled_damping_command, argnums=1)(x_far, u_far, P)
+    assert np.all(np.isfinite(grad))
+    # the servo-state layout reads the motor angles from the state
+    xs = jnp.array([0.1, 0.0, np.pi / 6, np.pi / 8, 0.0, 0.0])
+    np.testing.assert_allclose(ol.joint_stiffness(xs, jnp.zeros(3), P), k)
+
+
+def test_undamped_joint_conserves_energy_and_damping_dissipates():
+    u = jnp.array([np.pi / 6, np.pi / 8, 0.0])
+    x0 = jnp.zeros(2)
+
+    def energy(x):
+        return 0.5 * P.M * x[1] ** 2 + act.spring_energy(x[0], u[0], u[1], P.maccepa)
+
+    @jax.jit
+    def run(u):
+        def step(x, _):
+            x = rk4(ol.dynamics, x, u, 1e-3, P)
+            return x, energy(x)
+
+        return jax.lax.scan(step, x0, None, length=2000)[1]
+
+    e = run(u)
+    assert np.max(np.abs(e - energy(x0))) < 1e-8 * energy(x0)
+    e_damped = run(u.at[2].set(1.0))
+    assert np.all(np.diff(np.asarray(e_damped)) <= 1e-15)
+    assert e_damped[-1] < 0.5 * energy(x0)
