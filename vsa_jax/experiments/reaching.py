@@ -138,7 +138,7 @@ def settling_time(t, q, qd, q_target, pos_tol=POS_TOL, vel_tol=VEL_TOL) -> float
 
 def reaching_params(robot: ol.OneLinkParams = ol.OneLinkParams(), *, q_target=Q_TARGET,
                     fixed=(0.0, 0.0, 0.0), u_fixed=(U1_FIXED, U2_FIXED, 0.0), coupled=0.0,
-                    xi=1.0) -> dict:
+                    xi=1.0, eps=EPS) -> dict:
     """The traced parameters of the reaching problem.
 
     Args:
@@ -149,10 +149,12 @@ def reaching_params(robot: ol.OneLinkParams = ol.OneLinkParams(), *, q_target=Q_
         coupled: 1 to replace u3 by the xi-coupled command b = 2 xi sqrt(k M) (scheme (i));
             set ``fixed[2] = 1`` with it (the decision u3 is then dead).
         xi: damping ratio of the coupled scheme.
+        eps: control-cost weight of (3.18).
     """
     f64 = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
     return {"robot": jax.tree_util.tree_map(f64, robot), "q_target": f64(q_target),
-            "fixed": f64(fixed), "u_fixed": f64(u_fixed), "coupled": f64(coupled), "xi": f64(xi)}
+            "fixed": f64(fixed), "u_fixed": f64(u_fixed), "coupled": f64(coupled), "xi": f64(xi),
+            "eps": f64(eps)}
 
 
 def applied_controls(x, u, prm):
@@ -165,7 +167,7 @@ def applied_controls(x, u, prm):
 def _running_cost(x, u, prm):
     ue = applied_controls(x, u, prm)
     dead = prm["fixed"] * (u - prm["u_fixed"]) ** 2
-    return (x[0] - prm["q_target"]) ** 2 + EPS * (ue @ ue + jnp.sum(dead))
+    return (x[0] - prm["q_target"]) ** 2 + prm["eps"] * (ue @ ue + jnp.sum(dead))
 
 
 def _terminal_cost(x, prm):
@@ -214,12 +216,14 @@ _rollout_cost = jax.jit(lambda problem, x0, u, prm, T: rollout(problem, x0, u, p
 _rollout = jax.jit(rollout, static_argnums=0)
 
 
-def _envelope_gradient(problem, sol, x0, prm, T):
-    """dJ/du3_fixed of the closed-loop policy of ``sol`` (policy held fixed)."""
+@functools.partial(jax.jit, static_argnums=0)
+def _envelope_gradient(problem, u_bar, x_bar, gains, x0, prm, T):
+    """dJ/du3 of the closed-loop policy u_bar + L (x - x_bar) with the held damping
+    command u3 = prm["u_fixed"][2]; the policy is held fixed (envelope argument)."""
     def cost(u3):
         p = dict(prm, u_fixed=prm["u_fixed"].at[2].set(u3))
-        return closed_loop_rollout(problem, x0, sol.u, sol.x, sol.gains, p, T)[3]
-    return float(jax.jit(jax.grad(cost))(prm["u_fixed"][2]))
+        return closed_loop_rollout(problem, x0, u_bar, x_bar, gains, p, T)[3]
+    return jax.grad(cost)(prm["u_fixed"][2])
 
 
 # --------------------------------------------------------------------------------------
@@ -234,8 +238,8 @@ class Settings(NamedTuple):
     horizon: float = HORIZON
     max_iter: int = 200
     tol: float = 1e-9
-    grid: int = 11  # constant-damping grid over [0, 1]
-    golden_iters: int = 20  # golden-section refinements in the best grid bracket
+    grid: int = 6  # constant-damping grid over [0, 1]
+    golden_iters: int = 12  # golden-section refinements in the best grid bracket
     servo_a: float = SLOW_SERVO_A
 
     @property
@@ -247,7 +251,7 @@ class Settings(NamedTuple):
         return ILQROptions(max_iter=self.max_iter, tol=self.tol)
 
 
-QUICK = Settings(dt=0.005, max_iter=60, tol=1e-7, grid=6, golden_iters=8)
+QUICK = Settings(dt=0.01, max_iter=40, tol=1e-7, grid=4, golden_iters=3)
 
 
 def _record(problem, x, u, prm, cost, T, extra=None) -> dict:
@@ -256,7 +260,10 @@ def _record(problem, x, u, prm, cost, T, extra=None) -> dict:
     x = np.asarray(x)
     t = np.linspace(0.0, float(T), x.shape[0])
     q_target = float(prm["q_target"])
-    rec = {"cost": float(cost), "settling_s": settling_time(t, x[:, 0], x[:, 1], q_target),
+    # x[N] lies outside the integral (3.18) (no terminal cost), so the last control is
+    # free to kick it: settle on the costed states x[0..N-1].
+    settle = settling_time(t[:-1], x[:-1, 0], x[:-1, 1], q_target)
+    rec = {"cost": float(cost), "settling_s": settle,
            "t": t, "x": x, "u": ue, "b": b, "k": k, "xi": xi}
     rec.update(extra or {})
     return rec
@@ -315,8 +322,7 @@ def r1(settings: Settings = Settings(), robot: ol.OneLinkParams = ol.OneLinkPara
                                   "R1 constant b", show)
     prm = reaching_params(robot, fixed=(1.0, 1.0, 1.0), u_fixed=(U1_FIXED, U2_FIXED, u3))
     x, _, cost = _rollout(problem, x0, u_base, prm, T)
-    grad = float(jax.grad(lambda v: _rollout_cost(problem, x0, u_base, dict(
-        prm, u_fixed=prm["u_fixed"].at[2].set(v)), T))(jnp.asarray(u3)))
+    grad = float(_envelope_gradient(problem, u_base, x, jnp.zeros((N, 3, 2)), x0, prm, T))
     out["fixed_b"] = _record(problem, x, u_base, prm, cost, T,
                              {"u3": u3, "b_const": float(ol.damping_coefficient(u3, robot.damping)),
                               "dJ_du3": grad, "evaluations": len(evals)})
@@ -361,7 +367,8 @@ def r2(servo: bool, settings: Settings = Settings(), robot: ol.OneLinkParams = o
     u_fixed_sol = sol.u.at[:, 2].set(u3)
     out = {"fixed_b": _record(problem, sol.x, u_fixed_sol, prm, sol.cost, T, {
         "u3": u3, "b_const": float(ol.damping_coefficient(u3, robot.damping)),
-        "dJ_du3": _envelope_gradient(problem, sol, x0, prm, T), "evaluations": len(evals),
+        "dJ_du3": float(_envelope_gradient(problem, sol.u, sol.x, sol.gains, x0, prm, T)),
+        "evaluations": len(evals),
         "status": status_name(sol.status), "iterations": int(sol.iterations)})}
 
     prm = reaching_params(robot)
@@ -418,6 +425,24 @@ def sensitivity(settings: Settings, factors=(0.8, 1.25), show: bool = True) -> d
     return out
 
 
+def servo_bandwidth_check(settings: Settings, u3: float, bandwidths=(40.0, 80.0),
+                          show: bool = True) -> list:
+    """R2 with constant damping u3 and second-order servos of other bandwidths a: how the
+    cost and settling time move between the slow (a = 20) and ideal servos."""
+    N, T = settings.num_steps, jnp.asarray(settings.horizon)
+    problem = reaching_problem(N, True)
+    x0 = initial_state(True)
+    u_guess = jnp.broadcast_to(jnp.array([Q_TARGET, U2_FIXED, u3]), (N, 3))
+    out = []
+    for a in progress(bandwidths, "servo bandwidths", enabled=show):
+        robot = ol.OneLinkParams()._replace(servo_a=a)
+        prm = reaching_params(robot, fixed=(0.0, 0.0, 1.0), u_fixed=(0.0, 0.0, u3))
+        sol = solve(problem, x0, u_guess, prm, T, settings.ilqr)
+        rec = _record(problem, sol.x, sol.u.at[:, 2].set(u3), prm, sol.cost, T)
+        out.append({"a": a, "u3": u3, "cost": rec["cost"], "settling_s": rec["settling_s"]})
+    return out
+
+
 # --------------------------------------------------------------------------------------
 # The experiment
 # --------------------------------------------------------------------------------------
@@ -458,6 +483,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         t0 = time.perf_counter()
         checks["integrator_rk4"] = integrator_check(res1, settings)
         checks["sensitivity"] = sensitivity(settings)
+        checks["servo_bandwidth"] = servo_bandwidth_check(settings, servo["fast"]["fixed_b"]["u3"])
         timings["checks_s"] = time.perf_counter() - t0
 
     result = {
@@ -512,4 +538,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
             [(f"{c['param']} x{c['factor']}", *(c[k]["cost"] for k in ("fixed_xi", "fixed_b", "variable_b")),
               *(c[k]["settling_s"] for k in ("fixed_xi", "fixed_b", "variable_b"))) for c in checks["sensitivity"]],
             header=("R1 sensitivity", "J xi=1", "J fixed b", "J var b", "Ts xi=1", "Ts fixed b", "Ts var b")))
+        print(comparison_table([(f"a = {c['a']:g} rad/s", c["cost"], c["settling_s"])
+                                for c in checks["servo_bandwidth"]],
+                               header=("R2 fixed b, servo bandwidth", "cost", "settling (s)")))
     return result
