@@ -1,0 +1,583 @@
+"""Batched random-feature local regression: the LWPR stand-in of SPEC section 4 (thesis ch. 6).
+
+The learned residual f_tilde(z) of the composite model (6.1) is a blend of local models
+
+    y_hat(z) = sum_k w_k(z) psi_k(z) / (sum_k w_k(z) + eps),
+    w_k(z)   = exp(-1/2 (z~ - c_k)' D_k (z~ - c_k)),       z~ = z / norm_in,
+    psi_k(z) = theta_k' phi(z~ - c_k),
+    phi(u)   = [1, u, r_1(u), ..., r_m(u)]                  (1 + n_in + m features),
+
+with random features r_j of the local coordinates u: ``QUADRATIC`` r_j(u) = (omega_j' u)^2 / 2
+(for m >= n_in (n_in + 1) / 2 they span every quadratic form, i.e. a local quadratic model) or
+``FOURIER`` r_j(u) = sqrt(2 / m) cos(omega_j' u + b_j); m = 0 is a plain local linear model.
+
+Receptive fields (LWPR's rules, Vijayakumar et al. 2005):
+- allocation: a sample at which no field is active above ``w_gen`` gets a new field centred on
+  it, D_k = init_D;
+- pruning: if two fields are both active above ``w_prune`` at a sample, the one with the smaller
+  effective sample count (ties: the higher slot index, i.e. usually the newer) is dropped. With a
+  common D this needs w_gen > w_prune^4 (allocation keeps centres apart), so with the thesis'
+  0.2 / 0.8 it does not fire; it matters for user-set thresholds or per-field D.
+
+Local models are fitted by weighted recursive least squares with forgetting factor lambda, each
+sample discounting a field's past by lambda^w (forgetting only where the field is active, which
+avoids covariance wind-up in regions the robot has left):
+
+    A_k <- lambda^{w_ik} A_k + w_ik phi_ik phi_ik',   b_k <- lambda^{w_ik} b_k + w_ik phi_ik y_i',
+    theta_k = A_k^{-1} b_k,                          A_k(0) = I / init_P,  b_k(0) = 0.
+
+The state holds the information form (A = P^{-1}, b) instead of P: a whole batch is then one
+exact update (the per-sample discounts are a reverse cumulative sum of the weights), and with
+lambda = 1 updating on two batches in turn gives the same A, b, theta as one update on their
+concatenation (up to float summation order), provided the set of fields and of enabled features
+does not change between the batches.
+
+Random features of a field are enabled only once its effective sample count reaches
+``feature_warmup``: until then the field is a local linear model. A handful of trajectories pins
+down a linear model but not 55 quadratic coefficients, which then extrapolate badly to other
+trajectories (on the residual benchmark, nMSE 1.4 instead of 0.28 after 1000 samples); it also
+makes the first updates cheap, as LWPR's are (it starts with two projections per field).
+
+Batches: allocation is decided sample by sample in batch order (exactly the sequential rule:
+the first uncovered sample gets a field, coverage is recomputed, and so on), then every field
+is updated with the whole batch, so a field allocated in a batch learns from all of it.
+Capacity: arrays hold ``max_fields`` slots. Once all are in use no field is allocated; every
+sample that would have allocated one increments ``n_dropped_allocations`` and the existing
+fields keep learning from it. Non-finite samples are ignored (``n_rejected``), so one bad
+sample cannot corrupt the information matrices.
+
+Cost: allocation and prediction work on the prefix of slots in use, rounded up to a power of
+four (a ``lax.switch`` over those static lengths, vectorised over fields); the RLS update loops
+in place over the chunks of ``field_chunk`` slots in use. Their cost grows with the number of
+fields in use, not with the capacity. For streaming, ``update(..., donate=True)`` reuses the
+state's buffers instead of copying the (K, d, d) information matrices on every call.
+
+Examples:
+    >>> import jax.numpy as jnp
+    >>> from vsa_jax.learning import local_regression as lr
+    >>> config = lr.LocalRegressionConfig(n_in=2, n_out=1, max_fields=8, n_random_features=3)
+    >>> state = lr.init_state(config)
+    >>> z = jnp.linspace(-1.0, 1.0, 200)[:, None] * jnp.array([1.0, 0.5])
+    >>> state = lr.update(state, z, jnp.sin(z[:, :1]), config)
+    >>> y_hat, jac = lr.predict_with_jacobian(state, z[:3], config)
+    >>> y_hat.shape, jac.shape
+    ((3, 1), (3, 1, 2))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import json
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.scipy.linalg import cho_factor, cho_solve
+
+_FORMAT_VERSION = 1
+
+
+class RandomFeatures(enum.Enum):
+    """Kind of random features r_j(u) of the local coordinates u = z~ - c_k."""
+
+    QUADRATIC = "quadratic"  # (omega_j' u)^2 / 2, omega_j ~ N(0, feature_scale^2 I)
+    FOURIER = "fourier"  # sqrt(2 / m) cos(omega_j' u + b_j), b_j ~ U[0, 2 pi)
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalRegressionConfig:
+    """Static settings of the learner (hashable: passed to jit as a static argument).
+
+    Defaults are the ones used for the 10-in / 2-out learned-dynamics residual (SPEC section 4),
+    chosen on a validation split of the training stream (benchmarks/data/README.md).
+
+    Attributes:
+        n_in, n_out: input / output dimensions.
+        max_fields: capacity (number of receptive-field slots).
+        init_D: distance metric of a new field on normalised inputs: a scalar s (D = s I) or an
+            (n_in, n_in) symmetric positive definite matrix (nested tuples). The thesis uses
+            25 I (LWPR: local linear models, thousands of fields); the residual is smooth, and
+            wide fields (0.5 I, i.e. a width of 1.4 normalised units) carrying local quadratic
+            models generalise across trajectories far better. On the validation split 0.5 I and
+            1.0 I were equally accurate; 0.5 I needs fewer fields, so it is cheaper.
+        w_gen: allocate a new field where no field is active above this.
+        w_prune: prune one of two fields that are both active above this at a sample.
+        forgetting: RLS forgetting factor lambda in (0, 1]; 1 = no forgetting.
+        init_P: initial RLS covariance P(0) = init_P I, i.e. ridge 1 / init_P on theta.
+        n_random_features: m, number of random features per field (0 = plain local linear).
+        features: which random features.
+        feature_scale: standard deviation of the entries of omega (1 / lengthscale for FOURIER).
+        feature_warmup: effective sample count (sum of weights) a field needs before its random
+            features are used.
+        norm_in: input normalisation z~ = z / norm_in (thesis: [1,1,5,5,1,1,10,10,1,1]); None = 1.
+        eps: added to sum_k w_k in the prediction, so it falls back to 0 where no field is active.
+        field_chunk: fields the RLS update processes together (vectorised) per loop step; a
+            larger chunk amortises the loop's per-step overhead when many fields are in use.
+        seed: seed of the random features.
+    """
+
+    n_in: int = 10
+    n_out: int = 2
+    max_fields: int = 64
+    init_D: float | tuple[tuple[float, ...], ...] = 0.5
+    w_gen: float = 0.2
+    w_prune: float = 0.8
+    forgetting: float = 1.0
+    init_P: float = 10.0
+    n_random_features: int = 55
+    features: RandomFeatures = RandomFeatures.QUADRATIC
+    feature_scale: float = 1.0
+    feature_warmup: float = 250.0
+    norm_in: tuple[float, ...] | None = None
+    eps: float = 1e-12
+    field_chunk: int = 1
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("n_in", "n_out", "max_fields", "field_chunk"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if self.n_random_features < 0:
+            raise ValueError(f"n_random_features must be >= 0, got {self.n_random_features}")
+        if self.max_fields % self.field_chunk:
+            raise ValueError(f"max_fields ({self.max_fields}) must be a multiple of field_chunk ({self.field_chunk})")
+        if not isinstance(self.features, RandomFeatures):
+            object.__setattr__(self, "features", RandomFeatures(self.features))
+        for name in ("w_gen", "w_prune"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
+        if not 0.0 < self.forgetting <= 1.0:
+            raise ValueError(f"forgetting must lie in (0, 1], got {self.forgetting}")
+        for name in ("init_P", "feature_scale", "eps"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not self.feature_warmup >= 0.0:
+            raise ValueError(f"feature_warmup must be >= 0, got {self.feature_warmup}")
+        init_D = np.asarray(self.init_D, dtype=float)
+        if init_D.ndim == 0:
+            if not init_D > 0.0:
+                raise ValueError(f"init_D must be positive, got {self.init_D}")
+            object.__setattr__(self, "init_D", float(init_D))
+        else:
+            if init_D.shape != (self.n_in, self.n_in):
+                raise ValueError(f"init_D must be a scalar or ({self.n_in}, {self.n_in}), got {init_D.shape}")
+            if not np.allclose(init_D, init_D.T) or np.linalg.eigvalsh(init_D).min() <= 0.0:
+                raise ValueError("init_D must be symmetric positive definite")
+            object.__setattr__(self, "init_D", tuple(tuple(float(v) for v in row) for row in init_D))
+        if self.norm_in is not None:
+            norm_in = tuple(float(v) for v in self.norm_in)
+            if len(norm_in) != self.n_in or min(norm_in) <= 0.0:
+                raise ValueError(f"norm_in must hold {self.n_in} positive numbers, got {self.norm_in!r}")
+            object.__setattr__(self, "norm_in", norm_in)
+
+    @property
+    def n_features(self) -> int:
+        """Length of phi: 1 + n_in + n_random_features."""
+        return 1 + self.n_in + self.n_random_features
+
+    def to_json(self) -> str:
+        fields = dataclasses.asdict(self)
+        fields["features"] = self.features.value
+        return json.dumps(fields)
+
+    @classmethod
+    def from_json(cls, text: str) -> LocalRegressionConfig:
+        fields = json.loads(text)
+        fields["features"] = RandomFeatures(fields["features"])
+        return cls(**fields)
+
+
+class LocalRegressionState(NamedTuple):
+    """Learner state, fixed-size arrays (K = max_fields, d = n_features, m = n_random_features).
+
+    Attributes:
+        centres: (K, n_in) field centres c_k on normalised inputs.
+        D: (K, n_in, n_in) distance metrics.
+        active: (K,) bool, slot in use.
+        info: (K, d, d) RLS information matrices A_k = P_k^{-1}.
+        rhs: (K, d, n_out) b_k = sum w phi y' (discounted).
+        theta: (K, d, n_out) local model coefficients A_k^{-1} b_k.
+        count: (K,) effective sample counts (discounted sum of weights).
+        omega: (n_in, m) random feature directions, shared by all fields.
+        phase: (m,) random Fourier phases (zeros for QUADRATIC).
+        n_seen: () int, finite samples used.
+        n_rejected: () int, non-finite samples ignored.
+        n_dropped_allocations: () int, allocations refused because all slots were in use.
+        n_pruned: () int, fields removed by pruning.
+    """
+
+    centres: jax.Array
+    D: jax.Array
+    active: jax.Array
+    info: jax.Array
+    rhs: jax.Array
+    theta: jax.Array
+    count: jax.Array
+    omega: jax.Array
+    phase: jax.Array
+    n_seen: jax.Array
+    n_rejected: jax.Array
+    n_dropped_allocations: jax.Array
+    n_pruned: jax.Array
+
+    @property
+    def n_fields(self) -> int:
+        """Number of receptive fields in use (a host sync)."""
+        return int(jnp.sum(self.active))
+
+
+def init_state(config: LocalRegressionConfig) -> LocalRegressionState:
+    """An empty learner: no fields, random features drawn from ``config.seed``."""
+    K, n, d, m = config.max_fields, config.n_in, config.n_features, config.n_random_features
+    k_omega, k_phase = jax.random.split(jax.random.PRNGKey(config.seed))
+    omega = config.feature_scale * jax.random.normal(k_omega, (n, m), dtype=jnp.float64)
+    if config.features is RandomFeatures.FOURIER:
+        phase = jax.random.uniform(k_phase, (m,), dtype=jnp.float64, maxval=2.0 * jnp.pi)
+    else:
+        phase = jnp.zeros((m,), dtype=jnp.float64)
+    return LocalRegressionState(
+        centres=jnp.zeros((K, n)),
+        D=jnp.tile(_init_D(config), (K, 1, 1)),
+        active=jnp.zeros((K,), dtype=bool),
+        info=jnp.tile(jnp.eye(d) / config.init_P, (K, 1, 1)),
+        rhs=jnp.zeros((K, d, config.n_out)),
+        theta=jnp.zeros((K, d, config.n_out)),
+        count=jnp.zeros((K,)),
+        omega=omega,
+        phase=phase,
+        n_seen=jnp.zeros((), dtype=jnp.int64),
+        n_rejected=jnp.zeros((), dtype=jnp.int64),
+        n_dropped_allocations=jnp.zeros((), dtype=jnp.int64),
+        n_pruned=jnp.zeros((), dtype=jnp.int64),
+    )
+
+
+def _init_D(config):
+    if isinstance(config.init_D, float):
+        return config.init_D * jnp.eye(config.n_in)
+    return jnp.asarray(config.init_D, dtype=jnp.float64)
+
+
+def _normalise(z, config):
+    if config.norm_in is None:
+        return z
+    return z / jnp.asarray(config.norm_in, dtype=z.dtype)
+
+
+def _activation(zt, centres, D, active):
+    """w_k(z) for z~ (..., n_in) and fields (c, n_in), (c, n_in, n_in), (c,) -> (..., c)."""
+    diff = zt[..., None, :] - centres
+    q = jnp.sum(jnp.einsum("...ki,kij->...kj", diff, D) * diff, axis=-1)
+    return jnp.where(active, jnp.exp(-0.5 * q), 0.0)
+
+
+def _features(u, omega, phase, config, enabled=None):
+    """phi(u) for local coordinates u (..., n_in) -> (..., n_features); random part times enabled."""
+    linear = jnp.concatenate([jnp.ones_like(u[..., :1]), u], axis=-1)
+    m = config.n_random_features
+    if m == 0:
+        return linear
+    proj = u @ omega
+    if config.features is RandomFeatures.QUADRATIC:
+        extra = 0.5 * proj**2
+    else:
+        extra = math.sqrt(2.0 / m) * jnp.cos(proj + phase)
+    if enabled is not None:
+        extra = extra * enabled
+    return jnp.concatenate([linear, extra], axis=-1)
+
+
+def _bucket_sizes(max_fields):
+    """Static prefix lengths 0, 1, 4, 16, ..., max_fields that computations are compiled for
+    (powers of 4: at most 4x the work of the fields in use, few branches to compile)."""
+    sizes, k = [0], 1
+    while k < max_fields:
+        sizes.append(k)
+        k *= 4
+    return tuple(sizes + [max_fields])
+
+
+def _over_fields_in_use(fn, active, *operands):
+    """fn(k, *operands) for the smallest compiled prefix length k covering every slot in use.
+
+    Allocation fills the lowest free slot, so the slots in use form (nearly) a prefix; a
+    ``lax.switch`` over a few static lengths keeps the cost proportional to the fields in use
+    rather than to the capacity, without loops (whose per-iteration overhead on XLA's CPU
+    runtime, tens of microseconds, would dominate small updates).
+    """
+    sizes = _bucket_sizes(active.shape[0])
+    n_used = jnp.max(jnp.where(active, jnp.arange(1, active.shape[0] + 1), 0))
+    index = jnp.searchsorted(jnp.asarray(sizes), n_used)
+    return lax.switch(index, [functools.partial(fn, k) for k in sizes], *operands)
+
+
+class _Fields(NamedTuple):
+    """The small per-field arrays that allocation and pruning change (the RLS arrays are
+    touched only in the RLS loop, so that loop is the one place that writes K x d x d data)."""
+
+    centres: jax.Array
+    D: jax.Array
+    active: jax.Array
+    count: jax.Array
+    fresh: jax.Array  # (K,) allocated in this batch: RLS statistics still to be reset
+
+
+def _coverage(fields, zt, config):
+    """Per sample: the largest activation, and how many fields are active above w_prune."""
+
+    def in_use(k, fields):
+        w = _activation(zt, fields.centres[:k], fields.D[:k], fields.active[:k])
+        return jnp.max(w, axis=1, initial=0.0), jnp.sum(w > config.w_prune, axis=1, dtype=jnp.int64)
+
+    return _over_fields_in_use(in_use, fields.active, fields)
+
+
+def _allocate(fields, zt, valid, config):
+    """LWPR's allocation rule applied sample by sample in batch order.
+
+    Returns the fields, per-sample (max activation, number of fields above w_prune) after
+    allocation, and the number of refused allocations (capacity full).
+    """
+    init_D = _init_D(config)
+    cover, n_above = _coverage(fields, zt, config)
+
+    def uncovered(cover):
+        return valid & (cover < config.w_gen)
+
+    def cond(carry):
+        fields, cover, _ = carry
+        return jnp.any(uncovered(cover)) & ~jnp.all(fields.active)
+
+    def body(carry):
+        fields, cover, n_above = carry
+        # Samples before the first uncovered one are covered and stay covered, so taking the
+        # first uncovered sample each time is exactly the one-sample-at-a-time rule.
+        i = jnp.argmax(uncovered(cover))
+        s = jnp.argmin(fields.active)  # the lowest free slot
+        fields = _Fields(
+            centres=fields.centres.at[s].set(zt[i]),
+            D=fields.D.at[s].set(init_D),
+            active=fields.active.at[s].set(True),
+            count=fields.count.at[s].set(0.0),
+            fresh=fields.fresh.at[s].set(True),
+        )
+        w_new = jnp.exp(-0.5 * jnp.sum(((zt - zt[i]) @ init_D) * (zt - zt[i]), axis=1))
+        return fields, jnp.maximum(cover, w_new), n_above + (w_new > config.w_prune)
+
+    fields, cover, n_above = lax.while_loop(cond, body, (fields, cover, n_above))
+    # The loop stops with uncovered samples only when every slot is in use: each of them
+    # would have allocated a field.
+    return fields, n_above, jnp.sum(uncovered(cover), dtype=jnp.int64)
+
+
+def _prune(fields, zt, n_above, config):
+    """Drop the weaker of two fields both active above w_prune at a sample; (fields, n_dropped)."""
+
+    def prune(fields):
+        # Rare (see the module docstring), so the dense (B, K) activations are affordable here.
+        above = _activation(zt, fields.centres, fields.D, fields.active) > config.w_prune
+        a = above.astype(zt.dtype)
+        overlap = (a.T @ a > 0.0) & ~jnp.eye(config.max_fields, dtype=bool)
+        slot = jnp.arange(config.max_fields)
+        count = fields.count
+        # stronger[l, k]: l has seen more data than k (ties: the lower slot survives).
+        stronger = (count[:, None] > count[None, :]) | ((count[:, None] == count[None, :]) & (slot[:, None] < slot[None, :]))
+        drop = jnp.any(overlap & stronger, axis=0) & fields.active
+        return fields._replace(active=fields.active & ~drop), jnp.sum(drop, dtype=jnp.int64)
+
+    return lax.cond(
+        jnp.any(n_above >= 2), prune, lambda fields: (fields, jnp.zeros((), dtype=jnp.int64)), fields
+    )
+
+
+def _add_weighted_moments(info, rhs, w, phi, y):
+    """info + sum_b w phi phi', rhs + sum_b w phi y' per field: w (c, B), phi (c, B, d), y (B, o)."""
+    wphi = w[..., None] * phi
+    gram = lax.dot_general(wphi, phi, (((1,), (1,)), ((0,), (0,))))
+    return info + gram, rhs + jnp.einsum("kbi,bo->kio", wphi, y)
+
+
+def _rls_update(state, fields, zt, y, valid, config):
+    """Batched weighted RLS with forgetting, in information form, for the fields in use."""
+    c, L, d = config.field_chunk, 1 + config.n_in, config.n_features
+    lam = config.forgetting
+    prior = jnp.eye(d) / config.init_P
+
+    def chunk(x, j):
+        return lax.dynamic_slice_in_dim(x, j * c, c, axis=0)
+
+    def body(j, state):
+        centres, active, fresh = chunk(fields.centres, j), chunk(fields.active, j), chunk(fields.fresh, j)
+        count = jnp.where(fresh, 0.0, chunk(fields.count, j))
+        info = jnp.where(fresh[:, None, None], prior, chunk(state.info, j))
+        rhs = jnp.where(fresh[:, None, None], 0.0, chunk(state.rhs, j))
+        w = (_activation(zt, centres, chunk(fields.D, j), active) * valid[:, None]).T  # (c, B)
+        if lam == 1.0:
+            wg, decay = w, jnp.ones((c,))
+        else:
+            # Sample i is discounted by lambda^(sum of the weights of the samples after it).
+            after = jnp.sum(w, axis=1, keepdims=True) - jnp.cumsum(w, axis=1)
+            wg, decay = w * lam**after, lam ** jnp.sum(w, axis=1)
+        info = decay[:, None, None] * info
+        rhs = decay[:, None, None] * rhs
+        u = zt[None] - centres[:, None]  # (c, B, n_in)
+        enabled = (count >= config.feature_warmup) & active
+
+        def with_features(info, rhs):
+            phi = _features(u, state.omega, state.phase, config, enabled[:, None, None])
+            info, rhs = _add_weighted_moments(info, rhs, wg, phi, y)
+            return info, rhs, cho_solve(cho_factor(info), rhs)
+
+        def linear_only(info, rhs):
+            # Without random features the data only touch the linear block, and theta's
+            # feature rows are zero (A is block diagonal there, b zero).
+            phi = _features(u, state.omega, state.phase, dataclasses.replace(config, n_random_features=0))
+            info_lin, rhs_lin = _add_weighted_moments(info[:, :L, :L], rhs[:, :L], wg, phi, y)
+            theta_lin = cho_solve(cho_factor(info_lin), rhs_lin)
+            return (
+                info.at[:, :L, :L].set(info_lin),
+                rhs.at[:, :L].set(rhs_lin),
+                jnp.zeros_like(rhs).at[:, :L].set(theta_lin),
+            )
+
+        if config.n_random_features == 0:
+            info, rhs, theta = with_features(info, rhs)
+        else:
+            info, rhs, theta = lax.cond(jnp.any(enabled), with_features, linear_only, info, rhs)
+        # In-place writes: a loop carry is updated in place, a switch's result would be a copy.
+        return state._replace(
+            info=lax.dynamic_update_slice_in_dim(state.info, info, j * c, axis=0),
+            rhs=lax.dynamic_update_slice_in_dim(state.rhs, rhs, j * c, axis=0),
+            theta=lax.dynamic_update_slice_in_dim(state.theta, theta, j * c, axis=0),
+            count=lax.dynamic_update_slice_in_dim(state.count, decay * count + jnp.sum(wg, axis=1), j * c, axis=0),
+        )
+
+    n_used = jnp.max(jnp.where(fields.active, jnp.arange(1, config.max_fields + 1), 0))
+    # Fields whose count is reset (fresh) must be written even if pruned in the same batch.
+    n_used = jnp.maximum(n_used, jnp.max(jnp.where(fields.fresh, jnp.arange(1, config.max_fields + 1), 0)))
+    state = state._replace(count=fields.count)
+    return lax.fori_loop(0, (n_used + c - 1) // c, body, state)
+
+
+def _update(state, z, y, config):
+    valid = jnp.all(jnp.isfinite(z), axis=1) & jnp.all(jnp.isfinite(y), axis=1)
+    zt = jnp.where(valid[:, None], _normalise(z, config), 0.0)
+    y = jnp.where(valid[:, None], y, 0.0)
+    fields = _Fields(state.centres, state.D, state.active, state.count, jnp.zeros_like(state.active))
+    fields, n_above, n_refused = _allocate(fields, zt, valid, config)
+    fields, n_pruned = _prune(fields, zt, n_above, config)
+    state = state._replace(centres=fields.centres, D=fields.D, active=fields.active)
+    state = _rls_update(state, fields, zt, y, valid, config)
+    n_valid = jnp.sum(valid, dtype=jnp.int64)
+    return state._replace(
+        n_seen=state.n_seen + n_valid,
+        n_rejected=state.n_rejected + (valid.shape[0] - n_valid),
+        n_dropped_allocations=state.n_dropped_allocations + n_refused,
+        n_pruned=state.n_pruned + n_pruned,
+    )
+
+
+_update_jit = jax.jit(_update, static_argnames="config")
+_update_donating_jit = jax.jit(_update, static_argnames="config", donate_argnums=0)
+
+
+def _check_batch(config, z, y=None):
+    if z.ndim != 2 or z.shape[1] != config.n_in:
+        raise ValueError(f"z must have shape (batch, {config.n_in}), got {z.shape}")
+    if y is not None and (y.ndim != 2 or y.shape != (z.shape[0], config.n_out)):
+        raise ValueError(f"y must have shape ({z.shape[0]}, {config.n_out}), got {y.shape}")
+
+
+def update(state: LocalRegressionState, z, y, config: LocalRegressionConfig, *, donate: bool = False):
+    """Learn from a batch of samples in stream order (jit-compiled; config is static).
+
+    Args:
+        state: learner state.
+        z: (B, n_in) inputs, unnormalised. Rows with non-finite z or y are ignored.
+        y: (B, n_out) targets.
+        config: settings (static).
+        donate: reuse the buffers of ``state`` for the result (``state`` is invalid afterwards),
+            which saves copying the (K, d, d) information matrices on every call of a stream.
+
+    Returns:
+        The new state. Samples allocate fields in batch order, then all fields learn from the
+        whole batch (module docstring).
+    """
+    z, y = jnp.asarray(z), jnp.asarray(y)
+    _check_batch(config, z, y)
+    return (_update_donating_jit if donate else _update_jit)(state, z, y, config)
+
+
+def _predict_one(state, z, config):
+    """y_hat (n_out,) at one unnormalised input z (n_in,)."""
+    zt = _normalise(z, config)
+
+    def in_use(k, state):
+        centres = state.centres[:k]
+        w = _activation(zt, centres, state.D[:k], state.active[:k])
+        phi = _features(zt - centres, state.omega, state.phase, config)
+        psi = jnp.einsum("ki,kio->ko", phi, state.theta[:k])
+        return (w @ psi) / (jnp.sum(w) + config.eps)
+
+    return _over_fields_in_use(in_use, state.active, state)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _predict_jit(state, z, config):
+    return jax.vmap(_predict_one, in_axes=(None, 0, None))(state, z, config)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _predict_with_jacobian_jit(state, z, config):
+    def value_and_jac(z):
+        return _predict_one(state, z, config), jax.jacfwd(_predict_one, argnums=1)(state, z, config)
+
+    return jax.vmap(value_and_jac)(z)
+
+
+def predict(state: LocalRegressionState, z, config: LocalRegressionConfig):
+    """y_hat(z): (B, n_in) -> (B, n_out), or (n_in,) -> (n_out,). 0 where no field is active."""
+    z = jnp.asarray(z)
+    single = z.ndim == 1
+    z = z[None] if single else z
+    _check_batch(config, z)
+    y_hat = _predict_jit(state, z, config)
+    return y_hat[0] if single else y_hat
+
+
+def predict_with_jacobian(state: LocalRegressionState, z, config: LocalRegressionConfig):
+    """y_hat(z) and d y_hat / d z (autodiff, jacfwd): (B, n_in) -> (B, n_out), (B, n_out, n_in).
+
+    z is unnormalised, so the Jacobian is with respect to the raw inputs (what iLQR needs).
+    A single (n_in,) input gives (n_out,), (n_out, n_in).
+    """
+    z = jnp.asarray(z)
+    single = z.ndim == 1
+    z = z[None] if single else z
+    _check_batch(config, z)
+    y_hat, jac = _predict_with_jacobian_jit(state, z, config)
+    return (y_hat[0], jac[0]) if single else (y_hat, jac)
+
+
+def save(state: LocalRegressionState, path, config: LocalRegressionConfig) -> None:
+    """Write the state's arrays and the config (JSON) to one .npz file; lossless."""
+    arrays = {name: np.asarray(value) for name, value in state._asdict().items()}
+    metadata = {"format_version": _FORMAT_VERSION, "config": json.loads(config.to_json())}
+    with open(path, "wb") as f:  # a file object keeps np.savez from appending ".npz"
+        np.savez(f, __metadata__=np.array(json.dumps(metadata)), **arrays)
+
+
+def load(path) -> tuple[LocalRegressionState, LocalRegressionConfig]:
+    """Read a file written by :func:`save`: returns (state, config), bit-identical."""
+    with np.load(path, allow_pickle=False) as data:
+        metadata = json.loads(str(data["__metadata__"]))
+        if metadata.get("format_version") != _FORMAT_VERSION:
+            raise ValueError(f"{path}: unsupported format_version {metadata.get('format_version')!r}")
+        config = LocalRegressionConfig.from_json(json.dumps(metadata["config"]))
+        state = LocalRegressionState(**{name: jnp.asarray(data[name]) for name in LocalRegressionState._fields})
+    return state, config
