@@ -65,6 +65,8 @@ class ILQROptions:
             acceptable one; otherwise backtrack one alpha at a time.
         accept_ratio: minimum ratio of actual to expected cost reduction (sufficient
             decrease condition).
+        alpha_decrease, alpha_increase: an accepted step of at least ``alpha_decrease``
+            lowers beta; one of at most ``alpha_increase`` raises it (between: unchanged).
         qp_iterations: projected-Newton iterations of the box QP.
         final_gains: after convergence recompute the gains at the final trajectory, so
             that the feedback law u_opt + L (x - x_opt) is expanded about x_opt itself.
@@ -80,6 +82,8 @@ class ILQROptions:
     alphas: tuple = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.01, 0.001)
     parallel_line_search: bool = True
     accept_ratio: float = 1e-4
+    alpha_decrease: float = 0.5
+    alpha_increase: float = 0.01
     qp_iterations: int = 8
     final_gains: bool = True
 
@@ -496,8 +500,12 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         beta_ok = jnp.where(beta_ok < options.beta_min, 0.0, beta_ok)
         dbeta_bad = jnp.maximum(c.dbeta * f, f)
         beta_bad = jnp.maximum(c.beta * dbeta_bad, options.beta_min)
-        new_beta = jnp.where(accepted | stationary, beta_ok, beta_bad)
-        new_dbeta = jnp.where(accepted | stationary, dbeta_ok, dbeta_bad)
+        # Step-length rules (as in Crocoddyl): only a long accepted step shows the local
+        # model is trusted enough to regularise less; a short one asks for more.
+        good = stationary | (accepted & (ls.alpha >= options.alpha_decrease))
+        bad = ~accepted & ~stationary | (accepted & (ls.alpha <= options.alpha_increase))
+        new_beta = jnp.where(good, beta_ok, jnp.where(bad, beta_bad, c.beta))
+        new_dbeta = jnp.where(good, dbeta_ok, jnp.where(bad, dbeta_bad, c.dbeta))
         new_cost = jnp.where(accepted, ls.cost, c.cost)
         small = reduction < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12)
         it = c.it + 1

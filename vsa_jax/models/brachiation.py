@@ -109,6 +109,20 @@ def _coriolis_gravity(q, qd, p: BrachiationParams):
     return coriolis + gravity
 
 
+def joint_acceleration(q, qd, tau, p: BrachiationParams):
+    """q'' of the two-link rigid body (4.33) under joint torques tau (2,), rad/s^2.
+
+    M(q) q'' = tau - C(q, q') q' - g(q) - D q', solved in closed form (a 2x2 solve is
+    cheaper written out than a LAPACK call inside the solver's scans).
+    """
+    rhs = tau - _coriolis_gravity(q, qd, p) - p.links.d * qd
+    mq = mass_matrix(q, p)
+    det = mq[0, 0] * mq[1, 1] - mq[0, 1] ** 2
+    return jnp.array(
+        [mq[1, 1] * rhs[0] - mq[0, 1] * rhs[1], mq[0, 0] * rhs[1] - mq[0, 1] * rhs[0]]
+    ) / det
+
+
 def joint_torque(x, p: BrachiationParams):
     """MACCEPA elbow torque tau(q2, qm) (4.34), N m; x the state (8,)."""
     return actuators.maccepa_torque(x[1], x[4], x[5], p.maccepa)
@@ -136,14 +150,7 @@ def dynamics(x, u, p: BrachiationParams):
         x' (8,).
     """
     q, qd, qm, qm_d = x[0:2], x[2:4], x[4:6], x[6:8]
-    tau = jnp.array([0.0, joint_torque(x, p)])
-    rhs = tau - _coriolis_gravity(q, qd, p) - p.links.d * qd
-    mq = mass_matrix(q, p)
-    det = mq[0, 0] * mq[1, 1] - mq[0, 1] ** 2
-    # closed-form 2x2 solve: cheaper than a LAPACK call inside the solver's scans
-    qdd = jnp.array(
-        [mq[1, 1] * rhs[0] - mq[0, 1] * rhs[1], mq[0, 0] * rhs[1] - mq[0, 1] * rhs[0]]
-    ) / det
+    qdd = joint_acceleration(q, qd, jnp.array([0.0, joint_torque(x, p)]), p)
     qm_dd = actuators.servo_acceleration(qm, qm_d, u, p.servo_a)
     return jnp.concatenate([qd, qdd, qm_d, qm_dd])
 

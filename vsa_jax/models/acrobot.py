@@ -1,0 +1,59 @@
+"""Acrobot benchmark: the brachiator's two links with a torque-driven elbow.
+
+A standard underactuated benchmark for comparing solvers (issue 8): the links of
+Table 4.1 (masses, lengths, COMs, inertias) without actuator, servo or friction, torque u
+on the elbow only, state x = [q1, q2, q1', q2'] (angles from the downward vertical,
+counter-clockwise positive, as in :mod:`vsa_jax.models.brachiation`).
+
+Task: from x0 = [0.5, -1.0, 0, 0], semi-implicit Euler with dt = 1 ms and N = 800 steps,
+running cost 1e-4 u^2 (rate, integrated with dt), terminal cost
+1e4 |p_tip - p*|^2 + 10 |v_tip|^2 with p* = (-0.46, 0), initial guess u = 0; unconstrained
+or with |u| <= 5 N m.
+
+Assumptions: none beyond the definition above (friction d = 0).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..integrators import SemiImplicitEuler
+from ..problem import HybridProblem, Phase
+from . import brachiation as br
+
+X0 = jnp.array([0.5, -1.0, 0.0, 0.0])
+TIP_TARGET = jnp.array([-0.46, 0.0])
+DT = 1e-3
+NUM_STEPS = 800
+TORQUE_LIMIT = 5.0
+
+
+def default_params() -> dict:
+    """{"robot": BrachiationParams without friction, "target": p* (2,)}."""
+    robot = br.BrachiationParams()
+    robot = robot._replace(links=robot.links._replace(d=jnp.zeros(2)))
+    return {"robot": robot, "target": TIP_TARGET}
+
+
+def dynamics(x, u, prm):
+    """x' = [q', q''] with elbow torque u[0] (N m)."""
+    q, qd = x[:2], x[2:]
+    return jnp.concatenate([qd, br.joint_acceleration(q, qd, jnp.array([0.0, u[0]]), prm["robot"])])
+
+
+def _running(x, u, prm):
+    return 1e-4 * u @ u
+
+
+def _terminal(x, prm):
+    xb = jnp.concatenate([x, jnp.zeros(4)])
+    tip = br.gripper_position(xb, prm["robot"])
+    v = br.gripper_velocity(xb, prm["robot"])
+    return 1e4 * jnp.sum((tip - prm["target"]) ** 2) + 10.0 * v @ v
+
+
+def problem(bounded: bool, num_steps: int = NUM_STEPS) -> HybridProblem:
+    """The acrobot task; ``bounded`` adds |u| <= 5 N m."""
+    lim = TORQUE_LIMIT if bounded else jnp.inf
+    phase = Phase(dynamics, num_steps, _running, -lim, lim, name="acrobot")
+    return HybridProblem((phase,), _terminal, 4, 1, integrator=SemiImplicitEuler((0, 1), (2, 3)))
