@@ -463,6 +463,7 @@ class _Carry(NamedTuple):
     dbeta: jax.Array
     it: jax.Array
     status: jax.Array
+    pending: jax.Array  # the stop status waiting for the gains at the final trajectory
     history: History
 
 
@@ -477,13 +478,17 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         l=jnp.zeros((N, m), dtype), L=jnp.zeros((N, m, n), dtype),
         beta=jnp.asarray(options.beta_init, dtype), dbeta=jnp.asarray(1.0, dtype),
         it=jnp.asarray(0), status=jnp.where(finite, Status.RUNNING, Status.NON_FINITE),
-        history=History(nan, nan, nan, nan, nan, jnp.zeros((options.max_iter,), bool)),
+        pending=jnp.asarray(Status.RUNNING), history=History(nan, nan, nan, nan, nan,
+                                                             jnp.zeros((options.max_iter,), bool)),
     )
     f = options.beta_factor
 
     def iteration(c: _Carry) -> _Carry:
         d = linearize(problem, c.x, c.x_pre, c.u, params, durations)
         bw = backward_pass(problem, d, c.u, c.l, c.beta, options)
+        l_new = jnp.where(bw.ok, bw.feedforward, c.l)
+        L_new = jnp.where(bw.ok, bw.gains, c.L)
+        finishing = c.pending != Status.RUNNING
         safe = bw._replace(
             feedforward=jnp.where(bw.ok, bw.feedforward, 0.0),
             gains=jnp.where(bw.ok, bw.gains, 0.0),
@@ -491,8 +496,16 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         full_expected = -(safe.dV1 + safe.dV2)
         # Nothing left to gain: the full step promises less than tol relative.
         stationary = bw.ok & (full_expected < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12))
-        ls = line_search(problem, x0, c.x, c.x_pre, c.u, safe, c.cost, params, durations, options)
-        accepted = bw.ok & ls.accepted & ~stationary
+        # A finishing iteration only needs the gains at the final trajectory: skip the
+        # forward passes (a real branch, except under vmap where both sides run).
+        skip = finishing | stationary | ~bw.ok
+        no_step = LineSearchResult(c.x, c.x_pre, c.u, c.cost, jnp.zeros((), dtype),
+                                   jnp.zeros((), dtype), jnp.asarray(False))
+        ls = jax.lax.cond(
+            skip, lambda: no_step,
+            lambda: line_search(problem, x0, c.x, c.x_pre, c.u, safe, c.cost, params, durations,
+                                options))
+        accepted = ls.accepted & ~skip
         reduction = c.cost - ls.cost
         # Tassa's schedule: shrink beta geometrically faster on repeated success.
         dbeta_ok = jnp.minimum(c.dbeta / f, 1.0 / f)
@@ -509,35 +522,35 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         new_cost = jnp.where(accepted, ls.cost, c.cost)
         small = reduction < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12)
         it = c.it + 1
-        status = jnp.where(
+        stop = jnp.where(
             stationary | (accepted & small), Status.CONVERGED,
             jnp.where(~accepted & (new_beta > options.beta_max), Status.REGULARISATION_LIMIT,
                       jnp.where(it >= options.max_iter, Status.MAX_ITER, Status.RUNNING)))
+        # After an accepted step the gains of this iteration belong to the previous
+        # trajectory: defer the stop by one (gains-only) iteration if asked to.
+        defer = options.final_gains & accepted & (stop != Status.RUNNING)
+        status = jnp.where(finishing, c.pending, jnp.where(defer, Status.RUNNING, stop))
+        pending = jnp.where(defer, stop, c.pending)
         h = c.history
         i = c.it
+        record = lambda arr, value: jnp.where(finishing, arr, arr.at[i].set(value))  # noqa: E731
         history = History(
-            cost=h.cost.at[i].set(new_cost),
-            beta=h.beta.at[i].set(c.beta),
-            alpha=h.alpha.at[i].set(jnp.where(accepted, ls.alpha, jnp.nan)),
-            expected=h.expected.at[i].set(jnp.where(stationary, full_expected, ls.expected)),
-            actual=h.actual.at[i].set(jnp.where(stationary, 0.0, reduction)),
-            accepted=h.accepted.at[i].set(accepted),
+            cost=record(h.cost, new_cost),
+            beta=record(h.beta, c.beta),
+            alpha=record(h.alpha, jnp.where(accepted, ls.alpha, jnp.nan)),
+            expected=record(h.expected, jnp.where(stationary, full_expected, ls.expected)),
+            actual=record(h.actual, jnp.where(stationary, 0.0, reduction)),
+            accepted=record(h.accepted, accepted),
         )
         pick = lambda new, old: jnp.where(accepted, new, old)  # noqa: E731
         return _Carry(
             u=pick(ls.u, c.u), x=pick(ls.x, c.x), x_pre=pick(ls.x_pre, c.x_pre), cost=new_cost,
-            l=jnp.where(bw.ok, bw.feedforward, c.l), L=jnp.where(bw.ok, bw.gains, c.L),
-            beta=new_beta, dbeta=new_dbeta, it=it, status=status, history=history)
+            l=l_new, L=L_new, beta=jnp.where(finishing, c.beta, new_beta),
+            dbeta=jnp.where(finishing, c.dbeta, new_dbeta), it=jnp.where(finishing, c.it, it),
+            status=status, pending=pending, history=history)
 
     c = jax.lax.while_loop(lambda c: c.status == Status.RUNNING, iteration, carry)
-    L, l = c.L, c.l
-    if options.final_gains:
-        d = linearize(problem, c.x, c.x_pre, c.u, params, durations)
-        bw = backward_pass(problem, d, c.u, jnp.zeros_like(c.l), c.beta, options)
-        keep = bw.ok & (c.status != Status.NON_FINITE)
-        L = jnp.where(keep, bw.gains, L)
-        l = jnp.where(keep, bw.feedforward, l)
-    return Solution(u=c.u, x=c.x, x_pre=c.x_pre, gains=L, feedforward=l, cost=c.cost,
+    return Solution(u=c.u, x=c.x, x_pre=c.x_pre, gains=c.L, feedforward=c.l, cost=c.cost,
                     status=c.status, iterations=c.it, beta=c.beta, durations=durations,
                     history=c.history)
 
