@@ -53,6 +53,18 @@ Assumptions
 - R2's fixed-damping scheme keeps u3 constant over the whole horizon; the variable
   scheme starts from the optimal fixed-damping solution, so its cost is never higher.
 - "Fixed is 0.52 s slower" (R2 slow servos) is read as: its settling time is 0.52 s.
+
+Known gaps (full run, dt = 2 ms; see ``checks`` in reaching.json)
+-----------------------------------------------------------------
+- R1 costs match Table 3.1 within 6 %, but the optimal constant damping is
+  under-damped near q* (xi ~ 0.7) and settles at 1.63 s, after the xi = 1 scheme
+  (1.59 s); the thesis has 1.46 < 1.80. The settling time of an under-damped response
+  jumps by half a period with small changes of kappa_s / M (sensitivity check).
+- R2 with ideal servos is far cheaper than the thesis' "fast servos" (0.018 vs 0.0368):
+  the thesis' fast servos had finite bandwidth — second-order servos at a = 40 rad/s give
+  0.034 (``checks.servo_bandwidth``). With u3 = 0 optimal (constant scheme) the lightly
+  damped hold keeps a residual oscillation the cost barely sees, so |q'| < 0.02 rad/s is
+  not met within T (settling reported as inf / null).
 """
 
 from __future__ import annotations
@@ -211,8 +223,6 @@ def _trajectory_extras(problem, x, u, prm):
     return ue, b, k, xi
 
 
-_rollout_cost = jax.jit(lambda problem, x0, u, prm, T: rollout(problem, x0, u, prm, T)[2],
-                        static_argnums=0)
 _rollout = jax.jit(rollout, static_argnums=0)
 
 
@@ -251,7 +261,7 @@ class Settings(NamedTuple):
         return ILQROptions(max_iter=self.max_iter, tol=self.tol)
 
 
-QUICK = Settings(dt=0.01, max_iter=40, tol=1e-7, grid=4, golden_iters=3)
+QUICK = Settings(dt=0.01, max_iter=40, tol=1e-7, grid=3, golden_iters=2)
 
 
 def _record(problem, x, u, prm, cost, T, extra=None) -> dict:
@@ -316,7 +326,7 @@ def r1(settings: Settings = Settings(), robot: ol.OneLinkParams = ol.OneLinkPara
 
     def fixed_cost(u3):
         p = reaching_params(robot, fixed=(1.0, 1.0, 1.0), u_fixed=(U1_FIXED, U2_FIXED, u3))
-        return float(_rollout_cost(problem, x0, u_base, p, T))
+        return float(_rollout(problem, x0, u_base, p, T)[2])
 
     u3, _, evals = golden_section(fixed_cost, 0.0, 1.0, settings.grid, settings.golden_iters,
                                   "R1 constant b", show)
