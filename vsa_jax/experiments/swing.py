@@ -21,7 +21,8 @@ Method and assumptions
 - Optimising the constant pre-tension c (R4): J*(c) = min over (u1, T) is a 1-D
   function on the bounded interval [0, pi/2]. It can have several local minima, so a
   coarse grid brackets the best c (each grid point: temporal optimisation, warm
-  started from its neighbour); then a few safeguarded Newton steps refine it. The
+  started from its left neighbour, the R3 optimum and zeros, then again from its right
+  neighbour, keeping the best); then a few safeguarded Newton steps refine it. The
   Newton step uses the envelope argument: at a fixed point of iLQR and of the duration
   loop, dJ*/dc equals the partial derivative of the closed-loop policy cost with
   respect to params["u2"] (autodiff through the rollout, policy held fixed). The
@@ -35,6 +36,7 @@ Method and assumptions
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -59,6 +61,13 @@ T_BOUNDS = (0.3, 2.0)
 # --------------------------------------------------------------------------------------
 # Helpers shared with reach_range.py and multiphase.py
 # --------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=None)
+def swing_problem(num_steps: int, hold_u2: bool = False):
+    """The single-swing problem, built once per structure: the solver compiles per problem
+    object, and targets, T, x0 and c are traced, so every experiment shares this one."""
+    return bt.single_swing(num_steps, hold_u2=hold_u2)[0]
 
 
 def smooth_noise(rng: np.random.Generator, num_steps: int, knots: int, scale) -> np.ndarray:
@@ -136,10 +145,19 @@ def optimise_pretension(problem, x0, params, u_inits, T0, timing: TimingOptions,
         res = optimise_at(problem, x0, sol0.u, p, T_start, timing)
         grid.append({"c": float(c), "T": float(res.durations[0]), "cost": res.cost, "result": res})
         prev = res
+    # Backward pass: each point warm started from its right neighbour as well (a forward
+    # warm start alone can leave the low-c end in a poor local minimum).
+    for i in range(len(grid) - 2, -1, -1):
+        right = grid[i + 1]["result"]
+        p = dict(params, u2=jnp.asarray(grid[i]["c"], jnp.float64))
+        res = optimise_at(problem, x0, right.solution.u, p, float(right.durations[0]), timing)
+        if res.cost < grid[i]["cost"]:
+            grid[i] = {"c": grid[i]["c"], "T": float(res.durations[0]), "cost": res.cost, "result": res}
     i = int(np.argmin([g["cost"] for g in grid]))
     best = dict(grid[i])
-    lo = grid[max(i - 1, 0)]["c"]
-    hi = grid[min(i + 1, len(grid) - 1)]["c"]
+    # The bracket around the best grid point (the command bounds at the grid's ends).
+    lo = grid[i - 1]["c"] if i > 0 else float(br.U_MIN[1])
+    hi = grid[i + 1]["c"] if i + 1 < len(grid) else float(br.U_MAX[1])
     for _ in range(newton_steps):
         res = best["result"]
         p = dict(params, u2=jnp.asarray(best["c"], jnp.float64))
@@ -184,7 +202,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     t_start = time.perf_counter()
     opts = ILQROptions(max_iter=s["max_iter"])
     timing = TimingOptions(ilqr=opts, max_outer=s["max_outer"])
-    problem, x0, params = bt.single_swing(N)
+    problem = swing_problem(N)
+    _, x0, params = bt.single_swing(N)
     robot = params["robot"][0]
     starts = swing_starts(N, s["num_random_starts"], seed)
 
@@ -198,7 +217,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                 **peak_profiles(r3.solution.x, robot)}
 
     # R4: constant pre-tension c, optimised together with u1 and T.
-    problem_c, _, params_c = bt.single_swing(N, hold_u2=True)
+    problem_c = swing_problem(N, hold_u2=True)
+    params_c = params
     r4, c_table = optimise_pretension(problem_c, x0, params_c, [sol0.u, starts[0][1]],
                                       variable["T"], timing, s["c_grid"], s["newton_steps"])
     r4_sol = r4["result"].solution
