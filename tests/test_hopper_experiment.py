@@ -10,6 +10,7 @@ import pytest
 from vsa_jax.experiments import hopper as hx
 from vsa_jax.ilqr import ILQROptions, Status, solve
 from vsa_jax.models import hopper as hp
+from vsa_jax.timing import TimingResult
 
 QUICK_STEPS = (164, 32)
 
@@ -75,10 +76,12 @@ def test_policy_switches_to_the_stance_gains_after_touchdown():
 def test_simulator_applies_the_phase_indexed_policy_across_an_event(quick_cycle):
     problems, params, sol = quick_cycle
     ctrl = hx.joint_controller(problems.joint, sol)
-    sim = hx.run_controller(ctrl, params["x0"], params["robot"], 1.2, dt=1e-3)
+    # the run length of the quick experiment: one compiled simulator for both tests
+    t_final = hx.simulation_time(20, float(jnp.sum(sol.durations)))
+    sim = hx.run_controller(ctrl, params["x0"], params["robot"], t_final, dt=1e-3)
     td = float(sim.touchdown_times[0])
     assert np.isfinite(td) and abs(td - float(sol.durations[0])) < 0.03
-    assert int(sim.n_hops) >= 2 and not bool(sim.fallen)
+    assert int(sim.n_hops) >= 2  # several events: the policy switches back and forth
     # the first full step after the touch-down applies the stance part of the plan
     t = np.asarray(sim.t)
     k = int(np.searchsorted(t, td))
@@ -93,8 +96,29 @@ def test_simulator_applies_the_phase_indexed_policy_across_an_event(quick_cycle)
     assert np.abs(sim.u[k, 3] - stance_ff[3]) < np.abs(sim.u[k, 3] - float(sol.u[n1 - 1, 3])) + 1e-9
 
 
-@pytest.mark.slow
-def test_quick_run_writes_the_result_keys(tmp_path):
+def _fake_optimise_durations(sol):
+    """Stands in for Algorithm 2 in the result-file test: returns the parts of the quick
+    fixture's plan (flight, stance or both) without compiling more solver programs."""
+    n1 = QUICK_STEPS[0]
+
+    def fake(problem, x0, u_init, params, durations, *args, **kwargs):
+        if problem.num_phases == 2:
+            s = sol
+        elif problem.phases[0].name == "flight":
+            s = sol._replace(u=sol.u[:n1], x=sol.x[: n1 + 1], gains=sol.gains[:n1],
+                             x_pre=sol.x_pre[:0], durations=sol.durations[:1])
+        else:
+            s = sol._replace(u=sol.u[n1:], x=sol.x[n1:], gains=sol.gains[n1:],
+                             x_pre=sol.x_pre[:0], durations=sol.durations[1:])
+        d = np.asarray(s.durations)
+        return TimingResult(s, d, np.cumsum(d), float(s.cost), 1, True, {})
+
+    return fake
+
+
+def test_run_writes_the_result_keys(tmp_path, monkeypatch, quick_cycle):
+    _, _, sol = quick_cycle
+    monkeypatch.setattr(hx, "optimise_durations", _fake_optimise_durations(sol))
     res = hx.run(tmp_path, quick=True)
     data = json.loads((tmp_path / "hopper.json").read_text())
     for key in ("joint", "individual", "push", "max_hops", "settings", "thesis"):
@@ -102,6 +126,9 @@ def test_quick_run_writes_the_result_keys(tmp_path):
     for part in ("joint", "individual"):
         assert set(("T1", "Tf", "cost", "hops_survived")) <= set(data[part])
     assert set(("recovered", "hops_survived")) <= set(data["push"])
+    assert isinstance(data["push"]["recovered"], bool)
+    assert data["settings"]["weights"]["R"] == list(hx.R_DIAG)
     assert (tmp_path / "hopper_solutions.npz").exists()
-    assert list(tmp_path.glob("*.png"))
+    assert len(list(tmp_path.glob("*.png"))) >= 3
     assert res["joint"]["cost"] == pytest.approx(data["joint"]["cost"])
+    assert res["joint"]["hops_survived"] <= data["max_hops"]

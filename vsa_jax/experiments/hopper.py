@@ -216,21 +216,25 @@ def optimise_joint(problems: CycleProblems, params, quick=False, verbose=True):
                               progress=_progress_printer("joint", verbose))
 
 
-def optimise_individual(problems: CycleProblems, params, quick=False, verbose=True):
+def optimise_individual(problems: CycleProblems, params, quick=False, verbose=True, flight_time=None):
     """R10: flight alone, then stance alone from the touch-down state of the flight plan.
 
-    Returns (flight TimingResult, stance TimingResult, touch-down state x^+)."""
+    flight_time: hold the flight duration at this value instead of optimising it (the
+    diagnostic variant at the joint plan's T1). Returns (flight TimingResult, stance
+    TimingResult, touch-down state x^+)."""
     opts = _timing_options(quick)
     n1, n2 = problems.steps
+    label = "individual" if flight_time is None else "individual, fixed T1"
     flight = optimise_durations(
         problems.flight, params["x0"], jnp.broadcast_to(jnp.asarray(U_GUESS), (n1, 4)), params,
-        DURATIONS_GUESS[:1], DURATION_MIN[:1], DURATION_MAX[:1], opts,
-        progress=_progress_printer("individual flight", verbose))
+        DURATIONS_GUESS[:1] if flight_time is None else (float(flight_time),),
+        DURATION_MIN[:1], DURATION_MAX[:1], opts, fixed=None if flight_time is None else (True,),
+        progress=_progress_printer(f"{label} flight", verbose))
     x_td = hp.touchdown(flight.solution.x[-1], params["robot"])
     stance = optimise_durations(
         problems.stance, x_td, jnp.broadcast_to(jnp.asarray(U_GUESS), (n2, 4)), params,
         DURATIONS_GUESS[1:], DURATION_MIN[1:], DURATION_MAX[1:], opts,
-        progress=_progress_printer("individual stance", verbose))
+        progress=_progress_printer(f"{label} stance", verbose))
     return flight, stance, x_td
 
 
@@ -347,13 +351,17 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     t_ind = time.perf_counter() - t0
 
     jd = np.asarray(joint.durations)
+    print("R10 diagnostic: individual phases with the flight time held at the joint T1", flush=True)
+    fix_f, fix_s, _ = optimise_individual(problems, params, quick, flight_time=jd[0])
     i1, i2 = float(ind_f.durations[0]), float(ind_s.durations[0])
     ctrl_joint = joint_controller(problems.joint, joint.solution)
     ctrl_ind = individual_controller(ind_f.solution, ind_s.solution)
     t_run = simulation_time(max_hops, jd.sum())
 
     sims = {}
+    ctrl_fix = individual_controller(fix_f.solution, fix_s.solution)
     runs = [("joint", ctrl_joint, None), ("individual", ctrl_ind, None),
+            ("individual_fixed_T1", ctrl_fix, None),
             ("push", ctrl_joint, hp.SPEC_PUSHES)]
     for name, ctrl, push in progress(runs, "hopper simulations"):
         t0 = time.perf_counter()
@@ -366,6 +374,11 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     ind_cost = float(ind_f.cost) + float(ind_s.cost)
     ind_res = _summary(i1, i2, ind_cost, si, [int(ind_f.solution.status), int(ind_s.solution.status)], max_hops)
     ind_res["cost_flight"], ind_res["cost_stance"] = float(ind_f.cost), float(ind_s.cost)
+    fix_res = _summary(float(fix_f.durations[0]), float(fix_s.durations[0]),
+                       float(fix_f.cost) + float(fix_s.cost), sims["individual_fixed_T1"],
+                       [int(fix_f.solution.status), int(fix_s.solution.status)], max_hops)
+    fix_res["cost_flight"], fix_res["cost_stance"] = float(fix_f.cost), float(fix_s.cost)
+    fix_res["periodicity_cost"] = float(periodicity_cost(fix_s.solution.x[-1], params))
     # the individual plan's state at the end of its cycle, for comparison with the joint one
     ind_res["periodicity_cost"] = float(periodicity_cost(ind_s.solution.x[-1], params))
     joint_res["periodicity_cost"] = float(periodicity_cost(joint.solution.x[-1], params))
@@ -395,7 +408,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                                     "stance": ind_s.outer_iterations},
         "seconds": {"joint": t_joint, "individual": t_ind, "total": time.perf_counter() - t_start},
     }
-    result = {"joint": joint_res, "individual": ind_res, "push": push_res, "max_hops": max_hops,
+    result = {"joint": joint_res, "individual": ind_res, "individual_fixed_T1": fix_res, "push": push_res, "max_hops": max_hops,
               "settings": settings, "thesis": THESIS}
 
     rows = [
@@ -407,6 +420,9 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         ("individual T_f (s)", ind_res["Tf"], None, None),
         ("individual J", ind_cost, 1.686, relative_gap(ind_cost, 1.686)),
         ("individual hops survived", ind_res["hops_survived"], 25, None),
+        ("indiv. (T1 fixed at joint) T_f (s)", fix_res["Tf"], None, None),
+        ("indiv. (T1 fixed at joint) J", fix_res["cost"], 1.686, relative_gap(fix_res["cost"], 1.686)),
+        ("indiv. (T1 fixed at joint) hops", fix_res["hops_survived"], 25, None),
         ("pushes: recovered", recovered, True, None),
         ("pushes: hops survived", push_res["hops_survived"], None, None),
     ]
