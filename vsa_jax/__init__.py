@@ -40,3 +40,5 @@ from .timing import (  # noqa: E402
     optimise_durations,
     policy_cost,
 )
+from .multistart import BatchResult, random_initial_controls, solve_batch  # noqa: E402
+from . import io  # noqa: E402

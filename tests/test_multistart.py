@@ -1,0 +1,107 @@
+"""Batch multi-start solves, sharding over devices, and save/load (issue 8)."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsa_jax import (HybridProblem, ILQROptions, Phase, io, optimise_durations, random_initial_controls,
+                     solve, solve_batch)
+from vsa_jax.multistart import take
+
+
+def pendulum(x, u, p):
+    return jnp.array([x[1], -9.81 * jnp.sin(x[0]) - 0.1 * x[1] + u[0]])
+
+
+PROBLEM = HybridProblem(
+    (Phase(pendulum, 60, lambda x, u, p: 1e-2 * u @ u, -5.0, 5.0),),
+    lambda x, p: 100.0 * ((x[0] - p["target"]) ** 2 + 0.1 * x[1] ** 2), 2, 1)
+OPTIONS = ILQROptions(max_iter=80)
+
+
+def test_batch_equals_individual_solves_and_picks_the_best():
+    u0 = random_initial_controls(3, 4, PROBLEM, amplitude=2.0)
+    assert u0.shape == (4, 60, 1) and np.all(u0 == np.clip(u0, -5, 5))
+    assert np.all(u0[0] == 0.0)
+    params = {"target": jnp.asarray(np.pi)}
+    res = solve_batch(PROBLEM, jnp.zeros(2), u0, params, 2.0, OPTIONS)
+    costs = []
+    for i in range(4):
+        single = solve(PROBLEM, jnp.zeros(2), u0[i], params, 2.0, OPTIONS)
+        member = take(res.solutions, i)
+        np.testing.assert_allclose(member.u, single.u, rtol=1e-9, atol=1e-10)
+        assert int(member.iterations) == int(single.iterations)
+        costs.append(float(single.cost))
+    assert res.best_index == int(np.argmin(costs))
+    assert float(res.best.cost) == pytest.approx(min(costs), rel=1e-9)
+
+
+def test_batched_targets_and_durations():
+    targets = jnp.array([1.0, 2.0, 3.0])
+    u0 = np.zeros((3, 60, 1))
+    res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": targets}, jnp.array([[1.5], [2.0], [2.5]]),
+                      OPTIONS, batch_params=True, batch_durations=True)
+    final = np.asarray(res.solutions.x[:, -1, 0])
+    np.testing.assert_allclose(final, targets, atol=0.05)
+
+
+def test_batch_input_errors():
+    with pytest.raises(ValueError, match=r"u_init must have shape \(B, N, m\)"):
+        solve_batch(PROBLEM, jnp.zeros(2), np.zeros((60, 1)), {"target": 1.0}, 2.0)
+    with pytest.raises(ValueError, match="every leaf needs a leading axis"):
+        solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), {"target": 1.0}, 2.0, batch_params=True)
+    with pytest.raises(ValueError, match="x0 contains non-finite"):
+        solve_batch(PROBLEM, jnp.array([[0.0, 0.0], [np.nan, 0.0]]), np.zeros((2, 60, 1)),
+                    {"target": 1.0}, 2.0, batch_x0=True)
+
+
+SHARDED_SCRIPT = textwrap.dedent("""
+    import sys, numpy as np, jax, jax.numpy as jnp
+    sys.path.insert(0, {tests!r})
+    from test_multistart import PROBLEM, OPTIONS
+    from vsa_jax import solve_batch, random_initial_controls
+    assert len(jax.devices()) == 2, jax.devices()
+    u0 = random_initial_controls(1, 4, PROBLEM, amplitude=2.0)
+    res = solve_batch(PROBLEM, jnp.zeros(2), u0, {{"target": jnp.asarray(np.pi)}}, 2.0, OPTIONS)
+    assert len(res.solutions.u.sharding.device_set) == 2
+    np.save(sys.argv[1], np.asarray(res.solutions.u))
+""")
+
+
+def test_sharded_over_two_cpu_devices_equals_single_device(tmp_path):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    out = tmp_path / "u.npy"
+    script = SHARDED_SCRIPT.format(tests=os.path.dirname(__file__))
+    proc = subprocess.run([sys.executable, "-c", script, str(out)], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    u0 = random_initial_controls(1, 4, PROBLEM, amplitude=2.0)
+    res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": jnp.asarray(np.pi)}, 2.0, OPTIONS)
+    np.testing.assert_allclose(np.load(out), np.asarray(res.solutions.u), rtol=1e-9, atol=1e-10)
+
+
+def test_solution_and_timing_result_round_trip_bit_identical(tmp_path):
+    sol = solve(PROBLEM, jnp.zeros(2), np.zeros((60, 1)), {"target": 2.0}, 2.0, ILQROptions(max_iter=20))
+    path = io.save(tmp_path / "sol.npz", sol, {"settings": {"N": 60}})
+    back, meta = io.load(path)
+    assert type(back).__name__ == "Solution" and meta["settings"] == {"N": 60}
+    assert meta["vsa_jax_version"]
+    for a, b in zip(jax.tree_util.tree_leaves(sol), jax.tree_util.tree_leaves(back)):
+        a = np.asarray(a)
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert np.array_equal(a, b, equal_nan=True)
+    res = optimise_durations(PROBLEM, jnp.zeros(2), np.zeros((60, 1)), {"target": 2.0}, 2.0,
+                             options=__import__("vsa_jax").TimingOptions(max_outer=2, ilqr=ILQROptions(max_iter=20)))
+    back, _ = io.load(io.save(tmp_path / "timing", res))
+    assert type(back).__name__ == "TimingResult"
+    assert back.cost == res.cost and back.converged == res.converged
+    assert np.array_equal(back.durations, res.durations)
+    assert np.array_equal(np.asarray(back.solution.gains), np.asarray(res.solution.gains))
+    assert back.history["stopped"] == res.history["stopped"]

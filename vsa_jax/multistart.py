@@ -1,0 +1,160 @@
+"""Batch multi-start optimisation (SPEC 1.5).
+
+iLQR is local; the thesis escapes poor local minima by solving from several
+initialisations and keeping the best. Here the whole solver is ``vmap``-ed over a batch
+of initial control sequences — and, optionally, of initial states, parameter sets
+(targets, masses) and durations — and compiled once. With several devices the batch
+axis is sharded over them (``jax.sharding``), which needs no change on one device.
+
+A vmapped ``lax.while_loop`` runs until its slowest member stops: members that have
+converged are carried along unchanged (their results stay exact) but still cost
+arithmetic. ``max_iter`` in the options is therefore a shared iteration budget; keep it
+at what the slowest useful start needs.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .ilqr import ILQROptions, Solution, Status, _solve, validate_inputs
+from .problem import HybridProblem
+
+
+class BatchResult(NamedTuple):
+    """All solutions (a batched :class:`~vsa_jax.ilqr.Solution`), the index of the best
+    finite one (-1 if none) and that solution unbatched."""
+
+    solutions: Solution
+    best_index: int
+    best: Solution | None
+
+
+def _batched_solve(problem, options, axes, x0, u_init, params, durations):
+    def one(x0_, u_, p_, d_):
+        return _solve(problem, options, x0_, u_, p_, d_)
+
+    return jax.vmap(one, in_axes=axes)(x0, u_init, params, durations)
+
+
+_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2))
+
+
+def best_index(solutions: Solution) -> int:
+    """Index of the lowest finite cost whose solve did not fail (-1 if none)."""
+    cost = np.asarray(solutions.cost, dtype=np.float64)
+    ok = np.isfinite(cost) & (np.asarray(solutions.status) != Status.NON_FINITE)
+    if not ok.any():
+        return -1
+    return int(np.argmin(np.where(ok, cost, np.inf)))
+
+
+def take(solutions: Solution, i: int) -> Solution:
+    """Member i of a batched solution."""
+    return jax.tree_util.tree_map(lambda a: a[i], solutions)
+
+
+def _shard(tree, batched: bool, mesh):
+    spec = PartitionSpec("batch") if batched else PartitionSpec()
+    return jax.device_put(tree, NamedSharding(mesh, spec))
+
+
+def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
+                options: ILQROptions = ILQROptions(), *, batch_x0: bool = False,
+                batch_params: bool = False, batch_durations: bool = False,
+                devices=None) -> BatchResult:
+    """Solve a batch of problems in one compiled, vmapped call.
+
+    Args:
+        problem: the static task structure.
+        x0: (n,) or, with ``batch_x0``, (B, n).
+        u_init: (B, N, m) initial control sequences (always batched).
+        params: parameter pytree; with ``batch_params`` every leaf has a leading B axis.
+        durations: (K+1,) or, with ``batch_durations``, (B, K+1).
+        options: solver options shared by all members.
+        devices: devices to shard the batch over (default: all local devices of the
+            default backend; sharding is used when there are several and B divides evenly).
+
+    Returns:
+        :class:`BatchResult`.
+    """
+    u_init = jnp.asarray(u_init, jnp.float64)
+    if u_init.ndim != 3:
+        raise ValueError(f"u_init must have shape (B, N, m), got {u_init.shape}")
+    B = u_init.shape[0]
+    if B < 1:
+        raise ValueError("u_init must hold at least one initial control sequence")
+
+    def member(tree, batched, i):
+        return jax.tree_util.tree_map(lambda a: a[i], tree) if batched else tree
+
+    # Validate every member up front (cheap, before compiling), reusing the single-solve checks.
+    x0 = jnp.asarray(x0, jnp.float64)
+    durations = jnp.asarray(durations, jnp.float64)
+    for name, arr, batched in (("x0", x0, batch_x0), ("durations", durations, batch_durations)):
+        if batched and (arr.ndim < 1 or arr.shape[0] != B):
+            raise ValueError(f"{name} is batched, so its leading axis must be B = {B}, got {arr.shape}")
+    if batch_params:
+        for leaf in jax.tree_util.tree_leaves(params):
+            if np.ndim(leaf) < 1 or np.shape(leaf)[0] != B:
+                raise ValueError(f"params is batched, so every leaf needs a leading axis B = {B}; "
+                                 f"got a leaf of shape {np.shape(leaf)}")
+    cleaned_u = []
+    for i in range(B):
+        xi, ui, di = validate_inputs(problem, member(x0, batch_x0, i), u_init[i],
+                                     member(params, batch_params, i), member(durations, batch_durations, i))
+        cleaned_u.append(ui)
+    u_init = jnp.stack(cleaned_u)
+    if not batch_x0:
+        x0 = xi
+    if not batch_durations:
+        durations = di
+    elif durations.ndim == 1:
+        durations = durations[:, None]
+
+    axes = (0 if batch_x0 else None, 0, 0 if batch_params else None, 0 if batch_durations else None)
+    devices = jax.local_devices() if devices is None else list(devices)
+    if len(devices) > 1 and B % len(devices) == 0:
+        mesh = Mesh(np.asarray(devices), ("batch",))
+        x0 = _shard(x0, batch_x0, mesh)
+        u_init = _shard(u_init, True, mesh)
+        params = _shard(params, batch_params, mesh)
+        durations = _shard(durations, batch_durations, mesh)
+    sols = _batched_solve_jit(problem, options, axes, x0, u_init, params, durations)
+    i = best_index(sols)
+    return BatchResult(sols, i, take(sols, i) if i >= 0 else None)
+
+
+def random_initial_controls(seed: int, batch: int, problem: HybridProblem, *, centre=None,
+                            amplitude=None, num_knots: int = 8, include_centre: bool = True) -> np.ndarray:
+    """Smooth random control sequences inside the bounds, shape (B, N, m).
+
+    Each sequence interpolates ``num_knots`` random knots linearly over the horizon. Knots
+    are uniform in [centre - amplitude, centre + amplitude] intersected with the bounds;
+    by default centre is the middle of the bounds (0 where unbounded) and amplitude half
+    their width (1 where unbounded). With ``include_centre`` member 0 is the constant
+    centre sequence, so the batch always contains the plain initial guess.
+    """
+    if batch < 1 or num_knots < 2:
+        raise ValueError("need batch >= 1 and num_knots >= 2")
+    lo, hi = problem.lower, problem.upper
+    N, m = lo.shape
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    mid = np.where(finite, 0.5 * (lo + hi), 0.0)
+    half = np.where(finite, 0.5 * (hi - lo), 1.0)
+    centre = mid if centre is None else np.broadcast_to(np.asarray(centre, float), (N, m))
+    amplitude = half if amplitude is None else np.broadcast_to(np.asarray(amplitude, float), (N, m))
+    rng = np.random.default_rng(seed)
+    knots_t = np.linspace(0.0, 1.0, num_knots)
+    t = np.linspace(0.0, 1.0, N)
+    knots = rng.uniform(-1.0, 1.0, size=(batch, num_knots, m))
+    shape = np.stack([np.stack([np.interp(t, knots_t, knots[b, :, j]) for j in range(m)], axis=1)
+                      for b in range(batch)])
+    u = np.clip(centre + amplitude * shape, lo, hi)
+    if include_centre:
+        u[0] = np.clip(centre, lo, hi)
+    return u
