@@ -144,8 +144,9 @@ def random_initial_controls(seed: int, batch: int, problem: HybridProblem, *, ce
     lo, hi = problem.lower, problem.upper
     N, m = lo.shape
     finite = np.isfinite(lo) & np.isfinite(hi)
-    mid = np.where(finite, 0.5 * (lo + hi), 0.0)
-    half = np.where(finite, 0.5 * (hi - lo), 1.0)
+    lo_f, hi_f = np.where(finite, lo, 0.0), np.where(finite, hi, 0.0)
+    mid = 0.5 * (lo_f + hi_f)
+    half = np.where(finite, 0.5 * (hi_f - lo_f), 1.0)
     centre = mid if centre is None else np.broadcast_to(np.asarray(centre, float), (N, m))
     amplitude = half if amplitude is None else np.broadcast_to(np.asarray(amplitude, float), (N, m))
     rng = np.random.default_rng(seed)

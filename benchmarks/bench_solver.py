@@ -1,0 +1,50 @@
+"""Scaling of the hybrid iLQR with the horizon (issue 2): the acrobot swing-up
+(:mod:`vsa_jax.models.acrobot`, |u| <= 5 N m, dt = 1 ms) at N = 200, 400, 800, 1600.
+
+Reports compile time, one linearisation, one backward pass, one forward pass with line
+search, and the full solve (median after warm-up, ``block_until_ready``); prints a table
+and writes JSON.
+
+    python benchmarks/bench_solver.py [--out results/bench_solver.json] [--steps 200 400 800 1600]
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+import vsa_jax  # noqa: F401  (float64)
+from vsa_jax.experiments.common import comparison_table, to_jsonable
+from vsa_jax.experiments.speed import time_problem
+from vsa_jax.ilqr import ILQROptions
+from vsa_jax.models import acrobot
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="results/bench_solver.json")
+    ap.add_argument("--steps", type=int, nargs="+", default=[200, 400, 800, 1600])
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    rows, out = [], []
+    for n in args.steps:
+        prob = acrobot.problem(True, n)
+        r = time_problem(f"acrobot-box-{n}", prob, acrobot.X0, jnp.zeros((n, 1)), acrobot.default_params(),
+                         n * acrobot.DT, ILQROptions(max_iter=1000), bounded=True, repeats=args.repeats,
+                         batch_sizes=(1,))
+        out.append(r)
+        rows.append((n, r["iterations"], r["cost"], r["compile_s"], r["linearize_ms"], r["backward_ms"],
+                     r["forward_ms"], r["per_iteration_ms"], r["solve_s"]))
+    print(comparison_table(rows, header=("N", "iters", "cost", "compile s", "lin ms", "bw ms", "fw ms",
+                                         "ms/iter", "solve s")))
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(to_jsonable({"device": str(jax.devices()[0]), "jax": jax.__version__,
+                                            "rows": out}), indent=2))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

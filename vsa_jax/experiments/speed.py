@@ -1,0 +1,144 @@
+"""`vsa-bench speed`: how fast the solver is, part by part and batched (issue 8).
+
+Problems: the acrobot benchmark (:mod:`vsa_jax.models.acrobot`, unconstrained and with
+|u| <= 5 N m, N = 800), the single brachiation swing at T = 0.806 s (box-bounded,
+N = 400 and 800, no temporal optimisation) and the multi-phase brachiation task at the
+thesis' optimal durations. For each: compile time, full-solve wall time (median of
+repeats after warm-up, ``block_until_ready``), iterations, time per iteration, the time of
+one linearisation / backward pass / forward pass with line search, batched multi-start
+throughput for B = 1, 8, 32, 128, and whether a new target or mass recompiled anything.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import ilqr
+from ..ilqr import ILQROptions, solve
+from ..models import acrobot
+from ..multistart import _batched_solve_jit, random_initial_controls, solve_batch
+from . import brachiation_tasks as bt
+from .common import comparison_table, progress, write_json
+
+
+def _median_time(fn, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+_linearize = jax.jit(ilqr.linearize, static_argnums=0)
+_backward = jax.jit(ilqr.backward_pass, static_argnums=(0, 5))
+_line_search = jax.jit(ilqr.line_search, static_argnums=(0, 9))
+
+
+def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, repeats=5,
+                 batch_sizes=(1, 8, 32, 128), batch_amplitude=0.1, seed=0) -> dict:
+    """Time one problem; returns the JSON row of issue 8."""
+    durations = jnp.atleast_1d(jnp.asarray(durations, jnp.float64))
+    x0 = jnp.asarray(x0, jnp.float64)
+    u0 = jnp.asarray(u0, jnp.float64)
+    t0 = time.perf_counter()
+    compiled = ilqr._solve_jit.lower(problem, options, x0, u0, params, durations).compile()
+    compile_s = time.perf_counter() - t0
+    sol = compiled(x0, u0, params, durations)
+    jax.block_until_ready(sol)
+    solve_s = _median_time(lambda: compiled(x0, u0, params, durations), repeats)
+    iterations = int(sol.iterations)
+
+    d = _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations)
+    bw = _backward(problem, d, sol.u, sol.feedforward, sol.beta, options)
+    ls = _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost, params, durations, options)
+    jax.block_until_ready((d, bw, ls))
+    reps = 20
+    lin_ms = 1e3 * _median_time(lambda: _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations), reps)
+    bw_ms = 1e3 * _median_time(lambda: _backward(problem, d, sol.u, sol.feedforward, sol.beta, options), reps)
+    fw_ms = 1e3 * _median_time(lambda: _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost,
+                                                    params, durations, options), reps)
+
+    batch = []
+    for B in batch_sizes:
+        us = random_initial_controls(seed, B, problem, centre=np.asarray(u0), amplitude=batch_amplitude)
+        solve_batch(problem, x0, us, params, durations, options)  # compile and warm up
+        before_b = _batched_solve_jit._cache_size()
+        t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, options).solutions,
+                         max(1, min(3, repeats)))
+        assert _batched_solve_jit._cache_size() == before_b
+        batch.append({"B": B, "solves_per_s": B / t, "seconds": t})
+    return {
+        "name": name, "N": problem.num_steps, "bounded": bounded, "cost": float(sol.cost),
+        "status": ilqr.status_name(sol.status), "compile_s": compile_s, "solve_s": solve_s,
+        "iterations": iterations, "per_iteration_ms": 1e3 * solve_s / max(iterations, 1),
+        "linearize_ms": lin_ms, "backward_ms": bw_ms, "forward_ms": fw_ms, "batch": batch,
+    }
+
+
+def _no_recompile_check(problem, x0, u0, params, new_params, durations, options) -> bool:
+    """True if solving with new (traced) targets/parameters compiled anything new."""
+    solve(problem, x0, u0, params, durations, options)
+    before = ilqr._solve_jit._cache_size()
+    solve(problem, x0, u0, new_params, durations, options)
+    return ilqr._solve_jit._cache_size() != before
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    out_dir = Path(out_dir)
+    repeats = 2 if quick else 5
+    batches = (1, 8) if quick else (1, 8, 32, 128)
+    rows = []
+    cases = []
+    n_acro = acrobot.NUM_STEPS
+    for bounded in ((True,) if quick else (False, True)):
+        prob = acrobot.problem(bounded, n_acro)
+        prm = acrobot.default_params()
+        heavier = dict(prm, target=jnp.array([-0.40, 0.1]))
+        heavier["robot"] = prm["robot"]._replace(links=prm["robot"].links._replace(
+            m=prm["robot"].links.m * 1.1))
+        cases.append((f"acrobot{'-box' if bounded else ''}", prob, acrobot.X0, jnp.zeros((n_acro, 1)), prm,
+                      heavier, n_acro * acrobot.DT, ILQROptions(max_iter=100 if quick else 1000), bounded))
+    for n in ((100,) if quick else (400, 800)):
+        prob, x0, prm = bt.single_swing(n)
+        new = dict(prm, target=prm["target"].at[0, 0].set(0.47))
+        cases.append((f"swing-{n}", prob, x0, jnp.zeros((n, 2)), prm, new, 0.806,
+                      ILQROptions(max_iter=500), True))
+    if not quick:
+        steps = (2000, 300, 300)
+        prob, x0, prm = bt.multiphase_task(steps)
+        new = dict(prm, target=prm["target"].at[2, 0].set(0.45))
+        cases.append(("multiphase", prob, x0, jnp.zeros((sum(steps), 2)), prm, new,
+                      jnp.array([5.259, 0.774, 0.802]), ILQROptions(max_iter=300), True))
+    results = []
+    for name, prob, x0, u0, prm, new, T, opts, bounded in progress(cases, "speed", enabled=True):
+        bs = batches if name != "multiphase" else tuple(b for b in batches if b <= 32)
+        row = time_problem(name, prob, x0, u0, prm, T, opts, bounded=bounded, repeats=repeats,
+                           batch_sizes=bs, seed=seed)
+        row["recompiled_on_new_target"] = _no_recompile_check(prob, x0, u0, prm, new, jnp.atleast_1d(
+            jnp.asarray(T, jnp.float64)), opts)
+        results.append(row)
+        b1 = row["batch"][0]["solves_per_s"]
+        bl = row["batch"][-1]
+        rows.append((name, row["N"], row["iterations"], row["cost"], row["compile_s"], row["solve_s"],
+                     row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"], row["forward_ms"],
+                     f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"]))
+    data = {
+        "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
+        "num_devices": jax.device_count(), "jax": jax.__version__, "dtype": str(jnp.zeros(()).dtype),
+        "platform": platform.processor() or platform.machine(), "problems": results,
+        "settings": {"quick": quick, "repeats": repeats, "batch_sizes": list(batches)},
+        "reference": {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
+                      "swing800_target_ms_per_iteration": 3.0, "swing800_target_solve_s": 0.5,
+                      "batch128_target_speedup": 10.0},
+    }
+    print(comparison_table(rows, header=("problem", "N", "iters", "cost", "compile s", "solve s", "ms/iter",
+                                         "lin ms", "bw ms", "fw ms", "batch", "recompiled")))
+    write_json(out_dir, "speed", data)
+    return data
