@@ -1,0 +1,281 @@
+"""R12-R15: iLQG with learned dynamics on the brachiating robot (thesis ch. 6, SPEC 4-5).
+
+- R14 (first milestone): single swing 0.42 -> 0.46 m, true spring constant kappa_s = 650
+  instead of 771 N/m; gripper miss on the true plant before / after learning.
+- R15: the same swing with link-1 mass bounds -0.2 kg and +0.3 kg: episodes until the
+  miss is below eps_T = 0.04 m again.
+- R12: link-1 mass / inertia / COM of the true plant per Table 6.1 (m1 = 1.240 kg,
+  I1 = 0.0278 kg m^2, lc1 = 0.350 m): each phase of the multi-phase task (swing-up to 0.40,
+  swings to 0.42 and 0.46 m) learned separately, each from the analytic plan's start state
+  of that phase.
+- R13: the multi-phase task re-optimised jointly with the learned per-phase models, and
+  with one unified model trained on all phases' data; costs (4.46) evaluated on the true
+  plant (the feedback law executed there) vs the sum of the individually learned phase
+  solutions' true-plant costs.
+
+Method and assumptions
+----------------------
+- Durations are fixed during learning at the thesis' temporally optimised values (single
+  swing T = 0.806 s, R3; multi-phase 5.259, 0.774, 0.802 s, R7), as the thesis fixes the
+  temporal parameters in its learning experiments; no temporal optimisation here.
+- Discretisation: explicit Euler; single swing N = 400 (dt ~ 2 ms); the multi-phase
+  phases use N = (1000, 400, 400) (swing-up dt ~ 5.3 ms, cheaper than R7's 2000 steps;
+  the swings share the single swing's compiled problem).
+- Analytic plans: the single swing from zeros / a u1 ramp (``swing.swing_starts``, best
+  kept); the multi-phase plan phase by phase (sequential): the swing-up from u1 pumping
+  at the hanging robot's natural frequency (``multiphase.pumping_starts``, best kept),
+  each swing from the transition of the previous phase's end state.
+- The mass bounds (R15) change only m1 (I1, lc1 nominal); the thesis states only masses.
+- Pre-training variants: the bar distance(s) jittered by N(0, 0.02^2) m; command noise
+  std (0.15, 0.1) rad on smooth 10-knot profiles; every 2nd visited sample is used.
+- "Sum of the individual phase solutions" (R13) = sum over phases of each individually
+  learned phase plan's cost on the true plant (its own phase cost incl. w_T T1 for the
+  swing-up), each executed from its own start state. The sequential execution of those
+  plans chained on the true plant is reported as well (``sequential_chained_cost``).
+- Learner: ``ilqg_ld.default_config`` (LocalRegressionConfig defaults, thesis norm_in),
+  static across all runs, one (empty) state per learning run.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..ilqr import ILQROptions, solve
+from ..learning import ilqg_ld as ld
+from ..learning import local_regression as lr
+from ..models import brachiation as br
+from . import brachiation_tasks as bt
+from .common import comparison_table, progress, write_json
+from .multiphase import natural_frequency, phase_params, pumping_starts
+from .swing import best_of, swing_problem, swing_starts
+
+NAME = "learning"
+THESIS = {
+    "mass": {"phases_miss_after_m": {"swing-up": 0.033, "swing 1": 0.004, "swing 2": 0.004},
+             "nmse_final": 1e-4,
+             "multiphase": {"learned_cost": 35.13, "sum_individual_cost": 44.45, "unified_cost": 37.25}},
+    "kappa": {"miss_before_m": 0.054, "miss_after_m": 0.008, "nmse_final": "1e-3..1e-4"},
+    "bounds": {"episodes_to_target": "< 10 for -0.2 kg and +0.3 kg"},
+    "eps_T": 0.04,
+}
+SWING_T = 0.806
+MULTI_DURATIONS = (5.259, 0.774, 0.802)
+TABLE_6_1 = {"m1": 1.240, "I1": 0.0278, "lc1": 0.350}
+KAPPA_TRUE = 650.0
+
+
+def true_robot_mass(dm: float | None = None) -> br.BrachiationParams:
+    """Table 6.1's link 1 (dm None), or link-1 mass shifted by dm kg (I1, lc1 nominal)."""
+    p = br.BrachiationParams()
+    lk = p.links
+    if dm is None:
+        links = lk._replace(m=lk.m.at[0].set(TABLE_6_1["m1"]), I=lk.I.at[0].set(TABLE_6_1["I1"]),
+                            lc=lk.lc.at[0].set(TABLE_6_1["lc1"]))
+    else:
+        links = lk._replace(m=lk.m.at[0].add(dm))
+    return p._replace(links=links)
+
+
+def true_robot_kappa(kappa: float = KAPPA_TRUE) -> br.BrachiationParams:
+    p = br.BrachiationParams()
+    return p._replace(maccepa=p.maccepa._replace(kappa_s=kappa))
+
+
+def gripper_errors(problem):
+    """task_error for ilqg_ld: gripper-to-bar distance at each phase end (m)."""
+    def err(x, x_pre, params):
+        ends = [x_pre[j] for j in range(problem.num_phases - 1)] + [x[-1]]
+        return jnp.stack([jnp.linalg.norm(br.gripper_position(e, params["robot"][j]) - params["target"][j][:2])
+                          for j, e in enumerate(ends)])
+    return err
+
+
+def jitter_targets(spread: float):
+    def perturb(params, rng):
+        d = rng.normal(0.0, spread, params["target"].shape[0])
+        return dict(params, target=params["target"].at[:, 0].add(jnp.asarray(d)))
+    return perturb
+
+
+def _settings(quick: bool, seed: int) -> dict:
+    if quick:
+        return {"swing_steps": 100, "multi_steps": [200, 100, 100], "max_iter": 60, "max_episodes": 3,
+                "pretrain_targets": 2, "pretrain_sequences": 3, "pump_amplitudes": [1.0],
+                "pump_phases": [0.0], "max_fields": 64, "seed": seed}
+    return {"swing_steps": 400, "multi_steps": [1000, 400, 400], "max_iter": 150, "max_episodes": 10,
+            "pretrain_targets": 7, "pretrain_sequences": 10, "pump_amplitudes": [0.5, 1.0],
+            "pump_phases": [0.0, np.pi], "max_fields": 64, "seed": seed}
+
+
+def _summary(res: ld.LearningResult, name: str) -> dict:
+    final = res.episodes[-1] if res.episodes else res.before
+    return {"name": name, "miss_before_m": res.before["error_max"], "miss_after_m": final["error_max"],
+            "episodes": len(res.episodes), "episodes_to_target": res.episodes_to_target,
+            "nmse_final": final["nmse_mean"], "nmse_final_per_output": final["nmse"],
+            "fields": final["fields"], "true_cost_before": res.before["true_cost"],
+            "true_cost_after": final["true_cost"], "oracle_cost": float(res.oracle.cost),
+            "converged": res.converged, "pretrain": res.pretrain, "before": res.before,
+            "history": res.episodes}
+
+
+def _swing_task(N, x0, params, true_robot, u_nominal, T, perturb):
+    problem = swing_problem(N)
+    true_params = dict(params, robot=bt.robots_for_phases(1, true_robot))
+    return ld.LearningTask(problem, x0, params, true_params, jnp.array([T]), u_nominal,
+                           gripper_errors(problem), perturb)
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    from ..plotting import learning as plots
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = _settings(quick, seed)
+    t_start = time.perf_counter()
+    opts = ILQROptions(max_iter=s["max_iter"])
+    config = ld.default_config(s["max_fields"], seed)
+    ld_opts = ld.ILQGLDOptions(max_episodes=s["max_episodes"], pretrain_targets=s["pretrain_targets"],
+                               pretrain_sequences=s["pretrain_sequences"], ilqr=opts, seed=seed)
+    perturb = jitter_targets(0.02)
+    bar = lambda it, desc, total=None: progress(it, desc, total)  # noqa: E731
+    runs, timings = {}, {}
+
+    # --- R14 / R15: the single swing --------------------------------------------------
+    N = s["swing_steps"]
+    _, x0, params = bt.single_swing(N)
+    problem = swing_problem(N)
+    T = jnp.array([SWING_T])
+    nominal, _ = best_of(problem, x0, swing_starts(N, 0, seed), params, T, opts, "nominal swing")
+    for key, robot in (("kappa", true_robot_kappa()), ("minus_0.2kg", true_robot_mass(-0.2)),
+                       ("plus_0.3kg", true_robot_mass(0.3))):
+        t0 = time.perf_counter()
+        task = _swing_task(N, x0, params, robot, nominal.u, SWING_T, perturb)
+        runs[key] = ld.learn(task, config, ld_opts, progress=bar)
+        timings[key] = time.perf_counter() - t0
+        print(f"  {key}: miss {runs[key].before['error_max']:.4f} -> "
+              f"{(runs[key].episodes[-1] if runs[key].episodes else runs[key].before)['error_max']:.4f} m "
+              f"({timings[key]:.0f} s)", flush=True)
+
+    # --- R12: each phase of the multi-phase task learned separately -------------------
+    steps = tuple(s["multi_steps"])
+    multi_problem, mx0, mparams = bt.multiphase_task(steps)
+    true_multi = dict(mparams, robot=bt.robots_for_phases(3, true_robot_mass()))
+    up_problem = bt.task_problem((steps[0],), swing_up_first=True, time_cost=True)
+    phase_problems = [up_problem, swing_problem(steps[1]), swing_problem(steps[2])]
+    omega = natural_frequency(mparams["robot"][0])
+    x_start, phase_tasks, nominal_u = jnp.asarray(mx0), [], []
+    for j, prob in enumerate(phase_problems):
+        pj, tj = phase_params(mparams, j), phase_params(true_multi, j)
+        Tj = jnp.array([MULTI_DURATIONS[j]])
+        if j == 0:
+            starts = pumping_starts(steps[0], MULTI_DURATIONS[0], omega, s["pump_amplitudes"], s["pump_phases"])
+        else:
+            starts = swing_starts(steps[j], 0, seed)
+        sol, _ = best_of(prob, x_start, starts, pj, Tj, opts, f"nominal phase {j}")
+        nominal_u.append(np.asarray(sol.u))
+        phase_tasks.append(ld.LearningTask(prob, x_start, pj, tj, Tj, sol.u, gripper_errors(prob), perturb))
+        x_start = br.handhold_transition(sol.x[-1])
+    names = ["swing-up", "swing 1", "swing 2"]
+    for j, task in enumerate(phase_tasks):
+        t0 = time.perf_counter()
+        runs[f"mass_{j}"] = ld.learn(task, config, ld_opts, progress=bar)
+        timings[f"mass_{j}"] = time.perf_counter() - t0
+        r = runs[f"mass_{j}"]
+        print(f"  mass {names[j]}: miss {r.before['error_max']:.4f} -> "
+              f"{(r.episodes[-1] if r.episodes else r.before)['error_max']:.4f} m ({timings[f'mass_{j}']:.0f} s)",
+              flush=True)
+
+    # --- R13: joint re-optimisation with the learned models ---------------------------
+    t0 = time.perf_counter()
+    mdur = jnp.asarray(MULTI_DURATIONS)
+    comp_multi = ld.composite_problem(multi_problem, config)
+    per_phase = tuple(runs[f"mass_{j}"].learner for j in range(3))
+    u_ind = jnp.concatenate([runs[f"mass_{j}"].solution.u for j in range(3)])
+    individual = [(runs[f"mass_{j}"].episodes[-1] if runs[f"mass_{j}"].episodes
+                   else runs[f"mass_{j}"].before)["true_cost"] for j in range(3)]
+    # The individual plans chained on the true plant (phase j's gains from its own plan).
+    chain_sol = runs["mass_0"].solution._replace(
+        u=u_ind, x=jnp.concatenate([runs[f"mass_{j}"].solution.x[:-1] for j in range(3)]
+                                   + [runs["mass_2"].solution.x[-1:]]),
+        gains=jnp.concatenate([runs[f"mass_{j}"].solution.gains for j in range(3)]))
+    xc, xpc, _, chained_cost = ld.execute_on_plant(multi_problem, chain_sol, mx0, true_multi, mdur)
+    joint = solve(comp_multi, mx0, u_ind, ld.with_learners(mparams, per_phase), mdur, opts)
+    xj, xpj, _, joint_cost = ld.execute_on_plant(multi_problem, joint, mx0, true_multi, mdur)
+    data = [runs[f"mass_{j}"].data for j in range(3)]
+    z_all = np.concatenate([d["z"] for d in data])
+    y_all = np.concatenate([d["y"] for d in data])
+    unified = lr.init_state(config)
+    for i in range(0, len(z_all), 2000):
+        unified = lr.update(unified, z_all[i:i + 2000], y_all[i:i + 2000], config)
+    uni = solve(comp_multi, mx0, u_ind, ld.with_learners(mparams, (unified,) * 3), mdur, opts)
+    xu, xpu, _, uni_cost = ld.execute_on_plant(multi_problem, uni, mx0, true_multi, mdur)
+    err = gripper_errors(multi_problem)
+    timings["multiphase"] = time.perf_counter() - t0
+    multiphase = {"learned_cost": float(joint_cost), "sum_individual_cost": float(sum(individual)),
+                  "unified_cost": float(uni_cost), "individual_costs": individual,
+                  "sequential_chained_cost": float(chained_cost),
+                  "learned_miss_m": np.asarray(err(xj, xpj, mparams)),
+                  "unified_miss_m": np.asarray(err(xu, xpu, mparams)),
+                  "chained_miss_m": np.asarray(err(xc, xpc, mparams)),
+                  "learned_plan_cost": float(joint.cost), "unified_plan_cost": float(uni.cost),
+                  "unified_fields": unified.n_fields}
+
+    kappa = _summary(runs["kappa"], "first swing, kappa_s 650")
+    bounds = {k: _summary(runs[k], f"first swing, m1 {k}") for k in ("minus_0.2kg", "plus_0.3kg")}
+    for k in bounds:
+        et = runs[k].episodes_to_target
+        bounds[k]["episodes_to_target"] = 0 if runs[k].before["error_max"] < ld_opts.eps_T else et
+    result = {
+        "mass": {"phases": [_summary(runs[f"mass_{j}"], names[j]) for j in range(3)],
+                 "multiphase": multiphase},
+        "kappa": kappa,
+        "bounds": bounds,
+        "settings": {**s, "eps_T": ld_opts.eps_T, "settle_rtol": ld_opts.settle_rtol,
+                     "noise_scale": ld_opts.noise_scale, "stride": ld_opts.stride,
+                     "target_jitter_m": 0.02, "swing_T": SWING_T, "multi_durations": MULTI_DURATIONS,
+                     "durations": "fixed during learning", "table_6_1": TABLE_6_1, "kappa_true": KAPPA_TRUE,
+                     "learner": config.to_json(), "integrator": "euler", "timings_s": timings,
+                     "wall_time_s": time.perf_counter() - t_start},
+        "thesis": THESIS,
+    }
+    write_json(out_dir, NAME, result)
+
+    arrays = {}
+    for key, r in runs.items():
+        arrays[f"{key}_u"] = np.asarray(r.solution.u)
+        arrays[f"{key}_x_plan"] = np.asarray(r.solution.x)
+        arrays[f"{key}_oracle_x"] = np.asarray(r.oracle.x)
+        for i, (x, u) in enumerate(r.executed):
+            arrays[f"{key}_executed{i}_x"] = x
+    for key, sol in (("multiphase_learned", joint), ("multiphase_unified", uni)):
+        arrays[f"{key}_u"] = np.asarray(sol.u)
+        arrays[f"{key}_x_plan"] = np.asarray(sol.x)
+    arrays.update(multiphase_learned_x_true=np.asarray(xj), multiphase_unified_x_true=np.asarray(xu),
+                  multiphase_durations=np.asarray(MULTI_DURATIONS), swing_T=SWING_T)
+    np.savez(out_dir / f"{NAME}_solutions.npz", **arrays)
+
+    for key, title in (("kappa", "R14 kappa_s 771 -> 650"), ("minus_0.2kg", "R15 m1 - 0.2 kg"),
+                       ("plus_0.3kg", "R15 m1 + 0.3 kg"), ("mass_0", "R12 swing-up"),
+                       ("mass_1", "R12 swing 1"), ("mass_2", "R12 swing 2")):
+        plots.plot_learning(out_dir / f"{NAME}_{key}.png", runs[key], title, ld_opts.eps_T)
+
+    ph = result["mass"]["phases"]
+    rows = [("R14 miss before (m)", kappa["miss_before_m"], 0.054),
+            ("R14 miss after (m)", kappa["miss_after_m"], 0.008),
+            ("R14 nMSE final", kappa["nmse_final"], "1e-3..1e-4"),
+            ("R14 episodes", kappa["episodes"], None)]
+    rows += [(f"R12 {p['name']} miss before/after (m)", f"{p['miss_before_m']:.4f} / {p['miss_after_m']:.4f}",
+              THESIS["mass"]["phases_miss_after_m"][p["name"]]) for p in ph]
+    rows += [(f"R12 {p['name']} nMSE final", p["nmse_final"], 1e-4) for p in ph]
+    rows += [("R13 learned multi-phase J (true plant)", multiphase["learned_cost"], 35.13),
+             ("R13 sum of individual J", multiphase["sum_individual_cost"], 44.45),
+             ("R13 unified model J", multiphase["unified_cost"], 37.25)]
+    rows += [(f"R15 {k} episodes to target", bounds[k]["episodes_to_target"], "< 10") for k in bounds]
+    rows += [(f"R15 {k} miss before/after (m)",
+              f"{bounds[k]['miss_before_m']:.4f} / {bounds[k]['miss_after_m']:.4f}", "< 0.04") for k in bounds]
+    print(comparison_table(rows))
+    return result
