@@ -8,9 +8,10 @@ with JAX, through every ``lax.scan`` step and transition: by the envelope argume
 an iLQR fixed point this is the gradient of the optimal cost with respect to the scales.
 
 The outer loop (Algorithm 2) alternates iLQR to convergence with an update of beta —
-a safeguarded Newton step (default), a plain gradient step, or any optax optimiser on the
-log-durations — with a backtracking check that the re-optimised cost went down, and keeps
-the durations inside user bounds.
+a safeguarded Newton step (default; curvature from d2J/dbeta2 at the first step, then
+secant-corrected), a plain gradient step, or any optax optimiser on the log-durations —
+with a backtracking check that the re-optimised cost went down, and keeps the durations
+inside user bounds.
 """
 
 from __future__ import annotations
@@ -111,18 +112,20 @@ def duration_derivatives(problem: HybridProblem, solution: Solution, x0, params,
                           jnp.asarray(durations, jnp.float64))
 
 
-def _newton_beta(g, H, max_step):
-    """Safeguarded Newton step on beta: H is made positive definite by clamping its
-    eigenvalues from below (relative to its largest), then the step is trust-limited."""
+def _positive_definite(H):
+    """H with its eigenvalues raised to at least a small fraction of the largest one."""
     w, v = np.linalg.eigh(0.5 * (H + H.T))
-    floor = max(1e-8, 1e-6 * np.max(np.abs(w))) if np.any(w != 0) else 1.0
-    if np.all(w > floor):
-        step = -np.linalg.solve(H, g)
-    else:
-        # Indefinite curvature: follow the gradient scaled by the positive curvature.
-        w_pos = np.maximum(w, np.max(np.abs(w)) if np.max(np.abs(w)) > 0 else 1.0)
-        step = -(v / w_pos) @ (v.T @ g)
-    return _limit(step, max_step)
+    scale = np.max(np.abs(w)) if np.any(w != 0) else 1.0
+    return (v * np.maximum(np.abs(w), 1e-6 * scale)) @ v.T
+
+
+def _bfgs_update(Bm, s, y):
+    """Secant update of the curvature model; skipped where it would lose definiteness."""
+    sy = float(s @ y)
+    if sy <= 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):
+        return Bm
+    Bs = Bm @ s
+    return Bm - np.outer(Bs, Bs) / float(s @ Bs) + np.outer(y, y) / sy
 
 
 def _limit(step, max_step):
@@ -168,6 +171,7 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations,
     if int(sol.status) == Status.NON_FINITE:
         raise ValueError("the initial rollout is not finite; cannot optimise durations")
     converged = False
+    curvature, prev = None, None
     k = 0
     for k in range(1, options.max_outer + 1):
         J, g, H = (np.asarray(a) for a in duration_derivatives(problem, sol, x0, params, durations))
@@ -181,8 +185,19 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations,
         if progress is not None:
             progress(k, durations, float(sol.cost))
         if options.method is TimingMethod.NEWTON:
-            step = _newton_beta(g, H, options.max_step)
-            proposal = durations / (1.0 + step)
+            # Newton on theta = log T: dJ/dtheta = -g and d2J/dtheta2 = H + diag(g) at beta = 1.
+            # The policy Hessian H over-estimates the curvature of the *optimal* cost (the
+            # policy is held fixed), so after the first step the curvature model is
+            # corrected by secant (BFGS) updates from successive envelope gradients.
+            grad_theta = -g
+            theta = np.log(durations)
+            if curvature is None:
+                curvature = _positive_definite(H + np.diag(g))
+            else:
+                curvature = _bfgs_update(curvature, theta - prev[0], grad_theta - prev[1])
+            prev = (theta, grad_theta)
+            step = _limit(-np.linalg.solve(curvature, grad_theta) * free, options.max_step)
+            proposal = np.exp(theta + step)
         elif options.method is TimingMethod.GRADIENT:
             step = _limit(-options.eta * g, options.max_step)
             proposal = durations / (1.0 + step)
