@@ -27,6 +27,21 @@ EXPERIMENTS = {
 DEFAULT = "swing"
 
 
+def _enable_compilation_cache() -> None:
+    """Keep compiled solver programs between runs (~/.cache/vsa_jax/jax, or
+    $VSA_JAX_CACHE; set it to an empty string to disable): a second run of an experiment
+    then skips most of its compile time."""
+    import os
+
+    path = os.environ.get("VSA_JAX_CACHE", str(Path.home() / ".cache" / "vsa_jax" / "jax"))
+    if not path:
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="vsa-bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -42,6 +57,7 @@ def main(argv=None) -> int:
         for name, (_, desc) in EXPERIMENTS.items():
             print(f"{name:12s} {desc}")
         return 0
+    _enable_compilation_cache()
     names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     out = Path(args.out)
     for name in names:
