@@ -1,0 +1,152 @@
+"""The learner benchmark of bench_learner.py on brachiation data (10 inputs, 2 outputs).
+
+Data: swings of the brachiating robot from d_L = 0.42 m to bars d_R in {0.40, 0.43, 0.46, 0.49,
+0.52} m, N = 500 steps over T = 0.806 s. For each bar the analytic model's iLQR plan is executed
+closed loop, u_bar + noise + L (x - x_bar), on the "true" plant (link 1 of Table 6.1:
+m1 = 1.240 kg, I1 = 0.0278 kg m^2, lc1 = 0.350 m) with smooth command noise (10 knots,
+std 0.15 / 0.1 rad); inputs z = [q, q', qm, qm', u], targets the exact acceleration error
+q''_true - q''_model (``ilqg_ld.acceleration_error``). 25 noisy trajectories per bar are the
+training stream (125 x 500 = 62,500 samples, trajectories shuffled with a fixed seed), 2 more per
+bar the test set (5,000 samples). The learner streams one trajectory (500 samples) per update;
+checkpoints, timing and the printed table are those of bench_learner.py (nMSE = mean over
+outputs of mean((y - y_hat)^2) / var(y) on the test set). There is no LWPR reference on this
+data; the LWPR column of bench_learner.py refers to its synthetic data set.
+
+    python benchmarks/bench_learner_brachiation.py [--out results/bench_learner_brachiation.json] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from bench_learner import best_time, nmse  # noqa: E402
+
+import vsa_jax  # noqa: E402, F401
+from vsa_jax.experiments import brachiation_tasks as bt  # noqa: E402
+from vsa_jax.experiments import learning  # noqa: E402
+from vsa_jax.ilqr import ILQROptions, solve  # noqa: E402
+from vsa_jax.learning import ilqg_ld as ld  # noqa: E402
+from vsa_jax.learning import local_regression as lr  # noqa: E402
+
+N = 500
+BARS = (0.40, 0.43, 0.46, 0.49, 0.52)
+TRAIN_PER_BAR, TEST_PER_BAR = 25, 2
+CHECKPOINTS = (1_000, 5_000, 10_000, 20_000, 50_000)
+QUICK_CHECKPOINTS = (1_000, 5_000, 10_000)
+
+
+def collect(seed=0, train_per_bar=TRAIN_PER_BAR):
+    """Training trajectories (shuffled) and test samples from noisy swings on the true plant."""
+    rng = np.random.default_rng(seed)
+    problem, x0, _ = bt.single_swing(N)
+    T = jnp.array([learning.SWING_T])
+    true_robot = learning.true_robot_mass()
+    train, test = [], []
+    u_init = np.zeros((N, 2))
+    u_init[:, 0] = np.linspace(-np.pi / 2, np.pi / 2, N)
+    opts = ILQROptions(max_iter=150)
+    for d in BARS:
+        params = bt.task_params((d,))
+        true_params = dict(params, robot=bt.robots_for_phases(1, true_robot))
+        sol = solve(problem, x0, u_init, params, T, opts)
+        noise = np.stack([ld.smooth_noise(rng, N, 10, (0.15, 0.1)) for _ in range(train_per_bar + TEST_PER_BAR)])
+        xs, _, us, _ = ld._execute_noisy(problem, x0, sol.u, sol.x, sol.gains, jnp.asarray(noise), true_params, T)
+        for i, (x, u) in enumerate(zip(xs, us)):
+            y = np.asarray(ld.acceleration_error(problem, x, u, params, true_params))
+            z = np.asarray(ld.residual_input(x[:-1], u))
+            (train if i < train_per_bar else test).append((z, y))
+    order = rng.permutation(len(train))
+    train = [train[i] for i in order]
+    z_test = np.concatenate([z for z, _ in test])
+    y_test = np.concatenate([y for _, y in test])
+    return train, z_test, y_test
+
+
+def stream(config, batches, x_test, y_test, checkpoints):
+    state = jax.block_until_ready(lr.init_state(config))
+    rows, seen, segment_start = [], 0, 0
+    for z, y in batches:
+        if seen == segment_start:
+            t0 = time.perf_counter()
+        state = lr.update(state, z, y, config, donate=True)
+        seen += z.shape[0]
+        if seen not in checkpoints:
+            continue
+        jax.block_until_ready(state)
+        update_s = time.perf_counter() - t0
+        y_hat = np.asarray(lr.predict(state, x_test, config))
+        pj_s = best_time(lambda: lr.predict_with_jacobian(state, x_test, config))
+        e = np.mean((y_test - y_hat) ** 2, axis=0) / np.var(y_test, axis=0)
+        rows.append(dict(samples=seen, fields=state.n_fields, nmse=nmse(y_test, y_hat), nmse_per_output=e.tolist(),
+                         update_per_s=(seen - segment_start) / update_s,
+                         predict_jac_per_s=x_test.shape[0] / pj_s))
+        print(f"  {seen:>6} samples: nMSE {rows[-1]['nmse']:.2e}, {rows[-1]['fields']} fields", file=sys.stderr)
+        segment_start = seen
+    return state, rows
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results/bench_learner_brachiation.json")
+    parser.add_argument("--quick", action="store_true", help="10k samples, one pass")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    checkpoints = QUICK_CHECKPOINTS if args.quick else CHECKPOINTS
+    repeats = 1 if args.quick else args.repeats
+    t0 = time.perf_counter()
+    train, z_test, y_test = collect(train_per_bar=5 if args.quick else TRAIN_PER_BAR)
+    collect_s = time.perf_counter() - t0
+    batches = [tuple(jax.device_put(a) for a in b) for b in train][: checkpoints[-1] // N]
+    config = ld.default_config()
+    t0 = time.perf_counter()
+    warm = jax.block_until_ready(lr.update(lr.init_state(config), *batches[0], config, donate=True))
+    compile_update_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(lr.predict_with_jacobian(warm, z_test, config))
+    compile_pj_s = time.perf_counter() - t0
+    jax.block_until_ready(lr.predict(warm, z_test, config))
+    rows = None
+    for _ in range(repeats):
+        state, run_rows = stream(config, batches, z_test, y_test, checkpoints)
+        if rows is None:
+            rows = run_rows
+            continue
+        for row, again in zip(rows, run_rows):
+            for key in ("update_per_s", "predict_jac_per_s"):
+                row[key] = max(row[key], again[key])
+    head = f"{'samples':>7} | {'fields':>6} | {'nMSE':>9} | {'q1 nMSE':>9} {'q2 nMSE':>9} | {'update/s':>10} | {'pred+jac/s':>10}"
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['samples']:>7} | {r['fields']:>6} | {r['nmse']:>9.2e} | {r['nmse_per_output'][0]:>9.2e} "
+              f"{r['nmse_per_output'][1]:>9.2e} | {r['update_per_s']:>10.3g} | {r['predict_jac_per_s']:>10.3g}")
+    print(f"data collection {collect_s:.1f} s; compile: update {compile_update_s:.1f} s, "
+          f"predict+jacobian {compile_pj_s:.1f} s; dropped allocations {int(state.n_dropped_allocations)}")
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = dict(benchmark="bench_learner_brachiation", data=dict(bars=BARS, steps=N, T=learning.SWING_T,
+                  true_plant=learning.TABLE_6_1, train_samples=len(train) * N, test_samples=int(len(z_test)),
+                  y_std=np.std(y_test, axis=0).tolist()),
+                  batch_size=N, repeats=repeats, load_average=os.getloadavg(), config=json.loads(config.to_json()),
+                  rows=rows, compile_s=dict(update_s=compile_update_s, predict_jac_s=compile_pj_s),
+                  collect_s=collect_s, machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
+                                                    jax=jax.__version__))
+    out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

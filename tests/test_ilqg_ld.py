@@ -1,0 +1,104 @@
+"""iLQG-LD (SPEC 4): composite model, Algorithm 3 on a short single swing, no recompiles,
+and the learning experiment's JSON keys. Every test shares one tiny setting, so the solver
+programs compile once for the module."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vsa_jax.ilqr as ilqr
+from vsa_jax.experiments import brachiation_tasks as bt
+from vsa_jax.experiments import learning
+from vsa_jax.experiments.swing import swing_problem, swing_starts
+from vsa_jax.learning import ilqg_ld as ld
+from vsa_jax.learning import local_regression as lr
+
+TINY = {"swing_steps": 40, "multi_steps": [80, 40, 40], "max_iter": 40, "max_episodes": 2,
+        "pretrain_targets": 1, "pretrain_sequences": 2, "pump_amplitudes": [1.0], "pump_phases": [0.0],
+        "max_fields": 16, "seed": 0}
+CONFIG = ld.default_config(TINY["max_fields"])
+OPTS = ilqr.ILQROptions(max_iter=TINY["max_iter"])
+
+
+@pytest.fixture(scope="module")
+def swing_run():
+    N = TINY["swing_steps"]
+    _, x0, params = bt.single_swing(N)
+    problem = swing_problem(N)
+    T = jnp.array([learning.SWING_T])
+    nominal = ilqr.solve(problem, x0, swing_starts(N, 0, 0)[0][1], params, T, OPTS)
+    task = learning._swing_task(N, x0, params, learning.true_robot_kappa(500.0), nominal.u, learning.SWING_T,
+                                learning.jitter_targets(0.02))
+    options = ld.ILQGLDOptions(max_episodes=TINY["max_episodes"], pretrain_targets=TINY["pretrain_targets"],
+                               pretrain_sequences=TINY["pretrain_sequences"], ilqr=OPTS)
+    return task, ld.learn(task, CONFIG, options)
+
+
+def test_learning_reduces_gripper_error_on_true_plant(swing_run):
+    _, res = swing_run
+    before = res.before["error_max"]
+    after = res.episodes[-1]["error_max"]
+    assert before > 0.01  # the wrong spring constant (500 instead of 771 N/m) makes the plan miss
+    assert after < 0.5 * before
+    assert res.pretrain["nmse"].mean() < 0.5 * res.before["nmse"].mean()
+    assert res.learner.n_fields > 0
+
+
+def test_composite_jacobian_matches_finite_differences(swing_run):
+    task, res = swing_run
+    comp = ld.composite_problem(task.problem, CONFIG)
+    params = ld.with_learners(task.params, (res.learner,))
+    f = lambda xu: comp.phases[0].dynamics(xu[:8], xu[8:], params)  # noqa: E731
+    xu = jnp.concatenate([res.solution.x[10], res.solution.u[10]])
+    jac = jax.jacfwd(f)(xu)
+    h = 1e-6
+    fd = jnp.stack([(f(xu + h * e) - f(xu - h * e)) / (2 * h) for e in jnp.eye(10)], axis=1)
+    np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-6)
+    # The residual really enters: the composite differs from the analytic model.
+    analytic = task.problem.phases[0].dynamics(xu[:8], xu[8:], task.params)
+    assert float(jnp.max(jnp.abs(f(xu)[2:4] - analytic[2:4]))) > 1e-3
+    np.testing.assert_allclose(f(xu)[jnp.array([0, 1, 4, 5, 6, 7])], analytic[jnp.array([0, 1, 4, 5, 6, 7])])
+
+
+def test_replanning_after_update_does_not_recompile(swing_run):
+    task, res = swing_run
+    comp = ld.composite_problem(task.problem, CONFIG)
+    assert ld.composite_problem(task.problem, CONFIG) is comp
+    size = ilqr._solve_jit._cache_size()
+    z, y = res.data["z"][:200], res.data["y"][:200]
+    learner = lr.update(res.learner, z + 0.01, y, CONFIG)
+    sol = ilqr.solve(comp, task.x0, res.solution.u, ld.with_learners(task.params, (learner,)),
+                     task.durations, OPTS)
+    assert np.isfinite(float(sol.cost))
+    assert ilqr._solve_jit._cache_size() == size
+
+
+def test_acceleration_error_is_exact_model_difference(swing_run):
+    task, res = swing_run
+    x, u = res.executed[-1]
+    y = ld.acceleration_error(task.problem, jnp.asarray(x), jnp.asarray(u), task.params, task.true_params)
+    f = task.problem.phases[0].dynamics
+    k = 7
+    ref = f(jnp.asarray(x[k]), jnp.asarray(u[k]), task.true_params) - f(jnp.asarray(x[k]), jnp.asarray(u[k]), task.params)
+    np.testing.assert_allclose(y[k], ref[2:4], rtol=1e-12, atol=1e-12)
+    assert y.shape == (u.shape[0], 2)
+
+
+def test_learning_experiment_json_keys(tmp_path, monkeypatch):
+    monkeypatch.setattr(learning, "_settings", lambda quick, seed: dict(TINY, seed=seed))
+    result = learning.run(tmp_path, quick=True)
+    data = json.loads((tmp_path / "learning.json").read_text())
+    assert {"mass", "kappa", "bounds", "settings", "thesis"} <= set(data)
+    assert [p["name"] for p in data["mass"]["phases"]] == ["swing-up", "swing 1", "swing 2"]
+    for p in data["mass"]["phases"]:
+        assert {"name", "miss_before_m", "miss_after_m", "episodes", "nmse_final"} <= set(p)
+    assert {"learned_cost", "sum_individual_cost", "unified_cost"} <= set(data["mass"]["multiphase"])
+    assert {"miss_before_m", "miss_after_m", "nmse_final"} <= set(data["kappa"])
+    for k in ("minus_0.2kg", "plus_0.3kg"):
+        assert "episodes_to_target" in data["bounds"][k]
+    assert (tmp_path / "learning_solutions.npz").exists()
+    assert (tmp_path / "learning_kappa.png").exists()
+    assert result["kappa"]["miss_before_m"] == data["kappa"]["miss_before_m"]
