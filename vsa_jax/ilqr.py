@@ -324,7 +324,15 @@ def _control_step(H, g, G, lo, hi, l_warm, beta, bounds: BoundsMode, qp_iteratio
     """The per-step control update du = l + L dx for one stage."""
     m = H.shape[0]
     H_reg = clamp_eigenvalues(H) + beta * jnp.eye(m, dtype=H.dtype)
-    if bounds is BoundsMode.BOX_QP:
+    if bounds is BoundsMode.BOX_QP and m == 1:
+        # One control: the box QP's solution is the clipped Newton step, and the control
+        # is free unless it sits on a bound.
+        h = H_reg[0, 0]
+        l_free = -g / h
+        l = jnp.clip(l_free, lo, hi)
+        free = (l_free > lo) & (l_free < hi)
+        L = jnp.where(free[:, None], -G / h, 0.0)
+    elif bounds is BoundsMode.BOX_QP:
         l, _free, H_inv = solve_box_qp(H_reg, g, lo, hi, l_warm, qp_iterations)
         L = -H_inv @ G
     else:
@@ -346,10 +354,22 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, beta,
     """
     lower = jnp.asarray(problem.lower) - u
     upper = jnp.asarray(problem.upper) - u
+    n, m = problem.state_dim, problem.control_dim
+    N = problem.num_steps
+    # All per-step inputs travel as one row of a packed (N, P) array and all outputs as
+    # one packed row: inside a scan every separate array costs a slice (or an update)
+    # kernel per step, which on CPU costs more than the arithmetic of small matrices.
+    pieces = [(d.A, (n, n)), (d.B, (n, m)), (d.lx, (n,)), (d.lu, (m,)), (d.lxx, (n, n)),
+              (d.luu, (m, m)), (d.lux, (m, n)), (lower, (m,)), (upper, (m,)), (l_warm, (m,))]
+    packed = jnp.concatenate([a.reshape(N, -1) for a, _ in pieces], axis=1)
+    offsets = np.cumsum([0] + [int(np.prod(shape)) for _, shape in pieces])
 
-    def body(carry, inp):
+    def unpack(row):
+        return [row[offsets[i]:offsets[i + 1]].reshape(shape) for i, (_, shape) in enumerate(pieces)]
+
+    def body(carry, row):
         S, s = carry
-        A, B, lx, lu, lxx, luu, lux, lo, hi, lw = inp
+        A, B, lx, lu, lxx, luu, lux, lo, hi, lw = unpack(row)
         SA = S @ A
         SB = S @ B
         H = luu + B.T @ SB
@@ -360,26 +380,24 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, beta,
         S_new = lxx + A.T @ SA + LH @ L + L.T @ G + G.T @ L
         s_new = lx + A.T @ s + LH @ l + L.T @ g + G.T @ l
         S_new = 0.5 * (S_new + S_new.T)
-        return (S_new, s_new), (l, L, l @ g, 0.5 * l @ (H_reg @ l))
+        out = jnp.concatenate([l, L.reshape(-1), (l @ g)[None], (0.5 * l @ (H_reg @ l))[None]])
+        return (S_new, s_new), out
 
     S, s = d.phi_xx, d.phi_x
-    ls, Ls, dv1, dv2 = [], [], [], []
+    outs = []
     for j in reversed(range(problem.num_phases)):
         if j < problem.num_phases - 1:
             Gm = d.Gamma[j]
             S = d.psi_xx[j] + Gm.T @ S @ Gm
             s = d.psi_x[j] + Gm.T @ s
-        sl = problem.phase_slice(j)
-        inputs = (d.A[sl], d.B[sl], d.lx[sl], d.lu[sl], d.lxx[sl], d.luu[sl], d.lux[sl],
-                  lower[sl], upper[sl], l_warm[sl])
-        (S, s), (l, L, a1, a2) = jax.lax.scan(body, (S, s), inputs, reverse=True)
-        ls.insert(0, l)
-        Ls.insert(0, L)
-        dv1.append(jnp.sum(a1))
-        dv2.append(jnp.sum(a2))
-    l, L = jnp.concatenate(ls), jnp.concatenate(Ls)
+        (S, s), out = jax.lax.scan(body, (S, s), packed[problem.phase_slice(j)], reverse=True)
+        outs.insert(0, out)
+    out = jnp.concatenate(outs)
+    l = out[:, :m]
+    L = out[:, m:m + m * n].reshape(N, m, n)
+    dV1, dV2 = jnp.sum(out[:, -2]), jnp.sum(out[:, -1])
     ok = jnp.all(jnp.isfinite(l)) & jnp.all(jnp.isfinite(L))
-    return BackwardResult(l, L, sum(dv1), sum(dv2), ok)
+    return BackwardResult(l, L, dV1, dV2, ok)
 
 
 # --------------------------------------------------------------------------------------
