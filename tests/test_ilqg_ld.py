@@ -87,6 +87,7 @@ def test_acceleration_error_is_exact_model_difference(swing_run):
     assert y.shape == (u.shape[0], 2)
 
 
+@pytest.mark.slow
 def test_learning_experiment_json_keys(tmp_path, monkeypatch):
     monkeypatch.setattr(learning, "_settings", lambda quick, seed: dict(TINY, seed=seed))
     result = learning.run(tmp_path, quick=True)
