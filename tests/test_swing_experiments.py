@@ -86,13 +86,13 @@ def test_duration_gradient_per_phase_matches_finite_differences():
     durations = jnp.array([0.8, 0.75, 0.8])
     u0 = jnp.zeros((sum(steps), 2)).at[:, 0].set(jnp.linspace(-1.0, 1.0, sum(steps)))
     sol = solve(problem, x0, u0, params, durations, ILQROptions(max_iter=10))
-    J, _, _ = duration_derivatives(problem, sol, x0, params, durations)
+    J, _, _ = duration_derivatives(problem, sol, x0, params, durations, hessian=False)
     assert float(J) == pytest.approx(float(sol.cost), rel=1e-9)
     # Controls resting exactly on a bound sit on the kink of the policy's clip, where
     # neither derivative is defined; move the feedforward into the interior so the check
     # compares autodiff and differences of one smooth function.
     sol = sol._replace(u=jnp.clip(sol.u, problem.lower + 0.05, problem.upper - 0.05))
-    J, g, _ = duration_derivatives(problem, sol, x0, params, durations)
+    J, g, _ = duration_derivatives(problem, sol, x0, params, durations, hessian=False)
     assert np.isfinite(float(J))
     cost = jax.jit(lambda b: policy_cost(problem, b, sol, x0, params, durations))
     eps = 1e-6

@@ -97,19 +97,31 @@ def policy_cost(problem: HybridProblem, beta, solution: Solution, x0, params, du
     return cost
 
 
-def _grad_hess(problem, solution, x0, params, durations):
+def _value_grad(problem, solution, x0, params, durations):
     f = lambda b: policy_cost(problem, b, solution, x0, params, durations)  # noqa: E731
-    beta = jnp.ones_like(durations)
-    return f(beta), jax.grad(f)(beta), jax.hessian(f)(beta)
+    return jax.value_and_grad(f)(jnp.ones_like(durations))
 
 
-_grad_hess_jit = jax.jit(_grad_hess, static_argnums=0)
+def _hessian(problem, solution, x0, params, durations):
+    f = lambda b: policy_cost(problem, b, solution, x0, params, durations)  # noqa: E731
+    return jax.hessian(f)(jnp.ones_like(durations))
 
 
-def duration_derivatives(problem: HybridProblem, solution: Solution, x0, params, durations):
-    """(J, dJ/dbeta, d2J/dbeta2) at beta = 1 for the policy of ``solution`` (4.27)-(4.30)."""
-    return _grad_hess_jit(problem, solution, jnp.asarray(x0, jnp.float64), params,
-                          jnp.asarray(durations, jnp.float64))
+_value_grad_jit = jax.jit(_value_grad, static_argnums=0)
+_hessian_jit = jax.jit(_hessian, static_argnums=0)
+_closed_loop_jit = jax.jit(closed_loop_rollout, static_argnums=0)
+
+
+def duration_derivatives(problem: HybridProblem, solution: Solution, x0, params, durations,
+                         hessian: bool = True):
+    """(J, dJ/dbeta, d2J/dbeta2) at beta = 1 for the policy of ``solution`` (4.27)-(4.30).
+
+    With ``hessian=False`` the third entry is None (the Hessian through the whole rollout
+    is the expensive part to compile and run).
+    """
+    args = (problem, solution, jnp.asarray(x0, jnp.float64), params, jnp.asarray(durations, jnp.float64))
+    J, g = _value_grad_jit(*args)
+    return J, g, (_hessian_jit(*args) if hessian else None)
 
 
 def _positive_definite(H):
@@ -174,9 +186,12 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations,
     curvature, prev = None, None
     k = 0
     for k in range(1, options.max_outer + 1):
-        J, g, H = (np.asarray(a) for a in duration_derivatives(problem, sol, x0, params, durations))
-        g = np.where(free, g, 0.0)
-        H = np.where(np.outer(free, free), H, 0.0) + np.diag(~free)
+        # The policy Hessian is only needed where there is no curvature model yet.
+        need_hessian = options.method is TimingMethod.NEWTON and curvature is None
+        J, g, H = duration_derivatives(problem, sol, x0, params, durations, hessian=need_hessian)
+        g = np.where(free, np.asarray(g), 0.0)
+        if H is not None:
+            H = np.where(np.outer(free, free), np.asarray(H), 0.0) + np.diag(~free)
         hist["durations"].append(durations.copy())
         hist["cost"].append(float(sol.cost))
         hist["grad"].append(g.copy())
@@ -209,8 +224,8 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations,
         accepted = False
         for _ in range(options.backtracks + 1):
             # Warm start: the current policy executed at the proposed time scale.
-            _, _, u_warm, _ = closed_loop_rollout(problem, jnp.asarray(x0, jnp.float64), sol.u, sol.x,
-                                                  sol.gains, params, jnp.asarray(proposal))
+            _, _, u_warm, _ = _closed_loop_jit(problem, jnp.asarray(x0, jnp.float64), sol.u, sol.x,
+                                               sol.gains, params, jnp.asarray(proposal))
             cand = solve(problem, x0, u_warm, params, proposal, options.ilqr)
             if np.isfinite(float(cand.cost)) and float(cand.cost) <= float(sol.cost):
                 accepted = True
