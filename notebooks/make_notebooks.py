@@ -1,0 +1,720 @@
+"""Generate the tutorial notebooks from the Python source below (run from anywhere):
+
+    python notebooks/make_notebooks.py
+
+Each notebook is a list of ("md" | "code", source) cells; the generated .ipynb files are
+committed without outputs. Edit the notebooks here, not in Jupyter, so that they stay
+reviewable; ``tests/test_notebooks.py`` executes every generated notebook in quick mode.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import nbformat
+
+HERE = Path(__file__).resolve().parent
+
+INSTALL_MD = """\
+**Setup.** The next cell installs `vsa_jax` if it is not importable yet: from this checkout
+(`pip install -e ..`) when the notebook runs inside the repository, otherwise from git. On
+Colab, set `VSA_JAX_GIT` to where the repository is hosted — the URL below is a placeholder —
+i.e. the cell runs
+
+```
+%pip install "vsa_jax @ git+https://github.com/<org>/vsa_jax"
+```
+
+Set the environment variable `VSA_QUICK=1` before starting the kernel for a quick run (small
+horizons, few iterations: what the test suite executes); the default is the full run."""
+
+INSTALL = r'''
+import importlib.util
+import sys
+from pathlib import Path
+
+VSA_JAX_GIT = "git+https://github.com/<org>/vsa_jax"  # placeholder: where the repository is hosted
+
+if importlib.util.find_spec("vsa_jax") is None:
+    repo = Path.cwd().parent
+    if (repo / "pyproject.toml").exists():
+        %pip install -q -e "{repo}"
+        # An editable install's path file is read only at interpreter start-up.
+        sys.path.insert(0, str(repo))
+    else:
+        %pip install -q "vsa_jax @ {VSA_JAX_GIT}"
+'''
+
+SETUP = r'''
+import os
+
+# Avoids an XLA CPU scheduler deadlock seen on 2-core machines (see DESIGN.md); it has to be
+# set before JAX starts its backend.
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+QUICK = os.environ.get("VSA_QUICK", "0") == "1"
+
+%matplotlib inline
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
+
+import vsa_jax as vj  # enables float64
+
+print(f"vsa_jax {vj.__version__}, jax {jax.__version__}, devices {jax.devices()}, quick mode: {QUICK}")
+'''
+
+
+def header(title: str, intro: str):
+    return [("md", f"# {title}\n\n{intro}"), ("md", INSTALL_MD), ("code", INSTALL), ("code", SETUP)]
+
+
+# --------------------------------------------------------------------------------------
+# 01 quickstart
+# --------------------------------------------------------------------------------------
+
+QUICKSTART = header(
+    "01 — Quickstart: a hybrid problem, iLQR, and its feedback policy",
+    """A hybrid task in `vsa_jax` is a fixed sequence of **phases**. Each phase has its own
+continuous dynamics `f(x, u, params)`, a number of time steps, a running cost rate, control
+bounds and — at its end — an optional via-point cost and a **transition** (impact) map
+`x+ = Delta(x-)`. The phase *durations* are data (traced), not structure: changing them, the
+initial state or any parameter never recompiles.
+
+The example: a ball with an actuated vertical thrust falls from 1 m, bounces off the ground
+(an impact that reverses and damps its velocity with restitution `e`), and has to reach an apex
+of 1.2 m at the end of the second phase.""") + [
+    ("code", r'''
+def ball(x, u, p):
+    """x = [height (m), velocity (m/s)], u = [thrust acceleration (m/s^2)]."""
+    return jnp.array([x[1], -9.81 + u[0]])
+
+
+def impact(x, p):
+    """Ground contact: the velocity reverses, scaled by the restitution p["e"]."""
+    return jnp.array([x[0], -p["e"] * x[1]])
+
+
+def effort(x, u, p):
+    return 1e-2 * u @ u  # a cost rate: a step costs effort * dt
+
+
+def on_ground(x, p):
+    return 1e3 * x[0] ** 2  # via cost at the end of the fall: be at the ground at the switch
+
+
+def apex(x, p):
+    return 1e3 * (x[0] - p["apex"]) ** 2 + 1e2 * x[1] ** 2
+
+
+N_FALL, N_FLIGHT = 60, 60
+fall = vj.Phase(ball, N_FALL, effort, u_min=-15.0, u_max=15.0, via_cost=on_ground,
+                transition=impact, name="fall")
+flight = vj.Phase(ball, N_FLIGHT, effort, u_min=-15.0, u_max=15.0, name="flight")
+problem = vj.HybridProblem((fall, flight), apex, state_dim=2, control_dim=1)
+
+params = {"e": jnp.asarray(0.8), "apex": jnp.asarray(1.2)}
+x0 = jnp.array([1.0, 0.0])
+durations = jnp.array([0.45, 0.6])  # seconds, one per phase
+options = vj.ILQROptions(max_iter=50 if QUICK else 200)
+problem.num_steps, problem.offsets
+'''),
+    ("md", """`solve` compiles once per (problem, options) and returns a `Solution` pytree:
+controls `u` (N, m), states `x` (N+1, n) (the post-impact state at a phase start), the
+pre-impact states `x_pre`, feedback gains `gains` (N, m, n), the cost, a `status` code and a
+per-iteration `history`."""),
+    ("code", r'''
+sol = vj.solve(problem, x0, jnp.zeros((problem.num_steps, 1)), params, durations, options)
+print(f"status {vj.status_name(sol.status)}, J = {float(sol.cost):.4f}, iterations {int(sol.iterations)}")
+print("pre-impact state:", np.asarray(sol.x_pre[0]), " final state:", np.asarray(sol.x[-1]))
+assert np.isfinite(float(sol.cost))
+'''),
+    ("code", r'''
+t = problem.time_grid(durations)
+t_switch = problem.switching_times(durations)[0]
+fig, axes = plt.subplots(1, 3, figsize=(14, 3.5))
+axes[0].plot(t, sol.x[:, 0])
+axes[0].axhline(float(params["apex"]), color="k", ls=":", lw=0.8)
+axes[0].set_ylabel("height (m)")
+axes[1].plot(t, sol.x[:, 1])
+axes[1].set_ylabel("velocity (m/s)")
+axes[2].step(t[:-1], sol.u[:, 0], where="post")
+axes[2].set_ylabel("thrust (m/s$^2$)")
+for ax in axes:
+    ax.axvline(t_switch, color="C3", ls="--", lw=0.8)
+    ax.set_xlabel("time (s)")
+    ax.grid(alpha=0.3)
+fig.suptitle("optimal trajectory (dashed: impact)")
+fig.tight_layout()
+
+it = int(sol.iterations)
+plt.figure(figsize=(5, 3))
+plt.semilogy(np.arange(1, it + 1), np.asarray(sol.history.cost[:it]), "o-", ms=3)
+plt.xlabel("iteration")
+plt.ylabel("cost J")
+plt.title("cost history")
+plt.grid(alpha=0.3, which="both");
+'''),
+    ("md", """## The feedback policy under disturbances
+
+Besides the open-loop plan, iLQR returns the time-varying feedback law
+`u_k = clip(u_opt[k] + L[k] (x - x_opt[k]))` (`vj.policy`). Below the "real" ball bounces
+less (`e = 0.7` instead of 0.8) and starts 5 cm higher. `rollout` replays the open-loop
+controls; `closed_loop_rollout` executes the feedback law. Both are jit-compiled once with the
+problem as a static argument."""),
+    ("code", r'''
+open_loop = jax.jit(vj.rollout, static_argnums=0)
+closed_loop = jax.jit(vj.closed_loop_rollout, static_argnums=0)
+
+real = dict(params, e=jnp.asarray(0.7))
+x0_real = x0 + jnp.array([0.05, 0.0])
+x_ol, _, cost_ol = open_loop(problem, x0_real, sol.u, real, durations)
+x_cl, _, u_cl, cost_cl = closed_loop(problem, x0_real, sol.u, sol.x, sol.gains, real, durations)
+for name, x in (("open loop", x_ol), ("feedback", x_cl)):
+    print(f"{name:10s}: final height {float(x[-1, 0]):.3f} m (target 1.2), final velocity {float(x[-1, 1]):+.3f} m/s")
+assert abs(float(x_cl[-1, 0]) - 1.2) < abs(float(x_ol[-1, 0]) - 1.2)
+'''),
+    ("md", """`vj.policy(problem, solution, x, k)` evaluates the law at one step, so it can drive any
+simulator. Here a small `lax.scan` simulator applies the impact at the phase switch and an
+upward kick of 1 m/s in the middle of the flight phase."""),
+    ("code", r'''
+dt_of_step = (durations / jnp.asarray(problem.steps))[problem.phase_of_step]
+impact_step = problem.offsets[1]
+kick_step = impact_step + N_FLIGHT // 2
+
+
+@jax.jit
+def simulate_with_kick(x0, p, kick):
+    def body(x, k):
+        x = jnp.where(k == impact_step, impact(x, p), x)
+        x = x + jnp.where(k == kick_step, jnp.array([0.0, kick]), 0.0)
+        u = vj.policy(problem, sol, x, k)
+        return vj.euler(ball, x, u, dt_of_step[k], p), (x, u)
+
+    x_end, (xs, us) = jax.lax.scan(body, x0, jnp.arange(problem.num_steps))
+    return jnp.concatenate([xs, x_end[None]]), us
+
+
+x_kick, u_kick = simulate_with_kick(x0, params, 1.0)
+fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+axes[0].plot(t, sol.x[:, 0], "k--", label="plan")
+axes[0].plot(t, x_cl[:, 0], label="e = 0.7, +5 cm start")
+axes[0].plot(t, x_kick[:, 0], label="kick of 1 m/s mid-flight")
+axes[0].set_ylabel("height (m)")
+axes[0].legend(fontsize=8)
+axes[1].step(t[:-1], sol.u[:, 0], "k--", where="post")
+axes[1].step(t[:-1], u_cl[:, 0], where="post")
+axes[1].step(t[:-1], u_kick[:, 0], where="post")
+axes[1].set_ylabel("thrust (m/s$^2$)")
+for ax in axes:
+    ax.set_xlabel("time (s)")
+    ax.grid(alpha=0.3)
+fig.tight_layout()
+print(f"final height after the kick: {float(x_kick[-1, 0]):.3f} m")
+'''),
+    ("md", """## Changing data does not recompile
+
+A new apex target, restitution or set of durations is traced data: the second solve below reuses
+the compiled program (it runs in milliseconds). Durations can also be *optimised*
+(`vj.optimise_durations`, see notebook 02)."""),
+    ("code", r'''
+import time
+
+t0 = time.perf_counter()
+sol2 = vj.solve(problem, x0, sol.u, dict(params, apex=jnp.asarray(1.5)), jnp.array([0.45, 0.7]), options)
+print(f"new target: J = {float(sol2.cost):.4f}, final height {float(sol2.x[-1, 0]):.3f} m, "
+      f"{time.perf_counter() - t0:.2f} s (no recompile)")
+'''),
+]
+
+# --------------------------------------------------------------------------------------
+# 02 brachiation
+# --------------------------------------------------------------------------------------
+
+BRACHIATION = header(
+    "02 — Brachiation: a swing with temporal optimisation, then the multi-phase task",
+    """The two-link brachiating robot with a MACCEPA variable-stiffness elbow (thesis ch. 4):
+state `x = [q1, q2, q1', q2', qm1, qm2, qm1', qm2']`, commands `u = [u1, u2]` to the two servos
+(equilibrium angle and spring pre-tension). `vsa_jax.experiments.brachiation_tasks` builds the
+tasks as `HybridProblem`s.
+
+1. **Single swing** from a bar at 0.42 m behind to a bar 0.46 m ahead: iLQR over the commands and
+   Algorithm 2 over the swing time T (the thesis reports T = 0.806 s and J = 2.979 at N = 400).
+2. **Multi-phase task**: swing up from hanging still to a bar at 0.40 m, then swing on to bars at
+   0.42 m and 0.46 m, all three phases in one hybrid problem with handhold-change transitions.""") + [
+    ("code", r'''
+from vsa_jax.experiments import brachiation_tasks as bt
+from vsa_jax.experiments import multiphase as mp
+from vsa_jax.plotting import brachiation as bplot
+
+N = 100 if QUICK else 400
+problem, x0, params = bt.single_swing(N)
+robot = params["robot"][0]
+options = vj.ILQROptions(max_iter=60 if QUICK else 500)
+timing = vj.TimingOptions(max_outer=3 if QUICK else 30, ilqr=options)
+print(f"N = {N}, state {problem.state_dim}, controls {problem.control_dim}, "
+      f"bounds {problem.lower[0]} .. {problem.upper[0]}")
+'''),
+    ("md", """`optimise_durations` alternates iLQR to convergence with a safeguarded Newton step on the
+time scale of each phase; dJ/dT comes from autodiff through the closed-loop rollout. Zero
+commands are a good start for this swing."""),
+    ("code", r'''
+res = vj.optimise_durations(problem, x0, jnp.zeros((N, 2)), params, [0.8], duration_min=0.3,
+                            duration_max=2.0, options=timing,
+                            progress=lambda k, d, J: print(f"  outer {k}: T = {d[0]:.4f} s, J = {J:.4f}"))
+swing = res.solution
+miss = bt.miss_distance(problem, swing, params)[-1]
+print(f"T = {res.durations[0]:.3f} s (thesis 0.806), J = {res.cost:.3f} (thesis 2.979), "
+      f"gripper miss {miss * 100:.2f} cm, stopped: {res.history['stopped']}")
+assert np.isfinite(res.cost)
+'''),
+    ("code", r'''
+t = bplot.phase_times([N], res.durations)
+prof = bplot.actuator_profiles(swing.x, robot)
+fig = plt.figure(figsize=(12, 7))
+gs = fig.add_gridspec(2, 3, height_ratios=[1.3, 1])
+bplot.draw_sticks(fig.add_subplot(gs[0, :]), np.asarray(swing.x), [N], [robot], [bt.SWING_D_R],
+                  d_rear=bt.SWING_D_L)
+ax = fig.add_subplot(gs[1, 0])
+ax.plot(t, swing.x[:, 0], label="q1")
+ax.plot(t, swing.x[:, 1], label="q2")
+ax.set_ylabel("joint angle (rad)")
+ax.legend(fontsize=8)
+ax = fig.add_subplot(gs[1, 1])
+ax.step(t[:-1], swing.u[:, 0], where="post", label="u1 (equilibrium)")
+ax.step(t[:-1], swing.u[:, 1], where="post", label="u2 (pre-tension)")
+ax.set_ylabel("command (rad)")
+ax.legend(fontsize=8)
+ax = fig.add_subplot(gs[1, 2])
+ax.plot(t, prof["stiffness"], color="C2")
+ax.set_ylabel("elbow stiffness (N m/rad)")
+for a in fig.axes[1:]:
+    a.set_xlabel("time (s)")
+    a.grid(alpha=0.3)
+fig.suptitle(f"single swing: T = {res.durations[0]:.3f} s, J = {res.cost:.3f}")
+fig.tight_layout()
+'''),
+    ("md", """## The multi-phase task
+
+Cost (4.46): the swing cost of every phase, a time cost `w_T T_1` on the swing-up and a penalty on
+elbow angles beyond 100 degrees. The swing-up needs energy pumping, so the controls start from
+`u1 = A sin(omega t)` at the hanging robot's natural frequency. In quick mode the horizons are
+short and the switching times fixed at the thesis' T = (5.2, 5.9, 6.7) s; the full run then
+optimises all three durations as well (thesis: J = 37.8 at T = 5.259, 6.033, 6.835 s)."""),
+    ("code", r'''
+steps = (200, 30, 30) if QUICK else (2000, 300, 300)
+mproblem, mx0, mparams = bt.multiphase_task(steps)
+fixed = jnp.asarray(mp.FIXED_DURATIONS)
+omega = mp.natural_frequency(mparams["robot"][0])
+u_pump = mp.pumping_starts(steps[0], mp.FIXED_DURATIONS[0], omega, [1.0], [0.0])[0][1]
+u_init = np.concatenate([u_pump, np.zeros((steps[1] + steps[2], 2))])
+moptions = vj.ILQROptions(max_iter=40 if QUICK else 500)
+joint = vj.solve(mproblem, mx0, u_init, mparams, fixed, moptions)
+print(f"fixed switching times {np.cumsum(mp.FIXED_DURATIONS)} s: J = {float(joint.cost):.3f} "
+      f"({vj.status_name(joint.status)}, {int(joint.iterations)} iterations), "
+      f"misses {np.round(bt.miss_distance(mproblem, joint, mparams) * 100, 2)} cm")
+multi, mdur = joint, np.asarray(mp.FIXED_DURATIONS)
+if not QUICK:
+    r7 = vj.optimise_durations(mproblem, mx0, joint.u, mparams, mp.FIXED_DURATIONS, mp.DURATION_MIN,
+                               mp.DURATION_MAX, vj.TimingOptions(max_outer=12, ilqr=moptions))
+    multi, mdur = r7.solution, r7.durations
+    print(f"optimised: T = {np.round(r7.switching_times, 3)} s, J = {r7.cost:.3f} (thesis 37.815)")
+assert np.isfinite(float(multi.cost))
+'''),
+    ("code", r'''
+fig, ax = plt.subplots(figsize=(12, 4))
+bplot.draw_sticks(ax, np.asarray(multi.x), steps, mparams["robot"], bt.MULTI_BARS, frames=10)
+ax.set_title(f"swing-up and two swings: T = {np.round(np.cumsum(mdur), 3)} s, J = {float(multi.cost):.2f}")
+t = bplot.phase_times(steps, mdur)
+fig, ax = plt.subplots(figsize=(12, 3))
+ax.plot(t, multi.x[:, 0], label="q1")
+ax.plot(t, multi.x[:, 1], label="q2")
+for tj in np.cumsum(mdur)[:-1]:
+    ax.axvline(tj, color="k", ls="--", lw=0.6)
+ax.set_xlabel("time (s)")
+ax.set_ylabel("joint angle (rad)")
+ax.legend()
+ax.grid(alpha=0.3)
+'''),
+    ("md", """The same runs with the thesis' settings, tables and figures:
+`vsa-bench run swing` and `vsa-bench run multiphase` (see the README)."""),
+]
+
+# --------------------------------------------------------------------------------------
+# 03 hopper
+# --------------------------------------------------------------------------------------
+
+HOPPER = header(
+    "03 — Hopper: one optimised hopping cycle, run on an event-based simulator",
+    """The planar monopod with variable-stiffness hip and leg (thesis ch. 5). One cycle runs
+lift-off to lift-off: a **flight** phase that ends in the touch-down impact map (with a via cost
+on the foot height and the impact loss), then a **stance** phase that ends with a periodicity
+cost. `vsa_jax.experiments.hopper` builds the problem; its plan then runs as a feedback controller
+`u = u_opt + L (x - x_opt)` on `vsa_jax.models.hopper.simulate`, a simulator with
+*state-triggered* switching (touch-down when the foot reaches the ground, lift-off when the leg
+is back at rest length) — a different, event-based world from the time-based plan.
+
+State `x = [x, y, theta, phi, r, x', y', theta', phi', r']`; commands
+`u = [hip torque, leg force, hip stiffness, leg stiffness]`.""") + [
+    ("code", r'''
+from vsa_jax.experiments import hopper as hx
+from vsa_jax.models import hopper as hp
+
+steps = (82, 16) if QUICK else (410, 80)
+problems = hx.CycleProblems(steps)
+params = hx.default_params()
+x0, robot = params["x0"], params["robot"]
+u_guess = jnp.broadcast_to(jnp.asarray(hx.U_GUESS), (sum(steps), 4))
+print("lift-off state x0 =", np.round(np.asarray(x0), 3))
+print("initial guess: durations", hx.DURATIONS_GUESS, "s, u =", hx.U_GUESS)
+'''),
+    ("md", """In the full run Algorithm 2 optimises both phase durations (flight T1 and stance
+T_f - T1; thesis: T1 = 0.410 s, T_f = 0.490 s, J = 1.624 — our cost weights differ, see the
+module docstring). In quick mode the durations stay at the guess and iLQR runs a few
+iterations."""),
+    ("code", r'''
+if QUICK:
+    options = vj.ILQROptions(max_iter=25, tol=1e-6)
+    plan = vj.solve(problems.joint, x0, u_guess, params, jnp.asarray(hx.DURATIONS_GUESS), options)
+else:
+    result = hx.optimise_joint(problems, params, quick=False)
+    plan = result.solution
+d = np.asarray(plan.durations)
+print(f"T1 = {d[0]:.3f} s, T_f = {d.sum():.3f} s, J = {float(plan.cost):.4f}, "
+      f"status {vj.status_name(plan.status)} after {int(plan.iterations)} iterations")
+xpre = plan.x_pre[0]
+print(f"at touch-down: foot height {float(hp.foot_position(xpre)[1]) * 1e3:.2f} mm, "
+      f"impact loss mu = {float(hp.energy_loss_coefficient(xpre, robot)):.4f}")
+assert np.isfinite(float(plan.cost))
+'''),
+    ("code", r'''
+t = problems.joint.time_grid(d)
+x, u = np.asarray(plan.x), np.asarray(plan.u)
+fig, axes = plt.subplots(2, 3, figsize=(14, 6), sharex=True)
+axes[0, 0].plot(t, x[:, 1]); axes[0, 0].set_ylabel("hip height y (m)")
+axes[0, 1].plot(t, np.rad2deg(x[:, 2]), label="leg theta"); axes[0, 1].plot(t, np.rad2deg(x[:, 3]), label="body phi")
+axes[0, 1].set_ylabel("angle (deg)"); axes[0, 1].legend(fontsize=8)
+axes[0, 2].plot(t, x[:, 4]); axes[0, 2].set_ylabel("leg length r (m)")
+for i, (ax, name) in enumerate(zip(axes[1], ("hip torque (N m)", "leg force (N)", "hip stiffness (N m/rad)"))):
+    ax.step(t[:-1], u[:, i], where="post"); ax.set_ylabel(name); ax.set_xlabel("time from lift-off (s)")
+for ax in axes.flat:
+    ax.axvline(d[0], color="k", lw=0.6, ls="--")
+    ax.grid(alpha=0.3)
+fig.suptitle("one hopping cycle (dashed: touch-down)")
+fig.tight_layout()
+'''),
+    ("md", """## The plan as a controller on the event-based simulator
+
+`hx.joint_controller` packs the plan's flight and stance parts; the policy picks the part of the
+simulator's current contact mode and the step from the time since the last event. The second run
+gets the two pushes of the thesis' robustness test (150 N forward at 1 s, 250 N backward at 2 s,
+50 ms each). Both runs share one compiled simulator (same length, same push array shape)."""),
+    ("code", r'''
+ctrl = hx.joint_controller(problems.joint, plan)
+t_run = 2.5 if QUICK else hx.simulation_time(20, d.sum())
+no_push = tuple((t0, dur, 0.0) for t0, dur, _ in hp.SPEC_PUSHES)  # same shape: no recompile
+sims = {"undisturbed": hx.run_controller(ctrl, x0, robot, t_run, push=no_push),
+        "pushed": hx.run_controller(ctrl, x0, robot, t_run, push=hp.SPEC_PUSHES)}
+for name, sim in sims.items():
+    print(f"{name:12s}: {int(sim.n_hops)} hops in {t_run:.1f} s, fallen: {bool(sim.fallen)}")
+'''),
+    ("code", r'''
+fig, axes = plt.subplots(3, 1, figsize=(12, 7), sharex=True)
+for name, sim in sims.items():
+    ts, xs = np.asarray(sim.t), np.asarray(sim.x)
+    axes[0].plot(ts, xs[:, 5], label=name)
+    axes[1].plot(ts, xs[:, 1])
+    axes[2].plot(ts, np.asarray(sim.mode), lw=0.8)
+for t0, dur, f in hp.SPEC_PUSHES:
+    for ax in axes:
+        ax.axvspan(t0, t0 + dur, color="tab:red", alpha=0.3, lw=0)
+axes[0].set_ylabel("forward speed (m/s)"); axes[0].legend(fontsize=8)
+axes[1].set_ylabel("hip height (m)")
+axes[2].set_ylabel("mode (0 flight, 1 stance)"); axes[2].set_xlabel("time (s)")
+for ax in axes:
+    ax.grid(alpha=0.3)
+
+sim = sims["pushed"]
+ts, xs = np.asarray(sim.t), np.asarray(sim.x)
+fig, ax = plt.subplots(figsize=(14, 3))
+for k in range(0, len(ts), 40):
+    s = xs[k]
+    foot = (s[0] + s[4] * np.sin(s[2]), s[1] - s[4] * np.cos(s[2]))
+    ax.plot([s[0], foot[0]], [s[1], foot[1]], color="tab:green" if sim.mode[k] == hp.STANCE else "tab:blue", lw=1)
+    ax.plot([s[0] - 0.15 * np.cos(s[3]), s[0] + 0.15 * np.cos(s[3])],
+            [s[1] - 0.15 * np.sin(s[3]), s[1] + 0.15 * np.sin(s[3])], "k", lw=2, alpha=0.7)
+ax.axhline(0.0, color="k", lw=0.8)
+ax.set_aspect("equal")
+ax.set_title("pushed run every 40 ms (leg blue in flight, green in stance)");
+'''),
+    ("md", """The full experiment (joint vs individually optimised phases, 100 hops, pushes):
+`vsa-bench run hopper`."""),
+]
+
+# --------------------------------------------------------------------------------------
+# 04 learned dynamics
+# --------------------------------------------------------------------------------------
+
+LEARNING = header(
+    "04 — Learned dynamics: local regression and iLQG-LD",
+    """When the analytic model is wrong, iLQG-LD (thesis ch. 6) plans with a **composite model**
+`f_c = f + f_tilde`: the analytic dynamics plus a learned residual of the joint accelerations,
+predicted by a batched local-regression learner (`vsa_jax.learning.local_regression`, the LWPR
+stand-in). The learner state is a pytree inside the problem parameters, so re-planning after
+training never recompiles, and iLQR differentiates straight through the learner's prediction.
+
+1. The learner on a toy data stream.
+2. A short iLQG-LD loop (`vsa_jax.learning.ilqg_ld.learn`): a brachiation swing whose real spring
+   is softer (kappa_s = 650 N/m) than the model's (771 N/m).""") + [
+    ("code", r'''
+from vsa_jax.learning import local_regression as lr
+
+config = lr.LocalRegressionConfig(n_in=1, n_out=1, max_fields=16, init_D=4.0, n_random_features=2,
+                                  feature_warmup=20.0)
+state = lr.init_state(config)
+rng = np.random.default_rng(0)
+z_test = np.linspace(-3, 3, 200)[:, None]
+target = lambda z: np.sin(2 * z) + 0.3 * z  # noqa: E731
+history = []
+for batch in range(4 if QUICK else 12):
+    z = rng.uniform(-3, 3, size=(100, 1))
+    y = target(z) + 0.05 * rng.normal(size=z.shape)
+    state = lr.update(state, z, y, config)
+    y_hat = np.asarray(lr.predict(state, z_test, config))
+    history.append((int(state.n_seen), float(np.mean((y_hat - target(z_test)) ** 2) / np.var(target(z_test)))))
+    print(f"after {history[-1][0]:4d} samples: {state.n_fields:2d} receptive fields, nMSE {history[-1][1]:.4f}")
+
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
+axes[0].plot(z_test, target(z_test), "k--", label="true function")
+axes[0].plot(z_test, y_hat, label="prediction")
+axes[0].plot(np.asarray(state.centres)[np.asarray(state.active), 0],
+             np.zeros(state.n_fields) - 1.5, "|", ms=12, label="field centres")
+axes[0].legend(fontsize=8)
+axes[1].semilogy(*zip(*history), "o-")
+axes[1].set_xlabel("samples seen")
+axes[1].set_ylabel("test nMSE")
+for ax in axes:
+    ax.grid(alpha=0.3)
+fig.tight_layout()
+'''),
+    ("md", """## iLQG-LD on a swing with a wrong spring constant
+
+`LearningTask` bundles the analytic problem, the model parameters and the "true" plant's
+parameters (here the same robot with kappa_s = 650 N/m). Each episode plans with the composite
+model, executes the feedback law on the true plant, trains the learner on the visited states
+(the residual target is the exact acceleration error between the two models) and re-plans.
+Durations stay fixed at the thesis' optimal swing time during learning. In quick mode the swing
+is short (N = 100), there is no pre-training and only two episodes."""),
+    ("code", r'''
+from vsa_jax.experiments import brachiation_tasks as bt
+from vsa_jax.experiments.learning import gripper_errors, jitter_targets, true_robot_kappa
+from vsa_jax.learning import ilqg_ld as ld
+
+N = 100 if QUICK else 400
+problem, x0, params = bt.single_swing(N)
+T = jnp.array([0.806])
+options = vj.ILQROptions(max_iter=40 if QUICK else 150)
+nominal = vj.solve(problem, x0, jnp.zeros((N, 2)), params, T, options)
+true_params = dict(params, robot=bt.robots_for_phases(1, true_robot_kappa(650.0)))
+task = ld.LearningTask(problem, x0, params, true_params, T, nominal.u, gripper_errors(problem),
+                       perturb=None if QUICK else jitter_targets(0.02))
+ld_options = ld.ILQGLDOptions(max_episodes=2 if QUICK else 12, pretrain_targets=0 if QUICK else 7,
+                              ilqr=options)
+learned = ld.learn(task, ld.default_config(max_fields=16 if QUICK else 64), ld_options)
+print(f"miss on the true plant before learning: {learned.before['error_max'] * 100:.2f} cm")
+for e in learned.episodes:
+    print(f"episode {e['episode']}: miss {e['error_max'] * 100:.2f} cm, nMSE {e['nmse_mean']:.3g}, "
+          f"{e['fields']} fields, true-plant cost {e['true_cost']:.3f}")
+assert learned.episodes and np.isfinite(learned.episodes[-1]["true_cost"])
+'''),
+    ("code", r'''
+fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+ax = axes[0]
+ax.plot(learned.executed[0][0][:, 0], learned.executed[0][0][:, 1], color="tab:red", label="analytic plan on the true plant")
+ax.plot(learned.executed[-1][0][:, 0], learned.executed[-1][0][:, 1], color="tab:blue", label="after learning")
+ax.plot(learned.oracle.x[:, 0], learned.oracle.x[:, 1], "k--", lw=1, label="true-plant optimum")
+ax.set_xlabel("q1 (rad)"); ax.set_ylabel("q2 (rad)"); ax.legend(fontsize=8)
+miss = [learned.before["error_max"]] + [e["error_max"] for e in learned.episodes]
+axes[1].semilogy(range(len(miss)), np.asarray(miss) * 100, "o-")
+axes[1].axhline(ld_options.eps_T * 100, color="tab:red", ls="--", label="eps_T")
+axes[1].set_xlabel("episode (0 = analytic plan)"); axes[1].set_ylabel("gripper miss (cm)"); axes[1].legend(fontsize=8)
+for ax in axes:
+    ax.grid(alpha=0.3)
+fig.tight_layout()
+'''),
+    ("md", """The composite model is an ordinary `HybridProblem` (`ld.composite_problem`), so the
+learned model can also be re-planned by hand, e.g. with another target bar — the learner state
+is data in `params["learner"]`."""),
+    ("code", r'''
+comp = ld.composite_problem(problem, ld.default_config(max_fields=16 if QUICK else 64))
+p_learned = ld.with_learners(params, (learned.learner,))
+replan = vj.solve(comp, x0, learned.solution.u, p_learned, T, options)
+x_true, x_pre_true, _, cost_true = ld.execute_on_plant(problem, replan, x0, true_params, T)
+print(f"re-planned with the learned model: plan cost {float(replan.cost):.3f}, true-plant cost "
+      f"{float(cost_true):.3f}, miss {float(gripper_errors(problem)(x_true, x_pre_true, params)[-1]) * 100:.2f} cm")
+'''),
+    ("md", "The full experiments (R12-R15): `vsa-bench run learning`."),
+]
+
+# --------------------------------------------------------------------------------------
+# 05 batch multi-start
+# --------------------------------------------------------------------------------------
+
+BATCH = header(
+    "05 — Batch multi-start, batched targets, and sharding over devices",
+    """iLQR is local. `vj.solve_batch` solves a whole batch of initialisations — and, optionally,
+of initial states, parameter sets (targets, masses) and durations — in **one** jit-compiled,
+vmapped call, returns every solution and picks the best finite one. With several devices the
+batch axis is sharded over them with `jax.sharding`; on one device the same code runs
+unchanged.
+
+The example is a torque-limited pendulum swing-up (|u| <= 3 N m is too weak to lift it
+directly, so it has to pump) under a small constant wind torque: going over the top clockwise
+or counter-clockwise are two local optima of different cost.""") + [
+    ("code", r'''
+def pendulum(x, u, p):
+    """x = [angle from hanging (rad), rate (rad/s)], u = [torque (N m)], unit mass and length."""
+    return jnp.array([x[1], -9.81 * jnp.sin(x[0]) - 0.1 * x[1] + p["wind"] + u[0]])
+
+
+def upright(x, p):
+    return 100.0 * (1.0 - jnp.cos(x[0] - p["target"])) + 10.0 * x[1] ** 2  # periodic in the angle
+
+
+N, T = 100, 4.0
+problem = vj.HybridProblem((vj.Phase(pendulum, N, lambda x, u, p: 1e-2 * u @ u, -3.0, 3.0),),
+                           upright, 2, 1)
+options = vj.ILQROptions(max_iter=60 if QUICK else 200)
+params = {"target": jnp.asarray(np.pi), "wind": jnp.asarray(0.3)}
+B = 8 if QUICK else 64
+u0 = vj.random_initial_controls(seed=0, batch=B, problem=problem, amplitude=3.0)
+print(u0.shape, "(B, N, m); member 0 is the all-zero sequence")
+'''),
+    ("code", r'''
+import time
+
+t0 = time.perf_counter()
+res = vj.solve_batch(problem, jnp.zeros(2), u0, params, T, options)
+jax.block_until_ready(res.solutions.cost)
+print(f"B = {B}: {time.perf_counter() - t0:.1f} s including the compile")
+costs = np.asarray(res.solutions.cost)
+status = [vj.status_name(s) for s in np.asarray(res.solutions.status)]
+print("costs:", np.round(costs, 3))
+print("final angles:", np.round(np.asarray(res.solutions.x[:, -1, 0]), 2), "(+pi or -pi: over the top either way)")
+print(f"best member {res.best_index}: J = {float(res.best.cost):.4f} ({status[res.best_index]}), "
+      f"worst J = {costs.max():.4f}")
+
+t = np.linspace(0, T, N + 1)
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
+for i in range(B):
+    best = i == res.best_index
+    axes[0].plot(t, res.solutions.x[i, :, 0], color="C3" if best else "0.7", lw=2 if best else 0.8, zorder=3 if best else 1)
+axes[0].axhline(np.pi, color="k", ls=":")
+axes[0].axhline(-np.pi, color="k", ls=":")
+axes[0].set_xlabel("time (s)"); axes[0].set_ylabel("angle (rad)"); axes[0].set_title("all members (best in red)")
+axes[1].bar(np.arange(B), costs, color=["C3" if i == res.best_index else "C0" for i in range(B)])
+axes[1].set_yscale("log"); axes[1].set_xlabel("member"); axes[1].set_ylabel("final cost J")
+fig.tight_layout()
+'''),
+    ("md", """## Batched targets
+
+With `batch_params=True` every leaf of `params` carries a leading batch axis: here one swing-up
+per target angle (and `batch_durations=True` would batch the horizon lengths as well). Targets are
+traced data, so any new set of targets reuses this compiled program."""),
+    ("code", r'''
+targets = jnp.linspace(np.pi / 2, np.pi, 4 if QUICK else 16)
+batched = {"target": targets, "wind": jnp.full(targets.shape, 0.3)}
+u_zero = np.zeros((targets.shape[0], N, 1))
+res_t = vj.solve_batch(problem, jnp.zeros(2), u_zero, batched, T, options, batch_params=True)
+for target, xf, c in zip(np.asarray(targets), np.asarray(res_t.solutions.x[:, -1, 0]), np.asarray(res_t.solutions.cost)):
+    print(f"target {target:.3f} rad -> final angle {xf:.3f} rad, J = {c:.3f}")
+'''),
+    ("md", """## Saving results
+
+Solutions (and temporal-optimisation results, learner states) save to `.npz` + JSON metadata
+and load back bit-identically."""),
+    ("code", r'''
+import tempfile
+
+path = vj.io.save(Path(tempfile.mkdtemp()) / "best.npz", res.best, metadata={"B": B, "seed": 0})
+loaded, meta = vj.io.load(path)
+assert np.array_equal(loaded.u, np.asarray(res.best.u))
+print(path.name, meta)
+'''),
+    ("md", """## Sharding the batch over several devices
+
+`solve_batch(..., devices=...)` builds a one-axis `Mesh` named `"batch"` over the devices and
+places the batched inputs with `NamedSharding(mesh, PartitionSpec("batch"))` (the shared ones
+replicated); XLA then runs each device's slice of the batch. It does so when there are several
+devices and B is a multiple of their number; by default it uses all local devices, so on a
+multi-GPU machine (or a TPU) nothing changes in the call. On one device it runs unchanged:"""),
+    ("code", r'''
+devices = jax.local_devices()
+res_d = vj.solve_batch(problem, jnp.zeros(2), u0, params, T, options, devices=devices)
+print(f"{len(devices)} device(s): best J = {float(res_d.best.cost):.4f}")
+assert np.array_equal(np.asarray(res_d.solutions.u), np.asarray(res.solutions.u))
+'''),
+    ("md", """To try it on a CPU, XLA can split the host into several devices; that has to be set
+before JAX starts, so the example runs in a fresh process (`XLA_FLAGS=--xla_force_host_platform_device_count=2`).
+It runs in the full mode only (it compiles the batch again)."""),
+    ("code", r'''
+import subprocess
+import sys
+import textwrap
+
+script = textwrap.dedent("""
+    import jax, jax.numpy as jnp, numpy as np
+    import vsa_jax as vj
+    def pendulum(x, u, p):
+        return jnp.array([x[1], -9.81 * jnp.sin(x[0]) - 0.1 * x[1] + p["wind"] + u[0]])
+    def upright(x, p):
+        return 100.0 * (1.0 - jnp.cos(x[0] - p["target"])) + 10.0 * x[1] ** 2
+    problem = vj.HybridProblem((vj.Phase(pendulum, 100, lambda x, u, p: 1e-2 * u @ u, -3.0, 3.0),),
+                               upright, 2, 1)
+    u0 = vj.random_initial_controls(seed=0, batch=8, problem=problem, amplitude=3.0)
+    params = {"target": jnp.asarray(np.pi), "wind": jnp.asarray(0.3)}
+    res = vj.solve_batch(problem, jnp.zeros(2), u0, params, 4.0, vj.ILQROptions(max_iter=200))
+    print(len(jax.devices()), "devices; sharding of the results:", res.solutions.u.sharding)
+    print("best member", res.best_index, "J =", float(res.best.cost))
+""")
+if QUICK:
+    print("quick mode: skipping the two-device subprocess")
+else:
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2 "
+               + os.environ.get("XLA_FLAGS", ""))
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    print(out.stdout or out.stderr)
+'''),
+]
+
+NOTEBOOKS = {
+    "01_quickstart.ipynb": QUICKSTART,
+    "02_brachiation.ipynb": BRACHIATION,
+    "03_hopper.ipynb": HOPPER,
+    "04_learned_dynamics.ipynb": LEARNING,
+    "05_batch_multistart.ipynb": BATCH,
+}
+
+
+def build(cells) -> nbformat.NotebookNode:
+    nb = nbformat.v4.new_notebook()
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nb.metadata["language_info"] = {"name": "python"}
+    for i, (kind, source) in enumerate(cells):
+        source = textwrap.dedent(source).strip("\n")
+        cell = nbformat.v4.new_markdown_cell(source) if kind == "md" else nbformat.v4.new_code_cell(source)
+        cell["id"] = f"cell-{i:02d}"  # stable ids: regenerating gives the same file
+        nb.cells.append(cell)
+    nbformat.validate(nb)
+    return nb
+
+
+def main():
+    for name, cells in NOTEBOOKS.items():
+        nbformat.write(build(cells), HERE / name)
+        print(f"wrote {HERE / name}")
+
+
+if __name__ == "__main__":
+    main()
