@@ -71,23 +71,49 @@ def test_policy_switches_to_the_stance_gains_after_touchdown():
                                u_f[k] + L_f[k] @ dx)
     dx = (x - x_s[-1]).at[0].set(0.0)
     np.testing.assert_allclose(hx.phase_indexed_policy(x, hp.STANCE, 1.0, ctrl), u_s[-1] + L_s[-1] @ dx)
+    # the execution rule of the experiment: stance from the actual touch-down, clipped
+    np.testing.assert_allclose(hx.progress_indexed_policy(x, hp.STANCE, 0.0, ctrl), u_s[0] + L_s[0] @ dx_s)
+    np.testing.assert_allclose(hx.progress_indexed_policy(x, hp.STANCE, 1.0, ctrl), u_s[-1] + L_s[-1] @ dx)
+
+
+def test_flight_progress_follows_the_plan_and_stretches_a_long_flight():
+    g, y_td, yd0 = 9.81, 0.69, 2.0
+    T1 = 2.0 * yd0 / g
+    ctrl = {"y_td": jnp.asarray(y_td), "g": jnp.asarray(g)}
+
+    def state(tau, yd_lo):
+        x = np.zeros(10)
+        x[1], x[6] = y_td + yd_lo * tau - 0.5 * g * tau**2, yd_lo - g * tau
+        return jnp.asarray(x)
+
+    # on the planned ballistic flight the progress is tau / T1 (the time-indexed law)
+    for tau in (0.0, 0.1, 0.2, 0.35, T1):
+        np.testing.assert_allclose(hx.flight_progress(state(tau, yd0), tau, ctrl), tau / T1, atol=1e-9)
+    # a flight that leaves 30 % faster lasts 30 % longer: stretched, not run off the end
+    T_long = 1.3 * T1
+    for frac in (0.25, 0.5, 0.9):
+        tau = frac * T_long
+        np.testing.assert_allclose(hx.flight_progress(state(tau, 1.3 * yd0), tau, ctrl), frac, atol=1e-9)
+    # below the touch-down height and falling: the end of the plan
+    assert float(hx.flight_progress(state(1.1 * T1, yd0), 1.1 * T1, ctrl)) == 1.0
 
 
 def test_simulator_applies_the_phase_indexed_policy_across_an_event(quick_cycle):
     problems, params, sol = quick_cycle
     ctrl = hx.joint_controller(problems.joint, sol)
     # the run length of the quick experiment: one compiled simulator for both tests
-    t_final = hx.simulation_time(20, float(jnp.sum(sol.durations)))
+    t_final = hx.simulation_time(hx.QUICK_MAX_HOPS, float(jnp.sum(sol.durations)))
     sim = hx.run_controller(ctrl, params["x0"], params["robot"], t_final, dt=1e-3)
     td = float(sim.touchdown_times[0])
     assert np.isfinite(td) and abs(td - float(sol.durations[0])) < 0.03
     assert int(sim.n_hops) >= 2  # several events: the policy switches back and forth
+    assert float(sim.liftoff_times[0]) > td  # the stance part runs until the lift-off event
     # the first full step after the touch-down applies the stance part of the plan
     t = np.asarray(sim.t)
     k = int(np.searchsorted(t, td))
     assert int(sim.mode[k]) == hp.STANCE
     tau = t[k] - td
-    expected = np.clip(hx.phase_indexed_policy(sim.x[k], hp.STANCE, tau, ctrl), hp.U_MIN, hp.U_MAX)
+    expected = np.clip(hx.progress_indexed_policy(sim.x[k], hp.STANCE, tau, ctrl), hp.U_MIN, hp.U_MAX)
     np.testing.assert_allclose(sim.u[k], expected, rtol=1e-10, atol=1e-9)
     n1 = QUICK_STEPS[0]
     j = int(np.floor(tau / (float(sol.durations[1]) / QUICK_STEPS[1])))
@@ -132,3 +158,5 @@ def test_run_writes_the_result_keys(tmp_path, monkeypatch, quick_cycle):
     assert len(list(tmp_path.glob("*.png"))) >= 3
     assert res["joint"]["cost"] == pytest.approx(data["joint"]["cost"])
     assert res["joint"]["hops_survived"] <= data["max_hops"]
+    assert data["settings"]["execution_rule"] == hx.EXECUTION_RULE
+    assert set(("hops_survived", "fallen")) <= set(data["push"]["time_indexed"])

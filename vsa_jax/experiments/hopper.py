@@ -40,9 +40,20 @@ Assumptions
 - Horizontal position: dynamics and costs are invariant to x, so the x column of the
   optimal gains is zero to round-off; the controller zeroes it explicitly, i.e. x is
   excluded from the feedback (no cycle offset needed).
-- Feedback indexing: the phase the simulator is in selects the flight or stance part of
-  the plan; the step index is floor(tau / dt_phase), tau = time since the last event,
-  clipped to the phase's last step (a late event holds the last gains).
+- Execution rule of the feedback law (``EXECUTION_RULE``, the same for every controller;
+  :func:`progress_indexed_policy`): the contact mode the simulator is in (the events,
+  not the clock) selects the flight or stance part of the plan. Flight is indexed by
+  its phase progress s = tau / (tau + t_go), tau = time since lift-off, t_go = the
+  ballistic time until the hip falls to the plan's touch-down hip height y_td (from
+  y, y' alone: t_go = (y' + sqrt(y'^2 + 2 g max(y - y_td, 0))) / g), step
+  k = floor(s N_flight): on the plan s equals tau / T1 (the time-indexed law), and a
+  flight that a push makes longer or shorter is stretched to its predicted length
+  instead of running off the end of the plan (the leg-placement part of the plan is
+  applied when the robot is actually about to land). Stance is indexed by the time since
+  the actual touch-down, k = floor(tau / dt_stance), clipped: a long stance holds the
+  last reference and gains until the lift-off event. The plain time-indexed law
+  (:func:`phase_indexed_policy`: both parts by the time since the last event, clipped)
+  is kept as a diagnostic ("push_time_indexed" in the JSON).
 - Hops survived = lift-offs before a fall (``hopper.FallLimits`` defaults), at most
   ``MAX_HOPS`` (the run lasts long enough for 20 % more).
 - Recovery after the pushes (R11): no fall, and the mean forward speed over the last
@@ -78,6 +89,7 @@ Q_TF_DIAG = (1e3, 1e3, 1e3, 1e3, 1e2, 1e2, 10.0, 10.0)
 Q_LO = 1e2
 PERIODIC_INDEX = (1, 2, 3, 4, 5, 6, 7, 8)
 MAX_HOPS = 100
+QUICK_MAX_HOPS = 10  # quick runs (``--quick``, tests): 6 s simulated, both pushes inside
 
 LIFTOFF_SPEED = 2.0
 LIFTOFF_ANGLE = -np.deg2rad(6.0)
@@ -243,32 +255,75 @@ def optimise_individual(problems: CycleProblems, params, quick=False, verbose=Tr
 # --------------------------------------------------------------------------------------
 
 
-def controller_params(u_flight, x_flight, L_flight, T1, u_stance, x_stance, L_stance, T2) -> dict:
-    """policy_params of :func:`phase_indexed_policy` from the two parts of a plan.
+EXECUTION_RULE = ("flight: plan step floor(N1 tau / (tau + t_go)), tau = time since lift-off, "
+                  "t_go = ballistic time until the hip reaches the plan's touch-down height; "
+                  "stance: plan step floor(tau / dt2), tau = time since the actual touch-down, "
+                  "clipped (last reference and gains held until lift-off); the contact events "
+                  "switch the parts")
+
+
+def controller_params(u_flight, x_flight, L_flight, T1, u_stance, x_stance, L_stance, T2,
+                      y_touchdown=None, g: float = hp.HopperParams().g) -> dict:
+    """policy_params of :func:`progress_indexed_policy` / :func:`phase_indexed_policy`
+    from the two parts of a plan.
 
     u_*: (N_j, 4) controls, x_*: (N_j, 10) states at the step starts (the stance part
-    starts at the post-touch-down state), L_*: (N_j, 4, 10) gains, T1/T2: durations (s).
-    The x column of the gains is zeroed (module Assumptions).
+    starts at the post-touch-down state), L_*: (N_j, 4, 10) gains, T1/T2: durations (s),
+    y_touchdown: the plan's hip height at touch-down (m; default the last flight step
+    start's), g: gravity of the progress prediction. The x column of the gains is zeroed
+    (module Assumptions).
     """
     def part(u, x, L, T):
         L = jnp.asarray(L).at[:, :, 0].set(0.0)
         u = jnp.asarray(u)
         return {"u": u, "x": jnp.asarray(x), "L": L, "dt": jnp.asarray(T / u.shape[0], float)}
 
+    y_td = jnp.asarray(x_flight)[-1, 1] if y_touchdown is None else y_touchdown
     return {"flight": part(u_flight, x_flight, L_flight, T1),
-            "stance": part(u_stance, x_stance, L_stance, T2)}
+            "stance": part(u_stance, x_stance, L_stance, T2),
+            "y_td": jnp.asarray(y_td, float), "g": jnp.asarray(g, float)}
 
 
-def _part_control(part, x, tau):
+def _part_control_at(part, x, s):
+    """The part's law at step floor(s), clipped to the part."""
     n = part["u"].shape[0]
-    k = jnp.clip(jnp.floor(tau / part["dt"]).astype(jnp.int32), 0, n - 1)
+    k = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, n - 1)
     return part["u"][k] + part["L"][k] @ (x - part["x"][k])
 
 
-def phase_indexed_policy(x, mode, tau, policy_params):
-    """u = u_opt[k] + L[k] (x - x_opt[k]) with the plan's part for the simulator's mode
-    and k = floor(tau / dt_part) clipped to the part (a static function for
+def _part_control(part, x, tau):
+    return _part_control_at(part, x, tau / part["dt"])
+
+
+def flight_time_to_go(x, y_td, g):
+    """Ballistic time (s) until the hip height y falls to y_td: (y' + sqrt(y'^2 + 2 g
+    max(y - y_td, 0))) / g (0 once below and falling)."""
+    y, yd = x[1], x[6]
+    return jnp.maximum(yd + jnp.sqrt(yd**2 + 2.0 * g * jnp.maximum(y - y_td, 0.0)), 0.0) / g
+
+
+def flight_progress(x, tau, policy_params):
+    """Phase progress s = tau / (tau + t_go) in [0, 1] of the flight (module Assumptions)."""
+    t_go = flight_time_to_go(x, policy_params["y_td"], policy_params["g"])
+    return jnp.clip(tau / jnp.maximum(tau + t_go, 1e-9), 0.0, 1.0)
+
+
+def progress_indexed_policy(x, mode, tau, policy_params):
+    """The execution rule of both controllers (``EXECUTION_RULE``, module Assumptions):
+    u = u_opt[k] + L[k] (x - x_opt[k]); in flight k = floor(s N_flight) with the phase
+    progress s = :func:`flight_progress`, in stance k = floor(tau / dt_stance) from the
+    actual touch-down, both clipped to their part (a static function for
     ``hopper.simulate``)."""
+    f = policy_params["flight"]
+    u_f = _part_control_at(f, x, flight_progress(x, tau, policy_params) * f["u"].shape[0])
+    u_s = _part_control(policy_params["stance"], x, tau)
+    return jnp.where(mode == hp.FLIGHT, u_f, u_s)
+
+
+def phase_indexed_policy(x, mode, tau, policy_params):
+    """The plain time-indexed law (diagnostic): u = u_opt[k] + L[k] (x - x_opt[k]) with
+    the plan's part for the simulator's mode and k = floor(tau / dt_part) clipped to the
+    part (a static function for ``hopper.simulate``)."""
     u_f = _part_control(policy_params["flight"], x, tau)
     u_s = _part_control(policy_params["stance"], x, tau)
     return jnp.where(mode == hp.FLIGHT, u_f, u_s)
@@ -278,18 +333,22 @@ def joint_controller(problem: HybridProblem, solution) -> dict:
     n1 = problem.steps[0]
     d = np.asarray(solution.durations)
     return controller_params(solution.u[:n1], solution.x[:n1], solution.gains[:n1], d[0],
-                             solution.u[n1:], solution.x[n1:-1], solution.gains[n1:], d[1])
+                             solution.u[n1:], solution.x[n1:-1], solution.gains[n1:], d[1],
+                             y_touchdown=solution.x_pre[0, 1])
 
 
 def individual_controller(flight_sol, stance_sol) -> dict:
     return controller_params(flight_sol.u, flight_sol.x[:-1], flight_sol.gains,
                              float(flight_sol.durations[0]), stance_sol.u, stance_sol.x[:-1],
-                             stance_sol.gains, float(stance_sol.durations[0]))
+                             stance_sol.gains, float(stance_sol.durations[0]),
+                             y_touchdown=flight_sol.x[-1, 1])
 
 
-def run_controller(ctrl: dict, x0, robot, t_final, dt=1e-3, push=None):
-    return hp.simulate(phase_indexed_policy, x0, robot, t_final, dt, push,
-                       mode0=hp.FLIGHT, policy_params=ctrl, max_events=2 * MAX_HOPS * 2 + 16)
+def run_controller(ctrl: dict, x0, robot, t_final, dt=1e-3, push=None, policy=None):
+    """Run a controller on the event-based simulator; policy: the execution rule
+    (default :func:`progress_indexed_policy`, the rule of every controller here)."""
+    return hp.simulate(progress_indexed_policy if policy is None else policy, x0, robot, t_final,
+                       dt, push, mode0=hp.FLIGHT, policy_params=ctrl, max_events=2 * MAX_HOPS * 2 + 16)
 
 
 def simulation_time(max_hops: int, cycle_time: float) -> float:
@@ -334,7 +393,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     steps = (164, 32) if quick else (410, 80)
-    max_hops = 20 if quick else MAX_HOPS
+    max_hops = QUICK_MAX_HOPS if quick else MAX_HOPS
     sim_dt = 1e-3
     problems = CycleProblems(steps)
     params = default_params()
@@ -362,10 +421,12 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     ctrl_fix = individual_controller(fix_f.solution, fix_s.solution)
     runs = [("joint", ctrl_joint, None), ("individual", ctrl_ind, None),
             ("individual_fixed_T1", ctrl_fix, None),
-            ("push", ctrl_joint, hp.SPEC_PUSHES)]
+            ("push", ctrl_joint, hp.SPEC_PUSHES),
+            ("push_time_indexed", ctrl_joint, hp.SPEC_PUSHES)]
     for name, ctrl, push in progress(runs, "hopper simulations"):
         t0 = time.perf_counter()
-        sims[name] = jax.block_until_ready(run_controller(ctrl, x0, robot, t_run, sim_dt, push))
+        policy = phase_indexed_policy if name.endswith("time_indexed") else None
+        sims[name] = jax.block_until_ready(run_controller(ctrl, x0, robot, t_run, sim_dt, push, policy))
         print(f"  simulated {name}: {int(sims[name].n_hops)} hops, fallen={bool(sims[name].fallen)} "
               f"({time.perf_counter() - t0:.1f} s)", flush=True)
 
@@ -397,9 +458,16 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     push_res = {"recovered": bool(recovered), "hops_survived": int(sp.n_hops), "fallen": bool(sp.fallen),
                 "t_final": float(sp.t[-1]), "speed_unpushed": v_ref, "speed_end": v_end,
                 "pushes": [list(p) for p in hp.SPEC_PUSHES]}
+    spt = sims["push_time_indexed"]
+    v_pt = cycle_speeds(spt)
+    push_res["time_indexed"] = {"hops_survived": int(spt.n_hops), "fallen": bool(spt.fallen),
+                                "fall_time": float(spt.fall_time),
+                                "speed_end": float(np.mean(v_pt[-3:])) if v_pt.size >= 3 else float("nan")}
+    push_res["fall_time"] = float(sp.fall_time)
 
     settings = {
         "quick": quick, "steps": list(steps), "integrator": "rk4", "sim_dt": sim_dt,
+        "execution_rule": EXECUTION_RULE,
         "weights": {"R": list(R_DIAG), "Q1": Q1, "Q2": Q2, "Q_Tf": list(Q_TF_DIAG),
                     "Q_Tf_index": list(PERIODIC_INDEX), "Q_lo": Q_LO},
         "x0": np.asarray(x0).tolist(), "u_guess": list(U_GUESS), "durations_guess": list(DURATIONS_GUESS),
@@ -425,6 +493,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         ("indiv. (T1 fixed at joint) hops", fix_res["hops_survived"], 25, None),
         ("pushes: recovered", recovered, True, None),
         ("pushes: hops survived", push_res["hops_survived"], None, None),
+        ("pushes, time-indexed law: hops", push_res["time_indexed"]["hops_survived"], None, None),
     ]
     print(comparison_table(rows, header=("quantity", "ours", "thesis", "rel. gap")), flush=True)
 
@@ -444,7 +513,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     hplot.plot_cycle(out_dir / "hopper_cycle.png", problems.joint, joint.solution, robot,
                      ind=(ind_f.solution, ind_s.solution))
     for name, sim in sims.items():
-        push = hp.SPEC_PUSHES if name == "push" else None
+        push = hp.SPEC_PUSHES if name.startswith("push") else None
         hplot.plot_simulation(out_dir / f"hopper_sim_{name}.png", sim, robot, push=push,
                               title=f"{name} controller on the event-based simulator")
         hplot.plot_sticks(out_dir / f"hopper_sticks_{name}.png", sim, robot, push=push,
