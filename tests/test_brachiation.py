@@ -1,6 +1,5 @@
 """Tests for vsa_jax.models.brachiation (SPEC 3.2)."""
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -10,27 +9,12 @@ import pytest
 from vsa_jax import actuators as act
 from vsa_jax.integrators import rk4
 from vsa_jax.models import brachiation as br
+from finite_differences import central_jacobian
 
 P = br.BrachiationParams()
 PASSIVE = P._replace(
     maccepa=P.maccepa._replace(kappa_s=0.0), links=P.links._replace(d=jnp.zeros(2))
 )
-
-
-@functools.cache
-def _perturbed(fun, argnum, nargs):
-    def g(z, *args):
-        return fun(*args[:argnum], z, *args[argnum + 1 :])
-
-    return jax.jit(jax.vmap(g, in_axes=(0,) + (None,) * nargs))
-
-
-def _central_jacobian(fun, argnum, *args, eps=1e-6):
-    """Central differences of fun(*args) w.r.t. args[argnum], (m, n); compiled once per fun."""
-    z = args[argnum]
-    steps = eps * jnp.eye(z.shape[0])
-    batched = _perturbed(fun, argnum, len(args))
-    return np.asarray((batched(z + steps, *args) - batched(z - steps, *args)) / (2 * eps)).T
 
 
 def _random_state(rng):
@@ -219,11 +203,11 @@ def test_jacobians_match_finite_differences():
             x = _random_state(rng)
             u = jnp.asarray(rng.uniform(br.U_MIN, br.U_MAX))
             jx, ju = jac(x, u, p)
-            np.testing.assert_allclose(jx, _central_jacobian(br.dynamics, 0, x, u, p), rtol=1e-6, atol=1e-6)
-            np.testing.assert_allclose(ju, _central_jacobian(br.dynamics, 1, x, u, p), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(jx, central_jacobian(br.dynamics, 0, x, u, p), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(ju, central_jacobian(br.dynamics, 1, x, u, p), rtol=1e-6, atol=1e-6)
     x = _random_state(rng)
     gamma = jax.jit(jax.jacfwd(br.handhold_transition))(x, P)
-    np.testing.assert_allclose(gamma, _central_jacobian(br.handhold_transition, 0, x, P), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(gamma, central_jacobian(br.handhold_transition, 0, x, P), rtol=1e-6, atol=1e-9)
     expected = np.zeros((8, 8))
     expected[0, :2] = 1.0
     expected[1, 1] = -1.0
@@ -232,5 +216,5 @@ def test_jacobians_match_finite_differences():
     # gradients of the output and the tension (used in costs) are finite and FD-exact
     for fun in (br.gripper_state, lambda z, p: br.spring_tension(z, p)[None]):
         np.testing.assert_allclose(
-            jax.jit(jax.jacfwd(fun))(x, P), _central_jacobian(fun, 0, x, P), rtol=1e-6, atol=1e-8
+            jax.jit(jax.jacfwd(fun))(x, P), central_jacobian(fun, 0, x, P), rtol=1e-6, atol=1e-8
         )

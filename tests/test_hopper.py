@@ -1,6 +1,5 @@
 """Tests for vsa_jax.models.hopper (SPEC 3.3)."""
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -9,25 +8,10 @@ import pytest
 
 from vsa_jax.integrators import rk4
 from vsa_jax.models import hopper as hp
+from finite_differences import central_jacobian
 
 P = hp.HopperParams()
 PASSIVE_U = jnp.array([0.0, 0.0, 10.0, 17000.0])
-
-
-@functools.cache
-def _perturbed(fun, argnum, nargs):
-    def g(z, *args):
-        return fun(*args[:argnum], z, *args[argnum + 1 :])
-
-    return jax.jit(jax.vmap(g, in_axes=(0,) + (None,) * nargs))
-
-
-def _central_jacobian(fun, argnum, *args, eps=1e-6):
-    """Central differences of fun(*args) w.r.t. args[argnum], (m, n); compiled once per fun."""
-    z = args[argnum]
-    steps = eps * jnp.eye(z.shape[0])
-    batched = _perturbed(fun, argnum, len(args))
-    return np.asarray((batched(z + steps, *args) - batched(z - steps, *args)) / (2 * eps)).T
 
 
 def _stance_state(theta, r, theta_d, r_d, phi=0.05, phi_d=-0.3, x_f=0.2):
@@ -134,14 +118,14 @@ def test_jacobians_match_finite_differences():
     x = _stance_state(theta=0.15, r=0.62, theta_d=-2.0, r_d=0.4) + jnp.asarray(rng.normal(0, 0.01, 10))
     for f in (hp.flight_dynamics, hp.stance_dynamics):
         jx, ju = jax.jit(jax.jacfwd(f, argnums=(0, 1)))(x, u, P)
-        np.testing.assert_allclose(jx, _central_jacobian(f, 0, x, u, P), rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(ju, _central_jacobian(f, 1, x, u, P), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(jx, central_jacobian(f, 0, x, u, P), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(ju, central_jacobian(f, 1, x, u, P), rtol=1e-6, atol=1e-6)
     for transition in (hp.touchdown, hp.liftoff):
         np.testing.assert_allclose(
-            jax.jit(jax.jacfwd(transition))(x, P), _central_jacobian(transition, 0, x, P), rtol=1e-6, atol=1e-8
+            jax.jit(jax.jacfwd(transition))(x, P), central_jacobian(transition, 0, x, P), rtol=1e-6, atol=1e-8
         )
     jmu = jax.grad(hp.energy_loss_coefficient)(x, P)
-    np.testing.assert_allclose(jmu, _central_jacobian(hp.energy_loss_coefficient, 0, x, P), rtol=1e-6)
+    np.testing.assert_allclose(jmu, central_jacobian(hp.energy_loss_coefficient, 0, x, P), rtol=1e-6)
 
 
 def passive_policy(x, mode, tau, policy_params):

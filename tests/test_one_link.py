@@ -1,6 +1,5 @@
 """Tests for vsa_jax.models.one_link (SPEC 3.1)."""
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -9,24 +8,9 @@ import numpy as np
 from vsa_jax import actuators as act
 from vsa_jax.integrators import rk4
 from vsa_jax.models import one_link as ol
+from finite_differences import central_jacobian
 
 P = ol.OneLinkParams()
-
-
-@functools.cache
-def _perturbed(fun, argnum, nargs):
-    def g(z, *args):
-        return fun(*args[:argnum], z, *args[argnum + 1 :])
-
-    return jax.jit(jax.vmap(g, in_axes=(0,) + (None,) * nargs))
-
-
-def _central_jacobian(fun, argnum, *args, eps=1e-6):
-    """Central differences of fun(*args) w.r.t. args[argnum], (m, n); compiled once per fun."""
-    z = args[argnum]
-    steps = eps * jnp.eye(z.shape[0])
-    batched = _perturbed(fun, argnum, len(args))
-    return np.asarray((batched(z + steps, *args) - batched(z - steps, *args)) / (2 * eps)).T
 
 
 def _random_inputs(rng, n_state):
@@ -67,8 +51,8 @@ def test_jacobians_match_finite_differences():
         for _ in range(3):
             x, u = _random_inputs(rng, n)
             jx, ju = jac(x, u, P)
-            np.testing.assert_allclose(jx, _central_jacobian(fun, 0, x, u, P), rtol=1e-6, atol=1e-6)
-            np.testing.assert_allclose(ju, _central_jacobian(fun, 1, x, u, P), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(jx, central_jacobian(fun, 0, x, u, P), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(ju, central_jacobian(fun, 1, x, u, P), rtol=1e-6, atol=1e-6)
 
 
 def test_damping_ratio_and_coupled_command():
