@@ -12,6 +12,9 @@ Building blocks, each usable and tested on its own:
   regularisation with the eigenvalue clamp (2.30) and either box-constrained QP steps
   (default) or the thesis' clamp-and-zero-gains;
 - :func:`line_search` — the forward pass for a batch of step sizes alpha;
+(``rollout``, ``closed_loop_rollout``, ``trajectory_cost`` and ``linearize`` are jitted
+with the problem static, so they are fast to call directly.)
+
 - :func:`solve` — the whole algorithm (Algorithm 1 of the thesis with the adaptive
   regularisation schedule of Tassa et al.), one ``lax.while_loop`` under ``jax.jit``.
 """
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from typing import NamedTuple
 
 import jax
@@ -209,12 +213,14 @@ def _run(problem: HybridProblem, x0, params, durations, control_law):
     return jnp.concatenate(xs), x_pre, jnp.concatenate(us), cost
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def rollout(problem: HybridProblem, x0, u, params, durations):
     """Open-loop rollout of controls u (N, m). Returns (x, x_pre, cost)."""
     x, x_pre, _, cost = _run(problem, x0, params, durations, lambda k, _x: u[k])
     return x, x_pre, cost
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def closed_loop_rollout(problem: HybridProblem, x0, u_bar, x_bar, gains, params, durations,
                         feedforward=None, alpha=1.0):
     """Rollout of the feedback law u_k = clip(u_bar_k + alpha l_k + L_k (x_k - x_bar_k)).
@@ -233,6 +239,7 @@ def closed_loop_rollout(problem: HybridProblem, x0, u_bar, x_bar, gains, params,
     return _run(problem, x0, params, durations, law)
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def trajectory_cost(problem: HybridProblem, x, x_pre, u, params, durations):
     """The composite cost (4.9) of a given trajectory (no simulation)."""
     dts = phase_dts(problem, durations)
@@ -255,6 +262,7 @@ def trajectory_cost(problem: HybridProblem, x, x_pre, u, params, durations):
 # --------------------------------------------------------------------------------------
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def linearize(problem: HybridProblem, x, x_pre, u, params, durations) -> Derivatives:
     """Jacobians of the discrete dynamics and derivatives of the costs along (x, u)."""
     n, m = problem.state_dim, problem.control_dim

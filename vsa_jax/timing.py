@@ -109,7 +109,6 @@ def _hessian(problem, solution, x0, params, durations):
 
 _value_grad_jit = jax.jit(_value_grad, static_argnums=0)
 _hessian_jit = jax.jit(_hessian, static_argnums=0)
-_closed_loop_jit = jax.jit(closed_loop_rollout, static_argnums=0)
 
 
 def duration_derivatives(problem: HybridProblem, solution: Solution, x0, params, durations,
@@ -224,8 +223,8 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations,
         accepted = False
         for _ in range(options.backtracks + 1):
             # Warm start: the current policy executed at the proposed time scale.
-            _, _, u_warm, _ = _closed_loop_jit(problem, jnp.asarray(x0, jnp.float64), sol.u, sol.x,
-                                               sol.gains, params, jnp.asarray(proposal))
+            _, _, u_warm, _ = closed_loop_rollout(problem, jnp.asarray(x0, jnp.float64), sol.u, sol.x,
+                                                  sol.gains, params, jnp.asarray(proposal))
             cand = solve(problem, x0, u_warm, params, proposal, options.ilqr)
             if np.isfinite(float(cand.cost)) and float(cand.cost) <= float(sol.cost):
                 accepted = True
