@@ -71,9 +71,29 @@ def test_policy_switches_to_the_stance_gains_after_touchdown():
                                u_f[k] + L_f[k] @ dx)
     dx = (x - x_s[-1]).at[0].set(0.0)
     np.testing.assert_allclose(hx.phase_indexed_policy(x, hp.STANCE, 1.0, ctrl), u_s[-1] + L_s[-1] @ dx)
-    # the execution rule of the experiment: stance from the actual touch-down, clipped
-    np.testing.assert_allclose(hx.progress_indexed_policy(x, hp.STANCE, 0.0, ctrl), u_s[0] + L_s[0] @ dx_s)
-    np.testing.assert_allclose(hx.progress_indexed_policy(x, hp.STANCE, 1.0, ctrl), u_s[-1] + L_s[-1] @ dx)
+
+
+def test_stance_is_indexed_by_the_compression_phase(monkeypatch):
+    p = hp.HopperParams()
+    n1, n2, T2, d, v = 4, 40, 0.08, 0.05, 2.0
+    t = np.arange(n2) * T2 / n2
+    w = np.pi / T2  # a spring-mass-like stance: r0 - r = d sin(w t)
+    x_s = np.zeros((n2, 10))
+    x_s[:, 4], x_s[:, 9] = p.r0 - d * np.sin(w * t), -d * w * np.cos(w * t)
+    u_s = np.zeros((n2, 4))
+    u_s[:, 3] = np.arange(n2)  # the step index as the leg-stiffness feed-forward
+    ctrl = hx.controller_params(np.zeros((n1, 4)), np.zeros((n1, 10)), np.zeros((n1, 4, 10)), 0.4,
+                                u_s, x_s, np.zeros((n2, 4, 10)), T2)
+    assert np.all(np.diff(np.asarray(ctrl["stance"]["psi"])) > 0)
+    for k in (0, 7, 20, 33, n2 - 1):
+        x = jnp.asarray(x_s[k])
+        # the plan's own state maps to its own step, whatever the clock says
+        assert float(hx.progress_indexed_policy(x, hp.STANCE, 0.3, ctrl)[3]) == k
+    # a stance that runs past the plan (still extending, r < r0) holds the last step
+    x = jnp.asarray(x_s[-1]).at[4].set(p.r0 - 1e-4)
+    assert float(hx.progress_indexed_policy(x, hp.STANCE, 0.0, ctrl)[3]) == n2 - 1
+    monkeypatch.setattr(hx, "STANCE_INDEXING", "time")
+    assert float(hx.progress_indexed_policy(jnp.asarray(x_s[20]), hp.STANCE, 10.5 * T2 / n2, ctrl)[3]) == 10
 
 
 def test_flight_progress_follows_the_plan_and_stretches_a_long_flight():

@@ -49,9 +49,20 @@ Assumptions
   k = floor(s N_flight): on the plan s equals tau / T1 (the time-indexed law), and a
   flight that a push makes longer or shorter is stretched to its predicted length
   instead of running off the end of the plan (the leg-placement part of the plan is
-  applied when the robot is actually about to land). Stance is indexed by the time since
-  the actual touch-down, k = floor(tau / dt_stance), clipped: a long stance holds the
-  last reference and gains until the lift-off event. The plain time-indexed law
+  applied when the robot is actually about to land). Stance is indexed by its compression
+  phase psi = atan2((r0 - r) / d, -r' / v) (0 at touch-down, pi/2 at the deepest
+  compression, pi at lift-off; d, v the plan's deepest compression and largest |r'|):
+  k = the last plan step whose (monotone) psi is <= the robot's, so the stiffness
+  schedule follows the leg's actual compression, and a long stance holds the last
+  reference and gains until the lift-off event (``STANCE_INDEXING = "time"``: by the
+  time since the actual touch-down instead, clipped). On the plan both equal the
+  time-indexed law up to the step grid. Evidence (finite-difference lift-off return
+  map, 1e-3 perturbations, of the joint plan): the largest Floquet multiplier was 3.9
+  (time-indexed) and 1.1 (this rule) for one plan, 16.4 and 10.6 for a practically
+  identical one (durations within 3e-6 s, cost within 1e-5): the unstable mode is the
+  lift-off vertical speed (d y'_next / d y' = -16) and barely depends on the feedback
+  (most commands of the plan sit on their bounds, so their gains are zero or saturate);
+  the execution rule cannot stabilise such a plan. The plain time-indexed law
   (:func:`phase_indexed_policy`: both parts by the time since the last event, clipped)
   is kept as a diagnostic ("push_time_indexed" in the JSON).
 - Hops survived = lift-offs before a fall (``hopper.FallLimits`` defaults), at most
@@ -89,6 +100,7 @@ Q_TF_DIAG = (1e3, 1e3, 1e3, 1e3, 1e2, 1e2, 10.0, 10.0)
 Q_LO = 1e2
 PERIODIC_INDEX = (1, 2, 3, 4, 5, 6, 7, 8)
 MAX_HOPS = 100
+STANCE_INDEXING = "phase"  # "phase" (compression phase) or "time" (since touch-down)
 QUICK_MAX_HOPS = 10  # quick runs (``--quick``, tests): 6 s simulated, both pushes inside
 
 LIFTOFF_SPEED = 2.0
@@ -257,9 +269,9 @@ def optimise_individual(problems: CycleProblems, params, quick=False, verbose=Tr
 
 EXECUTION_RULE = ("flight: plan step floor(N1 tau / (tau + t_go)), tau = time since lift-off, "
                   "t_go = ballistic time until the hip reaches the plan's touch-down height; "
-                  "stance: plan step floor(tau / dt2), tau = time since the actual touch-down, "
-                  "clipped (last reference and gains held until lift-off); the contact events "
-                  "switch the parts")
+                  "stance: the plan step of the leg's compression phase atan2((r0 - r)/d, -r'/v) "
+                  "(last reference and gains held until lift-off); the contact events, not "
+                  "the clock, switch the parts")
 
 
 def controller_params(u_flight, x_flight, L_flight, T1, u_stance, x_stance, L_stance, T2,
@@ -279,8 +291,15 @@ def controller_params(u_flight, x_flight, L_flight, T1, u_stance, x_stance, L_st
         return {"u": u, "x": jnp.asarray(x), "L": L, "dt": jnp.asarray(T / u.shape[0], float)}
 
     y_td = jnp.asarray(x_flight)[-1, 1] if y_touchdown is None else y_touchdown
+    stance = part(u_stance, x_stance, L_stance, T2)
+    xs = jnp.asarray(x_stance)
+    scale = (jnp.maximum(jnp.max(hp.HopperParams().r0 - xs[:, 4]), 1e-6),
+             jnp.maximum(jnp.max(jnp.abs(xs[:, 9])), 1e-6))
+    stance["psi_scale"] = jnp.stack(scale)
+    # the plan's compression phase at its step starts, made monotone (a lookup table)
+    stance["psi"] = jax.lax.cummax(jax.vmap(lambda z: stance_phase_angle(z, stance["psi_scale"]))(xs))
     return {"flight": part(u_flight, x_flight, L_flight, T1),
-            "stance": part(u_stance, x_stance, L_stance, T2),
+            "stance": stance,
             "y_td": jnp.asarray(y_td, float), "g": jnp.asarray(g, float)}
 
 
@@ -308,6 +327,13 @@ def flight_progress(x, tau, policy_params):
     return jnp.clip(tau / jnp.maximum(tau + t_go, 1e-9), 0.0, 1.0)
 
 
+def stance_phase_angle(x, scale, r0: float = hp.HopperParams().r0):
+    """Compression phase psi = atan2((r0 - r) / d, -r' / v) of the stance leg: 0 at
+    touch-down (r = r0, r' < 0), pi/2 at the deepest compression, pi at lift-off;
+    scale = (d, v): the plan's deepest compression and largest |r'|."""
+    return jnp.arctan2((r0 - x[4]) / scale[0], -x[9] / scale[1])
+
+
 def progress_indexed_policy(x, mode, tau, policy_params):
     """The execution rule of both controllers (``EXECUTION_RULE``, module Assumptions):
     u = u_opt[k] + L[k] (x - x_opt[k]); in flight k = floor(s N_flight) with the phase
@@ -316,7 +342,12 @@ def progress_indexed_policy(x, mode, tau, policy_params):
     ``hopper.simulate``)."""
     f = policy_params["flight"]
     u_f = _part_control_at(f, x, flight_progress(x, tau, policy_params) * f["u"].shape[0])
-    u_s = _part_control(policy_params["stance"], x, tau)
+    st = policy_params["stance"]
+    if STANCE_INDEXING == "phase":
+        psi = stance_phase_angle(x, st["psi_scale"])
+        u_s = _part_control_at(st, x, jnp.searchsorted(st["psi"], psi, side="right") - 1)
+    else:
+        u_s = _part_control(st, x, tau)
     return jnp.where(mode == hp.FLIGHT, u_f, u_s)
 
 
@@ -467,7 +498,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
 
     settings = {
         "quick": quick, "steps": list(steps), "integrator": "rk4", "sim_dt": sim_dt,
-        "execution_rule": EXECUTION_RULE,
+        "execution_rule": EXECUTION_RULE, "stance_indexing": STANCE_INDEXING,
         "weights": {"R": list(R_DIAG), "Q1": Q1, "Q2": Q2, "Q_Tf": list(Q_TF_DIAG),
                     "Q_Tf_index": list(PERIODIC_INDEX), "Q_lo": Q_LO},
         "x0": np.asarray(x0).tolist(), "u_guess": list(U_GUESS), "durations_guess": list(DURATIONS_GUESS),
