@@ -179,4 +179,4 @@ def test_run_writes_the_result_keys(tmp_path, monkeypatch, quick_cycle):
     assert res["joint"]["cost"] == pytest.approx(data["joint"]["cost"])
     assert res["joint"]["hops_survived"] <= data["max_hops"]
     assert data["settings"]["execution_rule"] == hx.EXECUTION_RULE
-    assert set(("hops_survived", "fallen")) <= set(data["push"]["time_indexed"])
+    assert "time_indexed" in data["push"]  # the full run's diagnostic (None in quick runs)

@@ -452,8 +452,9 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     ctrl_fix = individual_controller(fix_f.solution, fix_s.solution)
     runs = [("joint", ctrl_joint, None), ("individual", ctrl_ind, None),
             ("individual_fixed_T1", ctrl_fix, None),
-            ("push", ctrl_joint, hp.SPEC_PUSHES),
-            ("push_time_indexed", ctrl_joint, hp.SPEC_PUSHES)]
+            ("push", ctrl_joint, hp.SPEC_PUSHES)]
+    if not quick:  # the diagnostic needs its own compiled simulator (another policy)
+        runs.append(("push_time_indexed", ctrl_joint, hp.SPEC_PUSHES))
     for name, ctrl, push in progress(runs, "hopper simulations"):
         t0 = time.perf_counter()
         policy = phase_indexed_policy if name.endswith("time_indexed") else None
@@ -489,11 +490,11 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     push_res = {"recovered": bool(recovered), "hops_survived": int(sp.n_hops), "fallen": bool(sp.fallen),
                 "t_final": float(sp.t[-1]), "speed_unpushed": v_ref, "speed_end": v_end,
                 "pushes": [list(p) for p in hp.SPEC_PUSHES]}
-    spt = sims["push_time_indexed"]
-    v_pt = cycle_speeds(spt)
-    push_res["time_indexed"] = {"hops_survived": int(spt.n_hops), "fallen": bool(spt.fallen),
-                                "fall_time": float(spt.fall_time),
-                                "speed_end": float(np.mean(v_pt[-3:])) if v_pt.size >= 3 else float("nan")}
+    spt = sims.get("push_time_indexed")
+    v_pt = cycle_speeds(spt) if spt is not None else np.zeros(0)
+    push_res["time_indexed"] = None if spt is None else {
+        "hops_survived": int(spt.n_hops), "fallen": bool(spt.fallen), "fall_time": float(spt.fall_time),
+        "speed_end": float(np.mean(v_pt[-3:])) if v_pt.size >= 3 else float("nan")}
     push_res["fall_time"] = float(sp.fall_time)
 
     settings = {
@@ -524,7 +525,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         ("indiv. (T1 fixed at joint) hops", fix_res["hops_survived"], 25, None),
         ("pushes: recovered", recovered, True, None),
         ("pushes: hops survived", push_res["hops_survived"], None, None),
-        ("pushes, time-indexed law: hops", push_res["time_indexed"]["hops_survived"], None, None),
+        ("pushes, time-indexed law: hops",
+         None if spt is None else push_res["time_indexed"]["hops_survived"], None, None),
     ]
     print(comparison_table(rows, header=("quantity", "ours", "thesis", "rel. gap")), flush=True)
 
@@ -544,6 +546,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     hplot.plot_cycle(out_dir / "hopper_cycle.png", problems.joint, joint.solution, robot,
                      ind=(ind_f.solution, ind_s.solution))
     for name, sim in sims.items():
+        if quick and name not in ("joint", "push"):
+            continue  # quick runs: the figures of the joint controller only
         push = hp.SPEC_PUSHES if name.startswith("push") else None
         hplot.plot_simulation(out_dir / f"hopper_sim_{name}.png", sim, robot, push=push,
                               title=f"{name} controller on the event-based simulator")
