@@ -1,6 +1,8 @@
 """iLQG-LD (SPEC 4): composite model, Algorithm 3 on a short single swing, no recompiles,
-and the learning experiment's JSON keys. Every test shares one tiny setting, so the solver
-programs compile once for the module."""
+and the learning experiment's JSON keys. Every test shares one tiny setting (40-step swings,
+a 120-step swing-up: the shortest Euler-stable one at T = 5.259 s, a 16-field learner), so the
+solver programs compile once for the module: every plan, the analytic ones included, is a
+composite-model solve (empty learners = the analytic model)."""
 
 import json
 
@@ -8,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from finite_differences import central_jacobian
 
 import vsa_jax.ilqr as ilqr
 from vsa_jax.experiments import brachiation_tasks as bt
@@ -16,11 +19,12 @@ from vsa_jax.experiments.swing import swing_problem, swing_starts
 from vsa_jax.learning import ilqg_ld as ld
 from vsa_jax.learning import local_regression as lr
 
-TINY = {"swing_steps": 40, "multi_steps": [80, 40, 40], "max_iter": 40, "max_episodes": 2,
+TINY = {"swing_steps": 40, "multi_steps": [120, 40, 40], "max_iter": 30, "max_episodes": 2,
         "pretrain_targets": 1, "pretrain_sequences": 2, "pump_amplitudes": [1.0], "pump_phases": [0.0],
-        "max_fields": 16, "seed": 0}
+        "max_fields": 16, "multi_max_iter": 10, "seed": 0}
 CONFIG = ld.default_config(TINY["max_fields"])
-OPTS = ilqr.ILQROptions(max_iter=TINY["max_iter"])
+# The experiment's solver options (learning.run), so the fixture's programs are reused there.
+OPTS = ilqr.ILQROptions(max_iter=TINY["max_iter"], parallel_line_search=False, tol=1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +33,11 @@ def swing_run():
     _, x0, params = bt.single_swing(N)
     problem = swing_problem(N)
     T = jnp.array([learning.SWING_T])
-    nominal = ilqr.solve(problem, x0, swing_starts(N, 0, 0)[0][1], params, T, OPTS)
+    nominal = ld.analytic_solve(problem, CONFIG, x0, swing_starts(N, 0, 0)[0][1], params, T, OPTS)
     task = learning._swing_task(N, x0, params, learning.true_robot_kappa(500.0), nominal.u, learning.SWING_T,
                                 learning.jitter_targets(0.02))
-    options = ld.ILQGLDOptions(max_episodes=TINY["max_episodes"], pretrain_targets=TINY["pretrain_targets"],
+    # eps_T = 0: run every episode (the plan misses by less than 0.04 m already).
+    options = ld.ILQGLDOptions(max_episodes=3, eps_T=0.0, pretrain_targets=TINY["pretrain_targets"],
                                pretrain_sequences=TINY["pretrain_sequences"], ilqr=OPTS)
     return task, ld.learn(task, CONFIG, options)
 
@@ -40,6 +45,7 @@ def swing_run():
 def test_learning_reduces_gripper_error_on_true_plant(swing_run):
     _, res = swing_run
     before = res.before["error_max"]
+    assert len(res.episodes) == 3
     after = res.episodes[-1]["error_max"]
     assert before > 0.01  # the wrong spring constant (500 instead of 771 N/m) makes the plan miss
     assert after < 0.5 * before
@@ -53,9 +59,8 @@ def test_composite_jacobian_matches_finite_differences(swing_run):
     params = ld.with_learners(task.params, (res.learner,))
     f = lambda xu: comp.phases[0].dynamics(xu[:8], xu[8:], params)  # noqa: E731
     xu = jnp.concatenate([res.solution.x[10], res.solution.u[10]])
-    jac = jax.jacfwd(f)(xu)
-    h = 1e-6
-    fd = jnp.stack([(f(xu + h * e) - f(xu - h * e)) / (2 * h) for e in jnp.eye(10)], axis=1)
+    jac = jax.jit(jax.jacfwd(f))(xu)
+    fd = central_jacobian(f, 0, xu)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-6)
     # The residual really enters: the composite differs from the analytic model.
     analytic = task.problem.phases[0].dynamics(xu[:8], xu[8:], task.params)
@@ -87,7 +92,6 @@ def test_acceleration_error_is_exact_model_difference(swing_run):
     assert y.shape == (u.shape[0], 2)
 
 
-@pytest.mark.slow
 def test_learning_experiment_json_keys(tmp_path, monkeypatch):
     monkeypatch.setattr(learning, "_settings", lambda quick, seed: dict(TINY, seed=seed))
     result = learning.run(tmp_path, quick=True)
@@ -103,3 +107,7 @@ def test_learning_experiment_json_keys(tmp_path, monkeypatch):
     assert (tmp_path / "learning_solutions.npz").exists()
     assert (tmp_path / "learning_kappa.png").exists()
     assert result["kappa"]["miss_before_m"] == data["kappa"]["miss_before_m"]
+    # The swings of R12 start on the bars at rest (not from the swing-up's end state).
+    for p in data["mass"]["phases"][1:]:
+        assert "analytic_model_miss_m" in p and len(p["start_state"]) == 8
+        assert p["start_state"][2] == p["start_state"][3] == 0.0

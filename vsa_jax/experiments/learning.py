@@ -105,10 +105,10 @@ def _settings(quick: bool, seed: int) -> dict:
     if quick:
         return {"swing_steps": 100, "multi_steps": [200, 100, 100], "max_iter": 60, "max_episodes": 3,
                 "pretrain_targets": 2, "pretrain_sequences": 3, "pump_amplitudes": [1.0],
-                "pump_phases": [0.0], "max_fields": 64, "seed": seed}
+                "pump_phases": [0.0], "max_fields": 64, "multi_max_iter": 30, "seed": seed}
     return {"swing_steps": 400, "multi_steps": [1000, 400, 400], "max_iter": 150, "max_episodes": 10,
             "pretrain_targets": 7, "pretrain_sequences": 10, "pump_amplitudes": [0.5, 1.0],
-            "pump_phases": [0.0, np.pi], "max_fields": 64, "seed": seed}
+            "pump_phases": [0.0, np.pi], "max_fields": 64, "multi_max_iter": 60, "seed": seed}
 
 
 def _summary(res: ld.LearningResult, name: str) -> dict:
@@ -120,6 +120,11 @@ def _summary(res: ld.LearningResult, name: str) -> dict:
             "true_cost_after": final["true_cost"], "oracle_cost": float(res.oracle.cost),
             "converged": res.converged, "pretrain": res.pretrain, "before": res.before,
             "history": res.episodes}
+
+
+def _analytic(params, problem, config):
+    """params for a composite-problem solve that is the analytic model (empty learners)."""
+    return ld.with_learners(params, ld.empty_learners(problem, config))
 
 
 def _swing_task(N, x0, params, true_robot, u_nominal, T, perturb):
@@ -136,7 +141,9 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     s = _settings(quick, seed)
     t_start = time.perf_counter()
-    opts = ILQROptions(max_iter=s["max_iter"])
+    # Sequential line search (the parallel one evaluates the learner 8x per step) and a
+    # looser tolerance: every plan is a composite-model solve.
+    opts = ILQROptions(max_iter=s["max_iter"], parallel_line_search=False, tol=1e-5)
     config = ld.default_config(s["max_fields"], seed)
     ld_opts = ld.ILQGLDOptions(max_episodes=s["max_episodes"], pretrain_targets=s["pretrain_targets"],
                                pretrain_sequences=s["pretrain_sequences"], ilqr=opts, seed=seed)
@@ -149,7 +156,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     _, x0, params = bt.single_swing(N)
     problem = swing_problem(N)
     T = jnp.array([SWING_T])
-    nominal, _ = best_of(problem, x0, swing_starts(N, 0, seed), params, T, opts, "nominal swing")
+    nominal, _ = best_of(ld.composite_problem(problem, config), x0, swing_starts(N, 0, seed),
+                         _analytic(params, problem, config), T, opts, "nominal swing")
     for key, robot in (("kappa", true_robot_kappa()), ("minus_0.2kg", true_robot_mass(-0.2)),
                        ("plus_0.3kg", true_robot_mass(0.3))):
         t0 = time.perf_counter()
@@ -166,19 +174,27 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     true_multi = dict(mparams, robot=bt.robots_for_phases(3, true_robot_mass()))
     up_problem = bt.task_problem((steps[0],), swing_up_first=True, time_cost=True)
     phase_problems = [up_problem, swing_problem(steps[1]), swing_problem(steps[2])]
+    analytic_miss = []
     omega = natural_frequency(mparams["robot"][0])
-    x_start, phase_tasks, nominal_u = jnp.asarray(mx0), [], []
+    phase_tasks, phase_starts = [], []
     for j, prob in enumerate(phase_problems):
         pj, tj = phase_params(mparams, j), phase_params(true_multi, j)
         Tj = jnp.array([MULTI_DURATIONS[j]])
         if j == 0:
+            # The swing-up starts hanging still (x = 0), as in the multi-phase task.
+            x_start = jnp.asarray(mx0)
             starts = pumping_starts(steps[0], MULTI_DURATIONS[0], omega, s["pump_amplitudes"], s["pump_phases"])
         else:
+            # Swing j starts from the well-defined start posture on the previous two bars,
+            # at rest: both grippers on bars MULTI_BARS[j - 1] apart, phase j's robot (links
+            # swapped after every handhold change, so phase 1 uses the swapped-link robot).
+            x_start = br.start_state(bt.MULTI_BARS[j - 1], pj["robot"][0])
             starts = swing_starts(steps[j], 0, seed)
-        sol, _ = best_of(prob, x_start, starts, pj, Tj, opts, f"nominal phase {j}")
-        nominal_u.append(np.asarray(sol.u))
+        sol, _ = best_of(ld.composite_problem(prob, config), x_start, starts, _analytic(pj, prob, config), Tj,
+                         opts, f"nominal phase {j}")
+        phase_starts.append(np.asarray(x_start))
         phase_tasks.append(ld.LearningTask(prob, x_start, pj, tj, Tj, sol.u, gripper_errors(prob), perturb))
-        x_start = br.handhold_transition(sol.x[-1])
+        analytic_miss.append(float(bt.miss_distance(prob, sol, pj)[-1]))
     names = ["swing-up", "swing 1", "swing 2"]
     for j, task in enumerate(phase_tasks):
         t0 = time.perf_counter()
@@ -203,7 +219,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                                    + [runs["mass_2"].solution.x[-1:]]),
         gains=jnp.concatenate([runs[f"mass_{j}"].solution.gains for j in range(3)]))
     xc, xpc, _, chained_cost = ld.execute_on_plant(multi_problem, chain_sol, mx0, true_multi, mdur)
-    joint = solve(comp_multi, mx0, u_ind, ld.with_learners(mparams, per_phase), mdur, opts)
+    multi_opts = ILQROptions(max_iter=s["multi_max_iter"], parallel_line_search=False, tol=1e-5)
+    joint = solve(comp_multi, mx0, u_ind, ld.with_learners(mparams, per_phase), mdur, multi_opts)
     xj, xpj, _, joint_cost = ld.execute_on_plant(multi_problem, joint, mx0, true_multi, mdur)
     data = [runs[f"mass_{j}"].data for j in range(3)]
     z_all = np.concatenate([d["z"] for d in data])
@@ -211,10 +228,12 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     unified = lr.init_state(config)
     for i in range(0, len(z_all), 2000):
         unified = lr.update(unified, z_all[i:i + 2000], y_all[i:i + 2000], config)
-    uni = solve(comp_multi, mx0, u_ind, ld.with_learners(mparams, (unified,) * 3), mdur, opts)
+    uni = solve(comp_multi, mx0, u_ind, ld.with_learners(mparams, (unified,) * 3), mdur, multi_opts)
     xu, xpu, _, uni_cost = ld.execute_on_plant(multi_problem, uni, mx0, true_multi, mdur)
     err = gripper_errors(multi_problem)
     timings["multiphase"] = time.perf_counter() - t0
+    print(f"  R13: learned {float(joint_cost):.3f}, unified {float(uni_cost):.3f}, sum individual "
+          f"{float(sum(individual)):.3f} ({timings['multiphase']:.0f} s)", flush=True)
     multiphase = {"learned_cost": float(joint_cost), "sum_individual_cost": float(sum(individual)),
                   "unified_cost": float(uni_cost), "individual_costs": individual,
                   "sequential_chained_cost": float(chained_cost),
@@ -222,7 +241,9 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                   "unified_miss_m": np.asarray(err(xu, xpu, mparams)),
                   "chained_miss_m": np.asarray(err(xc, xpc, mparams)),
                   "learned_plan_cost": float(joint.cost), "unified_plan_cost": float(uni.cost),
-                  "unified_fields": unified.n_fields}
+                  "unified_fields": unified.n_fields, "learned_iterations": int(joint.iterations),
+                  "unified_iterations": int(uni.iterations), "learned_status": int(joint.status),
+                  "unified_status": int(uni.status)}
 
     kappa = _summary(runs["kappa"], "first swing, kappa_s 650")
     bounds = {k: _summary(runs[k], f"first swing, m1 {k}") for k in ("minus_0.2kg", "plus_0.3kg")}
@@ -230,7 +251,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         et = runs[k].episodes_to_target
         bounds[k]["episodes_to_target"] = 0 if runs[k].before["error_max"] < ld_opts.eps_T else et
     result = {
-        "mass": {"phases": [_summary(runs[f"mass_{j}"], names[j]) for j in range(3)],
+        "mass": {"phases": [dict(_summary(runs[f"mass_{j}"], names[j]), analytic_model_miss_m=analytic_miss[j],
+                                 start_state=phase_starts[j]) for j in range(3)],
                  "multiphase": multiphase},
         "kappa": kappa,
         "bounds": bounds,

@@ -145,7 +145,9 @@ class ILQGLDOptions:
         stride: train on every stride-th visited sample of the pre-training rollouts
             (episode rollouts are used in full).
         ilqr: options of the planning solves (static; the same in every episode, so no
-            recompiles).
+            recompiles). The default uses the sequential line search: the parallel one
+            vmaps the rollout over all step sizes, i.e. evaluates the learner's prediction 8
+            times per step, which made every composite solve ~40x slower.
         seed: seed of the pre-training targets and noise.
     """
 
@@ -157,7 +159,7 @@ class ILQGLDOptions:
     noise_scale: tuple = (0.15, 0.1)
     noise_knots: int = 10
     stride: int = 2
-    ilqr: ILQROptions = ILQROptions(max_iter=100)
+    ilqr: ILQROptions = ILQROptions(max_iter=100, parallel_line_search=False, tol=1e-5)
     seed: int = 0
 
 
@@ -276,8 +278,29 @@ def smooth_noise(rng: np.random.Generator, num_steps: int, knots: int, scale) ->
     return np.stack([np.interp(t, grid, vals[:, i]) for i in range(scale.size)], axis=1)
 
 
-def oracle_solution(task: LearningTask, options: ILQROptions) -> Solution:
-    """The true plant's optimum (warm started from the analytic plan): the nMSE test set."""
+def empty_learners(problem: HybridProblem, config: lr.LocalRegressionConfig) -> tuple:
+    """One empty learner state per phase: the composite model then equals the analytic one
+    exactly (the prediction is 0 where no field is active)."""
+    empty = lr.init_state(config)
+    return tuple(empty for _ in range(problem.num_phases))
+
+
+def analytic_solve(problem: HybridProblem, config: lr.LocalRegressionConfig, x0, u_init, params, durations,
+                   options: ILQROptions) -> Solution:
+    """iLQR on the analytic model of ``problem`` (with parameters ``params``), solved with the
+    composite problem and empty learners: the same compiled program as the iLQG-LD plans, so
+    the analytic problem's solver never needs compiling (saves one solver compile per problem)."""
+    return solve(composite_problem(problem, config), jnp.asarray(x0), u_init,
+                 with_learners(params, empty_learners(problem, config)), durations, options)
+
+
+def oracle_solution(task: LearningTask, options: ILQROptions,
+                    config: Optional[lr.LocalRegressionConfig] = None) -> Solution:
+    """The true plant's optimum (warm started from the analytic plan): the nMSE test set.
+    With ``config``, solved through :func:`analytic_solve` (shares the composite program)."""
+    if config is not None:
+        return analytic_solve(task.problem, config, task.x0, task.u_init, task.true_params, task.durations,
+                              options)
     return solve(task.problem, task.x0, task.u_init, task.true_params, task.durations, options)
 
 
@@ -312,7 +335,7 @@ def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDO
     data = _Data()
 
     if oracle is None:
-        oracle = oracle_solution(task, options.ilqr)
+        oracle = oracle_solution(task, options.ilqr, config)
     test = tuple(np.asarray(a) for a in _samples(problem, oracle.x, oracle.u, task.params, task.true_params))
 
     # Before learning: the current model's plan (analytic if the learners are empty) on the true plant.
