@@ -21,7 +21,7 @@ from vsa_jax.learning import local_regression as lr
 
 TINY = {"swing_steps": 40, "multi_steps": [120, 40, 40], "max_iter": 30, "max_episodes": 2,
         "pretrain_targets": 1, "pretrain_sequences": 2, "pump_amplitudes": [1.0], "pump_phases": [0.0],
-        "max_fields": 16, "multi_max_iter": 10, "seed": 0}
+        "max_fields": 16, "multi_max_iter": 10, "multi_episodes": 1, "seed": 0}
 CONFIG = ld.default_config(TINY["max_fields"])
 # The experiment's solver options (learning.run), so the fixture's programs are reused there.
 OPTS = ilqr.ILQROptions(max_iter=TINY["max_iter"], parallel_line_search=False, tol=1e-5)

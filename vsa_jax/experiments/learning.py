@@ -6,8 +6,13 @@
   miss is below eps_T = 0.04 m again.
 - R12: link-1 mass / inertia / COM of the true plant per Table 6.1 (m1 = 1.240 kg,
   I1 = 0.0278 kg m^2, lc1 = 0.350 m): each phase of the multi-phase task (swing-up to 0.40,
-  swings to 0.42 and 0.46 m) learned separately, each from the analytic plan's start state
-  of that phase.
+  swings to 0.42 and 0.46 m) learned separately, each from a well-defined start: the
+  swing-up hanging still (x = 0); swing 1 (to 0.42 m) from the start posture on bars 0.40 m
+  apart at rest, ``start_state(0.40, robot of phase 1)`` (the swapped-link robot); swing 2
+  (to 0.46 m) from ``start_state(0.42, robot of phase 2)``. (Chaining the phases, i.e.
+  starting a swing from the previous plan's end state through the handhold map, gave a
+  posture not on a bar and bad analytic plans.) The analytic plan's miss on the analytic
+  model is reported (``analytic_model_miss_m``).
 - R13: the multi-phase task re-optimised jointly with the learned per-phase models, and
   with one unified model trained on all phases' data; costs (4.46) evaluated on the true
   plant (the feedback law executed there) vs the sum of the individually learned phase
@@ -28,6 +33,13 @@ Method and assumptions
 - The mass bounds (R15) change only m1 (I1, lc1 nominal); the thesis states only masses.
 - Pre-training variants: the bar distance(s) jittered by N(0, 0.02^2) m; command noise
   std (0.15, 0.1) rad on smooth 10-knot profiles; every 2nd visited sample is used.
+- R13 joint re-optimisation = iLQG-LD episodes (Algorithm 3 without pre-training) on the
+  whole multi-phase problem with the composite model, warm started from the concatenated
+  individually learned plans, the per-phase learners (or the unified one, trained on all
+  phases' data) continuing to learn from the executed multi-phase trajectories; at most
+  ``multi_episodes`` episodes, the same stop rule. The reported costs are those of the
+  last episode's feedback law executed on the true plant (before the joint episodes:
+  ``*_before_joint_episodes``). The true plant's multi-phase optimum is ``oracle_cost``.
 - "Sum of the individual phase solutions" (R13) = sum over phases of each individually
   learned phase plan's cost on the true plant (its own phase cost incl. w_T T1 for the
   swing-up), each executed from its own start state. The sequential execution of those
@@ -105,10 +117,10 @@ def _settings(quick: bool, seed: int) -> dict:
     if quick:
         return {"swing_steps": 100, "multi_steps": [200, 100, 100], "max_iter": 60, "max_episodes": 3,
                 "pretrain_targets": 2, "pretrain_sequences": 3, "pump_amplitudes": [1.0],
-                "pump_phases": [0.0], "max_fields": 64, "multi_max_iter": 30, "seed": seed}
+                "pump_phases": [0.0], "max_fields": 64, "multi_max_iter": 30, "multi_episodes": 2, "seed": seed}
     return {"swing_steps": 400, "multi_steps": [1000, 400, 400], "max_iter": 150, "max_episodes": 10,
             "pretrain_targets": 7, "pretrain_sequences": 10, "pump_amplitudes": [0.5, 1.0],
-            "pump_phases": [0.0, np.pi], "max_fields": 64, "multi_max_iter": 60, "seed": seed}
+            "pump_phases": [0.0, np.pi], "max_fields": 64, "multi_max_iter": 100, "multi_episodes": 6, "seed": seed}
 
 
 def _summary(res: ld.LearningResult, name: str) -> dict:
@@ -208,7 +220,6 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     # --- R13: joint re-optimisation with the learned models ---------------------------
     t0 = time.perf_counter()
     mdur = jnp.asarray(MULTI_DURATIONS)
-    comp_multi = ld.composite_problem(multi_problem, config)
     per_phase = tuple(runs[f"mass_{j}"].learner for j in range(3))
     u_ind = jnp.concatenate([runs[f"mass_{j}"].solution.u for j in range(3)])
     individual = [(runs[f"mass_{j}"].episodes[-1] if runs[f"mass_{j}"].episodes
@@ -220,16 +231,29 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         gains=jnp.concatenate([runs[f"mass_{j}"].solution.gains for j in range(3)]))
     xc, xpc, _, chained_cost = ld.execute_on_plant(multi_problem, chain_sol, mx0, true_multi, mdur)
     multi_opts = ILQROptions(max_iter=s["multi_max_iter"], parallel_line_search=False, tol=1e-5)
-    joint = solve(comp_multi, mx0, u_ind, ld.with_learners(mparams, per_phase), mdur, multi_opts)
-    xj, xpj, _, joint_cost = ld.execute_on_plant(multi_problem, joint, mx0, true_multi, mdur)
+    # Joint re-optimisation: iLQG-LD episodes on the whole multi-phase task (no pre-training),
+    # warm started from the concatenated individual plans, the learners continuing from the
+    # per-phase ones (or the unified one) and training on the multi-phase task's own data:
+    # the joint plan visits states the single-phase runs never saw (e.g. the swings start
+    # moving, after the swing-up's end), so the models must follow it there.
+    multi_task = ld.LearningTask(multi_problem, mx0, mparams, true_multi, mdur, u_ind,
+                                 gripper_errors(multi_problem), None)
+    multi_ld = ld.ILQGLDOptions(max_episodes=s["multi_episodes"], pretrain_targets=0, ilqr=multi_opts,
+                                eps_T=ld_opts.eps_T, settle_rtol=ld_opts.settle_rtol, seed=seed)
+    oracle_multi = ld.oracle_solution(multi_task, multi_opts, config)
+    joint_res = ld.learn(multi_task, config, multi_ld, learners=per_phase, oracle=oracle_multi, progress=bar)
     data = [runs[f"mass_{j}"].data for j in range(3)]
     z_all = np.concatenate([d["z"] for d in data])
     y_all = np.concatenate([d["y"] for d in data])
     unified = lr.init_state(config)
     for i in range(0, len(z_all), 2000):
         unified = lr.update(unified, z_all[i:i + 2000], y_all[i:i + 2000], config)
-    uni = solve(comp_multi, mx0, u_ind, ld.with_learners(mparams, (unified,) * 3), mdur, multi_opts)
-    xu, xpu, _, uni_cost = ld.execute_on_plant(multi_problem, uni, mx0, true_multi, mdur)
+    uni_res = ld.learn(multi_task, config, multi_ld, learners=(unified,) * 3, shared=True, oracle=oracle_multi,
+                       progress=bar)
+    joint, uni = joint_res.solution, uni_res.solution
+    xj, xu = (jnp.asarray(r.executed[-1][0]) for r in (joint_res, uni_res))
+    last = lambda r: r.episodes[-1] if r.episodes else r.before  # noqa: E731
+    joint_cost, uni_cost = last(joint_res)["true_cost"], last(uni_res)["true_cost"]
     err = gripper_errors(multi_problem)
     timings["multiphase"] = time.perf_counter() - t0
     print(f"  R13: learned {float(joint_cost):.3f}, unified {float(uni_cost):.3f}, sum individual "
@@ -237,9 +261,13 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     multiphase = {"learned_cost": float(joint_cost), "sum_individual_cost": float(sum(individual)),
                   "unified_cost": float(uni_cost), "individual_costs": individual,
                   "sequential_chained_cost": float(chained_cost),
-                  "learned_miss_m": np.asarray(err(xj, xpj, mparams)),
-                  "unified_miss_m": np.asarray(err(xu, xpu, mparams)),
+                  "learned_miss_m": last(joint_res)["error"], "unified_miss_m": last(uni_res)["error"],
                   "chained_miss_m": np.asarray(err(xc, xpc, mparams)),
+                  "learned_before_joint_episodes": {k: joint_res.before[k] for k in ("true_cost", "error")},
+                  "unified_before_joint_episodes": {k: uni_res.before[k] for k in ("true_cost", "error")},
+                  "learned_episodes": len(joint_res.episodes), "unified_episodes": len(uni_res.episodes),
+                  "learned_nmse_final": last(joint_res)["nmse_mean"], "unified_nmse_final": last(uni_res)["nmse_mean"],
+                  "oracle_cost": float(oracle_multi.cost),
                   "learned_plan_cost": float(joint.cost), "unified_plan_cost": float(uni.cost),
                   "unified_fields": unified.n_fields, "learned_iterations": int(joint.iterations),
                   "unified_iterations": int(uni.iterations), "learned_status": int(joint.status),
