@@ -1,13 +1,15 @@
 """The learner benchmark of bench_learner.py on brachiation data (10 inputs, 2 outputs).
 
 Data: swings of the brachiating robot from d_L = 0.42 m to bars d_R in {0.40, 0.43, 0.46, 0.49,
-0.52} m, N = 500 steps over T = 0.806 s. For each bar the analytic model's iLQR plan is executed
+0.52} m, N = 500 steps over T = 0.806 s. For each bar the analytic model's iLQR plan (100 iterations
+at most, from a u1 ramp) is executed
 closed loop, u_bar + noise + L (x - x_bar), on the "true" plant (link 1 of Table 6.1:
 m1 = 1.240 kg, I1 = 0.0278 kg m^2, lc1 = 0.350 m) with smooth command noise (10 knots,
 std 0.15 / 0.1 rad); inputs z = [q, q', qm, qm', u], targets the exact acceleration error
-q''_true - q''_model (``ilqg_ld.acceleration_error``). 25 noisy trajectories per bar are the
-training stream (125 x 500 = 62,500 samples, trajectories shuffled with a fixed seed), 2 more per
-bar the test set (5,000 samples). The learner streams one trajectory (500 samples) per update;
+q''_true - q''_model (``ilqg_ld.acceleration_error``). 20 noisy trajectories per bar are the
+training stream (100 x 500 = 50,000 samples = the last checkpoint, trajectories shuffled with a
+fixed seed), 2 more per bar the test set (5,000 samples). Throughputs are the best of
+``--repeats`` (default 2) passes; the whole benchmark takes a few minutes on 2 cores. The learner streams one trajectory (500 samples) per update;
 checkpoints, timing and the printed table are those of bench_learner.py (nMSE = mean over
 outputs of mean((y - y_hat)^2) / var(y) on the test set). There is no LWPR reference on this
 data; the LWPR column of bench_learner.py refers to its synthetic data set.
@@ -43,7 +45,7 @@ from vsa_jax.learning import local_regression as lr  # noqa: E402
 
 N = 500
 BARS = (0.40, 0.43, 0.46, 0.49, 0.52)
-TRAIN_PER_BAR, TEST_PER_BAR = 25, 2
+TRAIN_PER_BAR, TEST_PER_BAR = 20, 2
 CHECKPOINTS = (1_000, 5_000, 10_000, 20_000, 50_000)
 QUICK_CHECKPOINTS = (1_000, 5_000, 10_000)
 
@@ -57,7 +59,7 @@ def collect(seed=0, train_per_bar=TRAIN_PER_BAR):
     train, test = [], []
     u_init = np.zeros((N, 2))
     u_init[:, 0] = np.linspace(-np.pi / 2, np.pi / 2, N)
-    opts = ILQROptions(max_iter=150)
+    opts = ILQROptions(max_iter=100)
     for d in BARS:
         params = bt.task_params((d,))
         true_params = dict(params, robot=bt.robots_for_phases(1, true_robot))
@@ -102,11 +104,11 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/bench_learner_brachiation.json")
     parser.add_argument("--quick", action="store_true", help="10k samples, one pass")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args(argv)
     checkpoints = QUICK_CHECKPOINTS if args.quick else CHECKPOINTS
     repeats = 1 if args.quick else args.repeats
-    t0 = time.perf_counter()
+    t_start = t0 = time.perf_counter()
     train, z_test, y_test = collect(train_per_bar=5 if args.quick else TRAIN_PER_BAR)
     collect_s = time.perf_counter() - t0
     batches = [tuple(jax.device_put(a) for a in b) for b in train][: checkpoints[-1] // N]
@@ -144,8 +146,9 @@ def main(argv=None):
                   rows=rows, compile_s=dict(update_s=compile_update_s, predict_jac_s=compile_pj_s),
                   collect_s=collect_s, machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
                                                     jax=jax.__version__))
+    result["wall_time_s"] = time.perf_counter() - t_start
     out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {out}")
+    print(f"wrote {out} ({result['wall_time_s']:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from finite_differences import central_jacobian
 
 import vsa_jax.ilqr as ilqr
 from vsa_jax.experiments import brachiation_tasks as bt
@@ -59,8 +58,13 @@ def test_composite_jacobian_matches_finite_differences(swing_run):
     params = ld.with_learners(task.params, (res.learner,))
     f = lambda xu: comp.phases[0].dynamics(xu[:8], xu[8:], params)  # noqa: E731
     xu = jnp.concatenate([res.solution.x[10], res.solution.u[10]])
-    jac = jax.jit(jax.jacfwd(f))(xu)
-    fd = central_jacobian(f, 0, xu)
+    h = 1e-6
+    steps = h * jnp.eye(10)
+    # One compiled program for the autodiff Jacobian and the central differences (the
+    # composite model's compile dominates this test).
+    jac, f_plus, f_minus = jax.jit(lambda xu: (jax.jacfwd(f)(xu), jax.vmap(f)(xu + steps),
+                                               jax.vmap(f)(xu - steps)))(xu)
+    fd = np.asarray((f_plus - f_minus) / (2 * h)).T
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-6)
     # The residual really enters: the composite differs from the analytic model.
     analytic = task.problem.phases[0].dynamics(xu[:8], xu[8:], task.params)
@@ -73,7 +77,9 @@ def test_replanning_after_update_does_not_recompile(swing_run):
     comp = ld.composite_problem(task.problem, CONFIG)
     assert ld.composite_problem(task.problem, CONFIG) is comp
     size = ilqr._solve_jit._cache_size()
-    z, y = res.data["z"][:200], res.data["y"][:200]
+    # A batch of the training batches' size (no new compile of the learner update either).
+    n = task.problem.num_steps
+    z, y = res.data["z"][:n], res.data["y"][:n]
     learner = lr.update(res.learner, z + 0.01, y, CONFIG)
     sol = ilqr.solve(comp, task.x0, res.solution.u, ld.with_learners(task.params, (learner,)),
                      task.durations, OPTS)

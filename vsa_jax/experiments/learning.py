@@ -27,9 +27,17 @@ Method and assumptions
   phases use N = (1000, 400, 400) (swing-up dt ~ 5.3 ms, cheaper than R7's 2000 steps;
   the swings share the single swing's compiled problem).
 - Analytic plans: the single swing from zeros / a u1 ramp (``swing.swing_starts``, best
-  kept); the multi-phase plan phase by phase (sequential): the swing-up from u1 pumping
-  at the hanging robot's natural frequency (``multiphase.pumping_starts``, best kept),
-  each swing from the transition of the previous phase's end state.
+  kept); the R12 phases each on its own: the swing-up from u1 pumping at the hanging
+  robot's natural frequency (``multiphase.pumping_starts``, best kept), each swing from
+  zeros / a u1 ramp from its start posture on the bars (above). All plans (analytic ones
+  included: empty learners make the composite model the analytic one exactly) are
+  composite-problem solves with the sequential line search and tol 1e-5
+  (``ilqg_ld.ILQGLDOptions``): one compiled solver per problem, ~40x faster than the
+  parallel line search through the learner.
+- R13 caveat: the individual swings start at rest on the bars, the joint task's swings
+  start from the swing-up's end, so the "sum of individual" is a from-rest reference and
+  can be lower than the true plant's joint optimum at the fixed durations
+  (``oracle_cost``).
 - The mass bounds (R15) change only m1 (I1, lc1 nominal); the thesis states only masses.
 - Pre-training variants: the bar distance(s) jittered by N(0, 0.02^2) m; command noise
   std (0.15, 0.1) rad on smooth 10-knot profiles; every 2nd visited sample is used.
