@@ -11,6 +11,7 @@ throughput for B = 1, 8, 32, 128, and whether a new target or mass recompiled an
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import time
 from pathlib import Path
@@ -65,15 +66,24 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     fw_ms = 1e3 * _median_time(lambda: _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost,
                                                     params, durations, options), reps)
 
+    # A vmapped while loop runs to its slowest member, so the batch gets a shared iteration
+    # budget (see multistart's docstring): twice what the single solve needed, capped at 200
+    # so that slow problems (the bounded acrobot needs ~600) finish; throughput is also
+    # reported per member iteration.
+    batch_options = dataclasses.replace(options, max_iter=min(max(2 * iterations, 20), 200))
     batch = []
     for B in batch_sizes:
         us = random_initial_controls(seed, B, problem, centre=np.asarray(u0), amplitude=batch_amplitude)
-        solve_batch(problem, x0, us, params, durations, options)  # compile and warm up
+        res = solve_batch(problem, x0, us, params, durations, batch_options)  # compile, warm up
         before_b = _batched_solve_jit._cache_size()
-        t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, options).solutions,
-                         max(1, min(3, repeats)))
+        t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, batch_options).solutions,
+                         1 if B >= 32 else max(1, min(3, repeats)))
         assert _batched_solve_jit._cache_size() == before_b
-        batch.append({"B": B, "solves_per_s": B / t, "seconds": t})
+        ran = int(np.max(np.asarray(res.solutions.iterations)))
+        batch.append({"B": B, "solves_per_s": B / t, "seconds": t, "max_iter": batch_options.max_iter,
+                      "member_iterations_per_s": B * ran / t, "iterations_run": ran,
+                      "best_cost": float(res.best.cost) if res.best is not None else None,
+                      "converged": int(np.sum(np.asarray(res.solutions.status) == 1))})
     return {
         "name": name, "N": problem.num_steps, "bounded": bounded, "cost": float(sol.cost),
         "status": ilqr.status_name(sol.status), "compile_s": compile_s, "solve_s": solve_s,
@@ -118,7 +128,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                       jnp.array([5.259, 0.774, 0.802]), ILQROptions(max_iter=300), True))
     results = []
     for name, prob, x0, u0, prm, new, T, opts, bounded in progress(cases, "speed", enabled=True):
-        bs = batches if name != "multiphase" else tuple(b for b in batches if b <= 32)
+        bs = batches if name != "multiphase" else tuple(b for b in batches if b <= 8)
         row = time_problem(name, prob, x0, u0, prm, T, opts, bounded=bounded, repeats=repeats,
                            batch_sizes=bs, seed=seed)
         row["recompiled_on_new_target"] = _no_recompile_check(prob, x0, u0, prm, new, jnp.atleast_1d(
