@@ -25,6 +25,7 @@ from ..ilqr import ILQROptions, solve
 from ..models import acrobot
 from ..multistart import _batched_solve_jit, random_initial_controls, solve_batch
 from . import brachiation_tasks as bt
+from . import multiphase
 from .common import comparison_table, progress, write_json
 
 
@@ -124,8 +125,13 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         steps = (2000, 300, 300)
         prob, x0, prm = bt.multiphase_task(steps)
         new = dict(prm, target=prm["target"].at[2, 0].set(0.45))
-        cases.append(("multiphase", prob, x0, jnp.zeros((sum(steps), 2)), prm, new,
-                      jnp.array([5.259, 0.774, 0.802]), ILQROptions(max_iter=300), True))
+        # Hanging still with u = 0 is a stationary point (no pre-tension: the elbow transmits
+        # no torque to first order), so start the swing-up from one pumping sequence.
+        omega = multiphase.natural_frequency(prm["robot"][0])
+        _, pump = multiphase.pumping_starts(steps[0], 5.259, omega, [1.0], [0.0])[0]
+        u0 = jnp.concatenate([jnp.asarray(pump), jnp.zeros((steps[1] + steps[2], 2))])
+        cases.append(("multiphase", prob, x0, u0, prm, new, jnp.array([5.259, 0.774, 0.802]),
+                      ILQROptions(max_iter=300), True))
     results = []
     for name, prob, x0, u0, prm, new, T, opts, bounded in progress(cases, "speed", enabled=True):
         bs = batches if name != "multiphase" else tuple(b for b in batches if b <= 8)
