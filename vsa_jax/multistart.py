@@ -159,3 +159,12 @@ def random_initial_controls(seed: int, batch: int, problem: HybridProblem, *, ce
     if include_centre:
         u[0] = np.clip(centre, lo, hi)
     return u
+
+
+def smooth_noise(rng: np.random.Generator, num_steps: int, knots: int, scale) -> np.ndarray:
+    """Random command perturbation (num_steps, m): Gaussian knots, linearly interpolated."""
+    scale = np.atleast_1d(np.asarray(scale, float))
+    grid = np.linspace(0.0, 1.0, knots)
+    t = np.linspace(0.0, 1.0, num_steps)
+    vals = rng.normal(size=(knots, scale.size)) * scale
+    return np.stack([np.interp(t, grid, vals[:, i]) for i in range(scale.size)], axis=1)

@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..ilqr import ILQROptions, Solution, closed_loop_rollout, solve
+from ..multistart import smooth_noise
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
 from ..timing import TimingOptions, optimise_durations
@@ -68,15 +69,6 @@ def swing_problem(num_steps: int, hold_u2: bool = False):
     """The single-swing problem, built once per structure: the solver compiles per problem
     object, and targets, T, x0 and c are traced, so every experiment shares this one."""
     return bt.single_swing(num_steps, hold_u2=hold_u2)[0]
-
-
-def smooth_noise(rng: np.random.Generator, num_steps: int, knots: int, scale) -> np.ndarray:
-    """Random command perturbation (num_steps, m): Gaussian knots, linearly interpolated."""
-    scale = np.atleast_1d(np.asarray(scale, float))
-    grid = np.linspace(0.0, 1.0, knots)
-    t = np.linspace(0.0, 1.0, num_steps)
-    vals = rng.normal(size=(knots, scale.size)) * scale
-    return np.stack([np.interp(t, grid, vals[:, i]) for i in range(scale.size)], axis=1)
 
 
 def swing_starts(num_steps: int, num_random: int, seed: int) -> list[tuple[str, np.ndarray]]:

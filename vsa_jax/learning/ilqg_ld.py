@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..ilqr import ILQROptions, Solution, closed_loop_rollout, solve
+from ..multistart import smooth_noise
 from ..problem import HybridProblem
 from . import local_regression as lr
 
@@ -267,15 +268,6 @@ def _unique(learners):
             seen.add(id(s))
             out.append(s)
     return out
-
-
-def smooth_noise(rng: np.random.Generator, num_steps: int, knots: int, scale) -> np.ndarray:
-    """Random command perturbation (num_steps, m): Gaussian knots, linearly interpolated."""
-    scale = np.atleast_1d(np.asarray(scale, float))
-    grid = np.linspace(0.0, 1.0, knots)
-    t = np.linspace(0.0, 1.0, num_steps)
-    vals = rng.normal(size=(knots, scale.size)) * scale
-    return np.stack([np.interp(t, grid, vals[:, i]) for i in range(scale.size)], axis=1)
 
 
 def empty_learners(problem: HybridProblem, config: lr.LocalRegressionConfig) -> tuple:
