@@ -86,6 +86,7 @@ def stream(config, z_batches, y_batches, x_test, y_test, checkpoints):
                 samples=seen,
                 fields=state.n_fields,
                 nmse=nmse(y_test, y_hat),
+                nmse_per_output=(np.mean((y_test - y_hat) ** 2, axis=0) / np.var(y_test, axis=0)).tolist(),
                 update_per_s=(seen - segment_start) / update_s,
                 predict_jac_per_s=x_test.shape[0] / predict_jac_s,
             )

@@ -34,7 +34,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from bench_learner import best_time, nmse  # noqa: E402
+from bench_learner import stream  # noqa: E402
 
 import vsa_jax  # noqa: E402, F401
 from vsa_jax.experiments import brachiation_tasks as bt  # noqa: E402
@@ -77,29 +77,6 @@ def collect(seed=0, train_per_bar=TRAIN_PER_BAR):
     return train, z_test, y_test
 
 
-def stream(config, batches, x_test, y_test, checkpoints):
-    state = jax.block_until_ready(lr.init_state(config))
-    rows, seen, segment_start = [], 0, 0
-    for z, y in batches:
-        if seen == segment_start:
-            t0 = time.perf_counter()
-        state = lr.update(state, z, y, config, donate=True)
-        seen += z.shape[0]
-        if seen not in checkpoints:
-            continue
-        jax.block_until_ready(state)
-        update_s = time.perf_counter() - t0
-        y_hat = np.asarray(lr.predict(state, x_test, config))
-        pj_s = best_time(lambda: lr.predict_with_jacobian(state, x_test, config))
-        e = np.mean((y_test - y_hat) ** 2, axis=0) / np.var(y_test, axis=0)
-        rows.append(dict(samples=seen, fields=state.n_fields, nmse=nmse(y_test, y_hat), nmse_per_output=e.tolist(),
-                         update_per_s=(seen - segment_start) / update_s,
-                         predict_jac_per_s=x_test.shape[0] / pj_s))
-        print(f"  {seen:>6} samples: nMSE {rows[-1]['nmse']:.2e}, {rows[-1]['fields']} fields", file=sys.stderr)
-        segment_start = seen
-    return state, rows
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/bench_learner_brachiation.json")
@@ -122,7 +99,8 @@ def main(argv=None):
     jax.block_until_ready(lr.predict(warm, z_test, config))
     rows = None
     for _ in range(repeats):
-        state, run_rows = stream(config, batches, z_test, y_test, checkpoints)
+        state, run_rows = stream(config, [z for z, _ in batches], [y for _, y in batches], z_test, y_test,
+                                 checkpoints)
         if rows is None:
             rows = run_rows
             continue
