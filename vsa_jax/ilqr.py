@@ -326,6 +326,8 @@ class BackwardResult(NamedTuple):
     dV1: jax.Array  # sum_k l' g            (expected change is alpha dV1 + alpha^2 dV2)
     dV2: jax.Array  # sum_k 1/2 l' H l
     ok: jax.Array  # all gains finite
+    S0: jax.Array  # (n, n) value Hessian at step 0 (after the recursion)
+    s0: jax.Array  # (n,)   value gradient at step 0
 
 
 def _control_step(H, g, G, lo, hi, l_warm, beta, bounds: BoundsMode, qp_iterations: int):
@@ -405,7 +407,7 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, beta,
     L = out[:, m:m + m * n].reshape(N, m, n)
     dV1, dV2 = jnp.sum(out[:, -2]), jnp.sum(out[:, -1])
     ok = jnp.all(jnp.isfinite(l)) & jnp.all(jnp.isfinite(L))
-    return BackwardResult(l, L, dV1, dV2, ok)
+    return BackwardResult(l, L, dV1, dV2, ok, S, s)
 
 
 # --------------------------------------------------------------------------------------
