@@ -338,7 +338,7 @@ ax.legend()
 ax.grid(alpha=0.3)
 '''),
     ("md", """The same runs with the thesis' settings, tables and figures:
-`vsa-bench run swing` and `vsa-bench run multiphase` (see the README)."""),
+`vsa-bench swing` and `vsa-bench multiphase` (see the README)."""),
 ]
 
 # --------------------------------------------------------------------------------------
@@ -370,8 +370,8 @@ print("lift-off state x0 =", np.round(np.asarray(x0), 3))
 print("initial guess: durations", hx.DURATIONS_GUESS, "s, u =", hx.U_GUESS)
 '''),
     ("md", """In the full run Algorithm 2 optimises both phase durations (flight T1 and stance
-T_f - T1; thesis: T1 = 0.410 s, T_f = 0.490 s, J = 1.624 — our cost weights differ, see the
-module docstring). In quick mode the durations stay at the guess and iLQR runs a few
+T_f - T1; thesis: T1 = 0.410 s, T_f = 0.490 s, J = 1.624; ours with the documented weights:
+0.409 s, 0.499 s, 1.69). In quick mode the durations stay at the guess and iLQR runs a few
 iterations."""),
     ("code", r'''
 if QUICK:
@@ -406,12 +406,18 @@ fig.tight_layout()
 '''),
     ("md", """## The plan as a controller on the event-based simulator
 
-`hx.joint_controller` packs the plan's flight and stance parts; the policy picks the part of the
-simulator's current contact mode and the step from the time since the last event. The second run
+The plan's own iLQR gains are those of one cycle with *time-based* switching. The robot repeats
+the cycle and switches on *events*, so `hx.cycle_gains` recomputes the gains as the fixed point of
+the backward pass around the repeated cycle, with the saltation matrices of touch-down and
+lift-off (`vsa_jax.orbit.periodic_gains`). `hx.controller` packs the plan's flight and stance
+parts with these gains; the policy picks the part of the simulator's current contact mode and
+the step from the time since the last event. The second run
 gets the two pushes of the thesis' robustness test (150 N forward at 1 s, 250 N backward at 2 s,
 50 ms each). Both runs share one compiled simulator (same length, same push array shape)."""),
     ("code", r'''
-ctrl = hx.joint_controller(problems.joint, plan)
+gains = hx.cycle_gains(problems, plan, params)
+print(f"periodic gains: {int(gains.cycles)} backward passes, converged: {bool(gains.converged)}")
+ctrl = hx.controller(problems.joint, plan, gains.gains)
 t_run = 2.5 if QUICK else hx.simulation_time(20, d.sum())
 no_push = tuple((t0, dur, 0.0) for t0, dur, _ in hp.SPEC_PUSHES)  # same shape: no recompile
 sims = {"undisturbed": hx.run_controller(ctrl, x0, robot, t_run, push=no_push),
@@ -449,7 +455,7 @@ ax.set_aspect("equal")
 ax.set_title("pushed run every 40 ms (leg blue in flight, green in stance)");
 '''),
     ("md", """The full experiment (joint vs individually optimised phases, 100 hops, pushes):
-`vsa-bench run hopper`."""),
+`vsa-bench hopper`."""),
 ]
 
 # --------------------------------------------------------------------------------------
@@ -554,7 +560,7 @@ x_true, x_pre_true, _, cost_true = ld.execute_on_plant(problem, replan, x0, true
 print(f"re-planned with the learned model: plan cost {float(replan.cost):.3f}, true-plant cost "
       f"{float(cost_true):.3f}, miss {float(gripper_errors(problem)(x_true, x_pre_true, params)[-1]) * 100:.2f} cm")
 '''),
-    ("md", "The full experiments (R12-R15): `vsa-bench run learning`."),
+    ("md", "The full experiments (R12-R15): `vsa-bench learning`."),
 ]
 
 # --------------------------------------------------------------------------------------

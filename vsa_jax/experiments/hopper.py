@@ -11,17 +11,33 @@ durations (flight T1 and stance T_f - T1) are optimised by Algorithm 2.
   duration optimisation. Its cost is the sum of the two phases' costs (the same weights).
 - Both plans run as feedback controllers u = u_opt + L (x - x_opt) on the event-based
   simulator (``hopper.simulate``) for up to ``MAX_HOPS`` hops; R11 pushes the joint one.
+  L are the periodic gains of the plan repeated with event switching
+  (:mod:`vsa_jax.orbit`, see Assumptions); the plans' own one-cycle iLQR gains are run
+  as a diagnostic. The closed-loop return map at lift-off is iterated to its fixed
+  point and its multipliers reported (``return_map_multipliers``).
 
 Cost weights (the thesis does not state them; the same for every controller):
 
-    running  u' R u,  R = diag(1e-2, 1e-2, 1e-4, 1e-8)   (hip torque, leg force, hip
-             stiffness, leg stiffness: about 1 N m or 10 N costs as much as 10 N m/rad or
-             1000 N/m, i.e. the stiffness commands are regularised lightly)
+    running  u' R u,  R = diag(1e-2, 1e-2, 1e-3, 1e-7)   (hip torque, leg force, hip
+             stiffness, leg stiffness: 1 N m or 1 N costs as much as 3.2 N m/rad or
+             316 N/m, i.e. the stiffness commands are regularised lightly)
     via      Q1 y_foot(T1^-)^2 + Q2 mu(T1^-)^2,  Q1 = 1e4 /m^2, Q2 = 10 s^2/m^2
     terminal (z(T_f) - z0)' Q_Tf (z(T_f) - z0) + Q_lo min(r'(T_f), 0)^2 on
              z = [y, theta, phi, r, x', y', theta', phi'] (all but the horizontal
              position x and the leg rate r', which the lift-off map zeroes),
              Q_Tf = diag(1e3, 1e3, 1e3, 1e3, 1e2, 1e2, 10, 10), Q_lo = 1e2.
+
+  How R was chosen (once, for all controllers): four settings of the two stiffness
+  weights were run (the previous (1e-4, 1e-8); (1e-3, 1e-7); (1e-2, 1e-6); and R1 =
+  1e-1 with (1e-3, 1e-6)). With (1e-4, 1e-8) the leg stiffness of the stance plan is
+  bang-bang (2000 -> 25000 -> 2000 N/m, on a bound 31 % of the stance, the hip stiffness
+  on its lower bound), J = 0.244, and the periodic-gain controller falls after the
+  -250 N push; with (1e-3, 1e-7) the plan's leg stiffness stays inside its bounds
+  except at the ends (peak 18400 N/m), the cycle timing and cost come out at T1 = 0.409
+  s, T_f = 0.499 s, J = 1.69, and the controller survives both pushes; (1e-2, 1e-6)
+  also survives but pins the hip stiffness at its lower bound throughout (no hip
+  impedance modulation left) and stretches the stance to 0.118 s (J = 9.2); the fourth
+  (quick resolution only) survived too. The middle setting is used.
 
 Assumptions
 -----------
@@ -41,30 +57,22 @@ Assumptions
   optimal gains is zero to round-off; the controller zeroes it explicitly, i.e. x is
   excluded from the feedback (no cycle offset needed).
 - Execution rule of the feedback law (``EXECUTION_RULE``, the same for every controller;
-  :func:`progress_indexed_policy`): the contact mode the simulator is in (the events,
-  not the clock) selects the flight or stance part of the plan. Flight is indexed by
-  its phase progress s = tau / (tau + t_go), tau = time since lift-off, t_go = the
-  ballistic time until the hip falls to the plan's touch-down hip height y_td (from
-  y, y' alone: t_go = (y' + sqrt(y'^2 + 2 g max(y - y_td, 0))) / g), step
-  k = floor(s N_flight): on the plan s equals tau / T1 (the time-indexed law), and a
-  flight that a push makes longer or shorter is stretched to its predicted length
-  instead of running off the end of the plan (the leg-placement part of the plan is
-  applied when the robot is actually about to land). Stance is indexed by its compression
-  phase psi = atan2((r0 - r) / d, -r' / v) (0 at touch-down, pi/2 at the deepest
-  compression, pi at lift-off; d, v the plan's deepest compression and largest |r'|):
-  k = the last plan step whose (monotone) psi is <= the robot's, so the stiffness
-  schedule follows the leg's actual compression, and a long stance holds the last
-  reference and gains until the lift-off event (``STANCE_INDEXING = "time"``: by the
-  time since the actual touch-down instead, clipped). On the plan both equal the
-  time-indexed law up to the step grid. Evidence (finite-difference lift-off return
-  map, 1e-3 perturbations, of the joint plan): the largest Floquet multiplier was 3.9
-  (time-indexed) and 1.1 (this rule) for one plan, 16.4 and 10.6 for a practically
-  identical one (durations within 3e-6 s, cost within 1e-5): the unstable mode is the
-  lift-off vertical speed (d y'_next / d y' = -16) and barely depends on the feedback
-  (most commands of the plan sit on their bounds, so their gains are zero or saturate);
-  the execution rule cannot stabilise such a plan. The plain time-indexed law
-  (:func:`phase_indexed_policy`: both parts by the time since the last event, clipped)
-  is kept as a diagnostic ("push_time_indexed" in the JSON).
+  :func:`phase_indexed_policy`): the contact mode the simulator is in (the events, not
+  the clock) selects the flight or stance part of the plan, and the step is k =
+  floor(tau / dt_part) with tau the time since the last event, clipped to the part (a
+  longer phase holds its last reference and gain until the event).
+- Gains (``GAINS``): the one-cycle iLQR gains are those of *time-based* switching with a
+  cycle that ends at T_f; the robot's switches are events and the cycle repeats. The
+  gains used are the fixed point of the backward pass around the repeated cycle, with
+  the saltation matrices of touch-down and lift-off for the execution rule's clock reset
+  (:func:`vsa_jax.orbit.periodic_gains`; 7-8 backward passes to 1e-10). Evidence (``vsa-bench
+  hopper``): with the one-cycle gains the joint controller falls within 10 hops (no
+  fixed point of the closed-loop return map is found: the iteration falls), with the
+  periodic gains the return map's largest multiplier is about 0.09 and the robot hops on.
+  The earlier sessions' rules that re-indexed flight by a predicted time to touch-down
+  and stance by the leg's compression phase are gone: they are inconsistent with the
+  saltation linearisation and did worse with the periodic gains (the -250 N push: a fall
+  after 6 hops (quick) and 24 hops, against none with this rule).
 - Hops survived = lift-offs before a fall (``hopper.FallLimits`` defaults), at most
   ``MAX_HOPS`` (the run lasts long enough for 20 % more).
 - Recovery after the pushes (R11): no fall, and the mean forward speed over the last
@@ -83,6 +91,7 @@ import numpy as np
 from ..ilqr import ILQROptions
 from ..integrators import rk4
 from ..models import hopper as hp
+from .. import orbit
 from ..problem import HybridProblem, Phase
 from ..timing import TimingOptions, optimise_durations
 from .common import comparison_table, progress, relative_gap, write_json
@@ -93,14 +102,13 @@ THESIS = {
     "push": {"recovered": True},
 }
 
-R_DIAG = (1e-2, 1e-2, 1e-4, 1e-8)
+R_DIAG = (1e-2, 1e-2, 1e-3, 1e-7)
 Q1 = 1e4
 Q2 = 10.0
 Q_TF_DIAG = (1e3, 1e3, 1e3, 1e3, 1e2, 1e2, 10.0, 10.0)
 Q_LO = 1e2
 PERIODIC_INDEX = (1, 2, 3, 4, 5, 6, 7, 8)
 MAX_HOPS = 100
-STANCE_INDEXING = "phase"  # "phase" (compression phase) or "time" (since touch-down)
 QUICK_MAX_HOPS = 10  # quick runs (``--quick``, tests): 6 s simulated, both pushes inside
 
 LIFTOFF_SPEED = 2.0
@@ -267,119 +275,139 @@ def optimise_individual(problems: CycleProblems, params, quick=False, verbose=Tr
 # --------------------------------------------------------------------------------------
 
 
-EXECUTION_RULE = ("flight: plan step floor(N1 tau / (tau + t_go)), tau = time since lift-off, "
-                  "t_go = ballistic time until the hip reaches the plan's touch-down height; "
-                  "stance: the plan step of the leg's compression phase atan2((r0 - r)/d, -r'/v) "
-                  "(last reference and gains held until lift-off); the contact events, not "
-                  "the clock, switch the parts")
+EXECUTION_RULE = ("u = u_opt[k] + L[k] (x - x_opt[k]) with the plan's part of the contact mode the "
+                  "simulator is in (the events, not the clock, switch the parts) and k = floor(tau / dt_part), "
+                  "tau = time since the last event, clipped to the part; L: periodic gains of the "
+                  "event-switched cycle (saltation matrices, clock reset at the events)")
+GAINS = ("periodic: the fixed point of the backward pass around the repeated cycle, saltation "
+         "matrices at touch-down and lift-off (vsa_jax.orbit.periodic_gains)")
 
 
-def controller_params(u_flight, x_flight, L_flight, T1, u_stance, x_stance, L_stance, T2,
-                      y_touchdown=None, g: float = hp.HopperParams().g) -> dict:
-    """policy_params of :func:`progress_indexed_policy` / :func:`phase_indexed_policy`
-    from the two parts of a plan.
+def _touchdown_guard(x, prm):
+    return hp.touchdown_guard(x, prm["robot"])
+
+
+def _liftoff_guard(x, prm):
+    return hp.liftoff_guard(x, prm["robot"])
+
+
+def _liftoff(x, prm):
+    return hp.liftoff(x, prm["robot"])
+
+
+def cycle_gains(problems: CycleProblems, plan, params, options: ILQROptions = ILQROptions()):
+    """Periodic gains of a one-cycle plan (in the joint problem's layout) repeated with
+    event switching: touch-down at foot height 0, lift-off at r = r0 followed by the
+    lift-off map onto the next flight (:func:`vsa_jax.orbit.periodic_gains`, clock reset
+    at each event as in the execution rule)."""
+    return orbit.periodic_gains(problems.joint, plan, params, (_touchdown_guard, _liftoff_guard), _liftoff,
+                                clock_reset=True, options=options)
+
+
+def stitch(flight_sol, stance_sol):
+    """The individual plan (flight, then stance from its touch-down state) in the joint
+    problem's layout: a Solution with u (N, 4), x (N + 1, 10) (post-touch-down state at
+    the first stance step), x_pre (1, 10), gains, durations (T1, T2); cost = their sum."""
+    x_pre = flight_sol.x[-1]
+    return stance_sol._replace(
+        u=jnp.concatenate([flight_sol.u, stance_sol.u]),
+        x=jnp.concatenate([flight_sol.x[:-1], stance_sol.x]),
+        x_pre=x_pre[None],
+        gains=jnp.concatenate([flight_sol.gains, stance_sol.gains]),
+        feedforward=jnp.concatenate([flight_sol.feedforward, stance_sol.feedforward]),
+        durations=jnp.concatenate([flight_sol.durations, stance_sol.durations]),
+        cost=flight_sol.cost + stance_sol.cost)
+
+
+def controller_params(u_flight, x_flight, L_flight, T1, u_stance, x_stance, L_stance, T2) -> dict:
+    """policy_params of :func:`phase_indexed_policy` from the two parts of a plan.
 
     u_*: (N_j, 4) controls, x_*: (N_j, 10) states at the step starts (the stance part
-    starts at the post-touch-down state), L_*: (N_j, 4, 10) gains, T1/T2: durations (s),
-    y_touchdown: the plan's hip height at touch-down (m; default the last flight step
-    start's), g: gravity of the progress prediction. The x column of the gains is zeroed
-    (module Assumptions).
+    starts at the post-touch-down state), L_*: (N_j, 4, 10) gains, T1/T2: durations (s).
+    The x column of the gains is zeroed (module Assumptions).
     """
     def part(u, x, L, T):
         L = jnp.asarray(L).at[:, :, 0].set(0.0)
         u = jnp.asarray(u)
         return {"u": u, "x": jnp.asarray(x), "L": L, "dt": jnp.asarray(T / u.shape[0], float)}
 
-    y_td = jnp.asarray(x_flight)[-1, 1] if y_touchdown is None else y_touchdown
-    stance = part(u_stance, x_stance, L_stance, T2)
-    xs = jnp.asarray(x_stance)
-    scale = (jnp.maximum(jnp.max(hp.HopperParams().r0 - xs[:, 4]), 1e-6),
-             jnp.maximum(jnp.max(jnp.abs(xs[:, 9])), 1e-6))
-    stance["psi_scale"] = jnp.stack(scale)
-    # the plan's compression phase at its step starts, made monotone (a lookup table)
-    stance["psi"] = jax.lax.cummax(jax.vmap(lambda z: stance_phase_angle(z, stance["psi_scale"]))(xs))
-    return {"flight": part(u_flight, x_flight, L_flight, T1),
-            "stance": stance,
-            "y_td": jnp.asarray(y_td, float), "g": jnp.asarray(g, float)}
-
-
-def _part_control_at(part, x, s):
-    """The part's law at step floor(s), clipped to the part."""
-    n = part["u"].shape[0]
-    k = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, n - 1)
-    return part["u"][k] + part["L"][k] @ (x - part["x"][k])
+    return {"flight": part(u_flight, x_flight, L_flight, T1), "stance": part(u_stance, x_stance, L_stance, T2)}
 
 
 def _part_control(part, x, tau):
-    return _part_control_at(part, x, tau / part["dt"])
-
-
-def flight_time_to_go(x, y_td, g):
-    """Ballistic time (s) until the hip height y falls to y_td: (y' + sqrt(y'^2 + 2 g
-    max(y - y_td, 0))) / g (0 once below and falling)."""
-    y, yd = x[1], x[6]
-    return jnp.maximum(yd + jnp.sqrt(yd**2 + 2.0 * g * jnp.maximum(y - y_td, 0.0)), 0.0) / g
-
-
-def flight_progress(x, tau, policy_params):
-    """Phase progress s = tau / (tau + t_go) in [0, 1] of the flight (module Assumptions)."""
-    t_go = flight_time_to_go(x, policy_params["y_td"], policy_params["g"])
-    return jnp.clip(tau / jnp.maximum(tau + t_go, 1e-9), 0.0, 1.0)
-
-
-def stance_phase_angle(x, scale, r0: float = hp.HopperParams().r0):
-    """Compression phase psi = atan2((r0 - r) / d, -r' / v) of the stance leg: 0 at
-    touch-down (r = r0, r' < 0), pi/2 at the deepest compression, pi at lift-off;
-    scale = (d, v): the plan's deepest compression and largest |r'|."""
-    return jnp.arctan2((r0 - x[4]) / scale[0], -x[9] / scale[1])
-
-
-def progress_indexed_policy(x, mode, tau, policy_params):
-    """The execution rule of both controllers (``EXECUTION_RULE``, module Assumptions):
-    u = u_opt[k] + L[k] (x - x_opt[k]); in flight k = floor(s N_flight) with the phase
-    progress s = :func:`flight_progress`, in stance k = floor(tau / dt_stance) from the
-    actual touch-down, both clipped to their part (a static function for
-    ``hopper.simulate``)."""
-    f = policy_params["flight"]
-    u_f = _part_control_at(f, x, flight_progress(x, tau, policy_params) * f["u"].shape[0])
-    st = policy_params["stance"]
-    if STANCE_INDEXING == "phase":
-        psi = stance_phase_angle(x, st["psi_scale"])
-        u_s = _part_control_at(st, x, jnp.searchsorted(st["psi"], psi, side="right") - 1)
-    else:
-        u_s = _part_control(st, x, tau)
-    return jnp.where(mode == hp.FLIGHT, u_f, u_s)
+    """The part's law at step floor(tau / dt), clipped to the part."""
+    n = part["u"].shape[0]
+    k = jnp.clip(jnp.floor(tau / part["dt"]).astype(jnp.int32), 0, n - 1)
+    return part["u"][k] + part["L"][k] @ (x - part["x"][k])
 
 
 def phase_indexed_policy(x, mode, tau, policy_params):
-    """The plain time-indexed law (diagnostic): u = u_opt[k] + L[k] (x - x_opt[k]) with
-    the plan's part for the simulator's mode and k = floor(tau / dt_part) clipped to the
-    part (a static function for ``hopper.simulate``)."""
+    """The execution rule of every controller (``EXECUTION_RULE``): u = u_opt[k] + L[k]
+    (x - x_opt[k]) with the plan's part of the simulator's mode and k = floor(tau /
+    dt_part), tau the time since the last event, clipped to the part (a static function
+    for ``hopper.simulate``)."""
     u_f = _part_control(policy_params["flight"], x, tau)
     u_s = _part_control(policy_params["stance"], x, tau)
     return jnp.where(mode == hp.FLIGHT, u_f, u_s)
 
 
-def joint_controller(problem: HybridProblem, solution) -> dict:
+def controller(problem: HybridProblem, plan, gains=None) -> dict:
+    """policy_params of a plan in the joint layout; gains: (N, 4, 10), default the plan's
+    own (one-cycle iLQR) gains."""
     n1 = problem.steps[0]
-    d = np.asarray(solution.durations)
-    return controller_params(solution.u[:n1], solution.x[:n1], solution.gains[:n1], d[0],
-                             solution.u[n1:], solution.x[n1:-1], solution.gains[n1:], d[1],
-                             y_touchdown=solution.x_pre[0, 1])
+    L = plan.gains if gains is None else gains
+    d = np.asarray(plan.durations)
+    return controller_params(plan.u[:n1], plan.x[:n1], L[:n1], d[0], plan.u[n1:], plan.x[n1:-1], L[n1:], d[1])
 
 
-def individual_controller(flight_sol, stance_sol) -> dict:
-    return controller_params(flight_sol.u, flight_sol.x[:-1], flight_sol.gains,
-                             float(flight_sol.durations[0]), stance_sol.u, stance_sol.x[:-1],
-                             stance_sol.gains, float(stance_sol.durations[0]),
-                             y_touchdown=flight_sol.x[-1, 1])
+def run_controller(ctrl: dict, x0, robot, t_final, dt=1e-3, push=None):
+    """Run a controller (:func:`phase_indexed_policy`) on the event-based simulator from
+    the lift-off state x0."""
+    return hp.simulate(phase_indexed_policy, x0, robot, t_final, dt, push, mode0=hp.FLIGHT,
+                       policy_params=ctrl, max_events=2 * MAX_HOPS * 2 + 16)
 
 
-def run_controller(ctrl: dict, x0, robot, t_final, dt=1e-3, push=None, policy=None):
-    """Run a controller on the event-based simulator; policy: the execution rule
-    (default :func:`progress_indexed_policy`, the rule of every controller here)."""
-    return hp.simulate(progress_indexed_policy if policy is None else policy, x0, robot, t_final,
-                       dt, push, mode0=hp.FLIGHT, policy_params=ctrl, max_events=2 * MAX_HOPS * 2 + 16)
+# the lift-off section of the return map: y, theta, phi, x', y', theta', phi' (r = r0 and
+# r' = 0 after the lift-off map, x does not matter)
+SECTION_INDEX = (1, 2, 3, 5, 6, 7, 8)
+
+
+def _first_liftoff(ctrl, x, robot, t_final, dt):
+    sim = hp.simulate(phase_indexed_policy, x, robot, t_final, dt, None, mode0=hp.FLIGHT,
+                      policy_params=ctrl, max_events=4)
+    return sim.liftoff_states[0]
+
+
+_first_liftoffs = jax.jit(jax.vmap(_first_liftoff, in_axes=(None, 0, None, None, None)), static_argnums=(3, 4))
+
+
+def return_map_multipliers(ctrl, x_start, robot, cycle_time, iterations=40, eps=1e-5, dt=1e-3):
+    """Stability of the closed-loop hopping cycle: the return map P (lift-off state ->
+    next lift-off state, on the event-based simulator, x excluded) is iterated from
+    x_start to its fixed point, where its Jacobian is taken by central differences
+    (step eps) on ``SECTION_INDEX``.
+
+    Returns a dict: multipliers (sorted |eigenvalues|, descending; the orbit is
+    asymptotically stable when all are < 1), fixed_point (10,), residual |P(x*) - x*|_inf
+    (NaN entries: the robot fell during the iteration: no stable orbit near x_start).
+    """
+    t_final = float(np.ceil(1.5 * float(cycle_time) / dt) * dt)  # rounded: one compiled program
+    x = jnp.asarray(x_start)
+    for _ in range(iterations):
+        x_next = _first_liftoffs(ctrl, x[None], robot, t_final, dt)[0]
+        if not bool(jnp.all(jnp.isfinite(x_next))):
+            nan = float("nan")
+            return {"multipliers": [nan], "fixed_point": [nan] * 10, "residual": nan}
+        x = x_next.at[0].set(0.0)
+    idx = np.asarray(SECTION_INDEX)
+    basis = jnp.zeros((idx.size, 10)).at[np.arange(idx.size), idx].set(eps)
+    pts = jnp.concatenate([x[None], x + basis, x - basis])
+    out = np.asarray(_first_liftoffs(ctrl, pts, robot, t_final, dt))
+    jac = (out[1:1 + idx.size][:, idx] - out[1 + idx.size:][:, idx]).T / (2 * eps)
+    ok = np.all(np.isfinite(jac))
+    mult = np.sort(np.abs(np.linalg.eigvals(jac)))[::-1] if ok else np.full(1, np.nan)
+    return {"multipliers": mult.tolist(), "fixed_point": np.asarray(x).tolist(),
+            "residual": float(np.max(np.abs(out[0][idx] - np.asarray(x)[idx])))}
 
 
 def simulation_time(max_hops: int, cycle_time: float) -> float:
@@ -411,10 +439,22 @@ def cycle_speeds(sim) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
-def _summary(T1, T2, cost, sim, status, max_hops):
-    return {"T1": float(T1), "Tf": float(T1 + T2), "cost": float(cost),
+def _summary(plan, sim, status, max_hops, params):
+    d = np.asarray(plan.durations)
+    xpre = plan.x_pre[0]
+    return {"T1": float(d[0]), "Tf": float(d.sum()), "cost": float(plan.cost),
             "hops_survived": hops_survived(sim, max_hops), "fallen": bool(sim.fallen),
-            "fall_time": float(sim.fall_time), "solver_status": status}
+            "fall_time": float(sim.fall_time), "solver_status": status,
+            "periodicity_cost": float(periodicity_cost(plan.x[-1], params)),
+            "foot_height_touchdown": float(hp.foot_position(xpre)[1]),
+            "mu_touchdown": float(hp.energy_loss_coefficient(xpre, params["robot"]))}
+
+
+def _bound_fractions(u, problem: HybridProblem):
+    """Fraction of each phase's steps with each command on a bound (bang-bang check)."""
+    u = np.asarray(u)
+    at = np.isclose(u, problem.lower, rtol=0, atol=1e-9 * 25000) | np.isclose(u, problem.upper, rtol=0, atol=1e-9 * 25000)
+    return {ph.name: at[problem.phase_slice(j)].mean(axis=0).tolist() for j, ph in enumerate(problem.phases)}
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
@@ -430,6 +470,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     params = default_params()
     robot = params["robot"]
     x0 = params["x0"]
+    opts = _timing_options(quick).ilqr
 
     print("R9: joint flight + stance optimisation", flush=True)
     t0 = time.perf_counter()
@@ -437,107 +478,102 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     t_joint = time.perf_counter() - t0
     print("R10: individual phases in sequence", flush=True)
     t0 = time.perf_counter()
-    ind_f, ind_s, x_td_ind = optimise_individual(problems, params, quick)
+    ind_f, ind_s, _ = optimise_individual(problems, params, quick)
     t_ind = time.perf_counter() - t0
-
     jd = np.asarray(joint.durations)
     print("R10 diagnostic: individual phases with the flight time held at the joint T1", flush=True)
     fix_f, fix_s, _ = optimise_individual(problems, params, quick, flight_time=jd[0])
-    i1, i2 = float(ind_f.durations[0]), float(ind_s.durations[0])
-    ctrl_joint = joint_controller(problems.joint, joint.solution)
-    ctrl_ind = individual_controller(ind_f.solution, ind_s.solution)
-    t_run = simulation_time(max_hops, jd.sum())
 
+    plans = {"joint": joint.solution, "individual": stitch(ind_f.solution, ind_s.solution),
+             "individual_fixed_T1": stitch(fix_f.solution, fix_s.solution)}
+    gains = {k: cycle_gains(problems, plan, params, opts) for k, plan in plans.items()}
+    for k, g in gains.items():
+        print(f"  periodic gains, {k}: {int(g.cycles)} backward passes, converged={bool(g.converged)}", flush=True)
+    ctrls = {k: controller(problems.joint, plan, gains[k].gains) for k, plan in plans.items()}
+    # diagnostics: the plans' own one-cycle iLQR gains (time-based switching)
+    ctrls["joint_one_cycle_gains"] = controller(problems.joint, plans["joint"])
+    ctrls["individual_one_cycle_gains"] = controller(problems.joint, plans["individual"])
+    t_run = simulation_time(max_hops, jd.sum())
+    runs = [(k, k, None) for k in ctrls] + [("push", "joint", hp.SPEC_PUSHES)]
+    if not quick:
+        runs.append(("push_one_cycle_gains", "joint_one_cycle_gains", hp.SPEC_PUSHES))
     sims = {}
-    ctrl_fix = individual_controller(fix_f.solution, fix_s.solution)
-    runs = [("joint", ctrl_joint, None), ("individual", ctrl_ind, None),
-            ("individual_fixed_T1", ctrl_fix, None),
-            ("push", ctrl_joint, hp.SPEC_PUSHES)]
-    if not quick:  # the diagnostic needs its own compiled simulator (another policy)
-        runs.append(("push_time_indexed", ctrl_joint, hp.SPEC_PUSHES))
     for name, ctrl, push in progress(runs, "hopper simulations"):
         t0 = time.perf_counter()
-        policy = phase_indexed_policy if name.endswith("time_indexed") else None
-        sims[name] = jax.block_until_ready(run_controller(ctrl, x0, robot, t_run, sim_dt, push, policy))
+        sims[name] = jax.block_until_ready(run_controller(ctrls[ctrl], x0, robot, t_run, sim_dt, push))
         print(f"  simulated {name}: {int(sims[name].n_hops)} hops, fallen={bool(sims[name].fallen)} "
               f"({time.perf_counter() - t0:.1f} s)", flush=True)
+    print("return maps at lift-off (closed-loop fixed point and multipliers)", flush=True)
+    floquet = {k: return_map_multipliers(ctrls[k], x0, robot, jd.sum(), iterations=10 if quick else 40)
+               for k in ("joint", "individual", "individual_fixed_T1", "joint_one_cycle_gains")}
 
-    sj, si, sp = sims["joint"], sims["individual"], sims["push"]
-    joint_res = _summary(jd[0], jd[1], joint.cost, sj, int(joint.solution.status), max_hops)
-    ind_cost = float(ind_f.cost) + float(ind_s.cost)
-    ind_res = _summary(i1, i2, ind_cost, si, [int(ind_f.solution.status), int(ind_s.solution.status)], max_hops)
+    def summary(name, status):
+        out = _summary(plans[name], sims[name], status, max_hops, params)
+        out["floquet_max"] = floquet[name]["multipliers"][0]
+        out["periodic_gains_converged"] = bool(gains[name].converged)
+        return out
+
+    joint_res = summary("joint", int(joint.solution.status))
+    joint_res["one_cycle_gains"] = {"hops_survived": hops_survived(sims["joint_one_cycle_gains"], max_hops),
+                                    "floquet_max": floquet["joint_one_cycle_gains"]["multipliers"][0]}
+    joint_res["commands_on_bounds"] = _bound_fractions(plans["joint"].u, problems.joint)
+    ind_res = summary("individual", [int(ind_f.solution.status), int(ind_s.solution.status)])
     ind_res["cost_flight"], ind_res["cost_stance"] = float(ind_f.cost), float(ind_s.cost)
-    fix_res = _summary(float(fix_f.durations[0]), float(fix_s.durations[0]),
-                       float(fix_f.cost) + float(fix_s.cost), sims["individual_fixed_T1"],
-                       [int(fix_f.solution.status), int(fix_s.solution.status)], max_hops)
+    ind_res["one_cycle_gains"] = {"hops_survived": hops_survived(sims["individual_one_cycle_gains"], max_hops)}
+    fix_res = summary("individual_fixed_T1", [int(fix_f.solution.status), int(fix_s.solution.status)])
     fix_res["cost_flight"], fix_res["cost_stance"] = float(fix_f.cost), float(fix_s.cost)
-    fix_res["periodicity_cost"] = float(periodicity_cost(fix_s.solution.x[-1], params))
-    # the individual plan's state at the end of its cycle, for comparison with the joint one
-    ind_res["periodicity_cost"] = float(periodicity_cost(ind_s.solution.x[-1], params))
-    joint_res["periodicity_cost"] = float(periodicity_cost(joint.solution.x[-1], params))
-    xpre = joint.solution.x_pre[0]
-    joint_res["foot_height_touchdown"] = float(hp.foot_position(xpre)[1])
-    joint_res["mu_touchdown"] = float(hp.energy_loss_coefficient(xpre, robot))
-    xf_ind = ind_f.solution.x[-1]
-    ind_res["foot_height_touchdown"] = float(hp.foot_position(xf_ind)[1])
-    ind_res["mu_touchdown"] = float(hp.energy_loss_coefficient(xf_ind, robot))
 
-    v_base = cycle_speeds(sj)
-    v_push = cycle_speeds(sp)
+    sj, sp = sims["joint"], sims["push"]
+    v_base, v_push = cycle_speeds(sj), cycle_speeds(sp)
     v_ref = float(np.mean(v_base[:3])) if v_base.size else float("nan")
     v_end = float(np.mean(v_push[-3:])) if v_push.size >= 3 else float("nan")
     recovered = (not bool(sp.fallen)) and bool(np.isfinite(v_end)) and abs(v_end - v_ref) <= 0.1 * abs(v_ref)
-    push_res = {"recovered": bool(recovered), "hops_survived": int(sp.n_hops), "fallen": bool(sp.fallen),
-                "t_final": float(sp.t[-1]), "speed_unpushed": v_ref, "speed_end": v_end,
-                "pushes": [list(p) for p in hp.SPEC_PUSHES]}
-    spt = sims.get("push_time_indexed")
-    v_pt = cycle_speeds(spt) if spt is not None else np.zeros(0)
-    push_res["time_indexed"] = None if spt is None else {
-        "hops_survived": int(spt.n_hops), "fallen": bool(spt.fallen), "fall_time": float(spt.fall_time),
-        "speed_end": float(np.mean(v_pt[-3:])) if v_pt.size >= 3 else float("nan")}
-    push_res["fall_time"] = float(sp.fall_time)
+    push_res = {"recovered": bool(recovered), "hops_survived": hops_survived(sp, max_hops), "fallen": bool(sp.fallen),
+                "fall_time": float(sp.fall_time), "t_final": float(sp.t[-1]), "speed_unpushed": v_ref,
+                "speed_end": v_end, "pushes": [list(p) for p in hp.SPEC_PUSHES]}
+    spo = sims.get("push_one_cycle_gains")
+    push_res["one_cycle_gains"] = None if spo is None else {
+        "hops_survived": hops_survived(spo, max_hops), "fallen": bool(spo.fallen)}
 
     settings = {
         "quick": quick, "steps": list(steps), "integrator": "rk4", "sim_dt": sim_dt,
-        "execution_rule": EXECUTION_RULE, "stance_indexing": STANCE_INDEXING,
+        "execution_rule": EXECUTION_RULE, "gains": GAINS,
         "weights": {"R": list(R_DIAG), "Q1": Q1, "Q2": Q2, "Q_Tf": list(Q_TF_DIAG),
                     "Q_Tf_index": list(PERIODIC_INDEX), "Q_lo": Q_LO},
         "x0": np.asarray(x0).tolist(), "u_guess": list(U_GUESS), "durations_guess": list(DURATIONS_GUESS),
         "duration_bounds": [list(DURATION_MIN), list(DURATION_MAX)],
         "timing_outer_iterations": {"joint": joint.outer_iterations, "flight": ind_f.outer_iterations,
                                     "stance": ind_s.outer_iterations},
+        "return_maps": floquet,
         "seconds": {"joint": t_joint, "individual": t_ind, "total": time.perf_counter() - t_start},
     }
-    result = {"joint": joint_res, "individual": ind_res, "individual_fixed_T1": fix_res, "push": push_res, "max_hops": max_hops,
-              "settings": settings, "thesis": THESIS}
+    result = {"joint": joint_res, "individual": ind_res, "individual_fixed_T1": fix_res, "push": push_res,
+              "max_hops": max_hops, "settings": settings, "thesis": THESIS}
 
     rows = [
         ("joint T1 (s)", joint_res["T1"], 0.410, relative_gap(joint_res["T1"], 0.410)),
         ("joint T_f (s)", joint_res["Tf"], 0.490, relative_gap(joint_res["Tf"], 0.490)),
         ("joint J", joint_res["cost"], 1.624, relative_gap(joint_res["cost"], 1.624)),
         ("joint hops survived", joint_res["hops_survived"], f"runs on ({max_hops})", None),
+        ("joint largest |Floquet multiplier|", joint_res["floquet_max"], None, None),
+        ("joint, one-cycle iLQR gains: hops", joint_res["one_cycle_gains"]["hops_survived"], None, None),
         ("individual T1 (s)", ind_res["T1"], None, None),
         ("individual T_f (s)", ind_res["Tf"], None, None),
-        ("individual J", ind_cost, 1.686, relative_gap(ind_cost, 1.686)),
+        ("individual J", ind_res["cost"], 1.686, relative_gap(ind_res["cost"], 1.686)),
         ("individual hops survived", ind_res["hops_survived"], 25, None),
-        ("indiv. (T1 fixed at joint) T_f (s)", fix_res["Tf"], None, None),
         ("indiv. (T1 fixed at joint) J", fix_res["cost"], 1.686, relative_gap(fix_res["cost"], 1.686)),
         ("indiv. (T1 fixed at joint) hops", fix_res["hops_survived"], 25, None),
         ("pushes: recovered", recovered, True, None),
         ("pushes: hops survived", push_res["hops_survived"], None, None),
-        ("pushes, time-indexed law: hops",
-         None if spt is None else push_res["time_indexed"]["hops_survived"], None, None),
     ]
     print(comparison_table(rows, header=("quantity", "ours", "thesis", "rel. gap")), flush=True)
 
     write_json(out_dir, "hopper", result)
     np.savez(out_dir / "hopper_solutions.npz",
-             joint_u=joint.solution.u, joint_x=joint.solution.x, joint_gains=joint.solution.gains,
-             joint_durations=jd, joint_x_pre=joint.solution.x_pre,
-             ind_flight_u=ind_f.solution.u, ind_flight_x=ind_f.solution.x,
-             ind_flight_gains=ind_f.solution.gains, ind_stance_u=ind_s.solution.u,
-             ind_stance_x=ind_s.solution.x, ind_stance_gains=ind_s.solution.gains,
-             ind_durations=np.array([i1, i2]), x0=np.asarray(x0),
+             **{f"{k}_{f}": np.asarray(getattr(plan, f)) for k, plan in plans.items()
+                for f in ("u", "x", "x_pre", "durations")},
+             **{f"{k}_periodic_gains": np.asarray(g.gains) for k, g in gains.items()},
+             joint_one_cycle_gains=np.asarray(plans["joint"].gains), x0=np.asarray(x0),
              **{f"sim_{k}_{f}": np.asarray(getattr(s, f)) for k, s in sims.items()
                 for f in ("t", "x", "u", "mode", "touchdown_times", "liftoff_times")})
 

@@ -269,6 +269,8 @@ class HopperSimulation(NamedTuple):
         u: clipped controls applied over each step (N, 4).
         mode: contact mode on the grid (N + 1,), FLIGHT = 0 / STANCE = 1.
         touchdown_times, liftoff_times: event times (E,), NaN-padded.
+        liftoff_states: the post-lift-off state at each lift-off (E, 10), NaN-padded
+            (the Poincare section of the return map at lift-off).
         foot_x: foot position x_f at each touch-down (E,), NaN-padded.
         n_touchdowns: number of touch-downs.
         n_hops: number of lift-offs (completed stance phases = full cycles when the run
@@ -283,6 +285,7 @@ class HopperSimulation(NamedTuple):
     mode: jnp.ndarray
     touchdown_times: jnp.ndarray
     liftoff_times: jnp.ndarray
+    liftoff_states: jnp.ndarray
     foot_x: jnp.ndarray
     n_touchdowns: jnp.ndarray
     n_hops: jnp.ndarray
@@ -296,10 +299,22 @@ def _mode_dynamics(x, u, mode, p, f_ext):
     )
 
 
+def touchdown_guard(x, p: HopperParams):
+    """Guard of the touch-down event: the foot height y - r cos theta (m); positive in
+    flight, reaching 0 (moving down) at touch-down."""
+    del p
+    return x[1] - x[4] * jnp.cos(x[2])
+
+
+def liftoff_guard(x, p: HopperParams):
+    """Guard of the lift-off event: r0 - r (m); positive in stance (leg compressed),
+    reaching 0 (extending) at lift-off."""
+    return p.r0 - x[4]
+
+
 def _event_function(x, mode, p):
-    """Positive inside the phase, crosses to <= 0 at its end: foot height in flight,
-    r0 - r in stance."""
-    return jnp.where(mode == FLIGHT, x[1] - x[4] * jnp.cos(x[2]), p.r0 - x[4])
+    """Positive inside the phase, crosses to <= 0 at its end (the mode's guard)."""
+    return jnp.where(mode == FLIGHT, touchdown_guard(x, p), liftoff_guard(x, p))
 
 
 def _fell(x, u, mode, p, f_ext, limits: FallLimits):
@@ -332,6 +347,7 @@ class _Carry(NamedTuple):
     n_lo: jnp.ndarray
     td_times: jnp.ndarray
     lo_times: jnp.ndarray
+    lo_states: jnp.ndarray
     foot_x: jnp.ndarray
     fallen: jnp.ndarray
     fall_time: jnp.ndarray
@@ -375,12 +391,12 @@ def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, 
                 lambda xx, uu, pp: _mode_dynamics(xx, uu, new_mode, pp, f_ext),
                 x_plus, u_plus, (1.0 - s) * dt, p,
             )
-            return x_next, new_mode, bounce, t + s * dt, foot_position(x_plus)[0]
+            return x_next, new_mode, bounce, t + s * dt, foot_position(x_plus)[0], x_plus
 
         def without_event(_):
-            return x_full, mode, jnp.asarray(False), carry.t_event, carry.x_f
+            return x_full, mode, jnp.asarray(False), carry.t_event, carry.x_f, x_full
 
-        x_next, mode_next, bounce, t_event, x_f = lax.cond(
+        x_next, mode_next, bounce, t_event, x_f, x_event = lax.cond(
             event, with_event, without_event, None
         )
         is_td = event & (mode == FLIGHT)
@@ -400,6 +416,7 @@ def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, 
             n_lo=carry.n_lo + is_lo,
             td_times=carry.td_times.at[td_idx].set(t_event, mode="drop"),
             lo_times=carry.lo_times.at[lo_idx].set(t_event, mode="drop"),
+            lo_states=carry.lo_states.at[lo_idx].set(x_event, mode="drop"),
             foot_x=carry.foot_x.at[td_idx].set(x_f, mode="drop"),
             fallen=fallen,
             fall_time=jnp.where(fell_now, t + dt, carry.fall_time),
@@ -416,6 +433,7 @@ def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, 
         n_lo=jnp.asarray(0),
         td_times=nan_events,
         lo_times=nan_events,
+        lo_states=jnp.full((max_events, STATE_DIM), jnp.nan),
         foot_x=nan_events,
         fallen=jnp.asarray(False),
         fall_time=jnp.asarray(jnp.nan, x0.dtype),
@@ -428,6 +446,7 @@ def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, 
         mode=jnp.concatenate([jnp.asarray(mode0)[None], modes]),
         touchdown_times=final.td_times,
         liftoff_times=final.lo_times,
+        liftoff_states=final.lo_states,
         foot_x=final.foot_x,
         n_touchdowns=final.n_td,
         n_hops=final.n_lo,
