@@ -103,10 +103,25 @@ def test_jacobian_matches_central_differences(trained):
 
 
 def _assert_states_close(a, b, rtol):
+    """Same fields, same sufficient statistics (info, rhs, count) up to rtol, and theta of a
+    the solution of b's statistics to working precision.
+
+    theta = info^{-1} rhs amplifies the statistics' summation-order rounding by cond(info)
+    (~1e5 here), so it is compared through its backward error (residual of b's normal
+    equations, independent of the conditioning) and a forward error bounded by cond(info).
+    """
     np.testing.assert_array_equal(np.asarray(a.active), np.asarray(b.active))
     np.testing.assert_array_equal(np.asarray(a.centres), np.asarray(b.centres))
-    for name in ("info", "rhs", "theta", "count"):
+    for name in ("info", "rhs", "count"):
         np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=rtol, atol=1e-12)
+    eps = np.finfo(np.float64).eps
+    for k in np.flatnonzero(np.asarray(b.active)):
+        info, rhs = np.asarray(b.info[k]), np.asarray(b.rhs[k])
+        theta_a, theta_b = np.asarray(a.theta[k]), np.asarray(b.theta[k])
+        scale = np.linalg.norm(info, 2) * np.linalg.norm(theta_a) + np.linalg.norm(rhs)
+        assert np.linalg.norm(info @ theta_a - rhs) <= 1e4 * eps * scale
+        cond = np.linalg.cond(info)
+        assert np.linalg.norm(theta_a - theta_b) <= 1e4 * eps * cond * np.linalg.norm(theta_b)
 
 
 def test_batch_updates_equal_one_update_on_concatenated_data_without_forgetting():
@@ -120,7 +135,7 @@ def test_batch_updates_equal_one_update_on_concatenated_data_without_forgetting(
     incremental = lr.update(lr.update(lr.init_state(config), z1, y1, config), z2, y2, config)
     at_once = lr.update(lr.init_state(config), z_all, y_all, config)
     assert incremental.n_fields == at_once.n_fields >= 2
-    _assert_states_close(incremental, at_once, rtol=1e-10)
+    _assert_states_close(incremental, at_once, rtol=1e-12)
     # A wrong batch update (e.g. each batch replacing the statistics) would differ by O(1).
     single = lr.update(lr.init_state(config), z2, y2, config)
     assert not np.allclose(np.asarray(single.theta), np.asarray(at_once.theta), rtol=1e-3)

@@ -49,8 +49,12 @@ sample cannot corrupt the information matrices.
 Cost: allocation and prediction work on the prefix of slots in use, rounded up to a power of
 four (a ``lax.switch`` over those static lengths, vectorised over fields); the RLS update loops
 in place over the chunks of ``field_chunk`` slots in use. Their cost grows with the number of
-fields in use, not with the capacity. For streaming, ``update(..., donate=True)`` reuses the
-state's buffers instead of copying the (K, d, d) information matrices on every call.
+fields in use, not with the capacity. Per field a batch costs one small GEMM (the feature map:
+linear features, random-feature projections and targets of all samples at once), one
+elementwise pass X = sqrt(W) [Phi, Y] and one GEMM X X' (the sufficient statistics Phi' W Phi
+and Phi' W Y: 2 (d + o)^2 = 9.2 kflop per sample for d = 66, n_out = 2), then one Cholesky
+solve; no per-sample loop. For streaming, ``update(..., donate=True)`` reuses the state's
+buffers instead of copying the (K, d, d) information matrices on every call.
 
 Examples:
     >>> import jax.numpy as jnp
@@ -276,6 +280,22 @@ def _activation(zt, centres, D, active):
     return jnp.where(active, jnp.exp(-0.5 * q), 0.0)
 
 
+def _activation_batch(zt, centres, D, active):
+    """_activation for a batch zt (B, n_in) and k fields -> (B, k), with one 2-D GEMM.
+
+    (z~ - c_k)' D_k (z~ - c_k) = sum_j ((z~ D_k)_j - (c_k' D_k)_j) (z~ - c_k)_j, with z~ D_k for
+    all fields as (B, n) x (n, k n): XLA's CPU backend runs the batched small dots of the
+    einsum in _activation several times slower than one GEMM.
+    """
+    k, n = centres.shape
+    if k == 0:
+        return jnp.zeros((zt.shape[0], 0), dtype=zt.dtype)
+    zD = (zt @ jnp.transpose(D, (1, 0, 2)).reshape(n, k * n)).reshape(-1, k, n)
+    cD = jnp.sum(centres[:, :, None] * D, axis=1)  # (k, n)
+    q = jnp.sum((zD - cD) * (zt[:, None, :] - centres), axis=-1)
+    return jnp.where(active, jnp.exp(-0.5 * q), 0.0)
+
+
 def _features(u, omega, phase, config, enabled=None):
     """phi(u) for local coordinates u (..., n_in) -> (..., n_features); random part times enabled."""
     linear = jnp.concatenate([jnp.ones_like(u[..., :1]), u], axis=-1)
@@ -331,7 +351,7 @@ def _coverage(fields, zt, config):
     """Per sample: the largest activation, and how many fields are active above w_prune."""
 
     def in_use(k, fields):
-        w = _activation(zt, fields.centres[:k], fields.D[:k], fields.active[:k])
+        w = _activation_batch(zt, fields.centres[:k], fields.D[:k], fields.active[:k])
         return jnp.max(w, axis=1, initial=0.0), jnp.sum(w > config.w_prune, axis=1, dtype=jnp.int64)
 
     return _over_fields_in_use(in_use, fields.active, fields)
@@ -395,18 +415,63 @@ def _prune(fields, zt, n_above, config):
     )
 
 
-def _add_weighted_moments(info, rhs, w, phi, y):
-    """info + sum_b w phi phi', rhs + sum_b w phi y' per field: w (c, B), phi (c, B, d), y (B, o)."""
-    wphi = w[..., None] * phi
-    gram = lax.dot_general(wphi, phi, (((1,), (1,)), ((0,), (0,))))
-    return info + gram, rhs + jnp.einsum("kbi,bo->kio", wphi, y)
+def _feature_map(omega, config, with_features):
+    """The linear map A (r, 1 + n_in + n_out) taking v = [1; u; y] (a sample, u = z~ - c_k its
+    local coordinates in a field) to the rows [1; u; omega' u (if with_features); y].
+
+    One small GEMM A V per field then yields the linear features, the random features'
+    projections and the targets of a whole batch in the layout of the statistics' GEMM,
+    without concatenating per-sample arrays. A is the same for every field.
+    """
+    n, o, m = config.n_in, config.n_out, config.n_random_features
+    rows = [jnp.eye(1 + n, 1 + n + o, dtype=omega.dtype)]
+    if with_features:
+        rows.append(jnp.concatenate([jnp.zeros((m, 1)), omega.T, jnp.zeros((m, o))], axis=1))
+    rows.append(jnp.eye(o, 1 + n + o, 1 + n, dtype=omega.dtype))
+    return jnp.concatenate(rows, axis=0)
+
+
+def _weighted_moments(rows, sqrt_w, phase, config, enabled):
+    """[Phi' W Phi, Phi' W Y] per field from rows = A V (see _feature_map).
+
+    rows (c, d' + o, B) are [1; u; omega' u; y] (d' = 1 + n_in (+ m with features)), sqrt_w
+    (c, B). X = sqrt(W) [phi; y] is one elementwise pass (the random features applied to the
+    projection rows, times enabled (c,)), and X X' one GEMM whose blocks are Phi' W Phi
+    (d' x d') and Phi' W Y (d' x o) (Y' W Y comes along: 3 % extra work for n_out = 2, cheaper
+    than slicing X). Samples lie along the contiguous axis: XLA's CPU GEMM is fastest so.
+    """
+    L, o = 1 + config.n_in, config.n_out
+    d = rows.shape[1] - o
+    if d > L:
+        # The projection rows L..d-1 become the random features (elementwise on all rows,
+        # selected by row: one fused pass, no concatenation).
+        r = lax.broadcasted_iota(jnp.int32, (1, rows.shape[1], 1), 1)
+        if config.features is RandomFeatures.QUADRATIC:
+            extra = 0.5 * rows * rows
+        else:
+            extra = math.sqrt(2.0 / config.n_random_features) * jnp.cos(rows + jnp.pad(phase, (L, o))[None, :, None])
+        rows = jnp.where((r >= L) & (r < d), extra * enabled[:, None, None], rows)
+    x = sqrt_w[:, None, :] * rows
+    moments = lax.dot_general(x, x, (((2,), (2,)), ((0,), (0,))))
+    return moments[:, :d, :d], moments[:, :d, d:]
 
 
 def _rls_update(state, fields, zt, y, valid, config):
-    """Batched weighted RLS with forgetting, in information form, for the fields in use."""
-    c, L, d = config.field_chunk, 1 + config.n_in, config.n_features
+    """Batched weighted RLS with forgetting, in information form, for the fields in use.
+
+    Per field k the batch enters through its sufficient statistics Phi_k' W_k Phi_k and
+    Phi_k' W_k Y (one GEMM over the batch, _weighted_moments) and one Cholesky solve for
+    theta_k; with forgetting 1 that is exactly the sample-by-sample recursion. Work per
+    sample and field with random features: ~2 (d + o)^2 flops for the statistics (d = 66:
+    9.2 kflop) plus 2 (d + o)(1 + n + o) = 1.8 kflop for the map A V and 2 n^2 = 0.2 kflop for
+    the activation. The loop runs over chunks of ``field_chunk`` fields in use, writing the
+    (K, d, d) arrays in place.
+    """
+    c, n, L, d, m = config.field_chunk, config.n_in, 1 + config.n_in, config.n_features, config.n_random_features
     lam = config.forgetting
     prior = jnp.eye(d) / config.init_P
+    zt_t, y_t = zt.T, y.T  # (n, B), (o, B)
+    weight_valid = valid.astype(zt.dtype)
 
     def chunk(x, j):
         return lax.dynamic_slice_in_dim(x, j * c, c, axis=0)
@@ -416,45 +481,47 @@ def _rls_update(state, fields, zt, y, valid, config):
         count = jnp.where(fresh, 0.0, chunk(fields.count, j))
         info = jnp.where(fresh[:, None, None], prior, chunk(state.info, j))
         rhs = jnp.where(fresh[:, None, None], 0.0, chunk(state.rhs, j))
-        w = (_activation(zt, centres, chunk(fields.D, j), active) * valid[:, None]).T  # (c, B)
-        if lam == 1.0:
-            wg, decay = w, jnp.ones((c,))
-        else:
-            # Sample i is discounted by lambda^(sum of the weights of the samples after it).
-            after = jnp.sum(w, axis=1, keepdims=True) - jnp.cumsum(w, axis=1)
-            wg, decay = w * lam**after, lam ** jnp.sum(w, axis=1)
-        info = decay[:, None, None] * info
-        rhs = decay[:, None, None] * rhs
-        u = zt[None] - centres[:, None]  # (c, B, n_in)
+        D = chunk(fields.D, j)
+        # v = [1; u; y] per field (c, 1 + n + o, B).
+        v = jnp.concatenate([jnp.ones((c, 1) + zt_t.shape[1:], dtype=zt.dtype), zt_t[None] - centres[:, :, None],
+                             jnp.broadcast_to(y_t, (c,) + y_t.shape)], axis=1)
         enabled = (count >= config.feature_warmup) & active
 
-        def with_features(info, rhs):
-            phi = _features(u, state.omega, state.phase, config, enabled[:, None, None])
-            info, rhs = _add_weighted_moments(info, rhs, wg, phi, y)
-            return info, rhs, cho_solve(cho_factor(info), rhs)
+        # u' D u per sample: D' u as a GEMM, then a column-wise dot (the order of _activation).
+        Du = lax.dot_general(D, v[:, 1 : 1 + n], (((1,), (1,)), ((0,), (0,))))
+        q = jnp.sum(Du * v[:, 1 : 1 + n], axis=1)  # (c, B)
 
-        def linear_only(info, rhs):
+        def statistics(with_features, info, rhs):
+            rows = jnp.einsum("rj,kjb->krb", _feature_map(state.omega, config, with_features), v)
+            sqrt_w = jnp.where(active[:, None], jnp.exp(-0.25 * q), 0.0) * weight_valid  # sqrt(w)
+            if lam == 1.0:
+                decay = jnp.ones((c,))
+            else:
+                # Sample i is discounted by lambda^(sum of the weights of the samples after it).
+                w = sqrt_w * sqrt_w
+                after = jnp.sum(w, axis=1, keepdims=True) - jnp.cumsum(w, axis=1)
+                sqrt_w, decay = sqrt_w * lam ** (0.5 * after), lam ** jnp.sum(w, axis=1)
+            gram, cross = _weighted_moments(rows, sqrt_w, state.phase, config, enabled.astype(zt.dtype))
+            k = gram.shape[1]
+            info = (decay[:, None, None] * info).at[:, :k, :k].add(gram)
+            rhs = (decay[:, None, None] * rhs).at[:, :k].add(cross)
+            theta_k = cho_solve(cho_factor(info[:, :k, :k]), rhs[:, :k])
             # Without random features the data only touch the linear block, and theta's
             # feature rows are zero (A is block diagonal there, b zero).
-            phi = _features(u, state.omega, state.phase, dataclasses.replace(config, n_random_features=0))
-            info_lin, rhs_lin = _add_weighted_moments(info[:, :L, :L], rhs[:, :L], wg, phi, y)
-            theta_lin = cho_solve(cho_factor(info_lin), rhs_lin)
-            return (
-                info.at[:, :L, :L].set(info_lin),
-                rhs.at[:, :L].set(rhs_lin),
-                jnp.zeros_like(rhs).at[:, :L].set(theta_lin),
-            )
+            theta = theta_k if k == d else jnp.zeros_like(rhs).at[:, :k].set(theta_k)
+            return info, rhs, theta, decay * count + jnp.sum(sqrt_w * sqrt_w, axis=1)
 
-        if config.n_random_features == 0:
-            info, rhs, theta = with_features(info, rhs)
+        if m == 0:
+            info, rhs, theta, count = statistics(False, info, rhs)
         else:
-            info, rhs, theta = lax.cond(jnp.any(enabled), with_features, linear_only, info, rhs)
+            info, rhs, theta, count = lax.cond(jnp.any(enabled), functools.partial(statistics, True),
+                                               functools.partial(statistics, False), info, rhs)
         # In-place writes: a loop carry is updated in place, a switch's result would be a copy.
         return state._replace(
             info=lax.dynamic_update_slice_in_dim(state.info, info, j * c, axis=0),
             rhs=lax.dynamic_update_slice_in_dim(state.rhs, rhs, j * c, axis=0),
             theta=lax.dynamic_update_slice_in_dim(state.theta, theta, j * c, axis=0),
-            count=lax.dynamic_update_slice_in_dim(state.count, decay * count + jnp.sum(wg, axis=1), j * c, axis=0),
+            count=lax.dynamic_update_slice_in_dim(state.count, count, j * c, axis=0),
         )
 
     n_used = jnp.max(jnp.where(fields.active, jnp.arange(1, config.max_fields + 1), 0))
@@ -508,7 +575,9 @@ def update(state: LocalRegressionState, z, y, config: LocalRegressionConfig, *, 
         The new state. Samples allocate fields in batch order, then all fields learn from the
         whole batch (module docstring).
     """
-    z, y = jnp.asarray(z), jnp.asarray(y)
+    # jnp.asarray costs ~15 us per call even for a jax.Array: convert only what is not one.
+    z = z if isinstance(z, jax.Array) else jnp.asarray(z)
+    y = y if isinstance(y, jax.Array) else jnp.asarray(y)
     _check_batch(config, z, y)
     return (_update_donating_jit if donate else _update_jit)(state, z, y, config)
 
