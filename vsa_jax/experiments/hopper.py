@@ -494,7 +494,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     ctrls["joint_one_cycle_gains"] = controller(problems.joint, plans["joint"])
     ctrls["individual_one_cycle_gains"] = controller(problems.joint, plans["individual"])
     t_run = simulation_time(max_hops, jd.sum())
-    runs = [(k, k, None) for k in ctrls] + [("push", "joint", hp.SPEC_PUSHES)]
+    runs = [(k, k, None) for k in ctrls] + [("push", "joint", hp.SPEC_PUSHES),
+                                            ("push_individual_fixed_T1", "individual_fixed_T1", hp.SPEC_PUSHES)]
     if not quick:
         runs.append(("push_one_cycle_gains", "joint_one_cycle_gains", hp.SPEC_PUSHES))
     sims = {}
@@ -531,6 +532,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     push_res = {"recovered": bool(recovered), "hops_survived": hops_survived(sp, max_hops), "fallen": bool(sp.fallen),
                 "fall_time": float(sp.fall_time), "t_final": float(sp.t[-1]), "speed_unpushed": v_ref,
                 "speed_end": v_end, "pushes": [list(p) for p in hp.SPEC_PUSHES]}
+    spi = sims["push_individual_fixed_T1"]
+    push_res["individual_fixed_T1"] = {"hops_survived": hops_survived(spi, max_hops), "fallen": bool(spi.fallen)}
     spo = sims.get("push_one_cycle_gains")
     push_res["one_cycle_gains"] = None if spo is None else {
         "hops_survived": hops_survived(spo, max_hops), "fallen": bool(spo.fallen)}
@@ -565,6 +568,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         ("indiv. (T1 fixed at joint) hops", fix_res["hops_survived"], 25, None),
         ("pushes: recovered", recovered, True, None),
         ("pushes: hops survived", push_res["hops_survived"], None, None),
+        ("pushes, indiv. (T1 fixed) controller: hops", push_res["individual_fixed_T1"]["hops_survived"], None, None),
     ]
     print(comparison_table(rows, header=("quantity", "ours", "thesis", "rel. gap")), flush=True)
 
