@@ -68,7 +68,8 @@ Assumptions
   (:func:`vsa_jax.orbit.periodic_gains`; 7-8 backward passes to 1e-10). Evidence (``vsa-bench
   hopper``): with the one-cycle gains the joint controller falls within 10 hops (no
   fixed point of the closed-loop return map is found: the iteration falls), with the
-  periodic gains the return map's largest multiplier is about 0.09 and the robot hops on.
+  periodic gains the return map's largest multiplier is 0.14 (0.09 at the quick resolution)
+  and the robot hops on, through both pushes.
   The earlier sessions' rules that re-indexed flight by a predicted time to touch-down
   and stance by the leg's compression phase are gone: they are inconsistent with the
   saltation linearisation and did worse with the periodic gains (the -250 N push: a fall
