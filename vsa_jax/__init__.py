@@ -42,3 +42,4 @@ from .timing import (  # noqa: E402
 )
 from .multistart import BatchResult, random_initial_controls, solve_batch  # noqa: E402
 from . import io  # noqa: E402
+from .orbit import PeriodicGains, periodic_gains, saltation_matrix  # noqa: E402
