@@ -106,7 +106,18 @@ def test_learning_experiment_json_keys(tmp_path, monkeypatch):
     assert [p["name"] for p in data["mass"]["phases"]] == ["swing-up", "swing 1", "swing 2"]
     for p in data["mass"]["phases"]:
         assert {"name", "miss_before_m", "miss_after_m", "episodes", "nmse_final"} <= set(p)
-    assert {"learned_cost", "sum_individual_cost", "unified_cost"} <= set(data["mass"]["multiphase"])
+    multi = data["mass"]["multiphase"]
+    assert {"learned_cost", "sum_individual_cost", "unified_cost", "sum_individual_from_rest_cost"} <= set(multi)
+    # R13's reference: the learned phases in sequence, each swing planned from the true end state
+    # of the previous phase after the handhold change; the multi-phase execution reproduces the
+    # phases' own executions, so its cost is the sum of theirs.
+    seq = multi["sequential_phases"]
+    assert [p["phase"] for p in seq] == [0, 1, 2]
+    np.testing.assert_allclose(multi["sum_individual_cost"], sum(p["true_cost"] for p in seq), rtol=1e-9)
+    np.testing.assert_allclose(seq[0]["start_state"], 0.0)
+    for p in seq[1:]:
+        assert p["start_state"][2] == p["start_state"][3] == 0.0  # joint velocities zeroed by the transition
+    np.testing.assert_allclose(multi["sum_individual_from_rest_cost"], sum(multi["individual_costs_from_rest"]))
     assert {"miss_before_m", "miss_after_m", "nmse_final"} <= set(data["kappa"])
     for k in ("minus_0.2kg", "plus_0.3kg"):
         assert "episodes_to_target" in data["bounds"][k]

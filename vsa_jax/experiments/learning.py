@@ -15,8 +15,8 @@
   model is reported (``analytic_model_miss_m``).
 - R13: the multi-phase task re-optimised jointly with the learned per-phase models, and
   with one unified model trained on all phases' data; costs (4.46) evaluated on the true
-  plant (the feedback law executed there) vs the sum of the individually learned phase
-  solutions' true-plant costs.
+  plant (the feedback law executed there) vs the individually learned phase solutions
+  executed in sequence on the true plant (R8's sequential scheme, see below).
 
 Method and assumptions
 ----------------------
@@ -34,10 +34,6 @@ Method and assumptions
   composite-problem solves with the sequential line search and tol 1e-5
   (``ilqg_ld.ILQGLDOptions``): one compiled solver per problem, ~40x faster than the
   parallel line search through the learner.
-- R13 caveat: the individual swings start at rest on the bars, the joint task's swings
-  start from the swing-up's end, so the "sum of individual" is a from-rest reference and
-  can be lower than the true plant's joint optimum at the fixed durations
-  (``oracle_cost``).
 - The mass bounds (R15) change only m1 (I1, lc1 nominal); the thesis states only masses.
 - Pre-training variants: the bar distance(s) jittered by N(0, 0.02^2) m; command noise
   std (0.15, 0.1) rad on smooth 10-knot profiles; every 2nd visited sample is used.
@@ -48,10 +44,19 @@ Method and assumptions
   ``multi_episodes`` episodes, the same stop rule. The reported costs are those of the
   last episode's feedback law executed on the true plant (before the joint episodes:
   ``*_before_joint_episodes``). The true plant's multi-phase optimum is ``oracle_cost``.
-- "Sum of the individual phase solutions" (R13) = sum over phases of each individually
-  learned phase plan's cost on the true plant (its own phase cost incl. w_T T1 for the
-  swing-up), each executed from its own start state. The sequential execution of those
-  plans chained on the true plant is reported as well (``sequential_chained_cost``).
+- "Sum of the individual phase solutions" (R13, ``sum_individual_cost``) = the individually
+  learned phase solutions executed one after the other on the true plant, as the robot
+  would run them (R8's sequential baseline with the learned models): the swing-up's learned
+  plan from hanging still, then each swing re-planned with its own learned model (no
+  further learning) from the true state in which the previous phase ended, after the
+  handhold change (best of the individually learned plan, zeros and a u1 ramp as warm
+  starts); the cost is (4.46) of the whole executed trajectory on the true plant, the cost
+  function of the learned and unified numbers (per phase: ``sequential_phases``).
+  The earlier reference, the sum of each phase's true-plant cost from its own start at
+  rest on the bars (a different, cheaper problem: a swing from rest is easier than one from
+  the posture and motor state the previous phase leaves), is kept as
+  ``sum_individual_from_rest_cost``; the from-rest plans chained unchanged (no re-plan) as
+  ``sequential_chained_cost``. The true plant's multi-phase optimum is ``oracle_cost``.
 - Learner: ``ilqg_ld.default_config`` (LocalRegressionConfig defaults, thesis norm_in),
   static across all runs, one (empty) state per learning run.
 """
@@ -154,6 +159,51 @@ def _swing_task(N, x0, params, true_robot, u_nominal, T, perturb):
                            gripper_errors(problem), perturb)
 
 
+def sequential_learned(phase_problems, phase_runs, x0, params, true_params, durations, config, opts,
+                       seed: int = 0) -> dict:
+    """R13's reference: the individually learned phase solutions executed in sequence on the
+    true plant, each phase planned (with its own learned model, no further learning) from the
+    state where the previous phase really ended, after the handhold change (R8's sequential
+    scheme with the learned models).
+
+    Phase 0 starts at ``x0``, where its individual learning run started, so its learned plan
+    is used as it is; phase j >= 1 is re-planned from the true end state of phase j - 1 through
+    the transition map (best of the individually learned plan's commands, zeros and a u1 ramp
+    as warm starts). Returns the per-phase plans (true-plant-consistent: each x_bar starts at
+    the true state) and a table: per phase the start state, the phase cost on the true plant
+    (the phase's own cost, as in the individual runs), the gripper miss and the solver
+    record; the multi-phase cost follows from executing the concatenated plans on the
+    multi-phase problem (same trajectories, since every x_bar starts where the true state is).
+    """
+    sols, table, x_start = [], [], jnp.asarray(x0)
+    for j, (prob, r) in enumerate(zip(phase_problems, phase_runs)):
+        pj, tj = phase_params(params, j), phase_params(true_params, j)
+        Tj = jnp.array([durations[j]])
+        learned = ld.with_learners(pj, (r.learner,))
+        if j == 0:
+            sol, starts_table = r.solution, [{"start": "individually learned plan (same start)"}]
+        else:
+            starts = [("individually learned plan", r.solution.u)] + swing_starts(prob.num_steps, 0, seed)
+            sol, starts_table = best_of(ld.composite_problem(prob, config), x_start, starts, learned, Tj, opts,
+                                        show=False)
+        x, x_pre, _, cost = ld.execute_on_plant(prob, sol, x_start, tj, Tj)
+        miss = float(np.asarray(gripper_errors(prob)(x, x_pre, pj))[-1])
+        table.append({"phase": j, "start_state": np.asarray(x_start), "true_cost": float(cost),
+                      "plan_cost": float(sol.cost), "miss_m": miss, "iterations": int(sol.iterations),
+                      "status": int(sol.status), "starts": starts_table})
+        sols.append(sol)
+        x_start = br.handhold_transition(jnp.asarray(x[-1]))
+    return {"solutions": sols, "phases": table}
+
+
+def chain_solutions(solutions):
+    """One multi-phase Solution-like plan (u, x_bar, gains) from consecutive phase plans."""
+    return solutions[0]._replace(
+        u=jnp.concatenate([s.u for s in solutions]),
+        x=jnp.concatenate([s.x[:-1] for s in solutions] + [solutions[-1].x[-1:]]),
+        gains=jnp.concatenate([s.gains for s in solutions]))
+
+
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     from ..plotting import learning as plots
 
@@ -232,12 +282,17 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     u_ind = jnp.concatenate([runs[f"mass_{j}"].solution.u for j in range(3)])
     individual = [(runs[f"mass_{j}"].episodes[-1] if runs[f"mass_{j}"].episodes
                    else runs[f"mass_{j}"].before)["true_cost"] for j in range(3)]
-    # The individual plans chained on the true plant (phase j's gains from its own plan).
-    chain_sol = runs["mass_0"].solution._replace(
-        u=u_ind, x=jnp.concatenate([runs[f"mass_{j}"].solution.x[:-1] for j in range(3)]
-                                   + [runs["mass_2"].solution.x[-1:]]),
-        gains=jnp.concatenate([runs[f"mass_{j}"].solution.gains for j in range(3)]))
+    # The individual plans chained on the true plant as they are (phase j's gains and x_bar
+    # from its own from-rest plan, not re-planned): a diagnostic only.
+    chain_sol = chain_solutions([runs[f"mass_{j}"].solution for j in range(3)])
     xc, xpc, _, chained_cost = ld.execute_on_plant(multi_problem, chain_sol, mx0, true_multi, mdur)
+    # R13's reference ("sum of the individual phase solutions"): the individually learned
+    # phases executed in sequence on the true plant, each re-planned with its learned model
+    # from where the previous phase really ended; cost (4.46) of the whole executed sequence.
+    seq = sequential_learned(phase_problems, [runs[f"mass_{j}"] for j in range(3)], mx0, mparams, true_multi,
+                             MULTI_DURATIONS, config, opts, seed)
+    xs_, xps_, _, seq_cost = ld.execute_on_plant(multi_problem, chain_solutions(seq["solutions"]), mx0,
+                                                 true_multi, mdur)
     multi_opts = ILQROptions(max_iter=s["multi_max_iter"], parallel_line_search=False, tol=1e-5)
     # Joint re-optimisation: iLQG-LD episodes on the whole multi-phase task (no pre-training),
     # warm started from the concatenated individual plans, the learners continuing from the
@@ -264,10 +319,21 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     joint_cost, uni_cost = last(joint_res)["true_cost"], last(uni_res)["true_cost"]
     err = gripper_errors(multi_problem)
     timings["multiphase"] = time.perf_counter() - t0
-    print(f"  R13: learned {float(joint_cost):.3f}, unified {float(uni_cost):.3f}, sum individual "
-          f"{float(sum(individual)):.3f} ({timings['multiphase']:.0f} s)", flush=True)
-    multiphase = {"learned_cost": float(joint_cost), "sum_individual_cost": float(sum(individual)),
-                  "unified_cost": float(uni_cost), "individual_costs": individual,
+    print(f"  R13: learned {float(joint_cost):.3f}, unified {float(uni_cost):.3f}, individual phases in "
+          f"sequence {float(seq_cost):.3f} (sum of from-rest phase costs {float(sum(individual)):.3f}) "
+          f"({timings['multiphase']:.0f} s)", flush=True)
+    multiphase = {"learned_cost": float(joint_cost), "sum_individual_cost": float(seq_cost),
+                  "unified_cost": float(uni_cost),
+                  "sum_individual_definition": "individually learned phase plans executed in sequence on the true "
+                                               "plant, phase j >= 1 re-planned with its learned model from the true "
+                                               "end state of phase j - 1 (after the handhold change); cost (4.46) "
+                                               "of the executed multi-phase trajectory",
+                  "sequential_phase_true_costs": [p["true_cost"] for p in seq["phases"]],
+                  "sequential_sum_of_phase_costs": float(sum(p["true_cost"] for p in seq["phases"])),
+                  "sequential_miss_m": np.asarray(err(xs_, xps_, mparams)),
+                  "sequential_phases": seq["phases"],
+                  "sum_individual_from_rest_cost": float(sum(individual)),
+                  "individual_costs_from_rest": individual, "individual_costs": individual,
                   "sequential_chained_cost": float(chained_cost),
                   "learned_miss_m": last(joint_res)["error"], "unified_miss_m": last(uni_res)["error"],
                   "chained_miss_m": np.asarray(err(xc, xpc, mparams)),
@@ -330,8 +396,9 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
               THESIS["mass"]["phases_miss_after_m"][p["name"]]) for p in ph]
     rows += [(f"R12 {p['name']} nMSE final", p["nmse_final"], 1e-4) for p in ph]
     rows += [("R13 learned multi-phase J (true plant)", multiphase["learned_cost"], 35.13),
-             ("R13 sum of individual J", multiphase["sum_individual_cost"], 44.45),
-             ("R13 unified model J", multiphase["unified_cost"], 37.25)]
+             ("R13 individual phases in sequence J", multiphase["sum_individual_cost"], 44.45),
+             ("R13 unified model J", multiphase["unified_cost"], 37.25),
+             ("R13 sum of from-rest phase J (old ref.)", multiphase["sum_individual_from_rest_cost"], None)]
     rows += [(f"R15 {k} episodes to target", bounds[k]["episodes_to_target"], "< 10") for k in bounds]
     rows += [(f"R15 {k} miss before/after (m)",
               f"{bounds[k]['miss_before_m']:.4f} / {bounds[k]['miss_after_m']:.4f}", "< 0.04") for k in bounds]
