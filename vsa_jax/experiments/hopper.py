@@ -74,6 +74,14 @@ Assumptions
   and stance by the leg's compression phase are gone: they are inconsistent with the
   saltation linearisation and did worse with the periodic gains (the -250 N push: a fall
   after 6 hops (quick) and 24 hops, against none with this rule).
+- R10 with a free flight time (the issue's definition) does not give the thesis' near-joint
+  cost: the flight alone sees only its touch-down cost and effort, which keep falling as
+  the flight gets longer (J_flight 0.2996 at T1 = 0.410 s to 0.2841 at 0.441 s, Algorithm 2
+  converged), and from that later, lower touch-down the stance cannot close the cycle (its
+  duration runs to its 0.2 s bound, J = 201). The same sequence with the flight time held
+  at the joint plan's T1 ("individual_fixed_T1") costs 1.722, 2.1 % over the joint 1.687
+  (thesis: 1.686 vs 1.624, +3.8 %); its controller hops on like the joint one (return-map
+  multiplier 0.29 against 0.14) instead of falling after 25 hops.
 - Hops survived = lift-offs before a fall (``hopper.FallLimits`` defaults), at most
   ``MAX_HOPS`` (the run lasts long enough for 20 % more).
 - Recovery after the pushes (R11): no fall, and the mean forward speed over the last
