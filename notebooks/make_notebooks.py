@@ -413,14 +413,13 @@ lift-off (`vsa_jax.orbit.periodic_gains`). `hx.controller` packs the plan's flig
 parts with these gains; the policy picks the part of the simulator's current contact mode and
 the step from the time since the last event. The second run
 gets the two pushes of the thesis' robustness test (150 N forward at 1 s, 250 N backward at 2 s,
-50 ms each). Both runs share one compiled simulator (same length, same push array shape)."""),
+50 ms each). Both runs share one compiled simulator (same length; the simulator pads the push table)."""),
     ("code", r'''
 gains = hx.cycle_gains(problems, plan, params)
 print(f"periodic gains: {int(gains.cycles)} backward passes, converged: {bool(gains.converged)}")
 ctrl = hx.controller(problems.joint, plan, gains.gains)
 t_run = 2.5 if QUICK else hx.simulation_time(20, d.sum())
-no_push = tuple((t0, dur, 0.0) for t0, dur, _ in hp.SPEC_PUSHES)  # same shape: no recompile
-sims = {"undisturbed": hx.run_controller(ctrl, x0, robot, t_run, push=no_push),
+sims = {"undisturbed": hx.run_controller(ctrl, x0, robot, t_run),
         "pushed": hx.run_controller(ctrl, x0, robot, t_run, push=hp.SPEC_PUSHES)}
 for name, sim in sims.items():
     print(f"{name:12s}: {int(sim.n_hops)} hops in {t_run:.1f} s, fallen: {bool(sim.fallen)}")

@@ -233,6 +233,8 @@ def push_force(t, push):
     return jnp.sum(jnp.where(active, push[:, 2], 0.0))
 
 
+PUSH_ROWS = 4  # ``simulate`` pads the push table to a multiple of this many rows
+
 SPEC_PUSHES = ((1.0, 0.05, 150.0), (2.0, 0.05, -250.0))
 """The pushes of R11 (SPEC 3.3): +150 N at 1.0 s and -250 N at 2.0 s, 0.05 s each."""
 
@@ -508,6 +510,10 @@ def simulate(
     if x0.shape != (STATE_DIM,):
         raise ValueError(f"x0 must have shape ({STATE_DIM},), got {x0.shape}")
     push_arr = jnp.zeros((0, 3)) if push is None else jnp.asarray(push, dtype=float).reshape(-1, 3)
+    # pad with zero-force rows to a multiple of PUSH_ROWS: runs with and without (up to
+    # PUSH_ROWS) pushes share one compiled simulator
+    rows = PUSH_ROWS * max(1, -(-push_arr.shape[0] // PUSH_ROWS))
+    push_arr = jnp.concatenate([push_arr, jnp.zeros((rows - push_arr.shape[0], 3))])
     n_steps = int(round(t_final / dt))
     return _simulate_jit(
         policy, n_steps, int(max_events), int(newton_iterations), x0, jnp.asarray(mode0),
