@@ -290,10 +290,13 @@ def _activation_batch(zt, centres, D, active):
     k, n = centres.shape
     if k == 0:
         return jnp.zeros((zt.shape[0], 0), dtype=zt.dtype)
-    zD = (zt @ jnp.transpose(D, (1, 0, 2)).reshape(n, k * n)).reshape(-1, k, n)
-    cD = jnp.sum(centres[:, :, None] * D, axis=1)  # (k, n)
-    q = jnp.sum((zD - cD) * (zt[:, None, :] - centres), axis=-1)
-    return jnp.where(active, jnp.exp(-0.5 * q), 0.0)
+    # Samples along the contiguous axis (as in the RLS step): (k n, n) x (n, B), then the sum
+    # over the leading n axis; the sum over a minor axis of length n is several times slower.
+    zt_t = zt.T
+    Dz = (jnp.swapaxes(D, 1, 2).reshape(k * n, n) @ zt_t).reshape(k, n, -1)  # (D_k' z~)_j
+    Dc = jnp.sum(D * centres[:, :, None], axis=1)  # (k, n): (c_k' D_k)_j
+    q = jnp.sum((Dz - Dc[:, :, None]) * (zt_t[None] - centres[:, :, None]), axis=1)  # (k, B)
+    return jnp.where(active[:, None], jnp.exp(-0.5 * q), 0.0).T
 
 
 def _features(u, omega, phase, config, enabled=None):
@@ -492,7 +495,9 @@ def _rls_update(state, fields, zt, y, valid, config):
         q = jnp.sum(Du * v[:, 1 : 1 + n], axis=1)  # (c, B)
 
         def statistics(with_features, info, rhs):
-            rows = jnp.einsum("rj,kjb->krb", _feature_map(state.omega, config, with_features), v)
+            A = _feature_map(state.omega, config, with_features)
+            # A batched (over the chunk) GEMM keeps the samples contiguous in the result.
+            rows = lax.dot_general(jnp.broadcast_to(A, (c,) + A.shape), v, (((2,), (1,)), ((0,), (0,))))
             sqrt_w = jnp.where(active[:, None], jnp.exp(-0.25 * q), 0.0) * weight_valid  # sqrt(w)
             if lam == 1.0:
                 decay = jnp.ones((c,))
