@@ -57,6 +57,17 @@ Method and assumptions
   the posture and motor state the previous phase leaves), is kept as
   ``sum_individual_from_rest_cost``; the from-rest plans chained unchanged (no re-plan) as
   ``sequential_chained_cost``. The true plant's multi-phase optimum is ``oracle_cost``.
+- R13 result (full run): learned 60.97 < unified 62.05 < individual phases in sequence 4856,
+  the thesis' ordering (35.13 < 37.25 < 44.45), but a far larger gap (80x instead of 1.27x).
+  The swing-up ends with the motors moving (qm = (-0.34, 1.41) rad, qm' = (16.4, 3.2) rad/s;
+  the handhold change zeroes only the joint velocities), far from the rest start (qm = (-pi/2,
+  0), qm' = 0) on which swing 1's model was learned. From that state swing 1's learned plan
+  predicts 5.73 but costs 2663 on the true plant (0.51 m miss): the model, used without
+  further learning, is wrong off its training data. The state itself is hard, too: a
+  diagnostic (true-plant iLQR for swing 1 from that start, same options and warm starts, not
+  part of the experiment) reached only 185.7 (0.129 m miss); the analytic model's plan
+  executed on the true plant 186.5 (0.129 m). The joint re-optimisation avoids both: it
+  plans the swing-up's end for the swings and keeps learning along the executed task.
 - Learner: ``ilqg_ld.default_config`` (LocalRegressionConfig defaults, thesis norm_in),
   static across all runs, one (empty) state per learning run.
 """
