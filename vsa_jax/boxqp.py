@@ -28,7 +28,7 @@ import numpy as np
 from .smallmat import inverse_spd
 
 _ARMIJO = 0.1
-_STEPS = 0.5 ** jnp.arange(10.0)
+_STEPS = 0.5 ** np.arange(10.0)
 
 
 def free_subspace_inverse(H, free):

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .ilqr import ILQROptions, Solution, Status, _solve, validate_inputs
+from .ilqr import COMPILER_OPTIONS, ILQROptions, Solution, Status, _solve, validate_inputs
 from .problem import HybridProblem
 
 
@@ -42,6 +42,17 @@ def _batched_solve(problem, options, axes, x0, u_init, params, durations):
 
 
 _batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2))
+# Small batches: the scan bodies stay under the single-kernel loop threshold (see
+# ``ilqr.SMALL_LOOP_BYTES``) and, like a single solve, are compiled without YNNPACK
+# fusions; large batches keep XLA's per-op kernels, which vectorise over the batch.
+SMALL_BATCH = 8
+_small_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2),
+                                   compiler_options=COMPILER_OPTIONS)
+
+
+def _batched_jit(batch: int):
+    """The compiled batched solver used for a batch of this size."""
+    return _small_batched_solve_jit if batch <= SMALL_BATCH else _batched_solve_jit
 
 
 def best_index(solutions: Solution) -> int:
@@ -124,7 +135,7 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
         u_init = _shard(u_init, True, mesh)
         params = _shard(params, batch_params, mesh)
         durations = _shard(durations, batch_durations, mesh)
-    sols = _batched_solve_jit(problem, options, axes, x0, u_init, params, durations)
+    sols = _batched_jit(B)(problem, options, axes, x0, u_init, params, durations)
     i = best_index(sols)
     return BatchResult(sols, i, take(sols, i) if i >= 0 else None)
 

@@ -23,7 +23,7 @@ import numpy as np
 from .. import ilqr
 from ..ilqr import ILQROptions, solve
 from ..models import acrobot
-from ..multistart import _batched_solve_jit, random_initial_controls, solve_batch
+from ..multistart import _batched_jit, random_initial_controls, solve_batch
 from . import brachiation_tasks as bt
 from . import multiphase
 from .common import comparison_table, progress, write_json
@@ -38,9 +38,10 @@ def _median_time(fn, repeats: int) -> float:
     return float(np.median(ts))
 
 
-_linearize = jax.jit(ilqr.linearize, static_argnums=0)
-_backward = jax.jit(ilqr.backward_pass, static_argnums=(0, 5))
-_line_search = jax.jit(ilqr.line_search, static_argnums=(0, 9))
+# The parts are compiled like the solver's own program (ilqr.COMPILER_OPTIONS).
+_linearize = jax.jit(ilqr.linearize.__wrapped__, static_argnums=0, compiler_options=ilqr.COMPILER_OPTIONS)
+_backward = jax.jit(ilqr.backward_pass, static_argnums=(0, 5), compiler_options=ilqr.COMPILER_OPTIONS)
+_line_search = jax.jit(ilqr.line_search, static_argnums=(0, 9), compiler_options=ilqr.COMPILER_OPTIONS)
 
 
 def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, repeats=5,
@@ -76,10 +77,10 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     for B in batch_sizes:
         us = random_initial_controls(seed, B, problem, centre=np.asarray(u0), amplitude=batch_amplitude)
         res = solve_batch(problem, x0, us, params, durations, batch_options)  # compile, warm up
-        before_b = _batched_solve_jit._cache_size()
+        before_b = _batched_jit(B)._cache_size()
         t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, batch_options).solutions,
                          1 if B >= 32 else max(1, min(3, repeats)))
-        assert _batched_solve_jit._cache_size() == before_b
+        assert _batched_jit(B)._cache_size() == before_b
         ran = int(np.max(np.asarray(res.solutions.iterations)))
         batch.append({"B": B, "solves_per_s": B / t, "seconds": t, "max_iter": batch_options.max_iter,
                       "member_iterations_per_s": B * ran / t, "iterations_run": ran,
