@@ -7,12 +7,20 @@ fields, update throughput over the segment since the previous checkpoint, and ba
 prediction-with-Jacobian throughput on the 5000 test inputs, next to LWPR's numbers
 (benchmarks/data/README.md).
 
-Timing: every jitted function is compiled (and its compile time reported) before the timed
-stream, which starts from a fresh state; a segment is timed from its first update call to
+Timing: every jitted function is compiled (and its compile time reported) and the update's
+featured branch executed once before the timed stream, which starts from a fresh state; a segment is timed from its first update call to
 block_until_ready on the state after its last; prediction is the best of 3 timed calls. The
 stream is run --repeats times (default 3) and each segment's fastest pass is kept, because
 other processes may share the CPU; the learner is deterministic, so nMSE and fields are the
 same in every pass. The learner uses LocalRegressionConfig's defaults (with the data's norm_in).
+
+Roofline: after the table the benchmark measures this machine's practical rates (the update's
+statistics GEMM, (d + o) x batch times its transpose, d = 66 features; a 2000^3 DGEMM; the
+round trip of a trivial jitted call on a donated learner state, the fixed cost of any update)
+and prints per checkpoint the update's flop count per sample (``update_flops``), the time per
+call that the 100 x LWPR target allows and the flop rate it would need, next to the achieved
+one: where the needed rate exceeds the machine's GEMM rate, or the allowed time per call the
+fixed cost of a call, the target is out of reach on this CPU.
 
     python benchmarks/bench_learner.py [--out results/bench_learner.json] [--quick]
 """
@@ -108,6 +116,11 @@ def run(checkpoints, repeats):
     warm = lr.update(lr.init_state(config), z_batches[0], y_batches[0], config, donate=True)
     jax.block_until_ready(warm)
     compile_update_s = time.perf_counter() - t0
+    # Also run the featured branch (enabled from the second batch on) once before timing: its
+    # first execution initialises kernels (GEMM / LAPACK) and would be billed to the 5k segment.
+    for z, y in zip(z_batches[1:5], y_batches[1:5]):
+        warm = lr.update(warm, z, y, config, donate=True)
+    jax.block_until_ready(warm)
     t0 = time.perf_counter()
     jax.block_until_ready(lr.predict_with_jacobian(warm, x_test, config))
     compile_predict_s = time.perf_counter() - t0
@@ -126,6 +139,80 @@ def run(checkpoints, repeats):
                 row[key] = max(row[key], again[key])
     assert int(state.n_dropped_allocations) == 0, "capacity exceeded: raise max_fields"
     return config, rows, dict(update_s=compile_update_s, predict_jac_s=compile_predict_s)
+
+
+def update_flops(config, batch, featured=True, fields=1):
+    """Floating-point operations of one update on ``batch`` samples (multiply-add = 2 flops).
+
+    Per field and sample: the statistics GEMM X X' with X = sqrt(w) [phi; y] ((d + o) rows,
+    d = 1 + n_in + m features, or 1 + n_in before the warm-up), the feature map A V
+    (2 (d + o)(1 + n_in + n_out)) and the activation D' u (2 n_in^2); per field and batch a
+    Cholesky factorisation (d^3 / 3) and two triangular solves (2 d^2 n_out). Allocation,
+    elementwise work and the prediction are not counted (a lower bound on the work).
+    """
+    n, o = config.n_in, config.n_out
+    d = config.n_features if featured else 1 + n
+    per_sample = 2 * (d + o) ** 2 + 2 * (d + o) * (1 + n + o) + 2 * n * n
+    per_batch = d**3 / 3 + 2 * d * d * o
+    return fields * (batch * per_sample + per_batch)
+
+
+def machine_rates(config, batch, repeats=200):
+    """Practical rates of this machine, best of ``repeats`` (jit, float64, block_until_ready):
+    the statistics GEMM of one featured field ((d + o) x batch times its transpose), a large
+    DGEMM (2000^3, both cores), and the round trip of a jitted call that updates a donated
+    learner state trivially (the fixed cost of any update call)."""
+    rng = np.random.default_rng(0)
+    d = config.n_features + config.n_out
+    x = jax.device_put(rng.random((d, batch)))
+    gram = jax.jit(lambda x: x @ x.T)
+    t_gram = best_time(lambda: gram(x), repeats)
+    big = jax.device_put(rng.random((2000, 2000)))
+    matmul = jax.jit(lambda a: a @ a)
+    t_big = best_time(lambda: matmul(big), 5)
+    step = jax.jit(lambda s: s._replace(n_seen=s.n_seen + 1), donate_argnums=0)
+    state = jax.block_until_ready(step(lr.init_state(config)))
+    t_call = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(step(state))
+        t_call = min(t_call, time.perf_counter() - t0)
+    return dict(stat_gemm_shape=[d, batch, d], stat_gemm_gflops=2 * d * d * batch / t_gram / 1e9,
+                stat_gemm_us=t_gram * 1e6, dgemm_2000_gflops=2 * 2000**3 / t_big / 1e9,
+                trivial_update_call_us=t_call * 1e6)
+
+
+def roofline(config, rows, rates):
+    """Per checkpoint: the flop rate the 100 x LWPR update target needs, next to the measured ones.
+
+    The first segment is a single call on an empty learner (features not yet enabled: linear
+    statistics), so its floor is the fixed cost of a call; later segments are featured
+    batches of one field each (the fields in use on this data set).
+    """
+    out, prev = [], 0
+    for row in rows:
+        first = prev == 0
+        calls = (row["samples"] - prev) // BATCH
+        flops = calls * update_flops(config, BATCH, featured=not first, fields=row["fields"])
+        need_per_s = 100 * LWPR[row["samples"]]["update_per_s"]
+        budget_s = (row["samples"] - prev) / need_per_s
+        out.append(dict(samples=row["samples"], flops_per_sample=flops / (row["samples"] - prev),
+                        target_per_s=need_per_s, budget_us_per_call=budget_s / calls * 1e6,
+                        needed_gflops=flops / budget_s / 1e9, achieved_gflops=flops * row["update_per_s"]
+                        / (row["samples"] - prev) / 1e9))
+        prev = row["samples"]
+    return out
+
+
+def print_roofline(roof, rates):
+    print(f"machine: statistics GEMM {rates['stat_gemm_shape']} {rates['stat_gemm_gflops']:.1f} GF/s "
+          f"({rates['stat_gemm_us']:.0f} us), DGEMM 2000^3 {rates['dgemm_2000_gflops']:.1f} GF/s, "
+          f"trivial donated-state call {rates['trivial_update_call_us']:.0f} us (best)")
+    print(f"{'samples':>7} | {'flop/sample':>11} | {'target/s':>9} | {'us/call allowed':>15} | "
+          f"{'GF/s needed':>11} | {'GF/s achieved':>13}")
+    for r in roof:
+        print(f"{r['samples']:>7} | {r['flops_per_sample']:>11.0f} | {r['target_per_s']:>9.3g} | "
+              f"{r['budget_us_per_call']:>15.0f} | {r['needed_gflops']:>11.1f} | {r['achieved_gflops']:>13.1f}")
 
 
 def targets_met(rows):
@@ -168,24 +255,31 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="stop at 10k samples, one pass")
     parser.add_argument("--repeats", type=int, default=3, help="timed passes (best segment kept)")
     args = parser.parse_args(argv)
+    load_start = os.getloadavg()
     if args.quick:
         config, rows, compile_s = run(QUICK_CHECKPOINTS, repeats=1)
     else:
         config, rows, compile_s = run(CHECKPOINTS, repeats=args.repeats)
     met = targets_met(rows)
     print_table(rows, met, compile_s)
+    rates = machine_rates(config, BATCH)
+    roof = roofline(config, rows, rates)
+    print_roofline(roof, rates)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     result = dict(
         benchmark="bench_learner",
         batch_size=BATCH,
         repeats=1 if args.quick else args.repeats,
-        load_average=os.getloadavg(),
+        load_average=load_start,
         config=json.loads(config.to_json()),
         rows=rows,
         lwpr=[dict(samples=k, **v) for k, v in LWPR.items()],
         lwpr_predict_jac_per_s=LWPR_PREDICT_JAC_PER_S,
         targets_met={str(k): v for k, v in met.items()},
+        machine_rates=rates,
+        roofline=roof,
+        load_average_end=os.getloadavg(),
         compile_s=compile_s,
         machine=dict(platform=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__, device=str(jax.devices()[0])),
     )
