@@ -93,6 +93,9 @@ def main(argv=None):
     t0 = time.perf_counter()
     warm = jax.block_until_ready(lr.update(lr.init_state(config), *batches[0], config, donate=True))
     compile_update_s = time.perf_counter() - t0
+    for b in batches[1:5]:  # the featured branch's first execution, as in bench_learner.run
+        warm = lr.update(warm, *b, config, donate=True)
+    jax.block_until_ready(warm)
     t0 = time.perf_counter()
     jax.block_until_ready(lr.predict_with_jacobian(warm, z_test, config))
     compile_pj_s = time.perf_counter() - t0
