@@ -54,9 +54,12 @@ class SemiImplicitEuler:
 
     def __call__(self, f: Dynamics, x, u, dt, params):
         x_next = x + dt * f(x, u, params)
-        pos = jnp.asarray(self.position_index)
-        vel = jnp.asarray(self.velocity_index)
-        return x_next.at[pos].set(x[pos] + dt * x_next[vel])
+        # Built from static slices, not a scatter ``x_next.at[pos].set(...)``: XLA:CPU can
+        # compile a solver scan step into one kernel only if it holds no scatter.
+        velocity_of = dict(zip(self.position_index, self.velocity_index))
+        parts = [x[i:i + 1] + dt * x_next[velocity_of[i]:velocity_of[i] + 1] if i in velocity_of
+                 else x_next[i:i + 1] for i in range(x.shape[0])]
+        return jnp.concatenate(parts)
 
 
 euler = Euler()
