@@ -97,9 +97,17 @@ def test_periodic_gains_of_a_linear_cycle_are_the_infinite_horizon_lqr():
     assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1.0
 
 
-def test_periodic_gains_reject_a_wrong_number_of_guards():
+def test_periodic_gains_reject_bad_input_naming_the_argument():
     phase = Phase(lambda x, u, p: u, 3, lambda x, u, p: u @ u)
     problem = HybridProblem((phase,), lambda x, p: x @ x, 1, 1)
     plan = _Plan(jnp.zeros((3, 1)), jnp.zeros((4, 1)), jnp.zeros((0, 1)), jnp.array([1.0]))
     with pytest.raises(ValueError, match="guards"):
         orbit.periodic_gains(problem, plan, {}, (None, None))
+    with pytest.raises(ValueError, match="solution.x must have shape"):
+        orbit.periodic_gains(problem, plan._replace(x=jnp.zeros((3, 1))), {}, (None,))
+    with pytest.raises(ValueError, match="solution.x contains non-finite"):
+        orbit.periodic_gains(problem, plan._replace(x=jnp.full((4, 1), jnp.nan)), {}, (None,))
+    with pytest.raises(ValueError, match="solution.u must have shape"):
+        orbit.periodic_gains(problem, plan._replace(u=jnp.zeros((2, 1))), {}, (None,))
+    with pytest.raises(ValueError, match="durations must be positive"):
+        orbit.periodic_gains(problem, plan._replace(durations=jnp.array([-1.0])), {}, (None,))

@@ -43,6 +43,7 @@ from typing import Callable, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .ilqr import ILQROptions, backward_pass, linearize
 from .problem import HybridProblem
@@ -131,9 +132,25 @@ def periodic_gains(problem: HybridProblem, solution, params, guards: Sequence[Op
     """
     if len(guards) != problem.num_phases:
         raise ValueError(f"guards must have one entry per phase end ({problem.num_phases}), got {len(guards)}")
+    n, m, N, K = problem.state_dim, problem.control_dim, problem.num_steps, problem.num_phases - 1
     durations = solution.durations if durations is None else durations
+    arrays = {"solution.u": (solution.u, (N, m)), "solution.x": (solution.x, (N + 1, n)),
+              "solution.x_pre": (solution.x_pre, (K, n)), "durations": (durations, (K + 1,))}
+    checked = {}
+    for name, (value, shape) in arrays.items():
+        arr = jnp.asarray(value, dtype=jnp.float64)
+        if arr.shape != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+        if not bool(jnp.all(jnp.isfinite(arr))):
+            raise ValueError(f"{name} contains non-finite values")
+        checked[name] = arr
+    if bool(jnp.any(checked["durations"] <= 0)):
+        raise ValueError(f"durations must be positive, got {np.asarray(checked['durations']).tolist()}")
+    if int(max_cycles) < 1:
+        raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")
     return _periodic_gains(problem, tuple(guards), cycle_map, bool(clock_reset), options, int(max_cycles),
-                           solution.x, solution.x_pre, solution.u, params, jnp.asarray(durations), tol)
+                           checked["solution.x"], checked["solution.x_pre"], checked["solution.u"], params,
+                           checked["durations"], tol)
 
 
 def _periodic_gains_impl(problem, guards, cycle_map, clock_reset, options, max_cycles, x, x_pre, u, params,
