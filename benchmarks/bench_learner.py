@@ -104,14 +104,9 @@ def stream(config, z_batches, y_batches, x_test, y_test, checkpoints):
     return state, rows
 
 
-def run(checkpoints, repeats):
-    data = np.load(DATA)
-    config = lr.LocalRegressionConfig(norm_in=tuple(float(v) for v in data["norm_in"]))
-    n_total = checkpoints[-1]
-    z_batches = [jax.device_put(data["X_train"][i : i + BATCH]) for i in range(0, n_total, BATCH)]
-    y_batches = [jax.device_put(data["Y_train"][i : i + BATCH]) for i in range(0, n_total, BATCH)]
-    x_test, y_test = jax.device_put(data["X_test"]), data["Y_test"]
-
+def timed_streams(config, z_batches, y_batches, z_test, y_test, checkpoints, repeats):
+    """Compile (timed), warm up, then :func:`stream` ``repeats`` times keeping each
+    segment's fastest repeat. Returns (final state, rows, compile seconds)."""
     t0 = time.perf_counter()
     warm = lr.update(lr.init_state(config), z_batches[0], y_batches[0], config, donate=True)
     jax.block_until_ready(warm)
@@ -122,13 +117,13 @@ def run(checkpoints, repeats):
         warm = lr.update(warm, z, y, config, donate=True)
     jax.block_until_ready(warm)
     t0 = time.perf_counter()
-    jax.block_until_ready(lr.predict_with_jacobian(warm, x_test, config))
+    jax.block_until_ready(lr.predict_with_jacobian(warm, z_test, config))
     compile_predict_s = time.perf_counter() - t0
-    jax.block_until_ready(lr.predict(warm, x_test, config))
+    jax.block_until_ready(lr.predict(warm, z_test, config))
 
     rows = None
     for _ in range(repeats):
-        state, run_rows = stream(config, z_batches, y_batches, x_test, y_test, checkpoints)
+        state, run_rows = stream(config, z_batches, y_batches, z_test, y_test, checkpoints)
         if rows is None:
             rows = run_rows
             continue
@@ -137,8 +132,20 @@ def run(checkpoints, repeats):
             assert row["nmse"] == again["nmse"], "the learner is not deterministic"
             for key in ("update_per_s", "predict_jac_per_s"):
                 row[key] = max(row[key], again[key])
+    return state, rows, dict(update_s=compile_update_s, predict_jac_s=compile_predict_s)
+
+
+def run(checkpoints, repeats):
+    data = np.load(DATA)
+    config = lr.LocalRegressionConfig(norm_in=tuple(float(v) for v in data["norm_in"]))
+    n_total = checkpoints[-1]
+    z_batches = [jax.device_put(data["X_train"][i : i + BATCH]) for i in range(0, n_total, BATCH)]
+    y_batches = [jax.device_put(data["Y_train"][i : i + BATCH]) for i in range(0, n_total, BATCH)]
+    x_test, y_test = jax.device_put(data["X_test"]), data["Y_test"]
+
+    state, rows, compile_s = timed_streams(config, z_batches, y_batches, x_test, y_test, checkpoints, repeats)
     assert int(state.n_dropped_allocations) == 0, "capacity exceeded: raise max_fields"
-    return config, rows, dict(update_s=compile_update_s, predict_jac_s=compile_predict_s)
+    return config, rows, compile_s
 
 
 def update_flops(config, batch, featured=True, fields=1):

@@ -34,14 +34,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from bench_learner import stream  # noqa: E402
+from bench_learner import timed_streams  # noqa: E402
 
 import vsa_jax  # noqa: E402, F401
 from vsa_jax.experiments import brachiation_tasks as bt  # noqa: E402
 from vsa_jax.experiments import learning  # noqa: E402
 from vsa_jax.ilqr import ILQROptions, solve  # noqa: E402
 from vsa_jax.learning import ilqg_ld as ld  # noqa: E402
-from vsa_jax.learning import local_regression as lr  # noqa: E402
 
 N = 500
 BARS = (0.40, 0.43, 0.46, 0.49, 0.52)
@@ -90,41 +89,23 @@ def main(argv=None):
     collect_s = time.perf_counter() - t0
     batches = [tuple(jax.device_put(a) for a in b) for b in train][: checkpoints[-1] // N]
     config = ld.default_config()
-    t0 = time.perf_counter()
-    warm = jax.block_until_ready(lr.update(lr.init_state(config), *batches[0], config, donate=True))
-    compile_update_s = time.perf_counter() - t0
-    for b in batches[1:5]:  # the featured branch's first execution, as in bench_learner.run
-        warm = lr.update(warm, *b, config, donate=True)
-    jax.block_until_ready(warm)
-    t0 = time.perf_counter()
-    jax.block_until_ready(lr.predict_with_jacobian(warm, z_test, config))
-    compile_pj_s = time.perf_counter() - t0
-    jax.block_until_ready(lr.predict(warm, z_test, config))
-    rows = None
-    for _ in range(repeats):
-        state, run_rows = stream(config, [z for z, _ in batches], [y for _, y in batches], z_test, y_test,
-                                 checkpoints)
-        if rows is None:
-            rows = run_rows
-            continue
-        for row, again in zip(rows, run_rows):
-            for key in ("update_per_s", "predict_jac_per_s"):
-                row[key] = max(row[key], again[key])
+    state, rows, compile_s = timed_streams(config, [z for z, _ in batches], [y for _, y in batches], z_test,
+                                           y_test, checkpoints, repeats)
     head = f"{'samples':>7} | {'fields':>6} | {'nMSE':>9} | {'q1 nMSE':>9} {'q2 nMSE':>9} | {'update/s':>10} | {'pred+jac/s':>10}"
     print(head)
     print("-" * len(head))
     for r in rows:
         print(f"{r['samples']:>7} | {r['fields']:>6} | {r['nmse']:>9.2e} | {r['nmse_per_output'][0]:>9.2e} "
               f"{r['nmse_per_output'][1]:>9.2e} | {r['update_per_s']:>10.3g} | {r['predict_jac_per_s']:>10.3g}")
-    print(f"data collection {collect_s:.1f} s; compile: update {compile_update_s:.1f} s, "
-          f"predict+jacobian {compile_pj_s:.1f} s; dropped allocations {int(state.n_dropped_allocations)}")
+    print(f"data collection {collect_s:.1f} s; compile: update {compile_s['update_s']:.1f} s, "
+          f"predict+jacobian {compile_s['predict_jac_s']:.1f} s; dropped allocations {int(state.n_dropped_allocations)}")
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     result = dict(benchmark="bench_learner_brachiation", data=dict(bars=BARS, steps=N, T=learning.SWING_T,
                   true_plant=learning.TABLE_6_1, train_samples=len(train) * N, test_samples=int(len(z_test)),
                   y_std=np.std(y_test, axis=0).tolist()),
                   batch_size=N, repeats=repeats, load_average=os.getloadavg(), config=json.loads(config.to_json()),
-                  rows=rows, compile_s=dict(update_s=compile_update_s, predict_jac_s=compile_pj_s),
+                  rows=rows, compile_s=compile_s,
                   collect_s=collect_s, machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
                                                     jax=jax.__version__))
     result["wall_time_s"] = time.perf_counter() - t_start
