@@ -150,7 +150,9 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
         "num_devices": jax.device_count(), "jax": jax.__version__, "dtype": str(jnp.zeros(()).dtype),
         "platform": platform.processor() or platform.machine(), "problems": results,
-        "settings": {"quick": quick, "repeats": repeats, "batch_sizes": list(batches)},
+        "settings": {"quick": quick, "repeats": repeats, "batch_sizes": list(batches),
+                     # whether importing vsa_jax could still set XLA's single-kernel loop option
+                     "loop_kernels": bool(ilqr.LOOP_KERNELS)},
         "reference": {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
                       "swing800_target_ms_per_iteration": 3.0, "swing800_target_solve_s": 0.5,
                       "batch128_target_speedup": 10.0},
