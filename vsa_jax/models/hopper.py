@@ -304,8 +304,7 @@ def _mode_dynamics(x, u, mode, p, f_ext):
 def touchdown_guard(x, p: HopperParams):
     """Guard of the touch-down event: the foot height y - r cos theta (m); positive in
     flight, reaching 0 (moving down) at touch-down."""
-    del p
-    return x[1] - x[4] * jnp.cos(x[2])
+    return foot_position(x, p)[1]
 
 
 def liftoff_guard(x, p: HopperParams):

@@ -21,6 +21,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..models import brachiation as br
+from . import save_figure
 
 
 def phase_times(steps: Sequence[int], durations) -> np.ndarray:
@@ -116,10 +117,7 @@ def plot_swing(path: Path, x, u, steps: Sequence[int], durations, robots, bars, 
             a.axvline(tj, color="k", lw=0.6, ls="--")
         a.grid(alpha=0.3)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def plot_sweep(path: Path, sweep: Sequence[dict], T_opt: float, J_opt: float) -> Path:
@@ -135,10 +133,7 @@ def plot_sweep(path: Path, sweep: Sequence[dict], T_opt: float, J_opt: float) ->
         ax.grid(alpha=0.3)
     axes[0].plot([T_opt], [J_opt], "r*", ms=12)
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def plot_reach(path: Path, tables: dict, tolerance: float = 0.01) -> Path:
@@ -152,7 +147,4 @@ def plot_reach(path: Path, tables: dict, tolerance: float = 0.01) -> Path:
     ax.set_ylabel("final gripper miss (m)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)

@@ -4,12 +4,11 @@ angles, commands and stiffnesses over time, pushes marked) and stick-figure sequ
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import matplotlib.pyplot as plt
 import numpy as np
 
 from ..models import hopper as hp
+from . import save_figure
 
 
 def _mark_pushes(axes, push):
@@ -66,9 +65,7 @@ def plot_cycle(path, problem, solution, params: hp.HopperParams, ind=None):
     axes[2].legend(fontsize=7)
     axes[-1].set_xlabel("time from lift-off (s); vertical line: touch-down")
     fig.suptitle("one hopping cycle (lift-off to lift-off)")
-    fig.tight_layout()
-    fig.savefig(Path(path), dpi=110)
-    plt.close(fig)
+    return save_figure(fig, path)
 
 
 def plot_simulation(path, sim, params: hp.HopperParams, push=None, title=""):
@@ -90,9 +87,7 @@ def plot_simulation(path, sim, params: hp.HopperParams, push=None, title=""):
             ax.axvline(float(sim.fall_time), color="r", lw=1.0)
     axes[-1].set_xlabel("time (s)")
     fig.suptitle(f"{title}: {int(sim.n_hops)} hops" + (", fell" if bool(sim.fallen) else ""))
-    fig.tight_layout()
-    fig.savefig(Path(path), dpi=100)
-    plt.close(fig)
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_sticks(path, sim, params: hp.HopperParams, push=None, t_max=3.0, every=0.04):
@@ -125,6 +120,4 @@ def plot_sticks(path, sim, params: hp.HopperParams, push=None, t_max=3.0, every=
     ax.set_ylabel("y (m)")
     ax.set_title(f"hopping sequence, first {t[min(k_end, len(t) - 1)]:.1f} s "
                  "(leg blue in flight, green in stance; pushes red/purple)")
-    fig.tight_layout()
-    fig.savefig(Path(path), dpi=100)
-    plt.close(fig)
+    return save_figure(fig, path, dpi=100)

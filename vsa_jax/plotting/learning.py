@@ -14,6 +14,8 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from . import save_figure
+
 
 def plot_learning(path: Path, result, title: str, eps_T: float = 0.04) -> Path:
     """result: a :class:`vsa_jax.learning.ilqg_ld.LearningResult`."""
@@ -53,7 +55,4 @@ def plot_learning(path: Path, result, title: str, eps_T: float = 0.04) -> Path:
     ax.set_ylabel("gripper miss on the true plant (m)")
     ax.legend(fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)

@@ -12,6 +12,8 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from . import save_figure
+
 
 _LABELS = {"fixed_xi": r"fixed $\xi = 1$", "fixed_b": "optimal fixed b", "variable_b": "optimal variable b"}
 
@@ -41,10 +43,7 @@ def plot_r1(records: dict, path, q_target: float) -> Path:
     fig, axes = plt.subplots(4, 1, figsize=(6, 8), sharex=True)
     _panels(axes, records, q_target)
     axes[0].set_title("R1: reaching with fixed motor commands")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=120)
 
 
 def plot_r2(servo: dict, path, q_target: float) -> Path:
@@ -65,7 +64,4 @@ def plot_r2(servo: dict, path, q_target: float) -> Path:
         axes[5, c].set_xlabel("t (s)")
         axes[0, c].set_title(f"R2: {label} servos")
         axes[0, c].set_xlim(0.0, min(1.0, float(records["fixed_b"]["t"][-1])))
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=120)
