@@ -170,18 +170,15 @@ def _periodic_gains_impl(problem, guards, cycle_map, clock_reset, options, max_c
     d = d._replace(Gamma=salt[:-1])
     zeros = jnp.zeros_like(u)
 
-    def one_cycle(S0):
-        dd = d._replace(phi_xx=d.phi_xx + closing.T @ S0 @ closing)
-        bw = backward_pass(problem, dd, u, zeros, jnp.asarray(0.0, u.dtype), options)
-        return bw
-
     def cond(c):
         k, _, res, _ = c
         return (k == 0) | ((k < max_cycles) & (res > tol) & jnp.isfinite(res))
 
     def body(c):
         k, S0, _, _ = c
-        bw = one_cycle(S0)
+        # the next cycle's value, mapped through the closing event, ends this one
+        bw = backward_pass(problem, d._replace(phi_xx=d.phi_xx + closing.T @ S0 @ closing), u, zeros,
+                           jnp.asarray(0.0, u.dtype), options)
         S_new = bw.S0
         res = jnp.linalg.norm(S_new - S0) / jnp.maximum(jnp.linalg.norm(S_new), 1e-300)
         return k + 1, S_new, res, bw.gains
