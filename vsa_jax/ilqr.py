@@ -121,8 +121,12 @@ class ILQROptions:
             beta of (2.30) and its schedule (decrease on success, increase on failure;
             below beta_min it is set to 0; above beta_max the solver stops).
         alphas: step sizes tried by the line search (the forward pass), largest first.
-        parallel_line_search: evaluate all alphas at once with ``vmap`` and keep the best
-            acceptable one; otherwise backtrack one alpha at a time.
+        parallel_line_search: evaluate all alphas at once with ``vmap`` and keep the
+            lowest acceptable cost (one program for all step sizes, for where a rollout is
+            latency-bound, e.g. on a GPU); otherwise (the default) backtrack from the
+            largest alpha and take the first acceptable one (Tassa et al., Crocoddyl),
+            which on CPU is usually a single rollout per iteration and, on the acrobot and
+            swing benchmarks, also needs fewer iterations (issue 8).
         accept_ratio: minimum ratio of actual to expected cost reduction (sufficient
             decrease condition).
         alpha_decrease, alpha_increase: an accepted step of at least ``alpha_decrease``
@@ -140,7 +144,7 @@ class ILQROptions:
     beta_max: float = 1e10
     beta_factor: float = 1.6
     alphas: tuple = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.01, 0.001)
-    parallel_line_search: bool = True
+    parallel_line_search: bool = False
     accept_ratio: float = 1e-4
     alpha_decrease: float = 0.5
     alpha_increase: float = 0.01
