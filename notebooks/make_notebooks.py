@@ -569,10 +569,13 @@ print(f"re-planned with the learned model: plan cost {float(replan.cost):.3f}, t
 BATCH = header(
     "05 — Batch multi-start, batched targets, and sharding over devices",
     """iLQR is local. `vj.solve_batch` solves a whole batch of initialisations — and, optionally,
-of initial states, parameter sets (targets, masses) and durations — in **one** jit-compiled,
-vmapped call, returns every solution and picks the best finite one. With several devices the
-batch axis is sharded over them with `jax.sharding`; on one device the same code runs
-unchanged.
+of initial states, parameter sets (targets, masses) and durations — in **one** jit-compiled
+call, returns every solution and picks the best finite one. On a GPU the solver is vmapped over
+the batch (`strategy="vmap"`); on a CPU, where vmapping gains nothing over a single solve's
+loop kernels, the members run one after another inside the program, each with its own
+iteration count (`strategy="map"`); `"auto"` (the default) picks by device. With several
+devices the batch axis is sharded over them with `jax.sharding`; on one device the same code
+runs unchanged.
 
 The example is a torque-limited pendulum swing-up (|u| <= 3 N m is too weak to lift it
 directly, so it has to pump) under a small constant wind torque: going over the top clockwise
@@ -651,7 +654,8 @@ print(path.name, meta)
 
 `solve_batch(..., devices=...)` builds a one-axis `Mesh` named `"batch"` over the devices and
 places the batched inputs with `NamedSharding(mesh, PartitionSpec("batch"))` (the shared ones
-replicated); XLA then runs each device's slice of the batch. It does so when there are several
+replicated); XLA then runs each device's slice of the batch (with `"map"` through `shard_map`, so
+every device works through its own members independently). It does so when there are several
 devices and B is a multiple of their number; by default it uses all local devices, so on a
 multi-GPU machine (or a TPU) nothing changes in the call. On one device it runs unchanged:"""),
     ("code", r'''

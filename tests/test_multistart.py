@@ -25,16 +25,19 @@ PROBLEM = HybridProblem(
 OPTIONS = ILQROptions(max_iter=80)
 
 
-def test_batch_equals_individual_solves_and_picks_the_best():
+@pytest.mark.parametrize("strategy", ["vmap", "map"])
+def test_batch_equals_individual_solves_and_picks_the_best(strategy):
     u0 = random_initial_controls(3, 4, PROBLEM, amplitude=2.0)
     assert u0.shape == (4, 60, 1) and np.all(u0 == np.clip(u0, -5, 5))
     assert np.all(u0[0] == 0.0)
     params = {"target": jnp.asarray(np.pi)}
-    res = solve_batch(PROBLEM, jnp.zeros(2), u0, params, 2.0, OPTIONS)
+    res = solve_batch(PROBLEM, jnp.zeros(2), u0, params, 2.0, OPTIONS, strategy=strategy)
     costs = []
     for i in range(4):
         single = solve(PROBLEM, jnp.zeros(2), u0[i], params, 2.0, OPTIONS)
         member = take(res.solutions, i)
+        if strategy == "map":  # the single-solve program, member by member: the same bits
+            np.testing.assert_array_equal(member.u, single.u)
         np.testing.assert_allclose(member.u, single.u, rtol=1e-9, atol=1e-10)
         assert int(member.iterations) == int(single.iterations)
         costs.append(float(single.cost))
@@ -42,11 +45,12 @@ def test_batch_equals_individual_solves_and_picks_the_best():
     assert float(res.best.cost) == pytest.approx(min(costs), rel=1e-9)
 
 
-def test_batched_targets_and_durations():
+@pytest.mark.parametrize("strategy", ["vmap", "map"])
+def test_batched_targets_and_durations(strategy):
     targets = jnp.array([1.0, 2.0, 3.0])
     u0 = np.zeros((3, 60, 1))
     res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": targets}, jnp.array([[1.5], [2.0], [2.5]]),
-                      OPTIONS, batch_params=True, batch_durations=True)
+                      OPTIONS, batch_params=True, batch_durations=True, strategy=strategy)
     final = np.asarray(res.solutions.x[:, -1, 0])
     np.testing.assert_allclose(final, targets, atol=0.05)
 
@@ -56,6 +60,8 @@ def test_batch_input_errors():
         solve_batch(PROBLEM, jnp.zeros(2), np.zeros((60, 1)), {"target": 1.0}, 2.0)
     with pytest.raises(ValueError, match="every leaf needs a leading axis"):
         solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), {"target": 1.0}, 2.0, batch_params=True)
+    with pytest.raises(ValueError, match="strategy must be one of"):
+        solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), {"target": 1.0}, 2.0, strategy="pmap")
     with pytest.raises(ValueError, match="x0 contains non-finite"):
         solve_batch(PROBLEM, jnp.array([[0.0, 0.0], [np.nan, 0.0]]), np.zeros((2, 60, 1)),
                     {"target": 1.0}, 2.0, batch_x0=True)
@@ -68,9 +74,13 @@ SHARDED_SCRIPT = textwrap.dedent("""
     from vsa_jax import solve_batch, random_initial_controls
     assert len(jax.devices()) == 2, jax.devices()
     u0 = random_initial_controls(1, 4, PROBLEM, amplitude=2.0)
-    res = solve_batch(PROBLEM, jnp.zeros(2), u0, {{"target": jnp.asarray(np.pi)}}, 2.0, OPTIONS)
-    assert len(res.solutions.u.sharding.device_set) == 2
-    np.save(sys.argv[1], np.asarray(res.solutions.u))
+    us = []
+    for strategy in ("vmap", "map"):
+        res = solve_batch(PROBLEM, jnp.zeros(2), u0, {{"target": jnp.asarray(np.pi)}}, 2.0, OPTIONS,
+                          strategy=strategy)
+        assert len(res.solutions.u.sharding.device_set) == 2
+        us.append(np.asarray(res.solutions.u))
+    np.save(sys.argv[1], np.stack(us))
 """)
 
 
@@ -83,8 +93,11 @@ def test_sharded_over_two_cpu_devices_equals_single_device(tmp_path):
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     u0 = random_initial_controls(1, 4, PROBLEM, amplitude=2.0)
-    res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": jnp.asarray(np.pi)}, 2.0, OPTIONS)
-    np.testing.assert_allclose(np.load(out), np.asarray(res.solutions.u), rtol=1e-9, atol=1e-10)
+    sharded = np.load(out)
+    for k, strategy in enumerate(("vmap", "map")):
+        res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": jnp.asarray(np.pi)}, 2.0, OPTIONS,
+                          strategy=strategy)
+        np.testing.assert_allclose(sharded[k], np.asarray(res.solutions.u), rtol=1e-9, atol=1e-10)
 
 
 def test_solution_and_timing_result_round_trip_bit_identical(tmp_path):

@@ -27,6 +27,18 @@ EXPERIMENTS = {
 DEFAULT = "swing"
 
 
+def _one_device_per_core() -> None:
+    """Expose every CPU core as a JAX device, so that ``solve_batch`` shards multi-starts over
+    all cores (single solves run on device 0 as before). Only for this process, only if the
+    user's XLA_FLAGS do not set it and JAX has not started; ``VSA_JAX_XLA_TUNING=0`` opts out."""
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("VSA_JAX_XLA_TUNING", "1") == "0" or "xla_force_host_platform_device_count" in flags:
+        return
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+
+
 def _enable_compilation_cache() -> None:
     """Keep compiled solver programs between runs (~/.cache/vsa_jax/jax, or
     $VSA_JAX_CACHE; set it to an empty string to disable): a second run of an experiment
@@ -57,6 +69,7 @@ def main(argv=None) -> int:
         for name, (_, desc) in EXPERIMENTS.items():
             print(f"{name:12s} {desc}")
         return 0
+    _one_device_per_core()
     _enable_compilation_cache()
     names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     out = Path(args.out)

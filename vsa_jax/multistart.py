@@ -1,15 +1,24 @@
 """Batch multi-start optimisation (SPEC 1.5).
 
 iLQR is local; the thesis escapes poor local minima by solving from several
-initialisations and keeping the best. Here the whole solver is ``vmap``-ed over a batch
-of initial control sequences — and, optionally, of initial states, parameter sets
-(targets, masses) and durations — and compiled once. With several devices the batch
-axis is sharded over them (``jax.sharding``), which needs no change on one device.
+initialisations and keeping the best. Here a batch of initial control sequences — and,
+optionally, of initial states, parameter sets (targets, masses) and durations — is solved
+in one compiled program. With several devices the batch axis is sharded over them
+(``jax.sharding``), which needs no change on one device.
 
-A vmapped ``lax.while_loop`` runs until its slowest member stops: members that have
-converged are carried along unchanged (their results stay exact) but still cost
-arithmetic. ``max_iter`` in the options is therefore a shared iteration budget; keep it
-at what the slowest useful start needs.
+Two ways to run the members on a device (``strategy``):
+
+- ``"vmap"``: the solver ``vmap``-ed over the batch. Every operation works on all members
+  at once, which is what a GPU needs. A vmapped ``lax.while_loop`` runs until its slowest
+  member stops: members that have converged are carried along unchanged (their results
+  stay exact) but still cost arithmetic, so ``max_iter`` is a shared iteration budget.
+- ``"map"``: the members one after another inside the program (``lax.map``), each with its
+  own iteration count and the single-solve program. On a CPU vmapping gains nothing: a
+  single solve already runs each scan as one loop kernel, and the batched per-op kernels
+  were measured at 0.3-0.7x the single-solve throughput (issue 8), so there this is faster.
+
+``"auto"`` (default) picks ``"map"`` on CPU devices and ``"vmap"`` elsewhere. Either way
+every member's result equals its single solve.
 """
 
 from __future__ import annotations
@@ -24,6 +33,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .ilqr import COMPILER_OPTIONS, ILQROptions, Solution, Status, _solve, validate_inputs
 from .problem import HybridProblem
 
+STRATEGIES = ("auto", "vmap", "map")
+
 
 class BatchResult(NamedTuple):
     """All solutions (a batched :class:`~vsa_jax.ilqr.Solution`), the index of the best
@@ -34,25 +45,58 @@ class BatchResult(NamedTuple):
     best: Solution | None
 
 
-def _batched_solve(problem, options, axes, x0, u_init, params, durations):
-    def one(x0_, u_, p_, d_):
-        return _solve(problem, options, x0_, u_, p_, d_)
+def _map_members(problem, options, axes, x0, u_init, params, durations):
+    """The members one after another (``lax.map``), each with its own solver loop."""
+    args = [x0, u_init, params, durations]
+    batched = [i for i, ax in enumerate(axes) if ax is not None]
 
-    return jax.vmap(one, in_axes=axes)(x0, u_init, params, durations)
+    def member(leaves):
+        full = list(args)
+        for i, leaf in zip(batched, leaves):
+            full[i] = leaf
+        return _solve(problem, options, *full)
+
+    return jax.lax.map(member, [args[i] for i in batched])
 
 
-_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2))
-# Small batches: the scan bodies stay under the single-kernel loop threshold (see
+def _batched_solve(problem, options, axes, strategy, mesh, x0, u_init, params, durations):
+    """All members, vmapped or mapped; with a ``mesh`` the mapped batch is split over its
+    devices by ``shard_map``, so every device runs its own members independently."""
+    if strategy == "vmap":
+        one = lambda *a: _solve(problem, options, *a)  # noqa: E731
+        return jax.vmap(one, in_axes=axes)(x0, u_init, params, durations)
+    mapped = lambda *a: _map_members(problem, options, axes, *a)  # noqa: E731
+    if mesh is None:
+        return mapped(x0, u_init, params, durations)
+    specs = tuple(PartitionSpec("batch") if ax is not None else PartitionSpec() for ax in axes)
+    return jax.shard_map(mapped, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
+                         check_vma=False)(x0, u_init, params, durations)
+
+
+_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4))
+# Small vmapped batches: the scan bodies stay under the single-kernel loop threshold (see
 # ``ilqr.SMALL_LOOP_BYTES``) and, like a single solve, are compiled without YNNPACK
-# fusions; large batches keep XLA's per-op kernels, which vectorise over the batch.
+# fusions; large ones keep XLA's per-op kernels, which vectorise over the batch. Mapped
+# members always run the single-solve program, so they are compiled like one.
 SMALL_BATCH = 8
-_small_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2),
-                                   compiler_options=COMPILER_OPTIONS)
+_single_like_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4),
+                                         compiler_options=COMPILER_OPTIONS)
 
 
-def _batched_jit(batch: int):
-    """The compiled batched solver used for a batch of this size."""
-    return _small_batched_solve_jit if batch <= SMALL_BATCH else _batched_solve_jit
+def _batched_jit(batch: int, strategy: str = "vmap"):
+    """The compiled batched solver used for a batch of this size and (resolved) strategy."""
+    if strategy == "map" or batch <= SMALL_BATCH:
+        return _single_like_batched_solve_jit
+    return _batched_solve_jit
+
+
+def resolve_strategy(strategy: str, devices) -> str:
+    """``"auto"`` -> ``"map"`` on CPU devices, ``"vmap"`` on accelerators."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    if strategy == "auto":
+        return "map" if all(d.platform == "cpu" for d in devices) else "vmap"
+    return strategy
 
 
 def best_index(solutions: Solution) -> int:
@@ -77,7 +121,7 @@ def _shard(tree, batched: bool, mesh):
 def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
                 options: ILQROptions = ILQROptions(), *, batch_x0: bool = False,
                 batch_params: bool = False, batch_durations: bool = False,
-                devices=None) -> BatchResult:
+                devices=None, strategy: str = "auto") -> BatchResult:
     """Solve a batch of problems in one compiled, vmapped call.
 
     Args:
@@ -89,10 +133,13 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
         options: solver options shared by all members.
         devices: devices to shard the batch over (default: all local devices of the
             default backend; sharding is used when there are several and B divides evenly).
+        strategy: ``"auto"``, ``"vmap"`` or ``"map"`` (module docstring).
 
     Returns:
         :class:`BatchResult`.
     """
+    devices = jax.local_devices() if devices is None else list(devices)
+    strategy = resolve_strategy(strategy, devices)
     u_init = jnp.asarray(u_init, jnp.float64)
     if u_init.ndim != 3:
         raise ValueError(f"u_init must have shape (B, N, m), got {u_init.shape}")
@@ -128,14 +175,15 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
         durations = durations[:, None]
 
     axes = (0 if batch_x0 else None, 0, 0 if batch_params else None, 0 if batch_durations else None)
-    devices = jax.local_devices() if devices is None else list(devices)
+    mesh = None
     if len(devices) > 1 and B % len(devices) == 0:
         mesh = Mesh(np.asarray(devices), ("batch",))
         x0 = _shard(x0, batch_x0, mesh)
         u_init = _shard(u_init, True, mesh)
         params = _shard(params, batch_params, mesh)
         durations = _shard(durations, batch_durations, mesh)
-    sols = _batched_jit(B)(problem, options, axes, x0, u_init, params, durations)
+    sols = _batched_jit(B, strategy)(problem, options, axes, strategy, mesh if strategy == "map" else None,
+                                     x0, u_init, params, durations)
     i = best_index(sols)
     return BatchResult(sols, i, take(sols, i) if i >= 0 else None)
 

@@ -23,7 +23,7 @@ import numpy as np
 from .. import ilqr
 from ..ilqr import ILQROptions, solve
 from ..models import acrobot
-from ..multistart import _batched_jit, random_initial_controls, solve_batch
+from ..multistart import _batched_jit, random_initial_controls, resolve_strategy, solve_batch
 from . import brachiation_tasks as bt
 from . import multiphase
 from .common import comparison_table, progress, write_json
@@ -44,9 +44,25 @@ _backward = jax.jit(ilqr.backward_pass, static_argnums=(0, 5), compiler_options=
 _line_search = jax.jit(ilqr.line_search, static_argnums=(0, 9), compiler_options=ilqr.COMPILER_OPTIONS)
 
 
+# Crocoddyl 3.2.1 (SolverDDP / SolverBoxDDP) on the same acrobot from the same start (u = 0
+# and its rollout): iterations and the cost it stops at, from benchmarks/crocoddyl_acrobot.py
+# (benchmarks/data/crocoddyl_acrobot.json). Its C++ time per iteration on this machine is the
+# issue's: 4.5-4.9 ms unconstrained, 5.9-6.6 ms with the box (0.65-0.72 s per box solve).
+CROCODDYL = {
+    "acrobot": {"iterations": 182, "cost": 0.0152838},
+    "acrobot-box": {"iterations": 100, "cost": 0.0257001},
+}
+
+
 def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, repeats=5,
-                 batch_sizes=(1, 8, 32, 128), batch_amplitude=0.1, seed=0) -> dict:
-    """Time one problem; returns the JSON row of issue 8."""
+                 batch_sizes=(1, 8, 32, 128), batch_amplitude=0.1, seed=0, reference=None) -> dict:
+    """Time one problem; returns the JSON row of issue 8.
+
+    With ``reference`` ({"iterations", "cost"} of another solver, e.g. ``CROCODDYL[name]``)
+    the row's ``to_reference`` also holds the iterations our solver needs to be at least as
+    good and the wall time of a solve stopped there (``max_iter`` set to that count, timed
+    like the full solve).
+    """
     durations = jnp.atleast_1d(jnp.asarray(durations, jnp.float64))
     x0 = jnp.asarray(x0, jnp.float64)
     u0 = jnp.asarray(u0, jnp.float64)
@@ -57,6 +73,17 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     jax.block_until_ready(sol)
     solve_s = _median_time(lambda: compiled(x0, u0, params, durations), repeats)
     iterations = int(sol.iterations)
+    to_reference = None
+    if reference is not None:
+        to_reference = {"reference_iterations": reference["iterations"], "reference_cost": reference["cost"]}
+        reached = np.flatnonzero(np.asarray(sol.history.cost)[:iterations] <= reference["cost"])
+        if reached.size:
+            k = int(reached[0]) + 1
+            short = ilqr._solve_jit.lower(problem, dataclasses.replace(options, max_iter=k), x0, u0, params,
+                                          durations).compile()
+            cut = short(x0, u0, params, durations)
+            to_reference.update(iterations=k, cost=float(cut.cost),
+                                solve_s=_median_time(lambda: short(x0, u0, params, durations), repeats))
 
     d = _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations)
     bw = _backward(problem, d, sol.u, sol.feedforward, sol.beta, options)
@@ -68,22 +95,26 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     fw_ms = 1e3 * _median_time(lambda: _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost,
                                                     params, durations, options), reps)
 
-    # A vmapped while loop runs to its slowest member, so the batch gets a shared iteration
-    # budget (see multistart's docstring): twice what the single solve needed, capped at 200
-    # so that slow problems (the bounded acrobot needs ~600) finish; throughput is also
-    # reported per member iteration.
+    # Batched multi-start with solve_batch's default strategy on this machine ("map" on CPU:
+    # members one after another, each with its own iteration count; "vmap" on accelerators,
+    # where a vmapped while loop runs to its slowest member). Iteration budget: twice what
+    # the single solve needed, capped at 200 so that slow problems (the bounded acrobot
+    # needs ~550) finish; throughput is also reported per member iteration actually run.
+    strategy = resolve_strategy("auto", jax.local_devices())
     batch_options = dataclasses.replace(options, max_iter=min(max(2 * iterations, 20), 200))
     batch = []
     for B in batch_sizes:
         us = random_initial_controls(seed, B, problem, centre=np.asarray(u0), amplitude=batch_amplitude)
         res = solve_batch(problem, x0, us, params, durations, batch_options)  # compile, warm up
-        before_b = _batched_jit(B)._cache_size()
+        before_b = _batched_jit(B, strategy)._cache_size()
         t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, batch_options).solutions,
                          1 if B >= 32 else max(1, min(3, repeats)))
-        assert _batched_jit(B)._cache_size() == before_b
-        ran = int(np.max(np.asarray(res.solutions.iterations)))
-        batch.append({"B": B, "solves_per_s": B / t, "seconds": t, "max_iter": batch_options.max_iter,
-                      "member_iterations_per_s": B * ran / t, "iterations_run": ran,
+        assert _batched_jit(B, strategy)._cache_size() == before_b
+        member_iterations = int(np.sum(np.asarray(res.solutions.iterations)))
+        batch.append({"B": B, "strategy": strategy, "devices": jax.local_device_count(),
+                      "solves_per_s": B / t, "seconds": t, "max_iter": batch_options.max_iter,
+                      "member_iterations_per_s": member_iterations / t,
+                      "iterations_max": int(np.max(np.asarray(res.solutions.iterations))),
                       "best_cost": float(res.best.cost) if res.best is not None else None,
                       "converged": int(np.sum(np.asarray(res.solutions.status) == 1))})
     return {
@@ -91,7 +122,16 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
         "status": ilqr.status_name(sol.status), "compile_s": compile_s, "solve_s": solve_s,
         "iterations": iterations, "per_iteration_ms": 1e3 * solve_s / max(iterations, 1),
         "linearize_ms": lin_ms, "backward_ms": bw_ms, "forward_ms": fw_ms, "batch": batch,
+        "to_reference": to_reference,
     }
+
+
+def _reference_cell(ref) -> str:
+    if not ref:
+        return "-"
+    if "iterations" not in ref:
+        return f"not reached (J {ref['reference_cost']:.4g})"
+    return f"{ref['iterations']} / {ref['solve_s']:.3f} (J {ref['reference_cost']:.4g} in {ref['reference_iterations']})"
 
 
 def _no_recompile_check(problem, x0, u0, params, new_params, durations, options) -> bool:
@@ -137,7 +177,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     for name, prob, x0, u0, prm, new, T, opts, bounded in progress(cases, "speed", enabled=True):
         bs = batches if name != "multiphase" else tuple(b for b in batches if b <= 8)
         row = time_problem(name, prob, x0, u0, prm, T, opts, bounded=bounded, repeats=repeats,
-                           batch_sizes=bs, seed=seed)
+                           batch_sizes=bs, seed=seed, reference=CROCODDYL.get(name))
         row["recompiled_on_new_target"] = _no_recompile_check(prob, x0, u0, prm, new, jnp.atleast_1d(
             jnp.asarray(T, jnp.float64)), opts)
         results.append(row)
@@ -145,7 +185,8 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         bl = row["batch"][-1]
         rows.append((name, row["N"], row["iterations"], row["cost"], row["compile_s"], row["solve_s"],
                      row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"], row["forward_ms"],
-                     f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"]))
+                     f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"],
+                     _reference_cell(row["to_reference"])))
     data = {
         "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
         "num_devices": jax.device_count(), "jax": jax.__version__, "dtype": str(jnp.zeros(()).dtype),
@@ -155,9 +196,10 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                      "loop_kernels": bool(ilqr.LOOP_KERNELS)},
         "reference": {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
                       "swing800_target_ms_per_iteration": 3.0, "swing800_target_solve_s": 0.5,
-                      "batch128_target_speedup": 10.0},
+                      "batch128_target_speedup": 10.0, "crocoddyl": CROCODDYL},
     }
     print(comparison_table(rows, header=("problem", "N", "iters", "cost", "compile s", "solve s", "ms/iter",
-                                         "lin ms", "bw ms", "fw ms", "batch", "recompiled")))
+                                         "lin ms", "bw ms", "fw ms", "batch", "recompiled",
+                                         "to Crocoddyl's J: its / s")))
     write_json(out_dir, "speed", data)
     return data
