@@ -7,6 +7,12 @@ iterations the members needed (mean and max: a vmapped while loop runs to the ma
 whether each member's controls equal its single solve bit for bit. Timings: best of
 --repeats calls after a compile-and-warm-up call, ``block_until_ready``.
 
+Then the ceiling of what batching can gain per core here: the acrobot's semi-implicit Euler
+step written out by hand on structure-of-arrays states (one (R,) vector per state
+component, so every operation is one vectorisable loop over R rollouts), scanned over the
+800 steps, in nanoseconds per rollout-step for R = 1 ... 1024, and XLA:CPU's jnp.sin
+throughput on 2^20 elements (four sines/cosines per step).
+
 On a CPU, split the host into one device per core to shard the batch over the cores:
 
     XLA_FLAGS=--xla_force_host_platform_device_count=2 python benchmarks/bench_batch.py
@@ -27,6 +33,52 @@ import numpy as np
 from vsa_jax.ilqr import ILQROptions, solve
 from vsa_jax.models import acrobot
 from vsa_jax.multistart import random_initial_controls, solve_batch
+
+
+def _best(fn, repeats):
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(max(repeats, 3)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def vectorisation_ceiling(repeats: int) -> dict:
+    """ns per rollout-step of a hand-vectorised acrobot rollout, and ns per jnp.sin element."""
+    robot, dt, N = acrobot.default_params()["robot"], acrobot.DT, acrobot.NUM_STEPS
+    m, inertia, l, lc, g = robot.links.m, robot.links.I, robot.links.l, robot.links.lc, robot.g
+
+    def step(x, u):  # models.acrobot.dynamics + SemiImplicitEuler, one (R,) array per component
+        q1, q2, w1, w2 = x
+        c2, s2, s1, s12 = jnp.cos(q2), jnp.sin(q2), jnp.sin(q1), jnp.sin(q1 + q2)
+        m22 = inertia[1] + m[1] * lc[1] ** 2
+        m12 = m22 + m[1] * l[0] * lc[1] * c2
+        m11 = inertia[0] + m[0] * lc[0] ** 2 + m22 + m[1] * (l[0] ** 2 + 2 * l[0] * lc[1] * c2)
+        h = m[1] * l[0] * lc[1] * s2
+        r1 = h * (2 * w1 * w2 + w2 ** 2) - g * ((m[0] * lc[0] + m[1] * l[0]) * s1 + m[1] * lc[1] * s12)
+        r2 = u - h * w1 ** 2 - g * m[1] * lc[1] * s12
+        det = m11 * m22 - m12 ** 2
+        w1n = w1 + dt * (m22 * r1 - m12 * r2) / det
+        w2n = w2 + dt * (m11 * r2 - m12 * r1) / det
+        return (q1 + dt * w1n, q2 + dt * w2n, w1n, w2n)
+
+    @jax.jit
+    def rollout(x0, u):
+        return jax.lax.scan(lambda x, uk: (step(x, uk), x[0]), x0, u)[1]
+
+    per_step = {}
+    for R in (1, 8, 128, 1024):
+        x0 = tuple(jnp.full((R,), float(v)) for v in acrobot.X0)
+        u = 0.01 * jnp.broadcast_to(jnp.arange(R, dtype=jnp.float64), (N, R))
+        per_step[R] = 1e9 * _best(lambda: rollout(x0, u), repeats) / (N * R)
+    z = jnp.linspace(0.0, 1.0, 1 << 20)
+    sin = jax.jit(jnp.sin)
+    sin_ns = 1e9 * _best(lambda: sin(z), repeats) / z.size
+    print("hand-vectorised acrobot rollout, ns per rollout-step: "
+          + ", ".join(f"R = {R}: {t:.1f}" for R, t in per_step.items()) + f"; jnp.sin {sin_ns:.2f} ns/element")
+    return {"rollout_ns_per_step": {str(R): t for R, t in per_step.items()}, "sin_ns_per_element": sin_ns}
 
 
 def main(argv=None):
@@ -64,10 +116,11 @@ def main(argv=None):
             print(f"{B:4d} {strategy:8s} {row['seconds']:8.3f} {row['solves_per_s']:9.1f} "
                   f"{row['iterations_mean']:8.1f} {row['iterations_max']:7d}  {row['bit_identical_to_single']}",
                   flush=True)
+    ceiling = vectorisation_ceiling(args.repeats)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"jax": jax.__version__, "device": str(jax.devices()[0]),
-                               "devices": jax.local_device_count(), "rows": rows}, indent=1))
+                               "devices": jax.local_device_count(), "rows": rows, "ceiling": ceiling}, indent=1))
     print(f"wrote {out}")
 
 
