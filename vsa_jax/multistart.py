@@ -15,10 +15,11 @@ Two ways to run the members on a device (``strategy``):
 - ``"map"``: the members one after another inside the program (``lax.map``), each with its
   own iteration count and the single-solve program. On a CPU vmapping gains nothing: a
   single solve already runs each scan as one loop kernel, and the batched per-op kernels
-  were measured at 0.3-0.7x the single-solve throughput (issue 8), so there this is faster.
+  ran at 0.25-0.37x the single-solve throughput for B >= 8 (acrobot,
+  benchmarks/bench_batch.py), so there this is faster.
 
-``"auto"`` (default) picks ``"map"`` on CPU devices and ``"vmap"`` elsewhere. Either way
-every member's result equals its single solve.
+``"auto"`` (default) picks ``"map"`` on CPU devices and ``"vmap"`` elsewhere. Mapped members
+equal their single solves bit for bit, vmapped ones to rounding.
 """
 
 from __future__ import annotations
@@ -32,6 +33,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .ilqr import COMPILER_OPTIONS, ILQROptions, Solution, Status, _solve, validate_inputs
 from .problem import HybridProblem
+
+try:  # jax >= 0.6
+    from jax import shard_map as _shard_map
+
+    _NO_REPLICATION_CHECK = {"check_vma": False}
+except ImportError:  # pragma: no cover - older jax
+    from jax.experimental.shard_map import shard_map as _shard_map
+
+    _NO_REPLICATION_CHECK = {"check_rep": False}
 
 STRATEGIES = ("auto", "vmap", "map")
 
@@ -69,8 +79,8 @@ def _batched_solve(problem, options, axes, strategy, mesh, x0, u_init, params, d
     if mesh is None:
         return mapped(x0, u_init, params, durations)
     specs = tuple(PartitionSpec("batch") if ax is not None else PartitionSpec() for ax in axes)
-    return jax.shard_map(mapped, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
-                         check_vma=False)(x0, u_init, params, durations)
+    return _shard_map(mapped, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
+                      **_NO_REPLICATION_CHECK)(x0, u_init, params, durations)
 
 
 _batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4))
@@ -122,7 +132,7 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
                 options: ILQROptions = ILQROptions(), *, batch_x0: bool = False,
                 batch_params: bool = False, batch_durations: bool = False,
                 devices=None, strategy: str = "auto") -> BatchResult:
-    """Solve a batch of problems in one compiled, vmapped call.
+    """Solve a batch of problems in one compiled call.
 
     Args:
         problem: the static task structure.
