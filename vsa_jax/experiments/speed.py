@@ -6,7 +6,9 @@ N = 400 and 800, no temporal optimisation) and the multi-phase brachiation task 
 thesis' optimal durations. For each: compile time, full-solve wall time (median of
 repeats after warm-up, ``block_until_ready``), iterations, time per iteration, the time of
 one linearisation / backward pass / forward pass with line search, batched multi-start
-throughput for B = 1, 8, 32, 128, and whether a new target or mass recompiled anything.
+throughput for B = 1, 8, 32, 128, and whether a new target or mass recompiled anything;
+for the acrobots also the iterations and time our solver needs to reach the cost at which
+Crocoddyl stops on the same problem (``CROCODDYL``).
 """
 
 from __future__ import annotations
