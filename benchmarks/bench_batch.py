@@ -36,9 +36,9 @@ from vsa_jax.multistart import random_initial_controls, solve_batch
 
 
 def _best(fn, repeats):
-    jax.block_until_ready(fn())
+    """Best of ``repeats`` timed calls (the caller has compiled and warmed up ``fn``)."""
     times = []
-    for _ in range(max(repeats, 3)):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
@@ -72,10 +72,12 @@ def vectorisation_ceiling(repeats: int) -> dict:
     for R in (1, 8, 128, 1024):
         x0 = tuple(jnp.full((R,), float(v)) for v in acrobot.X0)
         u = 0.01 * jnp.broadcast_to(jnp.arange(R, dtype=jnp.float64), (N, R))
-        per_step[R] = 1e9 * _best(lambda: rollout(x0, u), repeats) / (N * R)
+        jax.block_until_ready(rollout(x0, u))
+        per_step[R] = 1e9 * _best(lambda: rollout(x0, u), max(repeats, 3)) / (N * R)
     z = jnp.linspace(0.0, 1.0, 1 << 20)
     sin = jax.jit(jnp.sin)
-    sin_ns = 1e9 * _best(lambda: sin(z), repeats) / z.size
+    jax.block_until_ready(sin(z))
+    sin_ns = 1e9 * _best(lambda: sin(z), max(repeats, 3)) / z.size
     print("hand-vectorised acrobot rollout, ns per rollout-step: "
           + ", ".join(f"R = {R}: {t:.1f}" for R, t in per_step.items()) + f"; jnp.sin {sin_ns:.2f} ns/element")
     return {"rollout_ns_per_step": {str(R): t for R, t in per_step.items()}, "sin_ns_per_element": sin_ns}
@@ -100,16 +102,12 @@ def main(argv=None):
             run = lambda: solve_batch(prob, x0, us, prm, T, opts, strategy=strategy)  # noqa: E731
             res = run()
             jax.block_until_ready(res.solutions)
-            times = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(run().solutions)
-                times.append(time.perf_counter() - t0)
+            seconds = _best(lambda: run().solutions, args.repeats)
             if singles is None:  # every member's own solve, for the bit comparison
                 singles = np.stack([np.asarray(solve(prob, x0, us[i], prm, T, opts).u) for i in range(B)])
             its = np.asarray(res.solutions.iterations)
-            row = {"B": B, "strategy": strategy, "devices": jax.local_device_count(), "seconds": min(times),
-                   "solves_per_s": B / min(times), "iterations_mean": float(its.mean()),
+            row = {"B": B, "strategy": strategy, "devices": jax.local_device_count(), "seconds": seconds,
+                   "solves_per_s": B / seconds, "iterations_mean": float(its.mean()),
                    "iterations_max": int(its.max()),
                    "bit_identical_to_single": bool(np.array_equal(np.asarray(res.solutions.u), singles))}
             rows.append(row)

@@ -189,7 +189,7 @@ def machine_rates(config, batch, repeats=200):
                 trivial_update_call_us=t_call * 1e6)
 
 
-def roofline(config, rows, rates):
+def roofline(config, rows):
     """Per checkpoint: the flop rate the 100 x LWPR update target needs, next to the measured ones.
 
     The first segment is a single call on an empty learner (features not yet enabled: linear
@@ -270,7 +270,7 @@ def main(argv=None):
     met = targets_met(rows)
     print_table(rows, met, compile_s)
     rates = machine_rates(config, BATCH)
-    roof = roofline(config, rows, rates)
+    roof = roofline(config, rows)
     print_roofline(roof, rates)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -33,8 +33,10 @@ def _one_device_per_core() -> None:
     user's XLA_FLAGS do not set it and JAX has not started; ``VSA_JAX_XLA_TUNING=0`` opts out."""
     import os
 
+    from .ilqr import _TUNING
+
     flags = os.environ.get("XLA_FLAGS", "")
-    if os.environ.get("VSA_JAX_XLA_TUNING", "1") == "0" or "xla_force_host_platform_device_count" in flags:
+    if not _TUNING or "xla_force_host_platform_device_count" in flags:
         return
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 

@@ -41,7 +41,8 @@ import jax
 # XLA_FLAGS before JAX starts its backend, so importing this module raises it to
 # SMALL_LOOP_BYTES if nothing has started the backend yet and the user has not set it.
 # Batched (vmapped, B >~ 16) bodies stay above the threshold and keep the per-op
-# kernels, which vectorise over the batch. Set VSA_JAX_XLA_TUNING=0 to leave XLA alone.
+# kernels over the batch axis (on CPU slower than mapping the members: see
+# ``multistart``). Set VSA_JAX_XLA_TUNING=0 to leave XLA alone.
 #
 # YNNPACK fusions are library calls that cannot be part of such a loop kernel (n >= 8
 # matrix products become one), so the solver's program is compiled without them

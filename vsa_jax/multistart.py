@@ -86,14 +86,15 @@ def _batched_solve(problem, options, axes, strategy, mesh, x0, u_init, params, d
 _batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4))
 # Small vmapped batches: the scan bodies stay under the single-kernel loop threshold (see
 # ``ilqr.SMALL_LOOP_BYTES``) and, like a single solve, are compiled without YNNPACK
-# fusions; large ones keep XLA's per-op kernels, which vectorise over the batch. Mapped
-# members always run the single-solve program, so they are compiled like one.
+# fusions; large ones keep XLA's per-op kernels over the batch axis (what an accelerator
+# runs well; on CPU they are slower than mapping, module docstring). Mapped members always
+# run the single-solve program, so they are compiled like one.
 SMALL_BATCH = 8
 _single_like_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4),
                                          compiler_options=COMPILER_OPTIONS)
 
 
-def _batched_jit(batch: int, strategy: str = "vmap"):
+def _batched_jit(batch: int, strategy: str):
     """The compiled batched solver used for a batch of this size and (resolved) strategy."""
     if strategy == "map" or batch <= SMALL_BATCH:
         return _single_like_batched_solve_jit
