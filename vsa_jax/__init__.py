@@ -1,6 +1,9 @@
 """vsa_jax: hybrid iLQR for robots with variable impedance actuators, on JAX.
 
-Importing the package enables float64 (SPEC: float64 everywhere).
+Importing the package makes two process-wide settings, both on the README's first screen:
+it enables float64 (``jax_enable_x64``) and, on CPU, asks XLA to compile small loops into
+single kernels (:mod:`vsa_jax.xla_tuning`, which warns once when that came too late and
+says how to fix it; ``VSA_JAX_XLA_TUNING=0`` opts out).
 """
 
 import jax
@@ -14,7 +17,7 @@ try:
 except PackageNotFoundError:  # running from a source tree without installation
     __version__ = "0.0.0"
 
-from . import integrators  # noqa: E402
+from . import integrators, xla_tuning  # noqa: E402
 from .ilqr import (  # noqa: E402
     BoundsMode,
     ILQROptions,

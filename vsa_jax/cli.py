@@ -33,10 +33,10 @@ def _one_device_per_core() -> None:
     user's XLA_FLAGS do not set it and JAX has not started; ``VSA_JAX_XLA_TUNING=0`` opts out."""
     import os
 
-    from .ilqr import _TUNING
+    from .xla_tuning import ENABLED
 
     flags = os.environ.get("XLA_FLAGS", "")
-    if not _TUNING or "xla_force_host_platform_device_count" in flags:
+    if not ENABLED or "xla_force_host_platform_device_count" in flags:
         return
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 

@@ -24,72 +24,16 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
-import os
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
-# --------------------------------------------------------------------------------------
-# XLA:CPU settings for loops of small operations (issue 8)
-# --------------------------------------------------------------------------------------
-#
-# Every step of the solver's scans is a few dozen tiny operations. XLA:CPU runs each of
-# them as a separate kernel call (~0.1-0.3 us of dispatch each), which, not the
-# arithmetic, is what a step costs. A while loop whose body touches fewer bytes per
-# iteration than the ``xla_cpu_small_while_loop_byte_threshold`` backend option (1 kB by
-# default) is instead compiled into one kernel. That option can only be set through
-# XLA_FLAGS before JAX starts its backend, so importing this module raises it to
-# SMALL_LOOP_BYTES if nothing has started the backend yet and the user has not set it.
-# Batched (vmapped, B >~ 16) bodies stay above the threshold and keep the per-op
-# kernels over the batch axis (on CPU slower than mapping the members: see
-# ``multistart``). Set VSA_JAX_XLA_TUNING=0 to leave XLA alone.
-#
-# YNNPACK fusions are library calls that cannot be part of such a loop kernel (n >= 8
-# matrix products become one), so the solver's program is compiled without them
-# (``COMPILER_OPTIONS``, per program, so nothing else in the process is affected; JAX
-# accepts them on top-level jits only, so ``rollout`` and ``linearize``, which are also
-# called inside other programs, keep the defaults).
-
-SMALL_LOOP_BYTES = 1 << 20
-_SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
-_TUNING = os.environ.get("VSA_JAX_XLA_TUNING", "1") != "0"
-
-
-def _request_loop_kernels() -> bool:
-    """Add the small-loop threshold to XLA_FLAGS; True if it is (or already was) there."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if _SMALL_LOOP_OPTION in flags:
-        return True
-    try:
-        from jax._src import xla_bridge
-
-        if xla_bridge.backends_are_initialized():
-            return False  # too late: XLA has read its flags already
-    except (ImportError, AttributeError):
-        return False
-    entry = f"{_SMALL_LOOP_OPTION}={SMALL_LOOP_BYTES}"
-    tokens = flags.split()
-    for i, tok in enumerate(tokens):
-        if tok.startswith("--xla_backend_extra_options="):
-            tokens[i] = f"{tok},{entry}"
-            break
-    else:
-        tokens.append(f"--xla_backend_extra_options={entry}")
-    os.environ["XLA_FLAGS"] = " ".join(tokens)
-    return True
-
-
-LOOP_KERNELS = _TUNING and _request_loop_kernels()
-# The option exists in the XLA of jaxlib >= 0.10 (an unknown option is a compile error).
-COMPILER_OPTIONS = ({"xla_cpu_experimental_ynn_fusion_type": ""}
-                    if _TUNING and jax.__version_info__ >= (0, 10, 0) else None)
-
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .boxqp import solve_box_qp  # noqa: E402
-from .problem import HybridProblem  # noqa: E402
-from .smallmat import clamp_eigenvalues, inverse_spd  # noqa: E402
+from . import xla_tuning
+from .boxqp import solve_box_qp
+from .problem import HybridProblem
+from .smallmat import clamp_eigenvalues, inverse_spd
 
 
 class Status(enum.IntEnum):
@@ -644,7 +588,7 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
                     history=c.history)
 
 
-_solve_jit = jax.jit(_solve, static_argnums=(0, 1), compiler_options=COMPILER_OPTIONS)
+_solve_jit = jax.jit(_solve, static_argnums=(0, 1), **xla_tuning.jit_kwargs())
 
 
 # --------------------------------------------------------------------------------------

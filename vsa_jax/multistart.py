@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .ilqr import COMPILER_OPTIONS, ILQROptions, Solution, Status, _solve, validate_inputs
+from . import xla_tuning
+from .ilqr import ILQROptions, Solution, Status, _solve, validate_inputs
 from .problem import HybridProblem
 
 try:  # jax >= 0.6
@@ -85,13 +86,13 @@ def _batched_solve(problem, options, axes, strategy, mesh, x0, u_init, params, d
 
 _batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4))
 # Small vmapped batches: the scan bodies stay under the single-kernel loop threshold (see
-# ``ilqr.SMALL_LOOP_BYTES``) and, like a single solve, are compiled without YNNPACK
+# ``xla_tuning.SMALL_LOOP_BYTES``) and, like a single solve, are compiled without YNNPACK
 # fusions; large ones keep XLA's per-op kernels over the batch axis (what an accelerator
 # runs well; on CPU they are slower than mapping, module docstring). Mapped members always
 # run the single-solve program, so they are compiled like one.
 SMALL_BATCH = 8
 _single_like_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4),
-                                         compiler_options=COMPILER_OPTIONS)
+                                         **xla_tuning.jit_kwargs())
 
 
 def _batched_jit(batch: int, strategy: str):

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import ilqr
+from .. import ilqr, xla_tuning
 from ..ilqr import ILQROptions, solve
 from ..models import acrobot
 from ..multistart import _batched_jit, random_initial_controls, resolve_strategy, solve_batch
@@ -40,10 +40,10 @@ def _median_time(fn, repeats: int) -> float:
     return float(np.median(ts))
 
 
-# The parts are compiled like the solver's own program (ilqr.COMPILER_OPTIONS).
-_linearize = jax.jit(ilqr.linearize.__wrapped__, static_argnums=0, compiler_options=ilqr.COMPILER_OPTIONS)
-_backward = jax.jit(ilqr.backward_pass, static_argnums=(0, 5), compiler_options=ilqr.COMPILER_OPTIONS)
-_line_search = jax.jit(ilqr.line_search, static_argnums=(0, 9), compiler_options=ilqr.COMPILER_OPTIONS)
+# The parts are compiled like the solver's own program (``xla_tuning.jit_kwargs``).
+_linearize = jax.jit(ilqr.linearize.__wrapped__, static_argnums=0, **xla_tuning.jit_kwargs())
+_backward = jax.jit(ilqr.backward_pass, static_argnums=(0, 5), **xla_tuning.jit_kwargs())
+_line_search = jax.jit(ilqr.line_search, static_argnums=(0, 9), **xla_tuning.jit_kwargs())
 
 
 # Crocoddyl 3.2.1 (SolverDDP / SolverBoxDDP) on the same acrobot from the same start (u = 0
@@ -195,7 +195,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         "platform": platform.processor() or platform.machine(), "problems": results,
         "settings": {"quick": quick, "repeats": repeats, "batch_sizes": list(batches),
                      # whether importing vsa_jax could still set XLA's single-kernel loop option
-                     "loop_kernels": bool(ilqr.LOOP_KERNELS)},
+                     "loop_kernels": bool(xla_tuning.LOOP_KERNELS), "xla_tuning": xla_tuning.status()},
         "reference": {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
                       "swing800_target_ms_per_iteration": 3.0, "swing800_target_solve_s": 0.5,
                       "batch128_target_speedup": 10.0, "crocoddyl": CROCODDYL},
