@@ -44,6 +44,7 @@ class Status(enum.IntEnum):
     MAX_ITER = 2
     REGULARISATION_LIMIT = 3
     NON_FINITE = 4
+    INVALID_INPUT = 5  # a traced input failed the checks solve() makes on concrete ones
 
 
 class BoundsMode(enum.Enum):
@@ -359,16 +360,46 @@ def _control_step(H, g, G, lo, hi, l_warm, beta, bounds: BoundsMode, qp_iteratio
     return l, L, H_reg
 
 
+def _exact_step(H, g, G, lo, hi):
+    """The unregularised step on the free subspace {lo < hi} (fixed controls: lo = hi = 0).
+
+    Used for the adjoint problem of :mod:`vsa_jax.adjoint`, where H is the exact
+    second-order model: a free block that is not positive definite means the solution is
+    not a strict local minimum, and the step is NaN so that no gradient is made from it.
+    """
+    m = H.shape[0]
+    free = lo < hi
+    ff = jnp.outer(free, free)
+    Hf = jnp.where(ff, 0.5 * (H + H.T), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+    if m == 1:
+        positive = Hf[0, 0] > 0
+    elif m == 2:
+        positive = (Hf[0, 0] > 0) & (Hf[0, 0] * Hf[1, 1] - Hf[0, 1] * Hf[1, 0] > 0)
+    else:
+        positive = jnp.all(jnp.isfinite(jnp.linalg.cholesky(Hf)))
+    H_inv = jnp.where(ff, inverse_spd(Hf), 0.0)
+    H_inv = jnp.where(positive, H_inv, jnp.nan)
+    return -H_inv @ g, -H_inv @ G, H
+
+
 def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, beta,
-                  options: ILQROptions) -> BackwardResult:
+                  options: ILQROptions, *, exact: bool = False, box=None) -> BackwardResult:
     """Riccati recursion with box-constrained steps; the value function is
     v_k(dx) = 1/2 dx' S_k dx + dx' s_k, S_N = phi_xx, s_N = phi_x.
 
     Across the switch at the end of phase j (going backwards):
     S^- = psi_xx + Gamma' S^+ Gamma, s^- = psi_x + Gamma' s^+ (4.23)-(4.24).
+
+    ``box`` = (lower, upper), each (N, m), replaces the step bounds problem.lower - u and
+    problem.upper - u. With ``exact`` the steps are neither regularised nor projected:
+    each solves the stage QP exactly on the controls with lower < upper and keeps the
+    others at zero (:func:`_exact_step`), as the adjoint problem needs.
     """
-    lower = jnp.asarray(problem.lower) - u
-    upper = jnp.asarray(problem.upper) - u
+    if box is None:
+        lower = jnp.asarray(problem.lower) - u
+        upper = jnp.asarray(problem.upper) - u
+    else:
+        lower, upper = box
     n, m = problem.state_dim, problem.control_dim
     N = problem.num_steps
     # All per-step inputs travel as one row of a packed (N, P) array and all outputs as
@@ -390,7 +421,10 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, beta,
         H = luu + B.T @ SB
         G = lux + B.T @ SA
         g = lu + B.T @ s
-        l, L, H_reg = _control_step(H, g, G, lo, hi, lw, beta, options.bounds, options.qp_iterations)
+        if exact:
+            l, L, H_reg = _exact_step(H, g, G, lo, hi)
+        else:
+            l, L, H_reg = _control_step(H, g, G, lo, hi, lw, beta, options.bounds, options.qp_iterations)
         LH = L.T @ H
         S_new = lxx + A.T @ SA + LH @ L + L.T @ G + G.T @ L
         s_new = lx + A.T @ s + LH @ l + L.T @ g + G.T @ l
@@ -504,13 +538,15 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
     dtype = x0.dtype
     x, x_pre, cost = rollout(problem, x0, u_init, params, durations)
     finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
+    status0 = jnp.where(_inputs_valid(x0, u_init, params, durations),
+                        jnp.where(finite, Status.RUNNING, Status.NON_FINITE), Status.INVALID_INPUT)
     nan = jnp.full((options.max_iter,), jnp.nan, dtype)
     n, m, N = problem.state_dim, problem.control_dim, problem.num_steps
     carry = _Carry(
         u=u_init, x=x, x_pre=x_pre, cost=cost,
         l=jnp.zeros((N, m), dtype), L=jnp.zeros((N, m, n), dtype),
         beta=jnp.asarray(options.beta_init, dtype), dbeta=jnp.asarray(1.0, dtype),
-        it=jnp.asarray(0), status=jnp.where(finite, Status.RUNNING, Status.NON_FINITE),
+        it=jnp.asarray(0), status=status0,
         pending=jnp.asarray(Status.RUNNING), history=History(nan, nan, nan, nan, nan,
                                                              jnp.zeros((options.max_iter,), bool)),
     )
@@ -588,7 +624,55 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
                     history=c.history)
 
 
+def _inputs_valid(x0, u_init, params, durations):
+    """The value checks of :func:`validate_inputs`, as a traced boolean (for inputs that
+    are only known inside a user's ``jit``/``vmap``/``grad``)."""
+    ok = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(u_init))
+    ok = ok & jnp.all(jnp.isfinite(durations)) & jnp.all(durations > 0)
+    for leaf in jax.tree_util.tree_leaves(params):
+        if jnp.issubdtype(jnp.result_type(leaf), jnp.inexact):
+            ok = ok & jnp.all(jnp.isfinite(leaf))
+    return ok
+
+
 _solve_jit = jax.jit(_solve, static_argnums=(0, 1), **xla_tuning.jit_kwargs())
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _solve_implicit(problem, options, x0, u_init, params, durations):
+    """:func:`_solve` whose reverse-mode derivative is the implicit one of
+    :mod:`vsa_jax.adjoint` (no differentiation through the iterations)."""
+    return _solve(problem, options, x0, u_init, params, durations)
+
+
+def _solve_implicit_fwd(problem, options, x0, u_init, params, durations):
+    sol = _solve(problem, options, x0, u_init, params, durations)
+    return sol, (sol, x0, params, durations)
+
+
+def _solve_implicit_bwd(problem, options, residuals, cotangent):
+    from .adjoint import solution_vjp  # the adjoint builds on this module
+
+    sol, x0, params, durations = residuals
+    x0_bar, params_bar, durations_bar = solution_vjp(problem, sol, x0, params, durations, cotangent)
+    return x0_bar, jnp.zeros_like(sol.u), params_bar, durations_bar
+
+
+_solve_implicit.defvjp(_solve_implicit_fwd, _solve_implicit_bwd)
+# Inside a user's transformation: compiler options are for top-level programs only.
+_solve_traced = jax.jit(_solve_implicit, static_argnums=(0, 1))
+
+
+def _under_transformation(tree) -> bool:
+    """True inside jit/vmap/grad of user code (any traced input, or an active trace)."""
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree)):
+        return True
+    try:
+        from jax._src import core as _core
+
+        return not _core.trace_state_clean()
+    except (ImportError, AttributeError):  # pragma: no cover - other jax layouts
+        return False
 
 
 # --------------------------------------------------------------------------------------
@@ -604,6 +688,21 @@ def _check_finite_tree(tree, name):
             raise ValueError(f"{name}{where} contains non-finite values")
 
 
+def _real_array(value, name):
+    """(float64 jax array, its NumPy value or None when traced); refuses non-real dtypes."""
+    traced = isinstance(value, jax.core.Tracer)
+    try:
+        dtype = value.dtype if traced else np.asarray(value).dtype
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be an array of real numbers: {err}") from None
+    if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
+        raise ValueError(f"{name} must hold real numbers, got dtype {dtype}")
+    if traced:
+        return jnp.asarray(value, jnp.float64), None
+    concrete = np.asarray(value, np.float64)
+    return jnp.asarray(concrete), concrete
+
+
 def validate_inputs(problem: HybridProblem, x0, u_init, params, durations):
     """Check shapes and values before anything is compiled; returns cleaned arrays.
 
@@ -613,25 +712,26 @@ def validate_inputs(problem: HybridProblem, x0, u_init, params, durations):
     if not isinstance(problem, HybridProblem):
         raise ValueError("problem must be a HybridProblem")
     n, m, N, K1 = problem.state_dim, problem.control_dim, problem.num_steps, problem.num_phases
-    is_tracer = lambda a: isinstance(a, jax.core.Tracer)  # noqa: E731
-    x0 = jnp.asarray(x0, dtype=jnp.float64)
+    x0, x0_np = _real_array(x0, "x0")
     if x0.shape != (n,):
         raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
-    u_init = jnp.asarray(u_init, dtype=jnp.float64)
+    u_init, u_np = _real_array(u_init, "u_init")
     if u_init.ndim == 1 and u_init.shape == (m,):
         u_init = jnp.broadcast_to(u_init, (N, m))
     if u_init.shape != (N, m):
         raise ValueError(f"u_init must have shape ({N}, {m}) (or ({m},)), got {u_init.shape}")
-    durations = jnp.asarray(durations, dtype=jnp.float64)
+    durations, d_np = _real_array(durations, "durations")
     if durations.ndim == 0 and K1 == 1:
         durations = durations[None]
     if durations.shape != (K1,):
         raise ValueError(f"durations must have shape ({K1},), one per phase, got {durations.shape}")
-    for name, arr in (("x0", x0), ("u_init", u_init), ("durations", durations)):
-        if not is_tracer(arr) and not bool(jnp.all(jnp.isfinite(arr))):
+    # Value checks on concrete inputs here; traced ones are checked inside the program
+    # (Status.INVALID_INPUT).
+    for name, arr in (("x0", x0_np), ("u_init", u_np), ("durations", d_np)):
+        if arr is not None and not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} contains non-finite values")
-    if not is_tracer(durations) and bool(jnp.any(durations <= 0)):
-        raise ValueError(f"durations must be positive, got {np.asarray(durations).tolist()}")
+    if d_np is not None and np.any(d_np <= 0):
+        raise ValueError(f"durations must be positive, got {np.atleast_1d(d_np).tolist()}")
     _check_finite_tree(params, "params")
     u_init = jnp.clip(u_init, problem.lower, problem.upper)
     return x0, u_init, durations
@@ -671,6 +771,8 @@ def solve(problem: HybridProblem, x0, u_init, params, durations, options: ILQROp
     x0, u_init, durations = validate_inputs(problem, x0, u_init, params, durations)
     if not isinstance(options, ILQROptions):
         raise ValueError("options must be an ILQROptions")
+    if _under_transformation((x0, u_init, params, durations)):
+        return _solve_traced(problem, options, x0, u_init, params, durations)
     return _solve_jit(problem, options, x0, u_init, params, durations)
 
 
