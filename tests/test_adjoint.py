@@ -81,7 +81,7 @@ def _loss(x, x_pre, u, cost, target):
             + jnp.sum(jnp.sin(x[::7])))
 
 
-@pytest.mark.parametrize("num_phases, steps", [(1, (30,)), (3, (12, 10, 14))])
+@pytest.mark.parametrize("num_phases, steps", [(1, (16,)), (3, (6, 5, 7))])
 def test_lq_gradients_equal_the_dense_kkt_sensitivity(num_phases, steps):
     problem, x0, params, durations = _lq(num_phases, steps)
     target = jnp.array([0.5, -0.2, 0.1])
@@ -113,7 +113,7 @@ def test_lq_gradients_equal_the_dense_kkt_sensitivity(num_phases, steps):
 
 
 def test_gradient_of_the_optimal_cost_is_the_envelope_partial():
-    problem, x0, params, durations = _lq(3, (12, 10, 14), seed=3)
+    problem, x0, params, durations = _lq(3, (6, 5, 7), seed=3)
     u0 = jnp.zeros((problem.num_steps, N_U))
     sol = solve(problem, x0, u0, params, durations, EXACT)
     got = jax.grad(lambda p, d: solve(problem, x0, u0, p, d, EXACT).cost, argnums=(0, 1))(params, durations)

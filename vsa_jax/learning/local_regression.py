@@ -1,4 +1,5 @@
-"""Batched random-feature local regression: the LWPR stand-in of SPEC section 4 (thesis ch. 6).
+"""Batched random-feature local regression: an LWPR stand-in for the learned dynamics residual
+(thesis ch. 6).
 
 The learned residual f_tilde(z) of the composite model (6.1) is a blend of local models
 
@@ -43,8 +44,25 @@ the first uncovered sample gets a field, coverage is recomputed, and so on), the
 is updated with the whole batch, so a field allocated in a batch learns from all of it.
 Capacity: arrays hold ``max_fields`` slots. Once all are in use no field is allocated; every
 sample that would have allocated one increments ``n_dropped_allocations`` and the existing
-fields keep learning from it. Non-finite samples are ignored (``n_rejected``), so one bad
-sample cannot corrupt the information matrices.
+fields keep learning from it.
+
+Rejected samples: a sample (row of z, y) is used only if every entry of its normalised input
+z~ = z / norm_in is at most ``MAX_INPUT`` = 1e50 in magnitude and every entry of y at most
+``MAX_TARGET`` = 1e50 (NaN and inf fail these tests). Other rows are counted in ``n_rejected``
+and have no effect at all: they allocate no field, trigger no pruning, carry zero weight in
+every statistic (no forgetting either), and the other rows of the batch are used as usual.
+The limit comes from the arithmetic: centres are accepted samples, so local coordinates obey
+|u_i| <= 2e50; a quadratic random feature (omega_j' u)^2 / 2 is then at most 2e100 |omega_j|_1^2,
+its square in Phi' W Phi at most 4e200 |omega_j|_1^4, products with y at most 2e150 |omega_j|_1^2
+and u' D u at most 4e100 n_in max|D|. That leaves a factor > 1e100 below float64's maximum
+(1.8e308) for the feature scale, the dimension and the sample count, so the statistics stay
+finite (each sample is computed before its weight multiplies it, so the bound must hold even
+where w = 0). Without the limit one sample with |z~| ~ 1e160 overflows (omega' u)^2, and
+0 * inf turns the statistics to NaN for good; a target of 1e300 overflows y y'. Nothing
+useful is lost: a sample that far from all the others only ever informs its own field.
+
+Inputs: z and y are converted to float64 (float and integer dtypes); complex, bool, string
+and object arrays are refused (:class:`DtypeError`). An empty batch leaves the state unchanged.
 
 Cost: allocation and prediction work on the prefix of slots in use, rounded up to a power of
 four (a ``lax.switch`` over those static lengths, vectorised over fields); the RLS update loops
@@ -75,6 +93,8 @@ import enum
 import functools
 import json
 import math
+import zipfile
+import zlib
 from typing import NamedTuple
 
 import jax
@@ -83,7 +103,21 @@ import numpy as np
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
+from ..io import atomic_open
+
 _FORMAT_VERSION = 1
+
+MAX_INPUT = 1e50  # largest accepted |z~| entry (normalised input); see the module docstring
+MAX_TARGET = 1e50  # largest accepted |y| entry
+# In predict, a field is evaluated only where every local coordinate |u_i| <= _REACH: beyond
+# it u' D u >= lambda_min(D) 1e200 > 1500 for any lambda_min(D) > 1e-197, so w = exp(-q / 2)
+# is exactly 0 in float64 anyway, and zeroing u there keeps u' D u and phi(u) finite.
+_REACH = 1e100
+
+
+class DtypeError(TypeError, ValueError):
+    """An argument's dtype is not accepted. A TypeError, and also a ValueError like the other
+    argument checks, so that one ``except ValueError`` catches every bad input."""
 
 
 class RandomFeatures(enum.Enum):
@@ -97,7 +131,7 @@ class RandomFeatures(enum.Enum):
 class LocalRegressionConfig:
     """Static settings of the learner (hashable: passed to jit as a static argument).
 
-    Defaults are the ones used for the 10-in / 2-out learned-dynamics residual (SPEC section 4),
+    Defaults are the ones used for the 10-in / 2-out learned-dynamics residual (thesis ch. 6),
     chosen on a validation split of the training stream (benchmarks/data/README.md).
 
     Attributes:
@@ -209,8 +243,8 @@ class LocalRegressionState(NamedTuple):
         count: (K,) effective sample counts (discounted sum of weights).
         omega: (n_in, m) random feature directions, shared by all fields.
         phase: (m,) random Fourier phases (zeros for QUADRATIC).
-        n_seen: () int, finite samples used.
-        n_rejected: () int, non-finite samples ignored.
+        n_seen: () int, samples used.
+        n_rejected: () int, samples ignored as non-finite or out of range (module docstring).
         n_dropped_allocations: () int, allocations refused because all slots were in use.
         n_pruned: () int, fields removed by pruning.
     """
@@ -398,18 +432,20 @@ def _allocate(fields, zt, valid, config):
     return fields, n_above, jnp.sum(uncovered(cover), dtype=jnp.int64)
 
 
-def _prune(fields, zt, n_above, config):
-    """Drop the weaker of two fields both active above w_prune at a sample; (fields, n_dropped)."""
+def _prune(fields, zt, valid, n_above, config):
+    """Drop the weaker of two fields both active above w_prune at a valid sample; (fields, n_dropped)."""
+    n_above = jnp.where(valid, n_above, 0)
 
     def prune(fields):
         # Rare (see the module docstring), so the dense (B, K) activations are affordable here.
-        above = _activation(zt, fields.centres, fields.D, fields.active) > config.w_prune
+        above = (_activation(zt, fields.centres, fields.D, fields.active) > config.w_prune) & valid[:, None]
         a = above.astype(zt.dtype)
         overlap = (a.T @ a > 0.0) & ~jnp.eye(config.max_fields, dtype=bool)
         slot = jnp.arange(config.max_fields)
         count = fields.count
         # stronger[l, k]: l has seen more data than k (ties: the lower slot survives).
-        stronger = (count[:, None] > count[None, :]) | ((count[:, None] == count[None, :]) & (slot[:, None] < slot[None, :]))
+        stronger = (count[:, None] > count[None, :]) | (
+            (count[:, None] == count[None, :]) & (slot[:, None] < slot[None, :]))
         drop = jnp.any(overlap & stronger, axis=0) & fields.active
         return fields._replace(active=fields.active & ~drop), jnp.sum(drop, dtype=jnp.int64)
 
@@ -470,7 +506,7 @@ def _rls_update(state, fields, zt, y, valid, config):
     the activation. The loop runs over chunks of ``field_chunk`` fields in use, writing the
     (K, d, d) arrays in place.
     """
-    c, n, L, d, m = config.field_chunk, config.n_in, 1 + config.n_in, config.n_features, config.n_random_features
+    c, n, d, m = config.field_chunk, config.n_in, config.n_features, config.n_random_features
     lam = config.forgetting
     prior = jnp.eye(d) / config.init_P
     zt_t, y_t = zt.T, y.T  # (n, B), (o, B)
@@ -537,12 +573,15 @@ def _rls_update(state, fields, zt, y, valid, config):
 
 
 def _update(state, z, y, config):
-    valid = jnp.all(jnp.isfinite(z), axis=1) & jnp.all(jnp.isfinite(y), axis=1)
-    zt = jnp.where(valid[:, None], _normalise(z, config), 0.0)
+    zt = _normalise(z, config)
+    # Comparisons with NaN are false, so this also rejects non-finite rows (a traced mask:
+    # rejected rows are replaced by zeros and given zero weight, the others are used).
+    valid = jnp.all(jnp.abs(zt) <= MAX_INPUT, axis=1) & jnp.all(jnp.abs(y) <= MAX_TARGET, axis=1)
+    zt = jnp.where(valid[:, None], zt, 0.0)
     y = jnp.where(valid[:, None], y, 0.0)
     fields = _Fields(state.centres, state.D, state.active, state.count, jnp.zeros_like(state.active))
     fields, n_above, n_refused = _allocate(fields, zt, valid, config)
-    fields, n_pruned = _prune(fields, zt, n_above, config)
+    fields, n_pruned = _prune(fields, zt, valid, n_above, config)
     state = state._replace(centres=fields.centres, D=fields.D, active=fields.active)
     state = _rls_update(state, fields, zt, y, valid, config)
     n_valid = jnp.sum(valid, dtype=jnp.int64)
@@ -558,11 +597,25 @@ _update_jit = jax.jit(_update, static_argnames="config")
 _update_donating_jit = jax.jit(_update, static_argnames="config", donate_argnums=0)
 
 
+def _as_float64(x, name):
+    """x as a float64 array: float and integer inputs are converted (the statistics need
+    float64's range and precision), other dtypes refused with an error naming ``name``."""
+    if not isinstance(x, jax.Array):  # tracers are jax.Arrays too: no host conversion for them
+        try:
+            x = np.asarray(x)
+        except (TypeError, ValueError) as e:  # e.g. ragged nested lists
+            raise ValueError(f"{name} must be a real numeric array: {e}") from e
+    if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)):
+        raise DtypeError(f"{name} must hold real numbers (a float or integer dtype), got dtype {x.dtype}")
+    # jnp.asarray costs ~15 us per call even for a jax.Array: convert only what needs it.
+    return x if isinstance(x, jax.Array) and x.dtype == jnp.float64 else jnp.asarray(x, dtype=jnp.float64)
+
+
 def _check_batch(config, z, y=None):
     if z.ndim != 2 or z.shape[1] != config.n_in:
         raise ValueError(f"z must have shape (batch, {config.n_in}), got {z.shape}")
     if y is not None and (y.ndim != 2 or y.shape != (z.shape[0], config.n_out)):
-        raise ValueError(f"y must have shape ({z.shape[0]}, {config.n_out}), got {y.shape}")
+        raise ValueError(f"y must have shape ({z.shape[0]}, {config.n_out}) (batch, n_out), got {y.shape}")
 
 
 def update(state: LocalRegressionState, z, y, config: LocalRegressionConfig, *, donate: bool = False):
@@ -570,7 +623,9 @@ def update(state: LocalRegressionState, z, y, config: LocalRegressionConfig, *, 
 
     Args:
         state: learner state.
-        z: (B, n_in) inputs, unnormalised. Rows with non-finite z or y are ignored.
+        z: (B, n_in) inputs, unnormalised; float or integer (converted to float64). Rows with
+            a non-finite or out-of-range entry in z~ or y are ignored and counted in
+            ``n_rejected`` (module docstring). B = 0 returns ``state`` unchanged.
         y: (B, n_out) targets.
         config: settings (static).
         donate: reuse the buffers of ``state`` for the result (``state`` is invalid afterwards),
@@ -580,22 +635,32 @@ def update(state: LocalRegressionState, z, y, config: LocalRegressionConfig, *, 
         The new state. Samples allocate fields in batch order, then all fields learn from the
         whole batch (module docstring).
     """
-    # jnp.asarray costs ~15 us per call even for a jax.Array: convert only what is not one.
-    z = z if isinstance(z, jax.Array) else jnp.asarray(z)
-    y = y if isinstance(y, jax.Array) else jnp.asarray(y)
+    z, y = _as_float64(z, "z"), _as_float64(y, "y")
     _check_batch(config, z, y)
+    if z.shape[0] == 0:
+        return state
     return (_update_donating_jit if donate else _update_jit)(state, z, y, config)
 
 
 def _predict_one(state, z, config):
-    """y_hat (n_out,) at one unnormalised input z (n_in,)."""
+    """y_hat (n_out,) at one unnormalised input z (n_in,).
+
+    Far from a field its weight is exactly 0 but u' D u and phi(u) may overflow, and 0 * inf
+    is NaN (in the value or, with autodiff, in the derivative): beyond _REACH u is replaced by
+    0 before u' D u is formed, and wherever w = 0 the local model is evaluated at the centre
+    and its contribution set to 0. The result equals the formula wherever that is finite.
+    """
     zt = _normalise(z, config)
 
     def in_use(k, state):
-        centres = state.centres[:k]
-        w = _activation(zt, centres, state.D[:k], state.active[:k])
-        phi = _features(zt - centres, state.omega, state.phase, config)
-        psi = jnp.einsum("ki,kio->ko", phi, state.theta[:k])
+        u = zt - state.centres[:k]
+        near = state.active[:k] & jnp.all(jnp.abs(u) <= _REACH, axis=1)
+        u = jnp.where(near[:, None], u, 0.0)
+        q = jnp.sum(jnp.einsum("ki,kij->kj", u, state.D[:k]) * u, axis=-1)  # as in _activation
+        w = jnp.where(near, jnp.exp(-0.5 * q), 0.0)
+        on = w > 0.0
+        phi = _features(jnp.where(on[:, None], u, 0.0), state.omega, state.phase, config)
+        psi = jnp.where(on[:, None], jnp.einsum("ki,kio->ko", phi, state.theta[:k]), 0.0)
         return (w @ psi) / (jnp.sum(w) + config.eps)
 
     return _over_fields_in_use(in_use, state.active, state)
@@ -614,12 +679,21 @@ def _predict_with_jacobian_jit(state, z, config):
     return jax.vmap(value_and_jac)(z)
 
 
+def _inputs(z, config):
+    """z as a float64 (B, n_in) batch, and whether it was a single (n_in,) input."""
+    z = _as_float64(z, "z")
+    if z.ndim not in (1, 2) or z.shape[-1] != config.n_in:
+        raise ValueError(f"z must have shape ({config.n_in},) or (batch, {config.n_in}), got {z.shape}")
+    return (z[None], True) if z.ndim == 1 else (z, False)
+
+
 def predict(state: LocalRegressionState, z, config: LocalRegressionConfig):
-    """y_hat(z): (B, n_in) -> (B, n_out), or (n_in,) -> (n_out,). 0 where no field is active."""
-    z = jnp.asarray(z)
-    single = z.ndim == 1
-    z = z[None] if single else z
-    _check_batch(config, z)
+    """y_hat(z): (B, n_in) -> (B, n_out), or (n_in,) -> (n_out,); z as in :func:`update`.
+
+    Exactly 0 (never NaN) where no field is active, e.g. far from all data, also for huge or
+    infinite inputs; a NaN input lies in no field either, so it predicts 0 as well.
+    """
+    z, single = _inputs(z, config)
     y_hat = _predict_jit(state, z, config)
     return y_hat[0] if single else y_hat
 
@@ -628,30 +702,69 @@ def predict_with_jacobian(state: LocalRegressionState, z, config: LocalRegressio
     """y_hat(z) and d y_hat / d z (autodiff, jacfwd): (B, n_in) -> (B, n_out), (B, n_out, n_in).
 
     z is unnormalised, so the Jacobian is with respect to the raw inputs (what iLQR needs).
-    A single (n_in,) input gives (n_out,), (n_out, n_in).
+    A single (n_in,) input gives (n_out,), (n_out, n_in). Where no field is active both are 0.
     """
-    z = jnp.asarray(z)
-    single = z.ndim == 1
-    z = z[None] if single else z
-    _check_batch(config, z)
+    z, single = _inputs(z, config)
     y_hat, jac = _predict_with_jacobian_jit(state, z, config)
     return (y_hat[0], jac[0]) if single else (y_hat, jac)
 
 
+def _layout(config):
+    """Shape and dtype of every state array that ``config`` implies."""
+    K, n, d, m, o = config.max_fields, config.n_in, config.n_features, config.n_random_features, config.n_out
+    f, i = np.dtype(np.float64), np.dtype(np.int64)
+    return {
+        "centres": ((K, n), f), "D": ((K, n, n), f), "active": ((K,), np.dtype(bool)),
+        "info": ((K, d, d), f), "rhs": ((K, d, o), f), "theta": ((K, d, o), f), "count": ((K,), f),
+        "omega": ((n, m), f), "phase": ((m,), f),
+        "n_seen": ((), i), "n_rejected": ((), i), "n_dropped_allocations": ((), i), "n_pruned": ((), i),
+    }
+
+
+def _check_arrays(arrays, config, source):
+    """ValueError naming ``source`` and the key unless every array matches ``config``."""
+    for name, (shape, dtype) in _layout(config).items():
+        if name not in arrays:
+            raise ValueError(f"{source}: no array {name!r}")
+        a = arrays[name]
+        if a.shape != shape or a.dtype != dtype:
+            raise ValueError(f"{source}: {name!r} has shape {a.shape} and dtype {a.dtype}, but the config "
+                             f"(n_in={config.n_in}, n_out={config.n_out}, max_fields={config.max_fields}, "
+                             f"n_random_features={config.n_random_features}) needs shape {shape} and dtype {dtype}")
+
+
 def save(state: LocalRegressionState, path, config: LocalRegressionConfig) -> None:
-    """Write the state's arrays and the config (JSON) to one .npz file; lossless."""
+    """Write the state's arrays and the config (JSON) to one .npz file at exactly ``path``;
+    lossless. Atomic (:func:`vsa_jax.io.atomic_open`): a crash or a concurrent reader sees the
+    old file or the complete new one, never a partial one. The state must match ``config``."""
     arrays = {name: np.asarray(value) for name, value in state._asdict().items()}
+    _check_arrays(arrays, config, "state")
     metadata = {"format_version": _FORMAT_VERSION, "config": json.loads(config.to_json())}
-    with open(path, "wb") as f:  # a file object keeps np.savez from appending ".npz"
+    with atomic_open(path, "wb") as f:  # a file object keeps np.savez from appending ".npz"
         np.savez(f, __metadata__=np.array(json.dumps(metadata)), **arrays)
 
 
 def load(path) -> tuple[LocalRegressionState, LocalRegressionConfig]:
-    """Read a file written by :func:`save`: returns (state, config), bit-identical."""
-    with np.load(path, allow_pickle=False) as data:
-        metadata = json.loads(str(data["__metadata__"]))
+    """Read a file written by :func:`save`: returns (state, config), bit-identical.
+
+    Raises ValueError naming the file if it is not a learner file (not an .npz archive,
+    truncated, no or bad metadata, missing arrays), or, naming the key too, if an array's
+    shape or dtype contradicts the stored config.
+    """
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError("not an .npz archive")
+        with data:
+            arrays = {name: data[name] for name in data.files}
+        metadata = json.loads(str(arrays.pop("__metadata__")))
+        if not isinstance(metadata, dict):
+            raise ValueError("metadata is not a JSON object")
         if metadata.get("format_version") != _FORMAT_VERSION:
-            raise ValueError(f"{path}: unsupported format_version {metadata.get('format_version')!r}")
+            raise ValueError(f"unsupported format_version {metadata.get('format_version')!r}")
         config = LocalRegressionConfig.from_json(json.dumps(metadata["config"]))
-        state = LocalRegressionState(**{name: jnp.asarray(data[name]) for name in LocalRegressionState._fields})
+    except (ValueError, TypeError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise ValueError(f"{path}: not a learner file ({type(e).__name__}: {e})") from e
+    _check_arrays(arrays, config, str(path))
+    state = LocalRegressionState(**{name: jnp.asarray(arrays[name]) for name in LocalRegressionState._fields})
     return state, config
