@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 import time
 
 import jax
@@ -31,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vsa_jax.ilqr import ILQROptions, solve
+from vsa_jax.io import write_text
 from vsa_jax.models import acrobot
 from vsa_jax.multistart import random_initial_controls, solve_batch
 
@@ -115,10 +115,9 @@ def main(argv=None):
                   f"{row['iterations_mean']:8.1f} {row['iterations_max']:7d}  {row['bit_identical_to_single']}",
                   flush=True)
     ceiling = vectorisation_ceiling(args.repeats)
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"jax": jax.__version__, "device": str(jax.devices()[0]),
-                               "devices": jax.local_device_count(), "rows": rows, "ceiling": ceiling}, indent=1))
+    out = write_text(args.out, json.dumps({"jax": jax.__version__, "device": str(jax.devices()[0]),
+                                           "devices": jax.local_device_count(), "rows": rows,
+                                           "ceiling": ceiling}, indent=1))
     print(f"wrote {out}")
 
 

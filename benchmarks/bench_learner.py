@@ -43,6 +43,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import vsa_jax  # noqa: E402, F401  (enables float64)
+from vsa_jax.io import write_text  # noqa: E402
 from vsa_jax.learning import local_regression as lr  # noqa: E402
 
 DATA = pathlib.Path(__file__).parent / "data" / "residual_analytic.npz"
@@ -272,8 +273,6 @@ def main(argv=None):
     rates = machine_rates(config, BATCH)
     roof = roofline(config, rows)
     print_roofline(roof, rates)
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     result = dict(
         benchmark="bench_learner",
         batch_size=BATCH,
@@ -290,7 +289,7 @@ def main(argv=None):
         compile_s=compile_s,
         machine=dict(platform=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__, device=str(jax.devices()[0])),
     )
-    out.write_text(json.dumps(result, indent=2))
+    out = write_text(args.out, json.dumps(result, indent=2))
     print(f"wrote {out}")
 
 

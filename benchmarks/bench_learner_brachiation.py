@@ -40,6 +40,7 @@ import vsa_jax  # noqa: E402, F401
 from vsa_jax.experiments import brachiation_tasks as bt  # noqa: E402
 from vsa_jax.experiments import learning  # noqa: E402
 from vsa_jax.ilqr import ILQROptions, solve  # noqa: E402
+from vsa_jax.io import write_text  # noqa: E402
 from vsa_jax.learning import ilqg_ld as ld  # noqa: E402
 
 N = 500
@@ -99,8 +100,6 @@ def main(argv=None):
               f"{r['nmse_per_output'][1]:>9.2e} | {r['update_per_s']:>10.3g} | {r['predict_jac_per_s']:>10.3g}")
     print(f"data collection {collect_s:.1f} s; compile: update {compile_s['update_s']:.1f} s, "
           f"predict+jacobian {compile_s['predict_jac_s']:.1f} s; dropped allocations {int(state.n_dropped_allocations)}")
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     result = dict(benchmark="bench_learner_brachiation", data=dict(bars=BARS, steps=N, T=learning.SWING_T,
                   true_plant=learning.TABLE_6_1, train_samples=len(train) * N, test_samples=int(len(z_test)),
                   y_std=np.std(y_test, axis=0).tolist()),
@@ -109,7 +108,7 @@ def main(argv=None):
                   collect_s=collect_s, machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
                                                     jax=jax.__version__))
     result["wall_time_s"] = time.perf_counter() - t_start
-    out.write_text(json.dumps(result, indent=2))
+    out = write_text(args.out, json.dumps(result, indent=2))
     print(f"wrote {out} ({result['wall_time_s']:.0f} s)")
 
 

@@ -10,7 +10,6 @@ and writes JSON.
 
 import argparse
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +18,7 @@ import vsa_jax  # noqa: F401  (float64)
 from vsa_jax.experiments.common import comparison_table, to_jsonable
 from vsa_jax.experiments.speed import time_problem
 from vsa_jax.ilqr import ILQROptions
+from vsa_jax.io import write_text
 from vsa_jax.models import acrobot
 
 
@@ -39,10 +39,8 @@ def main(argv=None):
                      r["forward_ms"], r["per_iteration_ms"], r["solve_s"]))
     print(comparison_table(rows, header=("N", "iters", "cost", "compile s", "lin ms", "bw ms", "fw ms",
                                          "ms/iter", "solve s")))
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(to_jsonable({"device": str(jax.devices()[0]), "jax": jax.__version__,
-                                            "rows": out}), indent=2))
+    path = write_text(args.out, json.dumps(to_jsonable({"device": str(jax.devices()[0]), "jax": jax.__version__,
+                                                        "rows": out}), indent=2))
     print(f"wrote {path}")
 
 

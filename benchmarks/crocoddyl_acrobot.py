@@ -30,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from vsa_jax.ilqr import _step_fn  # noqa: E402  (also switches on float64)
+from vsa_jax.io import write_text  # noqa: E402
 from vsa_jax.models import acrobot  # noqa: E402
 
 OUT = pathlib.Path(__file__).parent / "data" / "crocoddyl_acrobot.json"
@@ -123,7 +124,7 @@ def main(argv=None):
         print(f"{r['solver']:13s} bounded={r['bounded']!s:5s} feasible_start={r['feasible_start']!s:5s} "
               f"converged={r['converged']!s:5s} iterations={r['iterations']:4d} cost={r['cost']:.6g}")
     data = {"crocoddyl": crocoddyl.__version__, "jax": jax.__version__, "runs": runs}
-    pathlib.Path(args.out).write_text(json.dumps(data, indent=1))
+    write_text(args.out, json.dumps(data, indent=1))
     print(f"wrote {args.out}")
 
 

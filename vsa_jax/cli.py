@@ -1,4 +1,4 @@
-"""`vsa-bench`: reproduce the thesis' results (SPEC.md section 5) and time the solver.
+"""`vsa-bench`: reproduce the thesis' results and time the solver.
 
     vsa-bench [EXPERIMENT] [--quick] [--out DIR] [--seed N]
 
@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -31,8 +33,6 @@ def _one_device_per_core() -> None:
     """Expose every CPU core as a JAX device, so that ``solve_batch`` shards multi-starts over
     all cores (single solves run on device 0 as before). Only for this process, only if the
     user's XLA_FLAGS do not set it and JAX has not started; ``VSA_JAX_XLA_TUNING=0`` opts out."""
-    import os
-
     from .xla_tuning import ENABLED
 
     flags = os.environ.get("XLA_FLAGS", "")
@@ -45,8 +45,6 @@ def _enable_compilation_cache() -> None:
     """Keep compiled solver programs between runs (~/.cache/vsa_jax/jax, or
     $VSA_JAX_CACHE; set it to an empty string to disable): a second run of an experiment
     then skips most of its compile time."""
-    import os
-
     path = os.environ.get("VSA_JAX_CACHE", str(Path.home() / ".cache" / "vsa_jax" / "jax"))
     if not path:
         return
@@ -56,7 +54,37 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _seed(text: str) -> int:
+    """argparse type of --seed: an integer in [0, 2**63), what numpy and JAX accept."""
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if not 0 <= seed < 2**63:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer below 2**63, got {text}")
+    return seed
+
+
+def _unwritable(out: Path) -> str | None:
+    """Why results cannot be written to ``out`` (None if they can): creates it and writes,
+    then removes, a probe file the way the experiments write, so that an unusable --out
+    fails before the run rather than after it."""
+    from .io import atomic_open
+
+    probe = out / ".vsa-bench-write-probe"
+    try:
+        with atomic_open(probe, "wb") as f:
+            f.write(b"ok")
+        os.unlink(probe)
+    except OSError as err:
+        return f"cannot write results to --out {out}: {err.strerror or err}"
+    return None
+
+
 def main(argv=None) -> int:
+    """Run ``vsa-bench``; returns the exit status: 0 done, 2 bad usage or an unwritable
+    --out (one line on stderr), 130 interrupted (Ctrl-C). Files are written atomically, so
+    an interruption leaves no partial result file behind."""
     parser = argparse.ArgumentParser(prog="vsa-bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("experiment", nargs="?", default=DEFAULT,
@@ -64,23 +92,31 @@ def main(argv=None) -> int:
                         help=f"what to run (default: {DEFAULT}); 'all' runs every experiment")
     parser.add_argument("--quick", action="store_true", help="small settings (seconds to a minute)")
     parser.add_argument("--out", default="results", help="output directory (default: results/)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
     parser.add_argument("--list", action="store_true", help="list the experiments and exit")
     args = parser.parse_args(argv)
     if args.list:
         for name, (_, desc) in EXPERIMENTS.items():
             print(f"{name:12s} {desc}")
         return 0
-    _one_device_per_core()
-    _enable_compilation_cache()
-    names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     out = Path(args.out)
-    for name in names:
-        module, desc = EXPERIMENTS[name]
-        print(f"== {name}: {desc}{' (quick)' if args.quick else ''}", flush=True)
-        t0 = time.perf_counter()
-        importlib.import_module(module).run(out, quick=args.quick, seed=args.seed)
-        print(f"== {name} finished in {time.perf_counter() - t0:.1f} s; results in {out}/", flush=True)
+    try:
+        problem = _unwritable(out)
+        if problem:
+            print(f"vsa-bench: {problem}", file=sys.stderr)
+            return 2
+        _one_device_per_core()
+        _enable_compilation_cache()
+        names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+        for name in names:
+            module, desc = EXPERIMENTS[name]
+            print(f"== {name}: {desc}{' (quick)' if args.quick else ''}", flush=True)
+            t0 = time.perf_counter()
+            importlib.import_module(module).run(out, quick=args.quick, seed=args.seed)
+            print(f"== {name} finished in {time.perf_counter() - t0:.1f} s; results in {out}/", flush=True)
+    except KeyboardInterrupt:
+        print("vsa-bench: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -1,9 +1,25 @@
-"""Saving and loading results without loss: one ``.npz`` with the arrays and a JSON
-description of the structure and metadata (library version, settings).
+"""Saving and loading results without loss, and writing files atomically.
 
-Works for any nesting of NamedTuples registered here (solutions, temporal-optimisation
-results, learner states), dicts, lists, tuples, arrays and plain scalars/strings/None.
-Arrays round-trip bit-identically (dtype and shape preserved).
+:func:`save` writes one ``.npz`` with the arrays and a JSON header describing the structure
+and metadata (library version, settings); :func:`load` reads it back. Supported, at any
+nesting:
+
+* NamedTuples registered here (solutions, temporal-optimisation results, learner states;
+  others via :func:`register`);
+* dicts (and their key types: ``str`` keys, or ``int``/``float``/``bool``/``None`` keys, so
+  ``{1: a, "1": b}`` comes back with both keys), lists and tuples, of exactly those types;
+* numpy and JAX arrays, bit-identical in dtype and shape, including extended dtypes such as
+  ``bfloat16`` (stored as raw bytes plus the dtype's name); numpy scalars (``np.float64``)
+  come back as numpy scalars of the same dtype;
+* ``None``, ``bool``, ``int``, ``float``, ``complex`` and ``str``.
+
+Anything else (arbitrary objects, unregistered classes, subclasses of the containers, object
+arrays, callables) is refused by :func:`save` with a ``TypeError`` naming where it sits in
+the object, e.g. ``obj['a'][2]``: a file is only written if :func:`load` can restore it.
+
+Every file the package writes goes through :func:`atomic_open` (or :func:`save_arrays`,
+:func:`write_text`), so an interrupted or killed run leaves either the previous complete
+file or the new complete one, never a truncated one.
 """
 
 from __future__ import annotations
@@ -12,19 +28,41 @@ import contextlib
 import json
 import os
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 
+import jax
 import numpy as np
 
+FORMAT = "vsa_jax.io"
+# Version 1 files (no "format_version" in the header) are read as well; a file with a higher
+# version was written by a newer vsa_jax and is refused rather than misread.
+FORMAT_VERSION = 2
+_HEADER = "__header__"
+_JSON_SCALARS = (type(None), bool, int, float, str)
 _REGISTRY: dict = {}
+
+
+def _new_file_mode() -> int:
+    """Permissions ``open()`` gives a new file: 0o666 less the process' umask."""
+    try:  # Linux reports the umask without changing it (os.umask would, process-wide)
+        with open("/proc/self/status") as f:
+            umask = next(int(line.split()[1], 8) for line in f if line.startswith("Umask:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        umask = os.umask(0o022)
+        os.umask(umask)
+    return 0o666 & ~umask
 
 
 @contextlib.contextmanager
 def atomic_open(path, mode: str = "wb"):
-    """Open a temporary file beside ``path`` for writing; on success it is flushed, fsynced
-    and renamed over ``path`` (``os.replace``), so a reader (or a crash) sees either the
-    old file or the complete new one, never a partial one. On an exception the temporary
-    file is removed and ``path`` is left untouched.
+    """Open a temporary file beside ``path`` for writing (``mode`` "wb", or "w" for UTF-8
+    text); on success it is flushed, fsynced and renamed over ``path`` (``os.replace``), so a
+    reader (or a crash) sees either the old file or the complete new one, never a partial
+    one. The file gets the permissions a plain ``open()`` would give it (not mkstemp's 0600).
+    On an exception (KeyboardInterrupt included) the temporary file is removed and ``path``
+    is left untouched. Missing parent directories are created.
     """
     if mode not in ("w", "wb"):
         raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
@@ -32,7 +70,8 @@ def atomic_open(path, mode: str = "wb"):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, mode) as f:
+        os.chmod(tmp, _new_file_mode())
+        with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
@@ -49,8 +88,24 @@ def atomic_open(path, mode: str = "wb"):
             os.close(dir_fd)
 
 
+def write_text(path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically; returns the path."""
+    with atomic_open(path, "w") as f:
+        f.write(text)
+    return Path(path)
+
+
+def save_arrays(path, /, **arrays) -> Path:
+    """``np.savez(path, **arrays)``, but atomic and at exactly ``path`` (no ".npz" added)."""
+    with atomic_open(path, "wb") as f:
+        np.savez(f, **arrays)
+    return Path(path)
+
+
 def register(cls):
     """Make a NamedTuple class loadable by name (returns the class: usable as decorator)."""
+    if not (isinstance(cls, type) and issubclass(cls, tuple) and hasattr(cls, "_fields")):
+        raise TypeError(f"register() takes a NamedTuple class, got {cls!r}")
     _REGISTRY[cls.__name__] = cls
     return cls
 
@@ -58,30 +113,88 @@ def register(cls):
 def _known():
     # Imported lazily so that this module has no import cycle with the solver.
     from .ilqr import History, Solution
+    from .learning.local_regression import LocalRegressionState
     from .timing import TimingResult
 
-    for cls in (Solution, History, TimingResult):
+    for cls in (Solution, History, TimingResult, LocalRegressionState):
         register(cls)
-    try:
-        from .learning.local_regression import LocalRegressionState
-        register(LocalRegressionState)
-    except ImportError:  # pragma: no cover - learner is part of the package
-        pass
 
 
-def _encode(obj, arrays: dict):
-    if hasattr(obj, "_fields") and isinstance(obj, tuple):
-        name = type(obj).__name__
-        return {"namedtuple": name, "fields": {f: _encode(getattr(obj, f), arrays) for f in obj._fields}}
-    if isinstance(obj, dict):
-        return {"dict": {str(k): _encode(v, arrays) for k, v in obj.items()}}
-    if isinstance(obj, (list, tuple)):
-        return {"list" if isinstance(obj, list) else "tuple": [_encode(v, arrays) for v in obj]}
-    if obj is None or isinstance(obj, (bool, str)):
+def _refuse(where: str, what: str):
+    return TypeError(f"cannot save {where}: {what}. Only what load() restores exactly is saved: "
+                     "registered NamedTuples, dict/list/tuple, numpy/JAX arrays, numpy scalars, "
+                     "None/bool/int/float/complex/str")
+
+
+def _encode(obj, arrays: dict, where: str):
+    """JSON description of ``obj``, its arrays appended to ``arrays``; ``where`` is its
+    position inside the saved object (for error messages)."""
+    kind = type(obj)
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
+        name = kind.__name__
+        if _REGISTRY.get(name) is not kind:
+            raise _refuse(where, f"NamedTuple class {kind.__module__}.{kind.__qualname__} is not "
+                                 "registered (call vsa_jax.io.register on it)")
+        return {"namedtuple": name,
+                "fields": {f: _encode(getattr(obj, f), arrays, f"{where}.{f}") for f in obj._fields}}
+    if kind is dict:
+        for key in obj:
+            if type(key) not in _JSON_SCALARS:
+                raise _refuse(f"{where}[{key!r}]", f"dict key of type {type(key).__name__} (keys "
+                                                   "must be str, int, float, bool or None)")
+        items = [(k, _encode(v, arrays, f"{where}[{k!r}]")) for k, v in obj.items()]
+        if all(type(k) is str for k in obj):
+            return {"dict": dict(items)}
+        return {"dict_items": [list(item) for item in items]}  # JSON keeps 1 and "1" apart here
+    if kind in (list, tuple):
+        return {kind.__name__: [_encode(v, arrays, f"{where}[{i}]") for i, v in enumerate(obj)]}
+    if kind in _JSON_SCALARS:  # Python's json writes floats exactly (repr), NaN/inf included
         return {"value": obj}
-    if isinstance(obj, (int, float)) and not isinstance(obj, bool):
-        return {"scalar": type(obj).__name__, "array": _store(np.asarray(obj), arrays)}
-    return {"array": _store(np.asarray(obj), arrays)}
+    if kind is complex:
+        return {"scalar": "complex", "array": _store(np.asarray(obj), arrays)}
+    if isinstance(obj, np.generic):
+        return {**_array_spec(np.asarray(obj), arrays, where), "item": True}
+    if kind is np.ndarray or isinstance(obj, jax.Array):
+        try:
+            arr = np.asarray(obj)
+        except Exception as err:  # e.g. JAX PRNG key arrays
+            raise _refuse(where, f"{kind.__name__} cannot be converted to numpy ({err})") from None
+        return _array_spec(arr, arrays, where)
+    raise _refuse(where, f"unsupported type {kind.__module__}.{kind.__qualname__}")
+
+
+def _array_spec(arr: np.ndarray, arrays: dict, where: str) -> dict:
+    if arr.dtype.hasobject:
+        raise _refuse(where, f"array of dtype {arr.dtype} holds Python objects")
+    if _npy_keeps(arr.dtype):
+        return {"array": _store(arr, arrays)}
+    # Extended dtypes (ml_dtypes' bfloat16, float8_*, int4...) would come back from .npy as
+    # void: keep the raw bytes and the name, and view the bytes as that dtype on load.
+    if _dtype_named(arr.dtype.name) != arr.dtype:
+        raise _refuse(where, f"dtype {arr.dtype} cannot be found again by its name")
+    return {"array": _store(arr.view(f"V{arr.dtype.itemsize}"), arrays), "dtype": arr.dtype.name}
+
+
+def _npy_keeps(dtype: np.dtype) -> bool:
+    """Whether the .npy format restores ``dtype`` itself."""
+    fmt = np.lib.format
+    try:
+        return fmt.descr_to_dtype(fmt.dtype_to_descr(dtype)) == dtype
+    except TypeError:  # a descr numpy writes but cannot read (e.g. float8_e5m2's "<f1")
+        return False
+
+
+def _dtype_named(name: str):
+    try:
+        return np.dtype(name)
+    except TypeError:
+        pass
+    try:  # extended dtypes are known to numpy by name once ml_dtypes is imported
+        import ml_dtypes  # noqa: F401
+
+        return np.dtype(name)
+    except (ImportError, TypeError):
+        return None
 
 
 def _store(arr: np.ndarray, arrays: dict) -> str:
@@ -98,6 +211,8 @@ def _decode(spec, arrays):
         return cls(**{f: _decode(v, arrays) for f, v in spec["fields"].items()})
     if "dict" in spec:
         return {k: _decode(v, arrays) for k, v in spec["dict"].items()}
+    if "dict_items" in spec:
+        return {k: _decode(v, arrays) for k, v in spec["dict_items"]}
     if "list" in spec:
         return [_decode(v, arrays) for v in spec["list"]]
     if "tuple" in spec:
@@ -105,33 +220,96 @@ def _decode(spec, arrays):
     if "value" in spec:
         return spec["value"]
     arr = arrays[spec["array"]]
-    if "scalar" in spec:
-        return {"int": int, "float": float}[spec["scalar"]](arr)
-    return arr
+    if "scalar" in spec:  # Python complex (and, in version 1 files, int and float)
+        return {"int": int, "float": float, "complex": complex}[spec["scalar"]](arr)
+    if "dtype" in spec:
+        dtype = _dtype_named(spec["dtype"])
+        if dtype is None:
+            raise ValueError(f"array of dtype {spec['dtype']!r}, unknown here (is ml_dtypes installed?)")
+        arr = arr.view(dtype)
+    return arr[()] if spec.get("item") else arr
+
+
+def _metadata_json(value, where: str = "metadata"):
+    """``value`` as plain JSON types (numpy scalars/arrays become numbers/lists); TypeError
+    naming the place of anything JSON cannot hold without loss."""
+    if type(value) is dict:
+        for key in value:
+            if type(key) is not str:
+                raise TypeError(f"{where}: keys must be str, got {key!r} ({type(key).__name__})")
+        return {k: _metadata_json(v, f"{where}[{k!r}]") for k, v in value.items()}
+    if type(value) in (list, tuple):
+        return [_metadata_json(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if type(value) in _JSON_SCALARS:
+        return value
+    if isinstance(value, (np.generic, np.ndarray, jax.Array)) and np.asarray(value).dtype.kind in "biufU":
+        return np.asarray(value).tolist()
+    raise TypeError(f"{where}: {type(value).__name__} is not JSON-serialisable")
 
 
 def save(path, obj, metadata: dict | None = None) -> Path:
-    """Write ``obj`` (and JSON-serialisable ``metadata``) to ``path`` (.npz)."""
+    """Write ``obj`` (and JSON ``metadata``, numpy numbers allowed) to exactly ``path``
+    (conventionally ``.npz``; no suffix is added or changed), atomically. Returns the path.
+
+    Raises ``TypeError`` naming the offending place (``obj['a'][2]``, ``metadata['k']``)
+    before anything is written if part of ``obj`` could not be loaded back exactly.
+    """
     from . import __version__
 
     _known()
     path = Path(path)
-    if path.suffix != ".npz":
-        path = path.with_suffix(".npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays: dict = {}
-    structure = _encode(obj, arrays)
-    header = {"vsa_jax_version": __version__, "structure": structure, "metadata": metadata or {}}
-    np.savez(path, __header__=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), **arrays)
+    header = {"format": FORMAT, "format_version": FORMAT_VERSION, "vsa_jax_version": __version__,
+              "structure": _encode(obj, arrays, "obj"), "metadata": _metadata_json(metadata or {})}
+    save_arrays(path, **{_HEADER: np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)}, **arrays)
     return path
 
 
+def _not_result_file(path, reason) -> ValueError:
+    return ValueError(f"{path}: not a vsa_jax result file ({reason})")
+
+
 def load(path):
-    """Read what :func:`save` wrote: returns (obj, metadata). Arrays come back as numpy."""
+    """Read what :func:`save` wrote: returns (obj, metadata); arrays come back as numpy.
+
+    Raises ``ValueError`` naming the file if it is not such a file (another .npz, a text
+    file, a truncated or damaged file) or was written in a newer format than this vsa_jax
+    reads; ``OSError`` (e.g. FileNotFoundError) as usual if it cannot be opened.
+    """
     _known()
-    with np.load(Path(path), allow_pickle=False) as data:
-        header = json.loads(bytes(data["__header__"]).decode())
-        arrays = {k: data[k] for k in data.files if k != "__header__"}
+    path = Path(path)
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":  # an .npz is a zip archive
+        raise _not_result_file(path, "not an .npz archive")
+    broken = (ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+    try:
+        data = np.load(path, allow_pickle=False)
+    except broken as err:  # a truncated archive
+        raise _not_result_file(path, f"damaged: {err}") from None
+    with data:
+        if _HEADER not in data.files:
+            raise _not_result_file(path, "an .npz archive without the vsa_jax header")
+        try:
+            header = json.loads(bytes(data[_HEADER]).decode())
+            arrays = {k: data[k] for k in data.files if k != _HEADER}
+        except broken + (OSError,) as err:
+            raise _not_result_file(path, f"damaged: {err}") from None
+    if not (isinstance(header, dict) and "structure" in header and header.get("format", FORMAT) == FORMAT):
+        raise _not_result_file(path, "unrecognised header")
+    version = header.get("format_version", 1)
+    if type(version) is not int or not 1 <= version <= FORMAT_VERSION:
+        from . import __version__
+
+        raise ValueError(f"{path}: vsa_jax result format version {version!r} (written by vsa_jax "
+                         f"{header.get('vsa_jax_version')}) is unknown to vsa_jax {__version__}, "
+                         f"which reads versions 1 to {FORMAT_VERSION}; upgrade vsa_jax to load it")
+    try:
+        obj = _decode(header["structure"], arrays)
+    except (KeyError, TypeError, IndexError, AttributeError) as err:
+        raise _not_result_file(path, f"damaged structure: {err!r}") from None
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
     meta = dict(header.get("metadata", {}))
     meta["vsa_jax_version"] = header.get("vsa_jax_version")
-    return _decode(header["structure"], arrays), meta
+    return obj, meta

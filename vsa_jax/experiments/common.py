@@ -10,6 +10,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from ..io import write_text
+
 
 def to_jsonable(obj):
     """Convert numpy/JAX scalars and arrays (nested in dicts/lists) to plain JSON types."""
@@ -25,11 +27,9 @@ def to_jsonable(obj):
 
 
 def write_json(out_dir: Path, name: str, data: dict) -> Path:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{name}.json"
-    path.write_text(json.dumps(to_jsonable(data), indent=2) + "\n")
-    return path
+    """Write ``data`` (numpy values converted) to ``out_dir/name.json`` atomically, so a
+    reader or an interrupted run never sees a partial file; returns the path."""
+    return write_text(Path(out_dir) / f"{name}.json", json.dumps(to_jsonable(data), indent=2) + "\n")
 
 
 def _fmt(v) -> str:

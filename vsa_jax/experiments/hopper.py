@@ -100,7 +100,7 @@ import numpy as np
 from ..ilqr import ILQROptions
 from ..integrators import rk4
 from ..models import hopper as hp
-from .. import orbit
+from .. import io, orbit
 from ..problem import HybridProblem, Phase
 from ..timing import TimingOptions, optimise_durations
 from .common import comparison_table, progress, relative_gap, write_json
@@ -582,13 +582,13 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     print(comparison_table(rows, header=("quantity", "ours", "thesis", "rel. gap")), flush=True)
 
     write_json(out_dir, "hopper", result)
-    np.savez(out_dir / "hopper_solutions.npz",
-             **{f"{k}_{f}": np.asarray(getattr(plan, f)) for k, plan in plans.items()
-                for f in ("u", "x", "x_pre", "durations")},
-             **{f"{k}_periodic_gains": np.asarray(g.gains) for k, g in gains.items()},
-             joint_one_cycle_gains=np.asarray(plans["joint"].gains), x0=np.asarray(x0),
-             **{f"sim_{k}_{f}": np.asarray(getattr(s, f)) for k, s in sims.items()
-                for f in ("t", "x", "u", "mode", "touchdown_times", "liftoff_times")})
+    io.save_arrays(out_dir / "hopper_solutions.npz",
+                   **{f"{k}_{f}": np.asarray(getattr(plan, f)) for k, plan in plans.items()
+                      for f in ("u", "x", "x_pre", "durations")},
+                   **{f"{k}_periodic_gains": np.asarray(g.gains) for k, g in gains.items()},
+                   joint_one_cycle_gains=np.asarray(plans["joint"].gains), x0=np.asarray(x0),
+                   **{f"sim_{k}_{f}": np.asarray(getattr(s, f)) for k, s in sims.items()
+                      for f in ("t", "x", "u", "mode", "touchdown_times", "liftoff_times")})
 
     from ..plotting import hopper as hplot
 

@@ -80,6 +80,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from .. import io
 from ..ilqr import ILQROptions, solve
 from ..learning import ilqg_ld as ld
 from ..learning import local_regression as lr
@@ -391,7 +392,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         arrays[f"{key}_x_plan"] = np.asarray(sol.x)
     arrays.update(multiphase_learned_x_true=np.asarray(xj), multiphase_unified_x_true=np.asarray(xu),
                   multiphase_durations=np.asarray(MULTI_DURATIONS), swing_T=SWING_T)
-    np.savez(out_dir / f"{NAME}_solutions.npz", **arrays)
+    io.save_arrays(out_dir / f"{NAME}_solutions.npz", **arrays)
 
     for key, title in (("kappa", "R14 kappa_s 771 -> 650"), ("minus_0.2kg", "R15 m1 - 0.2 kg"),
                        ("plus_0.3kg", "R15 m1 + 0.3 kg"), ("mass_0", "R12 swing-up"),

@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import io
 from ..ilqr import ILQROptions, rollout, solve
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
@@ -179,7 +180,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                          "joint_fixed": (joint.u, joint.x, FIXED_DURATIONS),
                          "sequential_fixed": (u_seq, x_seq, FIXED_DURATIONS)}.items():
         arrays.update({f"{k}_u": np.asarray(u), f"{k}_x": np.asarray(x), f"{k}_durations": np.asarray(d)})
-    np.savez(out_dir / f"{NAME}_solutions.npz", **arrays)
+    io.save_arrays(out_dir / f"{NAME}_solutions.npz", **arrays)
     robots = params["robot"]
     for k, (u, x, d, J) in {"optimised": (r7.solution.u, r7.solution.x, r7.durations, r7.cost),
                             "joint_fixed": (joint.u, joint.x, FIXED_DURATIONS, float(joint.cost)),

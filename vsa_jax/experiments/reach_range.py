@@ -29,6 +29,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from .. import io
 from ..ilqr import ILQROptions
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
@@ -157,7 +158,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     for k, (sol, dur) in saved.items():
         arrays.update({f"{k}_u": np.asarray(sol.u), f"{k}_x": np.asarray(sol.x),
                        f"{k}_durations": np.asarray(dur)})
-    np.savez(out_dir / f"{NAME}_solutions.npz", **arrays)
+    io.save_arrays(out_dir / f"{NAME}_solutions.npz", **arrays)
     plots.plot_reach(out_dir / f"{NAME}.png", {"variable stiffness": tables["variable"],
                                                "constant stiffness": tables["fixed_stiffness"]},
                      TOLERANCE)

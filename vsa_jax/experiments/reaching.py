@@ -80,6 +80,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import io
 from ..ilqr import ILQROptions, closed_loop_rollout, rollout, solve, status_name
 from ..integrators import rk4
 from ..models import one_link as ol
@@ -522,7 +523,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
             for key in ("t", "x", "u", "b", "k", "xi"):
                 arrays[f"r2_{label}_{name}_{key}"] = s[name][key]
     arrays["settings_json"] = np.asarray(json.dumps(to_jsonable(result["settings"])))
-    np.savez(out_dir / "reaching_solutions.npz", **arrays)
+    io.save_arrays(out_dir / "reaching_solutions.npz", **arrays)
 
     plots.plot_r1(res1, out_dir / "reaching_r1.png", Q_TARGET)
     plots.plot_r2(servo, out_dir / "reaching_r2.png", Q_TARGET)

@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import io
 from ..ilqr import ILQROptions, Solution, closed_loop_rollout, solve
 from ..multistart import smooth_noise
 from ..models import brachiation as br
@@ -249,7 +250,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     for k, (sol, dur) in sols.items():
         arrays.update({f"{k}_u": np.asarray(sol.u), f"{k}_x": np.asarray(sol.x),
                        f"{k}_durations": np.asarray(dur)})
-    np.savez(out_dir / f"{NAME}_solutions.npz", **arrays)
+    io.save_arrays(out_dir / f"{NAME}_solutions.npz", **arrays)
 
     plots.plot_swing(out_dir / f"{NAME}_variable.png", r3.solution.x, r3.solution.u, [N],
                      r3.durations, [robot], [bt.SWING_D_R], d_rear=bt.SWING_D_L,

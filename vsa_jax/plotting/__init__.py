@@ -1,5 +1,6 @@
 """Figures of the experiments, one module per domain (brachiation, reaching, hopper,
-learning). Everything uses matplotlib's non-interactive Agg backend and writes PNG."""
+learning). Everything uses matplotlib's non-interactive Agg backend; figures are written
+atomically in the format their file name's suffix names (PNG for the experiments)."""
 
 import matplotlib
 
@@ -7,13 +8,21 @@ matplotlib.use("Agg")
 
 
 def save_figure(fig, path, dpi: int = 110):
-    """Lay out, write ``fig`` as a PNG at ``path``, close it (figures are written, not
-    kept: experiments make many) and return the path."""
+    """Lay out, write ``fig`` at ``path`` (format from the suffix, e.g. ``.png``, ``.pdf``)
+    atomically, close it (figures are written, not kept: experiments make many) and return
+    the path."""
     from pathlib import Path
 
     import matplotlib.pyplot as plt
 
-    fig.tight_layout()
-    fig.savefig(Path(path), dpi=dpi)
-    plt.close(fig)
-    return Path(path)
+    from ..io import atomic_open
+
+    path = Path(path)
+    try:
+        fig.tight_layout()
+        # A file object carries no name, so matplotlib needs the format spelled out.
+        with atomic_open(path, "wb") as f:
+            fig.savefig(f, dpi=dpi, format=path.suffix[1:] or None)
+    finally:
+        plt.close(fig)
+    return path
