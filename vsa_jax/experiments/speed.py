@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import ilqr, xla_tuning
+from .. import adjoint, ilqr, xla_tuning
 from ..ilqr import ILQROptions, solve
 from ..models import acrobot
 from ..multistart import _batched_jit, random_initial_controls, resolve_strategy, solve_batch
@@ -44,6 +44,14 @@ def _median_time(fn, repeats: int) -> float:
 _linearize = jax.jit(ilqr.linearize.__wrapped__, static_argnums=0, **xla_tuning.jit_kwargs())
 _backward = jax.jit(ilqr.backward_pass, static_argnums=(0, 5), **xla_tuning.jit_kwargs())
 _line_search = jax.jit(ilqr.line_search, static_argnums=(0, 9), **xla_tuning.jit_kwargs())
+_solution_vjp = jax.jit(adjoint.solution_vjp, static_argnums=0, **xla_tuning.jit_kwargs())
+
+
+def trajectory_loss_cotangent(sol: ilqr.Solution, target) -> ilqr.Solution:
+    """The cotangent of the loss |x_N - target|^2 + sum_k |u_k|^2 with respect to ``sol``."""
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, sol)
+    x_bar = zeros.x.at[-1].set(2.0 * (sol.x[-1] - target))
+    return zeros._replace(x=x_bar, u=2.0 * sol.u)
 
 
 # Crocoddyl 3.2.1 (SolverDDP / SolverBoxDDP) on the same acrobot from the same start (u = 0
@@ -96,6 +104,12 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     bw_ms = 1e3 * _median_time(lambda: _backward(problem, d, sol.u, sol.feedforward, sol.beta, options), reps)
     fw_ms = 1e3 * _median_time(lambda: _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost,
                                                     params, durations, options), reps)
+    # One reverse-mode gradient of a trajectory loss after the solve (the implicit VJP of
+    # vsa_jax.adjoint: one adjoint LQR, independent of the iteration count).
+    cot = trajectory_loss_cotangent(sol, jnp.zeros_like(x0))
+    vjp = lambda: _solution_vjp(problem, sol, x0, params, durations, cot)  # noqa: E731
+    vjp_finite = all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(vjp()))
+    vjp_ms = 1e3 * _median_time(vjp, reps)
 
     # Batched multi-start with solve_batch's default strategy on this machine ("map" on CPU:
     # members one after another, each with its own iteration count; "vmap" on accelerators,
@@ -124,6 +138,8 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
         "status": ilqr.status_name(sol.status), "compile_s": compile_s, "solve_s": solve_s,
         "iterations": iterations, "per_iteration_ms": 1e3 * solve_s / max(iterations, 1),
         "linearize_ms": lin_ms, "backward_ms": bw_ms, "forward_ms": fw_ms, "batch": batch,
+        "vjp_ms": vjp_ms, "vjp_per_iteration": vjp_ms / (1e3 * solve_s / max(iterations, 1)),
+        "vjp_finite": vjp_finite,
         "to_reference": to_reference,
     }
 
@@ -187,6 +203,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         bl = row["batch"][-1]
         rows.append((name, row["N"], row["iterations"], row["cost"], row["compile_s"], row["solve_s"],
                      row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"], row["forward_ms"],
+                     row["vjp_ms"],
                      f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"],
                      _reference_cell(row["to_reference"])))
     data = {
@@ -198,10 +215,11 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                      "loop_kernels": bool(xla_tuning.LOOP_KERNELS), "xla_tuning": xla_tuning.status()},
         "reference": {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
                       "swing800_target_ms_per_iteration": 3.0, "swing800_target_solve_s": 0.5,
-                      "batch128_target_speedup": 10.0, "crocoddyl": CROCODDYL},
+                      "batch128_target_speedup": 10.0, "vjp_target_per_iteration": 1.5,
+                      "crocoddyl": CROCODDYL},
     }
     print(comparison_table(rows, header=("problem", "N", "iters", "cost", "compile s", "solve s", "ms/iter",
-                                         "lin ms", "bw ms", "fw ms", "batch", "recompiled",
+                                         "lin ms", "bw ms", "fw ms", "vjp ms", "batch", "recompiled",
                                          "to Crocoddyl's J: its / s")))
     write_json(out_dir, "speed", data)
     return data
