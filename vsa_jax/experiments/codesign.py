@@ -1,0 +1,505 @@
+"""Co-design of the brachiator's MACCEPA: spring and geometry optimised with the swing.
+
+The single swing d_L = 0.42 m -> d_R = 0.46 m of ``swing.py`` (cost (4.42): control
+effort, R2 F^2 spring-tension effort, terminal gripper error) is optimal-controlled for a
+*given* robot. Here the robot's elbow actuator is optimised as well: what design of the
+MACCEPA makes the optimally controlled swing cheapest?
+
+What is optimised
+-----------------
+The design vector d holds the fields of :class:`vsa_jax.actuators.MaccepaParams` a
+builder can change (``DESIGN_NAMES``):
+
+- ``kappa_s``: spring constant (N/m), thesis 771 N/m;
+- ``B``: lever length (m), thesis 0.03 m;
+- ``C``: pin displacement, the distance of the spring anchor from the joint (m),
+  thesis 0.125 m;
+- ``r_d``: radius of the pre-tension drum (m), thesis 0.01 m.
+
+The spring's rest length is not a separate field: it is l0 = C - B (the spring exactly
+spans the lever-pin distance at alpha = 0 without pre-tension), so it changes with B and
+C. Each variable is bounded to [0.5, 2] times the thesis' value (``BOUND_FACTORS``): a
+factor of two either way is what a different off-the-shelf spring, lever or drum gives
+without redesigning the arm (link masses, lengths and the servos stay as in Table 4.1,
+so the design must stay near the built one for the model to remain valid), and the
+bounds keep every design physical: all positive and C >= 0.0625 m > 0.06 m >= B, the
+MACCEPA's non-singularity condition C > B. The swing time T is optimised jointly,
+within ``swing.T_BOUNDS``.
+
+Method: implicit gradients of the optimal cost
+----------------------------------------------
+For a design d and a swing time T, J*(d, T) = min_u J(u; d, T) is the optimal cost that
+iLQR converges to. Its gradient with respect to (d, T) comes from ``jax.grad`` through
+:func:`vsa_jax.solve`, whose reverse-mode derivative is the implicit (adjoint) one at the
+converged solution (:mod:`vsa_jax.adjoint`): for the cost itself this is the envelope
+theorem, dJ*/dtheta = dJ/dtheta at fixed optimal controls u* (the controls' own
+sensitivity drops out because grad_u J = 0 on the free controls and bound ones stay on
+their bounds), taken through one rollout. One gradient therefore costs about one solver
+iteration on top of the solve. Both derivatives -- with respect to the four MACCEPA
+parameters and to the duration T -- come out of the same call; the whole experiment runs
+on this one compiled program (solve + gradient), so the optimal costs of the reach range
+and the finite differences use it too.
+
+The variables are optimised in a normalised log parametrisation z_i = log(d_i / d_i^thesis)
+(bounds log 0.5 <= z_i <= log 2, equal scale for all four) and log T, with optax's Adam
+(cosine-decayed step sizes; the swing time gets a smaller step because J* is much more
+curved in log T than in z) and projection onto the bounds after each step. Safeguards:
+a step is accepted only if its solve converged (the implicit gradient is NaN otherwise)
+and the optimal cost did not increase; otherwise the step is halved (``backtracks``
+times) and the optimisation stops if no halving is accepted. Every solve is warm started
+from the controls of the last accepted solution.
+
+Schedule: (1) the thesis' design is solved from the swing's standard initial guesses
+(zeros, a u1 ramp) at T = 0.8 s, its swing time is optimised alone (1-D safeguarded
+secant on dJ*/dlog T), and it is solved again from the same guesses at that T: the
+"initial" point, the thesis' design at its best T; (2) joint Adam on (z, log T) from
+there; (3) T alone is polished at the final design; (4) the final design is re-solved
+from scratch (the same initial guesses as the initial design, at its optimal T; the
+better one is kept), so that the reported final cost does not depend on the
+warm-started path: ``final.cost`` is the path's cost, ``final.cost_resolved`` the
+reported one.
+
+Solver tolerance: every solve uses ILQROptions(tol=1e-12). The envelope gradient is the
+derivative of J* only at the exact optimum; a solve stopped at a relative cost change
+of 1e-9 has J* to ~1e-10 but its gradient in B (the smallest component) only to ~1e-2
+relative against finite differences, and long chains of warm-started solves end a
+little less exact (~1e-3) than fresh ones, so the gradient check is made at a fresh
+solve. At 1e-12 and from scratch the implicit and finite-difference derivatives agree
+to ~1e-6.
+
+Reach range
+-----------
+Both designs then swing to every target bar d_R in 0.38-0.58 m (as in ``reach_range.py``,
+whose target construction, tolerance and reach interval are reused). Each target is
+solved at its own optimal swing time: the 1-D secant on dJ*/dlog T above (not the
+policy-Newton temporal optimisation of ``timing``, so everything stays on the one
+compiled program), starting from the neighbouring target's solution and T and from the
+standard guesses, keeping the best. The design is the one optimised for 0.46 m only; the
+range says whether it is better across other bar distances as well.
+
+Gradient check
+--------------
+At the initial point (a fresh solve), the implicit derivative dJ*/dB (and that of every
+other design variable, ``gradient_check_all``; physical units) against a central finite
+difference of J* at B (1 +- h), h = 1e-4, each side re-solved to the same tolerance from
+the initial solution.
+
+Assumptions
+-----------
+- The model of ``models.brachiation`` (links, servos, friction) stays the thesis' one;
+  only the MACCEPA changes. The start state depends on the links only, so it is the same
+  for every design; the pre-tension command range (0 <= u2 <= pi/2) stays fixed, which is
+  why ``r_d`` (pre-tension per radian) is a design variable.
+- The cost weights stay those of the swing (4.42), so "better" means a lower value of
+  the thesis' measure -- tension effort R2 int F^2 dt plus the terminal gripper error
+  (the command term is negligible; ``cost_terms`` splits J*) -- not of, e.g., energy.
+- J* is a local optimum (iLQR), and the design optimum found is local as well.
+- Quick mode: N = 100 Euler steps, few design iterations; full mode: N = 400 as in R3.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .. import io, xla_tuning
+from ..ilqr import ILQROptions, Solution, Status, solve
+from ..models import brachiation as br
+from ..plotting import codesign as plots
+from . import brachiation_tasks as bt
+from . import reach_range
+from .common import comparison_table, progress, write_json
+from .swing import T_BOUNDS, swing_problem, swing_starts
+
+NAME = "codesign"
+DESIGN_NAMES = ("kappa_s", "B", "C", "r_d")
+DESIGN_UNITS = ("N/m", "m", "m", "m")
+BOUND_FACTORS = (0.5, 2.0)
+CHECK_VARIABLE = "B"
+
+
+def thesis_design() -> np.ndarray:
+    """The thesis' MACCEPA (Table 4.1) as a design vector aligned with DESIGN_NAMES."""
+    m = br.BrachiationParams().maccepa
+    return np.array([float(getattr(m, n)) for n in DESIGN_NAMES])
+
+
+def robot_with(design, robot: br.BrachiationParams | None = None) -> br.BrachiationParams:
+    """``robot`` (default: the thesis' robot) with its MACCEPA fields set from ``design``."""
+    robot = br.BrachiationParams() if robot is None else robot
+    mac = robot.maccepa._replace(**{n: design[i] for i, n in enumerate(DESIGN_NAMES)})
+    return robot._replace(maccepa=mac)
+
+
+def design_from_z(z) -> np.ndarray:
+    return thesis_design() * np.exp(np.asarray(z, float))
+
+
+@functools.cache
+def cost_and_gradient(num_steps: int, max_iter: int, tol: float):
+    """The experiment's one compiled program:
+
+        (z, log_T, u_init, target) -> ((J*, aux), (dJ*/dz, dJ*/dlog T))
+
+    z (4,) the log design relative to the thesis' one, log_T the log swing time,
+    u_init (N, 2) the initial controls, target (1, 4) the swing target. aux: the
+    Solution, the final gripper-to-bar distance "miss" (m) and the elbow "stiffness"
+    (N m/rad) and spring "tension" (N) along the solution's states."""
+    problem = swing_problem(num_steps)
+    _, x0, params = bt.single_swing(num_steps)
+    d0 = jnp.asarray(thesis_design())
+    options = ILQROptions(max_iter=max_iter, tol=tol)
+
+    def optimal_cost(z, log_T, u_init, target):
+        robot = robot_with(d0 * jnp.exp(z), params["robot"][0])
+        p = dict(params, robot=(robot,), target=target)
+        sol = solve(problem, x0, u_init, p, jnp.exp(log_T)[None], options)
+        miss = jnp.linalg.norm(br.gripper_position(sol.x[-1], robot) - target[0, :2])
+        per_state = lambda f: jax.vmap(f, in_axes=(0, None))(sol.x, robot)  # noqa: E731
+        aux = {"solution": sol, "miss": miss, "stiffness": per_state(br.joint_stiffness),
+               "tension": per_state(br.spring_tension)}
+        return sol.cost, aux
+
+    return jax.jit(jax.value_and_grad(optimal_cost, argnums=(0, 1), has_aux=True),
+                   **xla_tuning.jit_kwargs())
+
+
+class Point(NamedTuple):
+    """One evaluation of J*(z, T) with its gradient."""
+
+    z: np.ndarray
+    log_T: float
+    cost: float
+    g_z: np.ndarray
+    g_log_T: float
+    solution: Solution
+    status: int
+    miss: float
+    profiles: dict
+
+    @property
+    def ok(self) -> bool:
+        return (self.status == Status.CONVERGED and np.isfinite(self.cost)
+                and bool(np.all(np.isfinite(self.g_z))) and np.isfinite(self.g_log_T))
+
+    @property
+    def T(self) -> float:
+        return float(np.exp(self.log_T))
+
+    @property
+    def design(self) -> np.ndarray:
+        return design_from_z(self.z)
+
+
+class _Evaluator:
+    """J* and its gradient at (z, log T) for one target, counting the solves."""
+
+    def __init__(self, program, target, counter: dict | None = None):
+        self.program, self.target = program, jnp.asarray(target)
+        self.counter = {"solves": 0} if counter is None else counter
+
+    def __call__(self, z, log_T, u_init) -> Point:
+        z = np.asarray(z, np.float64)
+        log_T = float(np.clip(log_T, np.log(T_BOUNDS[0]), np.log(T_BOUNDS[1])))
+        (cost, aux), (g_z, g_T) = self.program(jnp.asarray(z), jnp.asarray(np.float64(log_T)),
+                                               jnp.asarray(u_init, jnp.float64), self.target)
+        self.counter["solves"] += 1
+        sol = aux["solution"]
+        return Point(z, log_T, float(cost), np.asarray(g_z), float(g_T), sol, int(sol.status),
+                     float(aux["miss"]), {"stiffness": aux["stiffness"], "tension": aux["tension"]})
+
+
+def _better(a: Point | None, b: Point | None) -> Point | None:
+    """The lower-cost point, converged ones first."""
+    if a is None or b is None:
+        return a if b is None else b
+    if a.ok != b.ok:
+        return a if a.ok else b
+    return a if a.cost <= b.cost else b
+
+
+def best_start(ev: _Evaluator, z, log_T, guesses) -> Point:
+    """Solve from every initial control sequence and keep the best point."""
+    best = None
+    for u in guesses:
+        best = _better(best, ev(z, log_T, u))
+    return best
+
+
+def minimise_T(ev: _Evaluator, p: Point, max_evals: int, max_step: float = 0.1,
+               curvature: float = 1e3, tol: float = 1e-4) -> Point:
+    """Minimise J*(z, T) over log T alone by a safeguarded secant on dJ*/dlog T.
+
+    The first step uses ``curvature`` as a guess of d2J*/dlog T^2; later ones the secant
+    of the two latest gradients, kept inside a sign-change bracket once there is one and
+    clipped to ``max_step``. Only converged points are used; a step whose solve failed is
+    halved. Returns the lowest-cost converged point (``p`` if none is better)."""
+    if not p.ok:
+        return p
+    cur, prev = p, None
+    lo, hi = np.log(T_BOUNDS[0]), np.log(T_BOUNDS[1])
+    for _ in range(max_evals):
+        g = cur.g_log_T
+        h = curvature
+        if prev is not None and prev.log_T != cur.log_T:
+            sec = (g - prev.g_log_T) / (cur.log_T - prev.log_T)
+            h = sec if sec > 0 else curvature
+        step = float(np.clip(-g / h, -max_step, max_step))
+        x = cur.log_T + step
+        if not lo < x < hi:  # outside the bracket: bisect towards its far end
+            x = 0.5 * (cur.log_T + (hi if step > 0 else lo))
+        if abs(x - cur.log_T) < tol:
+            break
+        new = ev(cur.z, x, cur.solution.u)
+        if not new.ok:
+            max_step = 0.5 * abs(x - cur.log_T)
+            continue
+        if np.sign(new.g_log_T) != np.sign(g):  # the minimum lies between them
+            lo, hi = min(x, cur.log_T), max(x, cur.log_T)
+        elif step > 0:
+            lo = max(lo, cur.log_T)
+        else:
+            hi = min(hi, cur.log_T)
+        if new.cost < cur.cost:
+            prev, cur = cur, new
+        else:
+            prev = new
+    return cur
+
+
+def cost_terms(p: Point) -> dict:
+    """J* split into the tension effort R2 int F^2 dt, the command effort int u' R1 u dt
+    and the rest, the terminal gripper error (4.42)."""
+    u = np.asarray(p.solution.u)
+    dt = p.T / u.shape[0]
+    tension = float(bt.R2 * np.sum(np.asarray(p.profiles["tension"])[:-1] ** 2) * dt)
+    control = float(np.sum((u @ np.asarray(bt.R1)) * u) * dt)
+    return {"tension": tension, "control": control, "terminal": p.cost - tension - control}
+
+
+def _row(iteration: int, p: Point, stage: str, backtracks: int = 0) -> dict:
+    return {"iteration": iteration, "design": p.design.tolist(), "cost": p.cost, "T": p.T,
+            "grad_z": p.g_z.tolist(), "grad_log_T": p.g_log_T, "status": p.status,
+            "solver_iterations": int(p.solution.iterations), "backtracks": backtracks,
+            "stage": stage}
+
+
+def codesign_path(ev: _Evaluator, start: Point, s: dict):
+    """Joint projected Adam on (z, log T) from ``start`` (see the module docstring).
+
+    Returns (last accepted point, history rows, why it stopped)."""
+    z_lo, z_hi = np.log(BOUND_FACTORS[0]), np.log(BOUND_FACTORS[1])
+    t_lo, t_hi = np.log(T_BOUNDS[0]), np.log(T_BOUNDS[1])
+    n = s["design_iterations"]
+    sched = lambda lr: optax.cosine_decay_schedule(lr, max(n, 1), alpha=0.1)  # noqa: E731
+    opt = optax.multi_transform({"design": optax.adam(sched(s["lr_design"])),
+                                 "log_T": optax.adam(sched(s["lr_T"]))},
+                                {"design": "design", "log_T": "log_T"})
+    state = opt.init({"design": jnp.asarray(start.z), "log_T": jnp.asarray(np.float64(start.log_T))})
+    update = jax.jit(opt.update)
+    cur, history, reason = start, [_row(0, start, "initial")], "iteration limit"
+    for k in progress(range(1, n + 1), "co-design"):
+        grads = {"design": jnp.asarray(cur.g_z), "log_T": jnp.asarray(np.float64(cur.g_log_T))}
+        upd, state = update(grads, state)
+        dz = np.clip(cur.z + np.asarray(upd["design"]), z_lo, z_hi) - cur.z
+        dT = float(np.clip(cur.log_T + float(upd["log_T"]), t_lo, t_hi)) - cur.log_T
+        if max(np.max(np.abs(dz)), abs(dT)) < 1e-7:
+            reason = "projected step below 1e-7"
+            break
+        new, halvings = None, 0
+        while new is None and halvings <= s["backtracks"]:
+            cand = ev(cur.z + dz, cur.log_T + dT, cur.solution.u)
+            if cand.ok and cand.cost <= cur.cost:
+                new = cand
+            else:
+                dz, dT, halvings = 0.5 * dz, 0.5 * dT, halvings + 1
+        if new is None:
+            reason = f"no acceptable step after {s['backtracks']} halvings"
+            break
+        cur = new
+        history.append(_row(k, cur, "adam", halvings))
+    return cur, history, reason
+
+
+def gradient_check(ev: _Evaluator, p: Point, rel_step: float) -> list[dict]:
+    """Implicit dJ*/dd_i (physical units) vs central differences of re-solved J*."""
+    d0 = thesis_design()
+    out = []
+    for i, name in enumerate(DESIGN_NAMES):
+        d = p.design[i]
+        h = rel_step * d
+        costs = []
+        for sgn in (+1, -1):
+            z = p.z.copy()
+            z[i] = np.log((d + sgn * h) / d0[i])
+            q = ev(z, p.log_T, p.solution.u)
+            costs.append(q.cost if q.status == Status.CONVERGED else np.nan)
+        ad = float(p.g_z[i] / d)  # dJ/dz_i = d_i dJ/dd_i
+        fd = float((costs[0] - costs[1]) / (2.0 * h))
+        out.append({"variable": name, "unit": f"1/({DESIGN_UNITS[i]})", "ad": ad, "fd": fd,
+                    "rel_err": float(abs(ad - fd) / max(abs(fd), 1e-300)), "step": float(h)})
+    return out
+
+
+def range_sweep(program, params, z, log_T0: float, d_values, starts, s: dict, desc: str,
+                counter: dict | None = None) -> dict:
+    """d_R -> Point at the per-target optimal T, marching outwards from the nominal bar
+    (each target also warm started from its neighbour's solution and T)."""
+    ds = sorted(d_values)
+    chains = ([d for d in ds if d >= bt.SWING_D_R], [d for d in reversed(ds) if d < bt.SWING_D_R])
+    out, first = {}, None
+    for chain in chains:
+        prev = first
+        for d in progress(chain, desc):
+            ev = _Evaluator(program, reach_range._target_params(params, d)["target"], counter)
+            guesses = [u for _, u in starts] + ([] if prev is None else [prev.solution.u])
+            log_T = log_T0 if prev is None else prev.log_T
+            p = minimise_T(ev, best_start(ev, z, log_T, guesses), s["T_evals"])
+            out[d] = p
+            first = p if first is None else first
+            prev = p if p.ok else prev
+    return out
+
+
+def _settings(quick: bool, seed: int) -> dict:
+    if quick:
+        return {"num_steps": 100, "max_iter": 300, "tol": 1e-12, "design_iterations": 12,
+                "lr_design": 0.08, "lr_T": 0.008, "backtracks": 3, "T_evals": 5,
+                "range_d_R": [0.38, 0.46, 0.58], "fd_rel_step": 1e-4, "T_init": 0.8,
+                "num_random_starts": 0, "seed": seed}
+    return {"num_steps": 400, "max_iter": 500, "tol": 1e-12, "design_iterations": 40,
+            "lr_design": 0.05, "lr_T": 0.005, "backtracks": 4, "T_evals": 8,
+            "range_d_R": [round(float(d), 2) for d in np.linspace(0.38, 0.58, 11)],
+            "fd_rel_step": 1e-4, "T_init": 0.8, "num_random_starts": 0, "seed": seed}
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = _settings(quick, seed)
+    N = s["num_steps"]
+    t_start = time.perf_counter()
+    program = cost_and_gradient(N, s["max_iter"], s["tol"])
+    _, _, params = bt.single_swing(N)
+    ev = _Evaluator(program, params["target"])
+    starts = swing_starts(N, s["num_random_starts"], seed)
+    guesses = [u for _, u in starts]
+    z0 = np.zeros(len(DESIGN_NAMES))
+
+    # (1) The thesis' design at its optimal swing time, re-solved there from the guesses.
+    first = best_start(ev, z0, np.log(s["T_init"]), guesses)
+    if not first.ok:
+        raise RuntimeError(f"the thesis' design did not converge (status {first.status})")
+    searched = minimise_T(ev, first, s["T_evals"])
+    initial = best_start(ev, z0, searched.log_T, guesses)
+    if not initial.ok:  # keep the warm-started one if the fresh solve failed
+        initial = searched
+    t_first = time.perf_counter() - t_start
+
+    # Gradient check at the initial point.
+    checks = gradient_check(ev, initial, s["fd_rel_step"])
+    check = next(c for c in checks if c["variable"] == CHECK_VARIABLE)
+
+    # (2) Joint design + T optimisation, (3) T polish, (4) re-solve from the guesses.
+    path_end, history, reason = codesign_path(ev, initial, s)
+    final = minimise_T(ev, path_end, s["T_evals"])
+    if final is not path_end:
+        history.append(_row(history[-1]["iteration"] + 1, final, "T polish"))
+    final_re = best_start(ev, final.z, final.log_T, guesses)
+
+    # Reach range: both designs at the per-target optimal T.
+    rng = {key: range_sweep(program, params, p.z, p.log_T, s["range_d_R"], starts, s,
+                            f"range ({label})", ev.counter)
+           for key, p, label in (("initial", initial, "thesis design"), ("final", final_re, "co-designed"))}
+    range_rows = []
+    for d in sorted(s["range_d_R"]):
+        a, b = rng["initial"][d], rng["final"][d]
+        range_rows.append({"d_R": d, "cost_initial": a.cost, "cost_final": b.cost,
+                           "T_initial": a.T, "T_final": b.T, "miss_initial_m": a.miss,
+                           "miss_final_m": b.miss, "converged_initial": a.ok, "converged_final": b.ok})
+    better = [r["cost_final"] < r["cost_initial"] for r in range_rows]
+    reach = {}
+    for key in ("initial", "final"):
+        rows = [{"d_R": r["d_R"], "miss_m": r[f"miss_{key}_m"]} for r in range_rows]
+        lo, hi = reach_range.reach_interval(rows, bt.SWING_D_R)
+        reach[key] = {"min_m": lo, "max_m": hi}
+
+    z_lo, z_hi = np.log(BOUND_FACTORS[0]), np.log(BOUND_FACTORS[1])
+    at_bound = [("lower" if np.isclose(z, z_lo) else "upper" if np.isclose(z, z_hi) else None)
+                for z in final.z]
+    result = {
+        "design_names": list(DESIGN_NAMES),
+        "design_units": list(DESIGN_UNITS),
+        "design_bounds": [[BOUND_FACTORS[0] * v, BOUND_FACTORS[1] * v] for v in thesis_design()],
+        "initial": {"design": initial.design.tolist(), "cost": initial.cost, "T": initial.T,
+                    "cost_resolved": initial.cost, "cost_T_search": searched.cost,
+                    "status": initial.status, "miss_m": initial.miss,
+                    "cost_terms": cost_terms(initial),
+                    "grad_z": initial.g_z.tolist(), "grad_log_T": initial.g_log_T},
+        "final": {"design": final.design.tolist(), "cost": final.cost, "T": final.T,
+                  "cost_resolved": final_re.cost, "status": final.status,
+                  "status_resolved": final_re.status, "miss_m": final_re.miss,
+                  "cost_terms": cost_terms(final_re),
+                  "design_ratio": np.exp(final.z).tolist(), "at_bound": at_bound,
+                  "grad_z": final_re.g_z.tolist(), "grad_log_T": final_re.g_log_T,
+                  "improvement": 1.0 - final_re.cost / initial.cost},
+        "history": history,
+        "stop_reason": reason,
+        "range": range_rows,
+        "range_summary": {"final_better_at": int(sum(better)), "targets": len(better),
+                          "final_better_everywhere": bool(all(better)), "reach": reach,
+                          "tolerance_m": reach_range.TOLERANCE,
+                          "T_mode": "per-target optimal T (secant on dJ*/dlog T)"},
+        "gradient_check": check,
+        "gradient_check_all": checks,
+        "settings": {**s, "d_L": bt.SWING_D_L, "d_R": bt.SWING_D_R, "bound_factors": BOUND_FACTORS,
+                     "T_bounds": T_BOUNDS, "parametrisation": "z = log(d / d_thesis), log T",
+                     "optimiser": "optax.adam per group (cosine decay), projected, monotone backtracking",
+                     "start_names": [n for n, _ in starts],
+                     "solves": ev.counter["solves"],
+                     "first_point_s": t_first, "wall_time_s": time.perf_counter() - t_start},
+    }
+    write_json(out_dir, NAME, result)
+    io.save(out_dir / f"{NAME}_solutions.npz",
+            {"initial": initial.solution, "final": final_re.solution,
+             "initial_design": initial.design, "final_design": final.design,
+             "initial_T": initial.T, "final_T": final.T, "design_names": list(DESIGN_NAMES)},
+            metadata={"experiment": NAME, "quick": quick})
+
+    plots.plot_history(out_dir / f"{NAME}_history.png", history, DESIGN_NAMES, thesis_design(),
+                       title=f"MACCEPA co-design, swing 0.42 -> 0.46 m: J* {initial.cost:.3f} -> "
+                             f"{final_re.cost:.3f} (re-solved)")
+    plots.plot_profiles(
+        out_dir / f"{NAME}_profiles.png",
+        {f"thesis design (T = {initial.T:.3f} s, J* = {initial.cost:.3f})":
+             {"T": initial.T, **initial.profiles},
+         f"co-designed (T = {final.T:.3f} s, J* = {final_re.cost:.3f})":
+             {"T": final.T, **final_re.profiles}},
+        title="Swing 0.42 -> 0.46 m: optimal swings of both designs")
+    plots.plot_range(out_dir / f"{NAME}_range.png", range_rows, reach_range.TOLERANCE,
+                     title="Thesis vs co-designed MACCEPA across bar distances (from d_L = 0.42 m)")
+
+    rows = [("J* (re-solved)", initial.cost, final_re.cost), ("J* (end of path)", initial.cost, final.cost),
+            ("T (s)", initial.T, final.T), ("miss (m)", initial.miss, final_re.miss)]
+    terms = (cost_terms(initial), cost_terms(final_re))
+    rows += [(f"  J* {k} term", terms[0][k], terms[1][k]) for k in ("tension", "terminal", "control")]
+    rows += [(f"{n} ({u})", a, b) for n, u, a, b in zip(DESIGN_NAMES, DESIGN_UNITS,
+                                                       initial.design, final.design)]
+    rows += [("reach min d_R (m)", reach["initial"]["min_m"], reach["final"]["min_m"]),
+             ("reach max d_R (m)", reach["initial"]["max_m"], reach["final"]["max_m"])]
+    print(comparison_table(rows, header=("quantity", "thesis design", "co-designed")))
+    print(comparison_table([(f"{r['d_R']:.2f}", r["cost_initial"], r["cost_final"], r["T_initial"],
+                             r["T_final"], r["miss_initial_m"], r["miss_final_m"]) for r in range_rows],
+                           header=("d_R (m)", "J* thesis", "J* co-designed", "T thesis (s)",
+                                   "T co-designed (s)", "miss thesis (m)", "miss co-designed (m)")))
+    print(comparison_table([(f"dJ*/d{c['variable']} ({c['unit']})", c["ad"], c["fd"], c["rel_err"])
+                            for c in checks], header=("gradient", "implicit AD", "central FD",
+                                                      "rel. error")))
+    return result
