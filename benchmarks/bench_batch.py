@@ -1,4 +1,4 @@
-"""Batched multi-start throughput: ``solve_batch``'s "vmap" and "map" strategies (issue 8).
+"""Batched multi-start throughput: ``solve_batch``'s "vmap" and "map" strategies.
 
 Solves B = 1, 8, 32, 128 random starts (``random_initial_controls``, amplitude 0.1 N m
 around u = 0) of the unconstrained acrobot benchmark (vsa_jax.models.acrobot, N = 800,

@@ -35,8 +35,8 @@ import platform
 import sys
 import time
 
-# Avoid the XLA CPU scheduler deadlock seen on 2-core machines with LAPACK calls inside loops
-# (DESIGN.md, performance notes); must be set before jax is imported.
+# Avoid an XLA CPU scheduler deadlock on 2-core machines with LAPACK calls inside loops (both
+# XLA worker threads end up waiting inside LAPACK kernels); must be set before jax is imported.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
 
 import jax  # noqa: E402
@@ -106,7 +106,7 @@ def stream(config, z_batches, y_batches, x_test, y_test, checkpoints):
 
 
 def timed_streams(config, z_batches, y_batches, z_test, y_test, checkpoints, repeats):
-    """Compile (timed), warm up, then :func:`stream` ``repeats`` times keeping each
+    """Compile (timed), warm up, then ``stream`` ``repeats`` times keeping each
     segment's fastest repeat. Returns (final state, rows, compile seconds)."""
     t0 = time.perf_counter()
     warm = lr.update(lr.init_state(config), z_batches[0], y_batches[0], config, donate=True)

@@ -1,5 +1,5 @@
-"""Scaling of the hybrid iLQR with the horizon (issue 2): the acrobot swing-up
-(:mod:`vsa_jax.models.acrobot`, |u| <= 5 N m, dt = 1 ms) at N = 200, 400, 800, 1600.
+"""Scaling of the hybrid iLQR with the horizon: the acrobot swing-up
+(``vsa_jax.models.acrobot``, |u| <= 5 N m, dt = 1 ms) at N = 200, 400, 800, 1600.
 
 Reports compile time, one linearisation, one backward pass, one forward pass with line
 search, and the full solve (median after warm-up, ``block_until_ready``); prints a table

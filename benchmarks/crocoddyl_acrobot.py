@@ -1,7 +1,7 @@
 """Reference run of Crocoddyl's DDP / box-DDP on the acrobot benchmark of `vsa-bench speed`.
 
-Issue 8 compares the solver's speed with "a well-known C++ DDP library" on the acrobot
-(vsa_jax.models.acrobot). A time alone says little unless both solvers stop at the same
+`vsa-bench speed` compares the solver's speed with a well-known C++ DDP library on the
+acrobot (vsa_jax.models.acrobot). A time alone says little unless both solvers stop at the same
 cost, so this script runs that library (Crocoddyl, ``pip install crocoddyl``; not a
 dependency of vsa_jax — use a separate environment) on exactly the same problem and records
 how many iterations it takes and which cost it stops at. `vsa-bench speed` then also times
@@ -10,7 +10,7 @@ our solver up to the first iterate that is at least as good (``speed.CROCODDYL``
 The dynamics, their Jacobians and the terminal-cost derivatives come from vsa_jax's own
 model through JAX (so both solvers see the same problem to the last bit); Crocoddyl runs
 them through Python action models, so its wall time here is not its C++ speed and is
-not recorded — only iterations and costs are. Initial guess: the issue's u = 0 with the
+not recorded — only iterations and costs are. Initial guess: the benchmark's u = 0 with the
 states of its rollout (a feasible start, like ours); Crocoddyl's default start (every
 state x0, i.e. multiple-shooting gaps) is recorded too.
 

@@ -1,8 +1,8 @@
 import os
 from pathlib import Path
 
-# Avoid the XLA CPU scheduler deadlock seen on 2-core machines with LAPACK calls inside
-# vmapped scans (DESIGN.md, performance notes).
+# Avoid an XLA CPU scheduler deadlock on 2-core machines with LAPACK calls inside vmapped
+# scans (both XLA worker threads end up waiting inside LAPACK kernels).
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
 # One persistent compilation cache for the whole run (also inherited by subprocesses and
 # notebook kernels): identical solver programs built by different test files compile once.

@@ -1,4 +1,4 @@
-"""Tests for vsa_jax.actuators: MACCEPA (4.34)-(4.37), damping (SPEC 2.3), servo (4.7)."""
+"""Tests for vsa_jax.actuators: MACCEPA (4.34)-(4.37), damping (3.11), (B.3), servo (4.7)."""
 
 import jax
 import jax.numpy as jnp

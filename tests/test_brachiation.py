@@ -1,4 +1,4 @@
-"""Tests for vsa_jax.models.brachiation (SPEC 3.2)."""
+"""Tests for vsa_jax.models.brachiation (thesis ch. 4)."""
 
 
 import jax

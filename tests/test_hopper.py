@@ -1,4 +1,4 @@
-"""Tests for vsa_jax.models.hopper (SPEC 3.3)."""
+"""Tests for vsa_jax.models.hopper (thesis ch. 5)."""
 
 
 import jax
@@ -23,7 +23,7 @@ def _stance_state(theta, r, theta_d, r_d, phi=0.05, phi_d=-0.3, x_f=0.2):
 
 
 def _liftoff_state(x_d=2.0, y_d=2.0, theta=-np.deg2rad(6.0)):
-    """Lift-off state of the passive-hopping test: x' = 2.0 m/s, theta = -6 deg (SPEC);
+    """Lift-off state of the passive-hopping test: x' = 2.0 m/s, theta = -6 deg (thesis ch. 5);
     y' = 2.0 m/s gives a flight of about 0.41 s, the thesis' T1; leg and body at rest
     in rotation, foot on the ground."""
     return jnp.array([0.0, P.r0 * np.cos(theta), theta, 0.0, P.r0, x_d, y_d, 0.0, 0.0, 0.0])

@@ -1,4 +1,4 @@
-"""iLQG-LD (SPEC 4): composite model, Algorithm 3 on a short single swing, no recompiles,
+"""iLQG-LD (thesis ch. 6): composite model, Algorithm 3 on a short single swing, no recompiles,
 and the learning experiment's JSON keys. Every test shares one tiny setting (40-step swings,
 a 120-step swing-up: the shortest Euler-stable one at T = 5.259 s, a 16-field learner), so the
 solver programs compile once for the module: every plan, the analytic ones included, is a

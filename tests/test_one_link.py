@@ -1,4 +1,4 @@
-"""Tests for vsa_jax.models.one_link (SPEC 3.1)."""
+"""Tests for vsa_jax.models.one_link (thesis ch. 3)."""
 
 
 import jax

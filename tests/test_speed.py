@@ -1,4 +1,4 @@
-"""`vsa-bench speed`'s timing of one problem (issue 8), on a small problem."""
+"""`vsa-bench speed`'s timing of one problem, on a small problem."""
 
 import jax.numpy as jnp
 import numpy as np

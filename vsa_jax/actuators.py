@@ -1,4 +1,4 @@
-"""Actuator models: MACCEPA, variable damping, servo motors (SPEC 2).
+"""Actuator models: MACCEPA, variable damping, servo motors (thesis ch. 3 and 4).
 
 All functions are pure, scalar-in/scalar-out JAX code that broadcasts over array
 arguments, so they can be vmapped, jitted and differentiated.
@@ -16,12 +16,13 @@ distance C from the joint, the pre-tension drum of radius r_d winding the spring
 
 Assumptions
 -----------
-- alpha = qm1 - q throughout (the thesis prints alpha = u1 + q once in ch. 3; SPEC 2.1).
+- alpha = qm1 - q throughout (the thesis prints alpha = u1 + q once in ch. 3).
 - C > B, so gamma >= C - B > 0 and no formula is singular.
 - The spring is linear and never slack: F = kappa_s (l - l0) may become negative for
   qm2 < 0, which the motor bounds (qm2 >= 0) exclude.
-- Variable damping (SPEC 2.3): b(u3) = b_min + (b_max - b_min) u3 by default, with
-  b_min = 0 and b_max = 0.06 N m s/rad; the damping is modulated instantly.
+- Variable damping (3.11), (B.4): the thesis gives only a fitted curve, so the default
+  law is linear, b(u3) = b_min + (b_max - b_min) u3 with b_min = 0 and
+  b_max = 0.06 N m s/rad; the damping is modulated instantly (no motor dynamics on u3).
 - The optional RBF damping law (B.3) is a normalised Gaussian RBF network in u3 whose
   default weights sample the linear law at the centres (the thesis gives only a fitted
   curve, not the fitted weights).
@@ -119,7 +120,7 @@ def maccepa_torque_from_tension(q, qm1, qm2, p: MaccepaParams):
 
 
 class DampingParams(NamedTuple):
-    """Linear variable-damping law b(u3) = b_min + (b_max - b_min) u3 (SPEC 2.3).
+    """Linear variable-damping law b(u3) = b_min + (b_max - b_min) u3 (assumed: module docstring).
 
     Attributes:
         b_min: damping at u3 = 0 (N m s/rad).
@@ -154,7 +155,7 @@ AnyDampingParams = Union[DampingParams, RbfDampingParams]
 
 
 def damping_coefficient_linear(u3, p: DampingParams):
-    """Link-side damping b(u3) = b_min + (b_max - b_min) u3 (SPEC 2.3), N m s/rad."""
+    """Link-side damping b(u3) = b_min + (b_max - b_min) u3, N m s/rad (the default law)."""
     return p.b_min + (p.b_max - p.b_min) * u3
 
 
@@ -195,8 +196,9 @@ def servo_acceleration(qm, qm_dot, u, a):
     """Critically damped second-order servo (4.7): qm'' = a^2 (u - qm) - 2 a qm'.
 
     Args:
-        qm, qm_dot, u: motor angle (rad), velocity (rad/s), command (rad); shape (n_motors,)
-            or anything that broadcasts.
+        qm: motor angle (rad), shape (n_motors,) or anything that broadcasts.
+        qm_dot: motor velocity (rad/s), same shape.
+        u: servo command (rad), same shape.
         a: bandwidth (rad/s), scalar or per motor.
 
     Returns:

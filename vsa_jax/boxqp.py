@@ -75,12 +75,16 @@ def solve_box_qp(H, g, lo, hi, x0, iterations: int = 8):
     """Projected-Newton solution of the box QP above.
 
     Args:
-        H: (m, m) symmetric positive definite. g: (m,). lo, hi: (m,) bounds (lo <= hi,
-            +-inf allowed). x0: (m,) warm start. iterations: static iteration count.
+        H: (m, m) symmetric positive definite.
+        g: (m,) linear term.
+        lo: (m,) lower bounds (lo <= hi, -inf allowed).
+        hi: (m,) upper bounds (+inf allowed).
+        x0: (m,) warm start.
+        iterations: static iteration count.
 
     Returns:
         (x, free, H_free_inv): the minimiser, the boolean free set at the solution and
-        H_ff^-1 embedded as in :func:`free_subspace_inverse`.
+        H_ff^-1 embedded as in ``free_subspace_inverse``.
     """
 
     if H.shape[0] <= ENUMERATE_MAX:

@@ -24,6 +24,8 @@ EXPERIMENTS = {
     "reaching": ("vsa_jax.experiments.reaching", "R1, R2: one-link MACCEPA-VD rapid reaching, variable damping"),
     "hopper": ("vsa_jax.experiments.hopper", "R9-R11: monopod hopping, joint vs individual phases, pushes"),
     "learning": ("vsa_jax.experiments.learning", "R12-R15: iLQG with learned dynamics"),
+    "codesign": ("vsa_jax.experiments.codesign",
+                 "MACCEPA co-design: spring and geometry optimised with the swing time (implicit gradients)"),
     "speed": ("vsa_jax.experiments.speed", "solver speed: acrobot, swing, multi-phase, batched multi-start"),
 }
 DEFAULT = "swing"
@@ -31,7 +33,7 @@ DEFAULT = "swing"
 
 def _one_device_per_core() -> None:
     """Expose every CPU core as a JAX device, so that ``solve_batch`` shards multi-starts over
-    all cores (single solves run on device 0 as before). Only for this process, only if the
+    all cores (single solves still run on device 0). Only for this process, only if the
     user's XLA_FLAGS do not set it and JAX has not started; ``VSA_JAX_XLA_TUNING=0`` opts out."""
     from .xla_tuning import ENABLED
 

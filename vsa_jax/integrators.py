@@ -1,4 +1,4 @@
-"""Time discretisation of x' = f(x, u, params) (SPEC 1.2).
+"""Time discretisation of x' = f(x, u, params) : explicit Euler (2.17), RK4, semi-implicit Euler.
 
 Every integrator is a hashable callable ``step(f, x, u, dt, params) -> x_next`` so that
 it can sit in a frozen (static) options object without triggering recompiles. ``dt`` is

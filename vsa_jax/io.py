@@ -1,11 +1,11 @@
 """Saving and loading results without loss, and writing files atomically.
 
-:func:`save` writes one ``.npz`` with the arrays and a JSON header describing the structure
-and metadata (library version, settings); :func:`load` reads it back. Supported, at any
+``save`` writes one ``.npz`` with the arrays and a JSON header describing the structure
+and metadata (library version, settings); ``load`` reads it back. Supported, at any
 nesting:
 
 * NamedTuples registered here (solutions, temporal-optimisation results, learner states;
-  others via :func:`register`);
+  others via ``register``);
 * dicts (and their key types: ``str`` keys, or ``int``/``float``/``bool``/``None`` keys, so
   ``{1: a, "1": b}`` comes back with both keys), lists and tuples, of exactly those types;
 * numpy and JAX arrays, bit-identical in dtype and shape, including extended dtypes such as
@@ -14,11 +14,11 @@ nesting:
 * ``None``, ``bool``, ``int``, ``float``, ``complex`` and ``str``.
 
 Anything else (arbitrary objects, unregistered classes, subclasses of the containers, object
-arrays, callables) is refused by :func:`save` with a ``TypeError`` naming where it sits in
-the object, e.g. ``obj['a'][2]``: a file is only written if :func:`load` can restore it.
+arrays, callables) is refused by ``save`` with a ``TypeError`` naming where it sits in
+the object, e.g. ``obj['a'][2]``: a file is only written if ``load`` can restore it.
 
-Every file the package writes goes through :func:`atomic_open` (or :func:`save_arrays`,
-:func:`write_text`), so an interrupted or killed run leaves either the previous complete
+Every file the package writes goes through ``atomic_open`` (or ``save_arrays``,
+``write_text``), so an interrupted or killed run leaves either the previous complete
 file or the new complete one, never a truncated one.
 """
 
@@ -270,7 +270,7 @@ def _not_result_file(path, reason) -> ValueError:
 
 
 def load(path):
-    """Read what :func:`save` wrote: returns (obj, metadata); arrays come back as numpy.
+    """Read what ``save`` wrote: returns (obj, metadata); arrays come back as numpy.
 
     Raises ``ValueError`` naming the file if it is not such a file (another .npz, a text
     file, a truncated or damaged file) or was written in a newer format than this vsa_jax

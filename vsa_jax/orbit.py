@@ -1,6 +1,6 @@
 """Feedback gains that stabilise a periodic hybrid plan (gaits: one cycle repeated).
 
-The iLQR gains of a one-cycle problem (:func:`vsa_jax.ilqr.solve`) answer "how to reach
+The iLQR gains of a one-cycle problem (``vsa_jax.ilqr.solve``) answer "how to reach
 the end of *this* cycle", and they do so for *time-based* switching: the linearised
 transition at a switch is the Jacobian Gamma = dDelta/dx of the impact map at the fixed
 switching time (4.23)-(4.24). A gait executed on a real robot repeats the cycle, and its
@@ -54,8 +54,8 @@ def saltation_matrix(transition_jacobian, f_minus, f_plus, guard_gradient, *, cl
 
     Args:
         transition_jacobian: DDelta (n, n) at x^- (identity for a continuous state).
-        f_minus, f_plus: the vector fields x' (n,) just before (at x^-) and after (at
-            x^+ = Delta(x^-)) the event.
+        f_minus: the vector field x' (n,) just before the event (at x^-).
+        f_plus: the vector field x' (n,) just after the event (at x^+ = Delta(x^-)).
         guard_gradient: g_x (n,) at x^-; the event is reached moving with g_x' f^- != 0.
         clock_reset: True: the controller after the event runs on the time since the event
             (Xi_r); False: on the time of the nominal switch (the classic Xi).
@@ -71,13 +71,16 @@ def saltation_matrix(transition_jacobian, f_minus, f_plus, guard_gradient, *, cl
 
 
 class PeriodicGains(NamedTuple):
-    """Result of :func:`periodic_gains`.
+    """Result of ``periodic_gains``.
 
-    gains: (N, m, n) feedback gains L of the repeated cycle. S0: (n, n) value Hessian at
-    the start of the cycle (the fixed point). saltations: (K + 1, n, n), the switch
-    matrices used (the K phase switches, then the cycle's closing event). cycles: backward
-    passes run. residual: relative change of S0 in the last one (converged when <= tol).
-    converged: residual <= tol and everything finite.
+    Attributes:
+        gains: (N, m, n) feedback gains L of the repeated cycle.
+        S0: (n, n) value Hessian at the start of the cycle (the fixed point).
+        saltations: (K + 1, n, n), the switch matrices used (the K phase switches, then
+            the cycle's closing event).
+        cycles: backward passes run.
+        residual: relative change of S0 in the last one (converged when <= tol).
+        converged: residual <= tol and everything finite.
     """
 
     gains: jax.Array
@@ -111,7 +114,7 @@ def periodic_gains(problem: HybridProblem, solution, params, guards: Sequence[Op
     Args:
         problem: the one-cycle HybridProblem the plan solves (its last phase is followed by
             the first phase of the next cycle).
-        solution: a converged :class:`vsa_jax.ilqr.Solution` (or anything with u, x,
+        solution: a converged ``vsa_jax.ilqr.Solution`` (or anything with u, x,
             x_pre and durations) of ``problem``.
         params: the problem's parameter pytree.
         guards: K + 1 entries, one per phase end (the last one closes the cycle): the guard
@@ -122,12 +125,14 @@ def periodic_gains(problem: HybridProblem, solution, params, guards: Sequence[Op
         clock_reset: the controller is re-indexed at every event (time since the event);
             False: indexed by the time since the start of the cycle.
         options: solver options of the backward pass (bounds handling, QP iterations).
-        max_cycles, tol: the fixed-point iteration of S0 stops after max_cycles backward
-            passes or when ||S0_new - S0|| <= tol ||S0_new|| (Frobenius norms).
+        max_cycles: the fixed-point iteration of S0 stops after at most this many
+            backward passes.
+        tol: relative tolerance: the iteration stops earlier once
+            ||S0_new - S0|| <= tol ||S0_new|| (Frobenius norms).
         durations: phase durations (default ``solution.durations``).
 
     Returns:
-        :class:`PeriodicGains`. Diverging S0 (an orbit the linearisation cannot stabilise)
+        ``PeriodicGains``. Diverging S0 (an orbit the linearisation cannot stabilise)
         shows as converged False.
     """
     if len(guards) != problem.num_phases:

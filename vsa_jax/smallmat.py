@@ -1,7 +1,7 @@
 """Small dense linear algebra for the per-step control Hessians (m <= 4 typically).
 
 Inside a ``lax.scan`` step every LAPACK call costs on the order of a microsecond of
-dispatch on CPU, more than the arithmetic of a 2x2 solve (DESIGN.md, performance notes).
+dispatch on CPU, more than the arithmetic of a 2x2 solve.
 So for small m we unroll the algebra into scalar operations that XLA fuses, and fall back
 to LAPACK only for larger matrices.
 """

@@ -7,11 +7,11 @@ Parameters pytree shared by all phases (traced: new targets or masses never reco
      "target": (K+1, 4) gripper targets y*_j = [d_j, 0, 0, 0] relative to the handhold
                of phase j,
      "u2":     scalar pre-tension command used when a phase holds u2 constant (R4),
-     "w_T":    (K+1,) time-cost weights (w_T T_j; SPEC: w_T = 1 on the swing-up),
+     "w_T":    (K+1,) time-cost weights (w_T T_j; the thesis uses w_T = 1 on the swing-up),
      "w_q2":   scalar weight of the elbow-limit penalty on the swing-up}
 
 Cost of phase j: int (u' R1 u + R2 F^2) dt + (y(T_j^-) - y*_j)' Q_T (y(T_j^-) - y*_j),
-no factor 1/2 (SPEC 3.2: that is how the thesis' J = 2.979 is reproduced).
+no factor 1/2 (that is how the thesis' J = 2.979 for the single swing is reproduced).
 """
 
 from __future__ import annotations

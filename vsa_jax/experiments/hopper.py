@@ -12,7 +12,7 @@ durations (flight T1 and stance T_f - T1) are optimised by Algorithm 2.
 - Both plans run as feedback controllers u = u_opt + L (x - x_opt) on the event-based
   simulator (``hopper.simulate``) for up to ``MAX_HOPS`` hops; R11 pushes the joint one.
   L are the periodic gains of the plan repeated with event switching
-  (:mod:`vsa_jax.orbit`, see Assumptions); the plans' own one-cycle iLQR gains are run
+  (``vsa_jax.orbit``, see Assumptions); the plans' own one-cycle iLQR gains are run
   as a diagnostic. The closed-loop return map at lift-off is iterated to its fixed
   point and its multipliers reported (``return_map_multipliers``).
 
@@ -27,24 +27,23 @@ Cost weights (the thesis does not state them; the same for every controller):
              position x and the leg rate r', which the lift-off map zeroes),
              Q_Tf = diag(1e3, 1e3, 1e3, 1e3, 1e2, 1e2, 10, 10), Q_lo = 1e2.
 
-  How R was chosen (once, for all controllers): four settings of the two stiffness
-  weights were run (the previous (1e-4, 1e-8); (1e-3, 1e-7); (1e-2, 1e-6); and R1 =
-  1e-1 with (1e-3, 1e-6)). With (1e-4, 1e-8) the leg stiffness of the stance plan is
-  bang-bang (2000 -> 25000 -> 2000 N/m, on a bound 31 % of the stance, the hip stiffness
-  on its lower bound), J = 0.244, and the periodic-gain controller falls after the
-  -250 N push; with (1e-3, 1e-7) the plan's leg stiffness stays inside its bounds
-  except at the ends (peak 18400 N/m), the cycle timing and cost come out at T1 = 0.409
-  s, T_f = 0.499 s, J = 1.69, and the controller survives both pushes; (1e-2, 1e-6)
-  also survives but pins the hip stiffness at its lower bound throughout (no hip
-  impedance modulation left) and stretches the stance to 0.118 s (J = 9.2); the fourth
-  (quick resolution only) survived too. The middle setting is used.
+  Why these stiffness weights (one choice for all controllers): lighter weights on the
+  stiffness commands, e.g. (1e-4, 1e-8), make the stance plan's leg stiffness bang-bang
+  between its bounds (and the hip stiffness sit on its lower bound), and the
+  periodic-gain controller then falls after the -250 N push. Heavier ones, e.g.
+  (1e-2, 1e-6), survive the pushes but pin the hip stiffness at its lower bound
+  throughout (no hip impedance modulation left) and stretch the stance well beyond the
+  thesis' timing. With (1e-3, 1e-7) the leg stiffness stays inside its bounds except at
+  the ends of the stance, the cycle timing is close to the thesis' and the controller
+  survives both pushes.
 
 Assumptions
 -----------
-- Lift-off state (SPEC 3.3: x' = 2.0 m/s, theta = -6 deg, the rest a passive-running
-  guess): hip at x = 0, foot on the ground (y = r0 cos theta), r = r0, r' = 0 (lift-off
-  map), y' = 2.0 m/s (a ballistic flight of 2 y'/g = 0.41 s to the mirrored touch-down
-  posture theta = +6 deg), body at rest phi = phi' = 0, and the leg rate theta' that the
+- Lift-off state (thesis ch. 5: x' = 2.0 m/s, theta = -6 deg; the rest from a
+  passive-running guess, i.e. synchronised leg swing and compression): hip at x = 0,
+  foot on the ground (y = r0 cos theta), r = r0, r' = 0 (lift-off map), y' = 2.0 m/s
+  (a ballistic flight of 2 y'/g = 0.41 s to the mirrored touch-down posture
+  theta = +6 deg), body at rest phi = phi' = 0, and the leg rate theta' that the
   stance kinematics give for that hip velocity at lift-off (about -2.54 rad/s): at the
   mirrored touch-down the same rate makes mu = 0, so a passive, loss-free run (leg and
   hip springs, no torques) is the guess. Initial controls: u = [0, 0, 13, 17000], the
@@ -57,7 +56,7 @@ Assumptions
   optimal gains is zero to round-off; the controller zeroes it explicitly, i.e. x is
   excluded from the feedback (no cycle offset needed).
 - Execution rule of the feedback law (``EXECUTION_RULE``, the same for every controller;
-  :func:`phase_indexed_policy`): the contact mode the simulator is in (the events, not
+  ``phase_indexed_policy``): the contact mode the simulator is in (the events, not
   the clock) selects the flight or stance part of the plan, and the step is k =
   floor(tau / dt_part) with tau the time since the last event, clipped to the part (a
   longer phase holds its last reference and gain until the event).
@@ -65,23 +64,22 @@ Assumptions
   cycle that ends at T_f; the robot's switches are events and the cycle repeats. The
   gains used are the fixed point of the backward pass around the repeated cycle, with
   the saltation matrices of touch-down and lift-off for the execution rule's clock reset
-  (:func:`vsa_jax.orbit.periodic_gains`; 7-8 backward passes to 1e-10). Evidence (``vsa-bench
-  hopper``): with the one-cycle gains the joint controller falls within 10 hops (no
-  fixed point of the closed-loop return map is found: the iteration falls), with the
-  periodic gains the return map's largest multiplier is 0.14 (0.09 at the quick resolution)
-  and the robot hops on, through both pushes.
-  The earlier sessions' rules that re-indexed flight by a predicted time to touch-down
-  and stance by the leg's compression phase are gone: they are inconsistent with the
-  saltation linearisation and did worse with the periodic gains (the -250 N push: a fall
-  after 6 hops (quick) and 24 hops, against none with this rule).
-- R10 with a free flight time (the issue's definition) does not give the thesis' near-joint
-  cost: the flight alone sees only its touch-down cost and effort, which keep falling as
-  the flight gets longer (J_flight 0.2996 at T1 = 0.410 s to 0.2841 at 0.441 s, Algorithm 2
-  converged), and from that later, lower touch-down the stance cannot close the cycle (its
-  duration runs to its 0.2 s bound, J = 201). The same sequence with the flight time held
-  at the joint plan's T1 ("individual_fixed_T1") costs 1.722, 2.1 % over the joint 1.687
-  (thesis: 1.686 vs 1.624, +3.8 %); its controller hops on like the joint one (return-map
-  multiplier 0.29 against 0.14) instead of falling after 25 hops.
+  (``vsa_jax.orbit.periodic_gains``). Evidence (``vsa-bench hopper``, the diagnostic
+  runs): with the one-cycle gains the joint controller falls within a few hops (the
+  closed-loop return map has no fixed point to be found), with the periodic gains the
+  return map's multipliers lie well inside the unit circle and the robot hops on,
+  through both pushes.
+  Re-indexing the flight by a predicted time to touch-down, or the stance by the leg's
+  compression phase, would be inconsistent with the saltation linearisation (whose
+  clock restarts at the event), and such rules also recover worse from the pushes.
+- R10 with a free flight time (each phase optimised alone, its duration free) does not
+  give the thesis' near-joint cost: the flight alone sees only its touch-down cost and
+  effort, which keep falling as the flight gets longer, and from that later, lower
+  touch-down the stance cannot close the cycle (its duration runs to its 0.2 s bound
+  and the cost explodes). The same sequence with the flight time held at the joint
+  plan's T1 ("individual_fixed_T1") costs a few per cent more than the joint plan
+  (thesis: 1.686 vs 1.624), and its controller hops on like the joint one instead of
+  falling after 25 hops as in the thesis.
 - Hops survived = lift-offs before a fall (``hopper.FallLimits`` defaults), at most
   ``MAX_HOPS`` (the run lasts long enough for 20 % more).
 - Recovery after the pushes (R11): no fall, and the mean forward speed over the last
@@ -307,7 +305,7 @@ def _liftoff(x, prm):
 def cycle_gains(problems: CycleProblems, plan, params, options: ILQROptions = ILQROptions()):
     """Periodic gains of a one-cycle plan (in the joint problem's layout) repeated with
     event switching: touch-down at foot height 0, lift-off at r = r0 followed by the
-    lift-off map onto the next flight (:func:`vsa_jax.orbit.periodic_gains`, clock reset
+    lift-off map onto the next flight (``vsa_jax.orbit.periodic_gains``, clock reset
     at each event as in the execution rule)."""
     return orbit.periodic_gains(problems.joint, plan, params, (_touchdown_guard, _liftoff_guard), _liftoff,
                                 clock_reset=True, options=options)
@@ -329,11 +327,20 @@ def stitch(flight_sol, stance_sol):
 
 
 def controller_params(u_flight, x_flight, L_flight, T1, u_stance, x_stance, L_stance, T2) -> dict:
-    """policy_params of :func:`phase_indexed_policy` from the two parts of a plan.
+    """policy_params of ``phase_indexed_policy`` from the two parts of a plan.
 
-    u_*: (N_j, 4) controls, x_*: (N_j, 10) states at the step starts (the stance part
-    starts at the post-touch-down state), L_*: (N_j, 4, 10) gains, T1/T2: durations (s).
     The x column of the gains is zeroed (module Assumptions).
+
+    Args:
+        u_flight: (N_1, 4) flight controls.
+        x_flight: (N_1, 10) flight states at the step starts.
+        L_flight: (N_1, 4, 10) flight gains.
+        T1: flight duration (s).
+        u_stance: (N_2, 4) stance controls.
+        x_stance: (N_2, 10) stance states at the step starts (the first one is the
+            post-touch-down state).
+        L_stance: (N_2, 4, 10) stance gains.
+        T2: stance duration (s).
     """
     def part(u, x, L, T):
         L = jnp.asarray(L).at[:, :, 0].set(0.0)
@@ -370,7 +377,7 @@ def controller(problem: HybridProblem, plan, gains=None) -> dict:
 
 
 def run_controller(ctrl: dict, x0, robot, t_final, dt=1e-3, push=None):
-    """Run a controller (:func:`phase_indexed_policy`) on the event-based simulator from
+    """Run a controller (``phase_indexed_policy``) on the event-based simulator from
     the lift-off state x0."""
     return hp.simulate(phase_indexed_policy, x0, robot, t_final, dt, push, mode0=hp.FLIGHT,
                        policy_params=ctrl, max_events=2 * MAX_HOPS * 2 + 16)

@@ -1,4 +1,4 @@
-"""R12-R15: iLQG with learned dynamics on the brachiating robot (thesis ch. 6, SPEC 4-5).
+"""R12-R15: iLQG with learned dynamics on the brachiating robot (thesis ch. 6).
 
 - R14 (first milestone): single swing 0.42 -> 0.46 m, true spring constant kappa_s = 650
   instead of 771 N/m; gripper miss on the true plant before / after learning.
@@ -10,8 +10,8 @@
   swing-up hanging still (x = 0); swing 1 (to 0.42 m) from the start posture on bars 0.40 m
   apart at rest, ``start_state(0.40, robot of phase 1)`` (the swapped-link robot); swing 2
   (to 0.46 m) from ``start_state(0.42, robot of phase 2)``. (Chaining the phases, i.e.
-  starting a swing from the previous plan's end state through the handhold map, gave a
-  posture not on a bar and bad analytic plans.) The analytic plan's miss on the analytic
+  starting a swing from the previous plan's end state through the handhold map, gives a
+  posture not on a bar and poor analytic plans.) The analytic plan's miss on the analytic
   model is reported (``analytic_model_miss_m``).
 - R13: the multi-phase task re-optimised jointly with the learned per-phase models, and
   with one unified model trained on all phases' data; costs (4.46) evaluated on the true
@@ -32,8 +32,8 @@ Method and assumptions
   zeros / a u1 ramp from its start posture on the bars (above). All plans (analytic ones
   included: empty learners make the composite model the analytic one exactly) are
   composite-problem solves with the sequential line search and tol 1e-5
-  (``ilqg_ld.ILQGLDOptions``): one compiled solver per problem, ~40x faster than the
-  parallel line search through the learner.
+  (``ilqg_ld.ILQGLDOptions``): one compiled solver per problem, much faster than the
+  parallel line search, which evaluates the learner once per step size at every step.
 - The mass bounds (R15) change only m1 (I1, lc1 nominal); the thesis states only masses.
 - Pre-training variants: the bar distance(s) jittered by N(0, 0.02^2) m; command noise
   std (0.15, 0.1) rad on smooth 10-knot profiles; every 2nd visited sample is used.
@@ -52,22 +52,22 @@ Method and assumptions
   handhold change (best of the individually learned plan, zeros and a u1 ramp as warm
   starts); the cost is (4.46) of the whole executed trajectory on the true plant, the cost
   function of the learned and unified numbers (per phase: ``sequential_phases``).
-  The earlier reference, the sum of each phase's true-plant cost from its own start at
+  A second reference, the sum of each phase's true-plant cost from its own start at
   rest on the bars (a different, cheaper problem: a swing from rest is easier than one from
   the posture and motor state the previous phase leaves), is kept as
   ``sum_individual_from_rest_cost``; the from-rest plans chained unchanged (no re-plan) as
   ``sequential_chained_cost``. The true plant's multi-phase optimum is ``oracle_cost``.
-- R13 result (full run): learned 60.97 < unified 62.05 < individual phases in sequence 4856,
-  the thesis' ordering (35.13 < 37.25 < 44.45), but a far larger gap (80x instead of 1.27x).
-  The swing-up ends with the motors moving (qm = (-0.34, 1.41) rad, qm' = (16.4, 3.2) rad/s;
-  the handhold change zeroes only the joint velocities), far from the rest start (qm = (-pi/2,
-  0), qm' = 0) on which swing 1's model was learned. From that state swing 1's learned plan
-  predicts 5.73 but costs 2663 on the true plant (0.51 m miss): the model, used without
-  further learning, is wrong off its training data. The state itself is hard, too: a
-  diagnostic (true-plant iLQR for swing 1 from that start, same options and warm starts, not
-  part of the experiment) reached only 185.7 (0.129 m miss); the analytic model's plan
-  executed on the true plant 186.5 (0.129 m). The joint re-optimisation avoids both: it
-  plans the swing-up's end for the swings and keeps learning along the executed task.
+- R13 gap to the thesis: the ordering learned < unified < individual phases in sequence
+  is the thesis' (35.13 < 37.25 < 44.45), but the sequential baseline costs far more than
+  the thesis' 1.27x. The swing-up ends with the motors moving (the handhold change zeroes
+  only the joint velocities), far from the rest start (qm = (-pi/2, 0), qm' = 0) on which
+  swing 1's model was learned. From that state swing 1's learned plan predicts a low cost
+  but misses the bar widely on the true plant: the model, used without further learning,
+  is wrong off its training data. The state itself is hard, too: true-plant iLQR for
+  swing 1 from that start (a diagnostic, same options and warm starts, not part of the
+  experiment) still misses by more than 0.1 m, as does the analytic model's plan executed
+  on the true plant. The joint re-optimisation avoids both: it plans the swing-up's end
+  for the swings and keeps learning along the executed task.
 - Learner: ``ilqg_ld.default_config`` (LocalRegressionConfig defaults, thesis norm_in),
   static across all runs, one (empty) state per learning run.
 """

@@ -12,8 +12,8 @@ Method and assumptions
 ----------------------
 - Discretisation: explicit Euler; N = (2000, 300, 300) steps, dt ~ 2.6 ms at the R8
   durations (the thesis does not state its step).
-- Start: hanging still, x = 0 (SPEC 3.2); q2-limit weight w_q2 = 1e3 on
-  (|q2| - 100 deg)_+^2 (``brachiation_tasks.multiphase_task``).
+- Start: hanging still by link 1, x = 0 (angles, velocities and motor states);
+  q2-limit weight w_q2 = 1e3 on (|q2| - 100 deg)_+^2 (``brachiation_tasks.multiphase_task``).
 - Multi-start for the swing-up (local method, many local minima = numbers of pumping
   cycles): u1 = A sin(omega t + phi) pumping at the natural frequency omega of the
   hanging robot (lowest oscillatory eigenvalue of the passive dynamics linearised at

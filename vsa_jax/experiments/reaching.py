@@ -4,7 +4,7 @@ Task (3.18): move the link from rest at q = 0 to q* = pi/6 and hold it there,
 
     J = int_0^T (q - q*)^2 + eps u'u dt,   eps = 1e-8,  T = 2 s,
 
-on the one-link model of :mod:`vsa_jax.models.one_link` (SPEC 3.1).
+on the one-link model of ``vsa_jax.models.one_link``.
 
 - R1 (Table 3.1): u1 = pi/6 and u2 = pi/8 fixed; three damping schemes
   (i) ``fixed_xi``: damping coupled to the state- and control-dependent stiffness,
@@ -15,7 +15,7 @@ on the one-link model of :mod:`vsa_jax.models.one_link` (SPEC 3.1).
   optimal variable damping, with ideal ("fast") servos and with the second-order servo
   model (4.7) at a = 20 rad/s ("slow").
 
-One :class:`~vsa_jax.problem.HybridProblem` per state layout (ideal servo, n = 2; servo,
+One ``HybridProblem`` per state layout (ideal servo, n = 2; servo,
 n = 6) serves every scheme: which commands are fixed, their values, and whether u3 is
 coupled to the stiffness are *traced* parameters (``reaching_params``), so switching
 scheme, target or damping value never recompiles. A fixed command replaces the decision
@@ -34,14 +34,15 @@ envelope gradient (``jax.grad`` of the closed-loop cost with the policy fixed) i
 computed at the optimum and reported as a check that it vanishes there (or points out of
 the range when the optimum is at a bound).
 
-Settling time (SPEC 3.1): the first time after which |q - q*| < 0.01 rad and
-|q'| < 0.02 rad/s for good — :func:`settling_time`.
+Settling time: the first time after which |q - q*| < 0.01 rad and
+|q'| < 0.02 rad/s for good — ``settling_time``.
 
 Assumptions
 -----------
-- The model assumptions of SPEC 3.1 (kappa_s = 566 N/m, M = 0.00545 kg m^2, linear
-  damping b in [0, 0.06] N m s/rad); the experiment also reports the sensitivity of the
-  R1 costs to M and kappa_s, the two values the thesis does not give.
+- The model assumptions of ``vsa_jax.models.one_link`` (kappa_s = 566 N/m,
+  M = 0.00545 kg m^2, linear damping b in [0, 0.06] N m s/rad); the experiment also
+  reports the sensitivity of the R1 costs to M and kappa_s, the two values the thesis
+  does not give.
 - Explicit Euler (2.17), dt = 2 ms (quick: 5 ms). The stiffest joint here has
   k <= 0.35 N m/rad (alpha = pi/6, u2 = pi/8; at most ~0.9 at the R2 bounds), so
   omega = sqrt(k/M) <= 13 rad/s and omega dt <= 0.026 (stable, Euler's amplitude drift
@@ -118,14 +119,16 @@ THESIS = {
 
 
 def settling_time(t, q, qd, q_target, pos_tol=POS_TOL, vel_tol=VEL_TOL) -> float:
-    """First time after which |q - q*| < pos_tol and |q'| < vel_tol for good (SPEC 3.1).
+    """First time after which |q - q*| < pos_tol and |q'| < vel_tol for good.
 
     The violation measure g = max(|q - q*| / pos_tol, |q'| / vel_tol) - 1 is sampled at
     the times ``t``; the answer is where g crosses zero for the last time, linearly
     interpolated between the last violating sample and the next one.
 
     Args:
-        t: (N,) increasing times (s). q, qd: (N,) angle (rad) and velocity (rad/s).
+        t: (N,) increasing times (s).
+        q: (N,) joint angle (rad).
+        qd: (N,) joint velocity (rad/s).
         q_target: q* (rad).
 
     Returns:
@@ -155,7 +158,7 @@ def reaching_params(robot: ol.OneLinkParams = ol.OneLinkParams(), *, q_target=Q_
     """The traced parameters of the reaching problem.
 
     Args:
-        robot: :class:`~vsa_jax.models.one_link.OneLinkParams`.
+        robot: ``vsa_jax.models.one_link.OneLinkParams``.
         q_target: q* (rad).
         fixed: (3,) 1 where the command is held at ``u_fixed`` instead of optimised.
         u_fixed: (3,) the held command values.
@@ -200,7 +203,7 @@ def reaching_problem(num_steps: int, servo: bool, integrator: Callable | None = 
     """The (cached: identity-hashed, so built once per structure) reaching problem.
 
     servo=False: x = (q, q') (2,); servo=True: x = (q, q', qm1, qm2, qm1', qm2') (6,).
-    u = (u1, u2, u3) raw decisions in [U_LOWER, U_UPPER]; see :func:`applied_controls`.
+    u = (u1, u2, u3) raw decisions in [U_LOWER, U_UPPER]; see ``applied_controls``.
     """
     f = _servo_dynamics if servo else _ideal_dynamics
     phase = Phase(f, num_steps, _running_cost, np.array(U_LOWER), np.array(U_UPPER), name="reach")
@@ -418,7 +421,7 @@ def integrator_check(r1_out: dict, settings: Settings, refine: int = 4,
 
 
 def sensitivity(settings: Settings, factors=(0.8, 1.25), show: bool = True) -> dict:
-    """R1 (costs, settling times) with M or kappa_s scaled — the two values SPEC 3.1 assumes.
+    """R1 (costs, settling times) with M or kappa_s scaled — the two values the thesis omits.
 
     Only kappa_s / M and b / M shape the motion, so scaling M by f is the same as scaling
     kappa_s and the damping range by 1/f.

@@ -1,6 +1,6 @@
-"""`vsa-bench speed`: how fast the solver is, part by part and batched (issue 8).
+"""`vsa-bench speed`: how fast the solver is, part by part and batched.
 
-Problems: the acrobot benchmark (:mod:`vsa_jax.models.acrobot`, unconstrained and with
+Problems: the acrobot benchmark (``vsa_jax.models.acrobot``, unconstrained and with
 |u| <= 5 N m, N = 800), the single brachiation swing at T = 0.806 s (box-bounded,
 N = 400 and 800, no temporal optimisation) and the multi-phase brachiation task at the
 thesis' optimal durations. For each: compile time, full-solve wall time (median of
@@ -56,8 +56,8 @@ def trajectory_loss_cotangent(sol: ilqr.Solution, target) -> ilqr.Solution:
 
 # Crocoddyl 3.2.1 (SolverDDP / SolverBoxDDP) on the same acrobot from the same start (u = 0
 # and its rollout): iterations and the cost it stops at, from benchmarks/crocoddyl_acrobot.py
-# (benchmarks/data/crocoddyl_acrobot.json). Its C++ time per iteration on this machine is the
-# issue's: 4.5-4.9 ms unconstrained, 5.9-6.6 ms with the box (0.65-0.72 s per box solve).
+# (benchmarks/data/crocoddyl_acrobot.json); its native C++ time per iteration is noted in
+# benchmarks/data/README.md (Python-evaluated models make its wall time meaningless here).
 CROCODDYL = {
     "acrobot": {"iterations": 182, "cost": 0.0152838},
     "acrobot-box": {"iterations": 100, "cost": 0.0257001},
@@ -66,7 +66,7 @@ CROCODDYL = {
 
 def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, repeats=5,
                  batch_sizes=(1, 8, 32, 128), batch_amplitude=0.1, seed=0, reference=None) -> dict:
-    """Time one problem; returns the JSON row of issue 8.
+    """Time one problem; returns its row of the speed report (``speed.json``).
 
     With ``reference`` ({"iterations", "cost"} of another solver, e.g. ``CROCODDYL[name]``)
     the row's ``to_reference`` also holds the iterations our solver needs to be at least as
@@ -111,7 +111,7 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     vjp_finite = all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(vjp()))
     vjp_ms = 1e3 * _median_time(vjp, reps)
 
-    # Batched multi-start with solve_batch's default strategy on this machine ("map" on CPU:
+    # Batched multi-start with solve_batch's default strategy for the local devices ("map" on CPU:
     # members one after another, each with its own iteration count; "vmap" on accelerators,
     # where a vmapped while loop runs to its slowest member). Iteration budget: twice what
     # the single solve needed, capped at 200 so that slow problems (the bounded acrobot

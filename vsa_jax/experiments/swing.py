@@ -10,7 +10,7 @@
 Method and assumptions
 ----------------------
 - Discretisation: explicit Euler, N = 400 steps (dt ~ 2 ms at T ~ 0.8 s).
-- Start state: ``models.brachiation.start_state`` (SPEC 3.2): at rest, elbow below the
+- Start state: ``models.brachiation.start_state``: at rest, elbow below the
   bars, motors at qm = [clip(q2(0)), 0] (u1 saturated at -pi/2), zero motor velocity.
 - Multi-start: iLQR is local (from u = hold-start-motor it stalls at J ~ 7.3), so the
   fixed-T solve at the initial T = 0.8 s is started from several command sequences —

@@ -1,9 +1,9 @@
 """Acrobot benchmark: the brachiator's two links with a torque-driven elbow.
 
-A standard underactuated benchmark for comparing solvers (issue 8): the links of
+A standard underactuated benchmark for comparing solvers: the links of
 Table 4.1 (masses, lengths, COMs, inertias) without actuator, servo or friction, torque u
 on the elbow only, state x = [q1, q2, q1', q2'] (angles from the downward vertical,
-counter-clockwise positive, as in :mod:`vsa_jax.models.brachiation`).
+counter-clockwise positive, as in ``vsa_jax.models.brachiation``).
 
 Task: from x0 = [0.5, -1.0, 0, 0], semi-implicit Euler with dt = 1 ms and N = 800 steps,
 running cost 1e-4 u^2 (rate, integrated with dt), terminal cost

@@ -1,4 +1,4 @@
-"""Two-link brachiating robot with a MACCEPA elbow (thesis ch. 4 and 6, SPEC 3.2).
+"""Two-link brachiating robot with a MACCEPA elbow (thesis ch. 4 and 6).
 
 Geometry: angles from the downward vertical, counter-clockwise positive. q1 is link 1
 (the proximal link, hanging from the bar it holds, pivot at the origin), q2 the elbow
@@ -21,8 +21,9 @@ Units: SI (m, kg, kg m^2, rad, N m, N m s/rad, N).
 
 Assumptions
 -----------
-- (SPEC 3.2) motors at the start of a swing: qm = u = [clip(q2(0)), 0] to the bounds,
-  zero motor velocity (nearest admissible zero-tension state).
+- Motors at the start of a swing (the thesis does not state them): qm = u =
+  [clip(q2(0)), 0] to the bounds, zero motor velocity (the nearest admissible
+  zero-tension state).
 - ``swap_links``: the masses, inertias and lengths swap order; the COM distances are
   re-measured from the new proximal joint, lc+ = (l2 - lc2, l1 - lc1), because lc is
   measured from a link's proximal joint and the proximal end of each link changes at a
@@ -256,7 +257,7 @@ def handhold_transition(x, p: BrachiationParams | None = None):
 
 
 def start_state(d_L, p: BrachiationParams):
-    """Start posture of a swing (SPEC 3.2): both grippers on bars d_L apart, at rest.
+    """Start posture of a swing: both grippers on bars d_L apart, at rest.
 
     Link 1 hangs from the bar at the origin, the free gripper holds the rear bar at
     (-d_L, 0), the elbow below the bars; motors qm = [clip(q2), 0] to the bounds, zero

@@ -1,4 +1,4 @@
-"""Planar monopod hopper with VSA hip and leg (thesis ch. 5, SPEC 3.3).
+"""Planar monopod hopper with VSA hip and leg (thesis ch. 5).
 
 Generalised coordinates q = [x, y, theta, phi, r]: hip (= body COM) position (m), leg
 angle theta from the downward vertical (rad, counter-clockwise positive, so the foot is
@@ -97,7 +97,10 @@ def flight_dynamics(x, u, p: HopperParams, f_ext=0.0):
     M x'' = f_ext, M y'' = -M g, J_l theta'' = -tau_hip, J_b phi'' = tau_hip, r'' = 0.
 
     Args:
-        x: state (10,); u: control (4,); f_ext: horizontal push on the body (N).
+        x: state (10,).
+        u: control (4,).
+        p: HopperParams.
+        f_ext: horizontal push on the body (N).
 
     Returns:
         x' (10,).
@@ -125,7 +128,10 @@ def stance_dynamics(x, u, p: HopperParams, f_ext=0.0):
     x'' and y'' are the second derivatives of the constraint (module Assumptions).
 
     Args:
-        x: state (10,); u: control (4,); f_ext: horizontal push on the body (N).
+        x: state (10,).
+        u: control (4,).
+        p: HopperParams.
+        f_ext: horizontal push on the body (N).
 
     Returns:
         x' (10,).
@@ -236,7 +242,7 @@ def push_force(t, push):
 PUSH_ROWS = 4  # ``simulate`` pads the push table to a multiple of this many rows
 
 SPEC_PUSHES = ((1.0, 0.05, 150.0), (2.0, 0.05, -250.0))
-"""The pushes of R11 (SPEC 3.3): +150 N at 1.0 s and -250 N at 2.0 s, 0.05 s each."""
+"""The pushes of R11 (thesis ch. 5): +150 N at 1.0 s and -250 N at 2.0 s, 0.05 s each."""
 
 
 class FallLimits(NamedTuple):
@@ -270,7 +276,8 @@ class HopperSimulation(NamedTuple):
         x: states on the grid (N + 1, 10).
         u: clipped controls applied over each step (N, 4).
         mode: contact mode on the grid (N + 1,), FLIGHT = 0 / STANCE = 1.
-        touchdown_times, liftoff_times: event times (E,), NaN-padded.
+        touchdown_times: touch-down times (E,), s, NaN-padded.
+        liftoff_times: lift-off times (E,), s, NaN-padded.
         liftoff_states: the post-lift-off state at each lift-off (E, 10), NaN-padded
             (the Poincare section of the return map at lift-off).
         foot_x: foot position x_f at each touch-down (E,), NaN-padded.
@@ -487,7 +494,8 @@ def simulate(
             / 1 = stance, tau = time since the last event (s; since t = 0 before the
             first). The simulator clips u to [U_MIN, U_MAX]. Static (hashable):
             pass a module-level function, not a fresh lambda, to avoid recompiles.
-        x0: initial state (10,); mode0: its contact mode (default flight, e.g. at lift-off).
+        x0: initial state (10,).
+        mode0: its contact mode (default flight, e.g. at lift-off).
         params: HopperParams.
         t_final: duration (s); the run has round(t_final / dt) steps.
         dt: step (s).

@@ -1,7 +1,7 @@
-"""One-link MACCEPA-VD joint on a horizontal plane (thesis ch. 3, SPEC 3.1).
+"""One-link MACCEPA-VD joint on a horizontal plane (thesis ch. 3).
 
 Dynamics (3.9), (3.11): M q'' = tau_k(q, qm1, qm2) + tau_b(q', u3), no gravity, with
-tau_k the MACCEPA torque (4.34) and tau_b = -b(u3) q' the variable damping (SPEC 2.3).
+tau_k the MACCEPA torque (4.34) and tau_b = -b(u3) q' the variable damping (3.11).
 
 Two variants share the parameters:
 
@@ -14,8 +14,11 @@ Units: rad, rad/s, N m, kg m^2. Bounds (-pi/2, 0, 0) <= u <= (pi/2, pi/2, 1):
 
 Assumptions
 -----------
-- (SPEC 3.1) kappa_s = 566 N/m and joint inertia M = 0.00545 kg m^2 (ch. 3 gives neither);
-  damping b in [0, 0.06] N m s/rad, linear in the duty cycle u3 (SPEC 2.3).
+- kappa_s = 566 N/m and joint inertia M = 0.00545 kg m^2 (ch. 3 gives neither; M is the
+  rod's 0.0036 kg m^2 about its end plus reflected motor and gear inertia). Only the
+  ratios kappa_s / M and b / M shape the motion.
+- Damping b in [0, 0.06] N m s/rad (the shaded bounds of the thesis' Fig. 3.4), linear in
+  the duty cycle u3 (the thesis gives the damping law only as a fitted curve).
 - The servo variant uses one bandwidth ``servo_a`` (default 20 rad/s, the brachiation
   robot's first motor; ch. 3 states none); it may also be a (2,) array, one per motor.
 - ``joint_stiffness``, ``damping_ratio`` and ``coupled_damping_command`` take the motor
@@ -46,7 +49,7 @@ U_MAX = jnp.array([jnp.pi / 2, jnp.pi / 2, 1.0])
 
 
 class OneLinkParams(NamedTuple):
-    """One-link MACCEPA-VD parameters (SPEC 3.1).
+    """One-link MACCEPA-VD parameters (thesis ch. 3; see the module Assumptions).
 
     Attributes:
         maccepa: MaccepaParams (kappa_s = 566 N/m, B = 0.03 m, C = 0.13 m, r_d = 0.01 m).

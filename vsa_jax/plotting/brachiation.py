@@ -1,10 +1,10 @@
 """Figures of the brachiation experiments (R3-R8) in the thesis' style (figs. 4.6-4.13).
 
-- :func:`plot_swing`: stick-figure sequence of the robot between its bars (world frame:
+- ``plot_swing``: stick-figure sequence of the robot between its bars (world frame:
   each phase's pivot placed at its bar), then joint and motor angles, and elbow torque,
   spring tension and stiffness over time;
-- :func:`plot_sweep`: cost, peak tension and peak stiffness versus the swing time (R6);
-- :func:`plot_reach`: final miss distance versus bar distance, variable vs constant
+- ``plot_sweep``: cost, peak tension and peak stiffness versus the swing time (R6);
+- ``plot_reach``: final miss distance versus bar distance, variable vs constant
   stiffness (R5).
 
 Inputs are NumPy arrays; the physical quantities come from ``models.brachiation``.

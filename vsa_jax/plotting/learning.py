@@ -1,6 +1,6 @@
 """Figures of the learning experiments (R12-R15, thesis figs. 6.x).
 
-:func:`plot_learning`: left, the q1-q2 phase portrait on the true plant — the analytic plan
+``plot_learning``: left, the q1-q2 phase portrait on the true plant — the analytic plan
 executed before learning (red), the intermediate iLQG-LD episodes (grey), the final one
 (blue) and the true plant's optimum (black, dashed); middle, nMSE of the learned residual
 per output per episode (0 = after pre-training) with the receptive-field count; right, the
@@ -18,7 +18,7 @@ from . import save_figure
 
 
 def plot_learning(path: Path, result, title: str, eps_T: float = 0.04) -> Path:
-    """result: a :class:`vsa_jax.learning.ilqg_ld.LearningResult`."""
+    """result: a ``vsa_jax.learning.ilqg_ld.LearningResult``."""
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     ax = axes[0]
     executed = result.executed

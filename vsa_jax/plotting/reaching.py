@@ -1,6 +1,6 @@
 """Figures of the one-link reaching experiments R1, R2 (thesis Figs. 3.5-3.7 style).
 
-Each record is a dict from :mod:`vsa_jax.experiments.reaching` with the trajectories
+Each record is a dict from ``vsa_jax.experiments.reaching`` with the trajectories
 ``t`` (N+1,), ``x`` (N+1, n), ``u`` (N, 3) applied commands, ``b`` (N,) damping (N m s/rad)
 and ``xi`` (N,) damping ratio.
 """
