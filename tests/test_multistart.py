@@ -1,4 +1,4 @@
-"""Batch multi-start solves, sharding over devices, and save/load (issue 8)."""
+"""Batch multi-start solves, sharding over devices, and save/load."""
 
 import os
 import subprocess

@@ -1,8 +1,8 @@
-"""iLQG with learned dynamics (iLQG-LD): the composite model (6.1) and Algorithm 3 (SPEC 4).
+"""iLQG with learned dynamics (iLQG-LD): the composite model (6.1) and Algorithm 3 (thesis ch. 6).
 
 Composite model (6.1): f_c(x, u) = f(x, u) + f_tilde(x, u), where f is the analytic
 (wrong) model of a phase and f_tilde adds the learned residual to the joint accelerations
-(state entries 2, 3), predicted by a :mod:`~vsa_jax.learning.local_regression` learner from
+(state entries 2, 3), predicted by a ``vsa_jax.learning.local_regression`` learner from
 z = [q, q', qm, qm', u] = [x, u] (10 inputs). The learner state is a pytree carried in the
 problem parameters, ``params["learner"]`` = one state per phase (the same state in every
 slot for a model shared by all phases), so re-planning after training is a traced change
@@ -14,7 +14,7 @@ executed on the "true" plant (another parameter set of the same model); the resi
 at a visited (x, u) is the acceleration error y = q''_true(x, u) - q''_model(x, u), computed
 exactly from the two dynamics functions (the thesis uses measured accelerations).
 
-Algorithm 3 (:func:`learn`):
+Algorithm 3 (``learn``):
 
 1. before learning: the plan of the analytic model executed on the true plant (its data are
    the first training batch);
@@ -50,7 +50,7 @@ from ..multistart import smooth_noise
 from ..problem import HybridProblem
 from . import local_regression as lr
 
-#: The thesis' LWPR input normalisation for z = [q, q', qm, qm', u] (SPEC 4).
+#: The thesis' LWPR input normalisation for z = [q, q', qm, qm', u] (ch. 6).
 NORM_IN = (1.0, 1.0, 5.0, 5.0, 1.0, 1.0, 10.0, 10.0, 1.0, 1.0)
 #: State rows that receive the learned residual: the joint accelerations q''.
 RESIDUAL_ROWS = (2, 3)
@@ -148,7 +148,7 @@ class ILQGLDOptions:
         ilqr: options of the planning solves (static; the same in every episode, so no
             recompiles). The default uses the sequential line search: the parallel one
             vmaps the rollout over all step sizes, i.e. evaluates the learner's prediction 8
-            times per step, which made every composite solve ~40x slower.
+            times per step, which makes every composite solve far slower.
         seed: seed of the pre-training targets and noise.
     """
 
@@ -167,11 +167,17 @@ class ILQGLDOptions:
 class LearningTask(NamedTuple):
     """A task to learn: the analytic problem, its start, parameters and the true plant.
 
-    problem: the analytic HybridProblem. x0: (n,) start. params: the analytic model's
-    parameters. true_params: the true plant's (same structure). durations: (K+1,) fixed.
-    u_init: (N, m) the analytic model's plan (warm start). task_error: ``(x, x_pre, params)
-    -> (K+1,)`` errors at the phase ends (e.g. gripper misses, m). perturb: ``(params, rng)
-    -> params`` a random task variant for pre-training (e.g. jittered targets), or None.
+    Attributes:
+        problem: the analytic HybridProblem.
+        x0: (n,) start.
+        params: the analytic model's parameters.
+        true_params: the true plant's parameters (same structure).
+        durations: (K+1,) phase durations, fixed.
+        u_init: (N, m) the analytic model's plan (warm start).
+        task_error: ``(x, x_pre, params) -> (K+1,)`` errors at the phase ends (e.g.
+            gripper misses, m).
+        perturb: ``(params, rng) -> params`` a random task variant for pre-training (e.g.
+            jittered targets), or None.
     """
 
     problem: HybridProblem
@@ -186,16 +192,23 @@ class LearningTask(NamedTuple):
 
 @dataclasses.dataclass
 class LearningResult:
-    """Outcome of :func:`learn`.
+    """Outcome of ``learn``.
 
-    episodes: one dict per iLQG-LD episode (``episode``, ``error`` per phase, ``error_max``,
-    ``nmse`` per output, ``nmse_mean``, ``fields``, ``true_cost``, ``plan_cost``,
-    ``iterations``, ``status``, ``seconds``). before: the same for the analytic plan
-    executed on the true plant (``nmse`` of the empty learner). pretrain: counts and nMSE after
-    pre-training. solution: the last plan (composite model). learner: final learner state.
-    executed: (x, u) on the true plant per episode, index 0 = before learning. data: all
-    training samples (z (S, 10), y (S, 2), phase (S,)). oracle: the true plant's optimal
-    Solution (the nMSE test trajectory). converged: the stop rule fired (not the cap).
+    Attributes:
+        episodes: one dict per iLQG-LD episode (``episode``, ``error`` per phase,
+            ``error_max``, ``nmse`` per output, ``nmse_mean``, ``fields``, ``true_cost``,
+            ``plan_cost``, ``iterations``, ``status``, ``seconds``).
+        before: the same for the analytic plan executed on the true plant (``nmse`` of the
+            empty learner).
+        pretrain: counts and nMSE after pre-training.
+        solution: the last plan (composite model).
+        learner: final learner state.
+        executed: (x, u) on the true plant per episode, index 0 = before learning.
+        data: all training samples (z (S, 10), y (S, 2), phase (S,)).
+        oracle: the true plant's optimal Solution (the nMSE test trajectory).
+        converged: the stop rule fired (not the cap).
+        episodes_to_target: the first episode whose largest task error is below ``eps_T``
+            (None if none).
     """
 
     episodes: list
@@ -289,7 +302,7 @@ def analytic_solve(problem: HybridProblem, config: lr.LocalRegressionConfig, x0,
 def oracle_solution(task: LearningTask, options: ILQROptions,
                     config: Optional[lr.LocalRegressionConfig] = None) -> Solution:
     """The true plant's optimum (warm started from the analytic plan): the nMSE test set.
-    With ``config``, solved through :func:`analytic_solve` (shares the composite program)."""
+    With ``config``, solved through ``analytic_solve`` (shares the composite program)."""
     if config is not None:
         return analytic_solve(task.problem, config, task.x0, task.u_init, task.true_params, task.durations,
                               options)
@@ -302,16 +315,16 @@ def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDO
     """Algorithm 3 on ``task`` (module docstring).
 
     Args:
-        task: :class:`LearningTask`.
+        task: ``LearningTask``.
         config: learner settings (static; the same for every episode).
-        options: :class:`ILQGLDOptions`.
+        options: ``ILQGLDOptions``.
         learners: initial learner states, one per phase (default: empty ones).
         shared: one learner for all phases (trained on every phase's data).
         oracle: the true plant's optimum if already known (else solved here).
         progress: ``progress(iterable, desc, total) -> iterable`` for a progress bar.
 
     Returns:
-        :class:`LearningResult`.
+        ``LearningResult``.
     """
     problem, x0, durations = task.problem, jnp.asarray(task.x0), jnp.asarray(task.durations)
     K1 = problem.num_phases
