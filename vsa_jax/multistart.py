@@ -1,4 +1,4 @@
-"""Batch multi-start optimisation (SPEC 1.5).
+"""Batch multi-start optimisation.
 
 iLQR is local; the thesis escapes poor local minima by solving from several
 initialisations and keeping the best. Here a batch of initial control sequences — and,
@@ -20,10 +20,26 @@ Two ways to run the members on a device (``strategy``):
 
 ``"auto"`` (default) picks ``"map"`` on CPU devices and ``"vmap"`` elsewhere. Mapped members
 equal their single solves bit for bit, vmapped ones to rounding.
+
+With several devices each device runs its own share of the batch independently
+(``shard_map``): no communication while solving, and a vmapped device stops when its own
+members have. A batch that does not divide by the device count is padded with copies of
+member 0, which are dropped from the result.
+
+Several processes and hosts (``jax.distributed``, see :mod:`vsa_jax.distributed`): when
+``jax.process_count() > 1`` the batch is split over the devices of every process
+(``jax.devices()``). The contract is that every process calls :func:`solve_batch` with the
+same, complete arguments, and all processes make the same ``solve_batch`` calls in the
+same order (each is a collective operation; a process that skips one leaves the others
+waiting). Each process builds its own members from its copy of the inputs, solves them on
+its devices, and the results are gathered so that every process returns the same full
+:class:`BatchResult`, equal to a one-process run (mapped members bit for bit). The inputs
+are checked to agree across processes (a hash of them is compared) before solving.
 """
 
 from __future__ import annotations
 
+import hashlib
 from typing import NamedTuple
 
 import jax
@@ -71,16 +87,18 @@ def _map_members(problem, options, axes, x0, u_init, params, durations):
 
 
 def _batched_solve(problem, options, axes, strategy, mesh, x0, u_init, params, durations):
-    """All members, vmapped or mapped; with a ``mesh`` the mapped batch is split over its
-    devices by ``shard_map``, so every device runs its own members independently."""
+    """All members, vmapped or mapped; with a ``mesh`` the batch is split over its devices
+    by ``shard_map``, so every device runs its own members independently (no collective
+    inside the solver loop: with vmap each device stops when its own members have)."""
     if strategy == "vmap":
         one = lambda *a: _solve(problem, options, *a)  # noqa: E731
-        return jax.vmap(one, in_axes=axes)(x0, u_init, params, durations)
-    mapped = lambda *a: _map_members(problem, options, axes, *a)  # noqa: E731
+        run = lambda *a: jax.vmap(one, in_axes=axes)(*a)  # noqa: E731
+    else:
+        run = lambda *a: _map_members(problem, options, axes, *a)  # noqa: E731
     if mesh is None:
-        return mapped(x0, u_init, params, durations)
+        return run(x0, u_init, params, durations)
     specs = tuple(PartitionSpec("batch") if ax is not None else PartitionSpec() for ax in axes)
-    return _shard_map(mapped, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
+    return _shard_map(run, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
                       **_NO_REPLICATION_CHECK)(x0, u_init, params, durations)
 
 
@@ -114,7 +132,8 @@ def resolve_strategy(strategy: str, devices) -> str:
 def best_index(solutions: Solution) -> int:
     """Index of the lowest finite cost whose solve did not fail (-1 if none)."""
     cost = np.asarray(solutions.cost, dtype=np.float64)
-    ok = np.isfinite(cost) & (np.asarray(solutions.status) != Status.NON_FINITE)
+    status = np.asarray(solutions.status)
+    ok = np.isfinite(cost) & (status != Status.NON_FINITE) & (status != Status.INVALID_INPUT)
     if not ok.any():
         return -1
     return int(np.argmin(np.where(ok, cost, np.inf)))
@@ -126,8 +145,78 @@ def take(solutions: Solution, i: int) -> Solution:
 
 
 def _shard(tree, batched: bool, mesh):
-    spec = PartitionSpec("batch") if batched else PartitionSpec()
-    return jax.device_put(tree, NamedSharding(mesh, spec))
+    """Place ``tree`` on the mesh, split along the batch axis or replicated. Over several
+    processes every process builds its own devices' pieces from its (identical) copy."""
+    sharding = NamedSharding(mesh, PartitionSpec("batch") if batched else PartitionSpec())
+    if sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+
+    def put(leaf):
+        host = np.asarray(leaf)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+def _pad(tree, batched: bool, pad: int):
+    """Append ``pad`` copies of member 0 to a batched tree (unbatched trees unchanged)."""
+    if not batched or pad == 0:
+        return tree
+    return jax.tree_util.tree_map(
+        lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]), tree)
+
+
+def _mesh_devices(devices) -> list:
+    """The devices in mesh order: by process, then id, so that each process's members
+    form one contiguous block of the batch."""
+    return sorted(devices, key=lambda d: (d.process_index, d.id))
+
+
+def _pack(mesh, leaves):
+    """The batched ``leaves`` as one (B, bytes) uint8 array, replicated over ``mesh``: one
+    all-gather moves every result (per-leaf gathers cost a collective each)."""
+    rows = []
+    for a in leaves:
+        a = a.reshape(a.shape[0], -1)
+        a = a.astype(jnp.uint8) if a.dtype == jnp.bool_ else jax.lax.bitcast_convert_type(a, jnp.uint8)
+        rows.append(a.reshape(a.shape[0], -1))
+    return jax.lax.with_sharding_constraint(jnp.concatenate(rows, axis=1), NamedSharding(mesh, PartitionSpec()))
+
+
+_pack_jit = jax.jit(_pack, static_argnums=0)
+
+
+def _gather(sols: Solution, mesh) -> Solution:
+    """A batch sharded over several processes, whole on every process (the same bits)."""
+    leaves, treedef = jax.tree_util.tree_flatten(sols)
+    packed = np.asarray(_pack_jit(mesh, leaves).addressable_data(0))
+    out, start = [], 0
+    for a in leaves:
+        dtype = np.dtype(a.dtype)
+        width = int(np.prod(a.shape[1:], dtype=np.int64)) * (1 if dtype == np.bool_ else dtype.itemsize)
+        chunk = np.ascontiguousarray(packed[:, start:start + width])
+        start += width
+        host = chunk.astype(np.bool_) if dtype == np.bool_ else chunk.view(dtype)
+        out.append(jnp.asarray(host.reshape(a.shape)))
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def _check_same_inputs(*trees) -> None:
+    """Every process must pass the same inputs: compare a hash of them across processes."""
+    from jax.experimental import multihost_utils
+
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(trees):
+        arr = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{arr.dtype.str}{arr.shape}".encode())
+        h.update(arr.tobytes())
+    mine = np.frombuffer(h.digest()[:8], dtype=np.uint32)
+    every = np.asarray(multihost_utils.process_allgather(mine))
+    differ = [p for p in range(every.shape[0]) if not np.array_equal(every[p], every[0])]
+    if differ:
+        raise ValueError("solve_batch over several processes needs the same inputs (x0, u_init, params, "
+                         f"durations and the batch flags) in every process; processes {differ} passed "
+                         "different ones than process 0")
 
 
 def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
@@ -143,14 +232,28 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
         params: parameter pytree; with ``batch_params`` every leaf has a leading B axis.
         durations: (K+1,) or, with ``batch_durations``, (B, K+1).
         options: solver options shared by all members.
-        devices: devices to shard the batch over (default: all local devices of the
-            default backend; sharding is used when there are several and B divides evenly).
+        devices: devices to split the batch over. Default: ``jax.devices()`` over
+            several processes (``jax.distributed``), else this process's local devices.
+            Pass ``jax.local_devices()`` to have each process solve a batch of its own.
+            With several devices a B that does not divide by their number is padded
+            with copies of member 0, solved and dropped (a single member on one
+            process runs on one device).
         strategy: ``"auto"``, ``"vmap"`` or ``"map"`` (module docstring).
 
+    Several processes: every process passes the same full arguments (not its own slice)
+    and all processes call ``solve_batch`` the same number of times in the same order;
+    each solves the members of its own devices and every process gets back the same
+    complete result, equal to a one-process run. Processes passing different inputs
+    raise ``ValueError``.
+
     Returns:
-        :class:`BatchResult`.
+        :class:`BatchResult`, the same in every process.
     """
-    devices = jax.local_devices() if devices is None else list(devices)
+    if devices is None:
+        devices = jax.devices() if jax.process_count() > 1 else jax.local_devices()
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must name at least one device")
     strategy = resolve_strategy(strategy, devices)
     u_init = jnp.asarray(u_init, jnp.float64)
     if u_init.ndim != 3:
@@ -188,14 +291,32 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
 
     axes = (0 if batch_x0 else None, 0, 0 if batch_params else None, 0 if batch_durations else None)
     mesh = None
-    if len(devices) > 1 and B % len(devices) == 0:
-        mesh = Mesh(np.asarray(devices), ("batch",))
+    local = all(d.process_index == jax.process_index() for d in devices)
+    if not local:
+        processes = {d.process_index for d in devices}
+        if processes != set(range(jax.process_count())):
+            raise ValueError("devices spanning several processes must include devices of every process "
+                             f"(got processes {sorted(processes)} of {jax.process_count()})")
+        _check_same_inputs(x0, u_init, params, durations, np.asarray([batch_x0, batch_params, batch_durations]))
+    if not local or (len(devices) > 1 and B > 1):
+        pad = -B % len(devices)
+        x0 = _pad(x0, batch_x0, pad)
+        u_init = _pad(u_init, True, pad)
+        params = _pad(params, batch_params, pad)
+        durations = _pad(durations, batch_durations, pad)
+        mesh = Mesh(np.asarray(_mesh_devices(devices)), ("batch",))
         x0 = _shard(x0, batch_x0, mesh)
         u_init = _shard(u_init, True, mesh)
         params = _shard(params, batch_params, mesh)
         durations = _shard(durations, batch_durations, mesh)
-    sols = _batched_jit(B, strategy)(problem, options, axes, strategy, mesh if strategy == "map" else None,
-                                     x0, u_init, params, durations)
+    elif devices[0] != jax.local_devices()[0]:  # one chosen device
+        x0, u_init, params, durations = jax.device_put((x0, u_init, params, durations), devices[0])
+    # The program is chosen by the caller's B (not the padded one), as a one-device run would.
+    sols = _batched_jit(B, strategy)(problem, options, axes, strategy, mesh, x0, u_init, params, durations)
+    if not local:  # every process gets the whole batch
+        sols = _gather(sols, mesh)
+    if sols.u.shape[0] != B:
+        sols = jax.tree_util.tree_map(lambda a: a[:B], sols)
     i = best_index(sols)
     return BatchResult(sols, i, take(sols, i) if i >= 0 else None)
 
