@@ -17,40 +17,57 @@ import nbformat
 HERE = Path(__file__).resolve().parent
 
 INSTALL_MD = """\
-**Setup.** The next cell installs `vsa_jax` if it is not importable yet: from this checkout
-(`pip install -e ..`) when the notebook runs inside the repository, otherwise from git. On
-Colab, set `VSA_JAX_GIT` to where the repository is hosted — the URL below is a placeholder —
-i.e. the cell runs
-
-```
-%pip install "vsa_jax @ git+https://github.com/<org>/vsa_jax"
-```
+**Setup.** The two cells below make sure `vsa_jax` is importable. If it is not installed yet,
+the second one installs it into this kernel's Python: from this checkout (`pip install -e ..`)
+when the notebook runs inside the repository, otherwise the package by its name
+(`pip install vsa_jax`). To install it from somewhere else — a git URL
+(`git+https://...`), a local path or a wheel file — set `VSA_JAX_SOURCE` in the next cell.
 
 Set the environment variable `VSA_QUICK=1` before starting the kernel for a quick run (small
 horizons, few iterations: what the test suite executes); the default is the full run."""
 
+SOURCE = r'''
+VSA_JAX_SOURCE = ""  # set to a git URL, a path or a wheel to install vsa_jax from there
+'''
+
 INSTALL = r'''
+import importlib
 import importlib.util
 import sys
 from pathlib import Path
 
-VSA_JAX_GIT = "git+https://github.com/<org>/vsa_jax"  # placeholder: where the repository is hosted
 
-if importlib.util.find_spec("vsa_jax") is None:
+def pip_install(*args):
+    """pip install into this kernel's Python; returns pip's error output ("" on success)."""
+    import subprocess
+
+    done = subprocess.run([sys.executable, "-m", "pip", "install", "-q", *args], capture_output=True, text=True)
+    return "" if done.returncode == 0 else (done.stderr or done.stdout).strip() or f"exit code {done.returncode}"
+
+
+if VSA_JAX_SOURCE or importlib.util.find_spec("vsa_jax") is None:
     repo = Path.cwd().parent
-    if (repo / "pyproject.toml").exists():
-        %pip install -q -e "{repo}"
-        # An editable install's path file is read only at interpreter start-up.
-        sys.path.insert(0, str(repo))
+    if VSA_JAX_SOURCE:
+        source, error = VSA_JAX_SOURCE, pip_install(VSA_JAX_SOURCE)
+    elif (repo / "pyproject.toml").is_file() and (repo / "vsa_jax" / "__init__.py").is_file():
+        source, error = str(repo), pip_install("-e", str(repo))
+        sys.path.insert(0, str(repo))  # an editable install's path file is read only at start-up
     else:
-        %pip install -q "vsa_jax @ {VSA_JAX_GIT}"
+        source, error = "vsa_jax", pip_install("vsa_jax")
+    importlib.invalidate_caches()
+    if error or importlib.util.find_spec("vsa_jax") is None:
+        print(error[-2000:] or "pip succeeded, but vsa_jax is still not importable", file=sys.stderr)
+        raise ModuleNotFoundError(
+            f"Installing vsa_jax from {source!r} failed (see above). Set VSA_JAX_SOURCE in the cell "
+            "above to a git URL, a path or a wheel of vsa_jax (or install it into this kernel's Python "
+            "yourself), then run this cell again.") from None
 '''
 
 SETUP = r'''
 import os
 
-# Avoids an XLA CPU scheduler deadlock seen on 2-core machines (see DESIGN.md); it has to be
-# set before JAX starts its backend.
+# Avoids an XLA CPU scheduler deadlock seen on 2-core machines (both worker threads waiting
+# inside LAPACK kernels); it has to be set before JAX starts its backend.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
 QUICK = os.environ.get("VSA_QUICK", "0") == "1"
 
@@ -67,7 +84,8 @@ print(f"vsa_jax {vj.__version__}, jax {jax.__version__}, devices {jax.devices()}
 
 
 def header(title: str, intro: str):
-    return [("md", f"# {title}\n\n{intro}"), ("md", INSTALL_MD), ("code", INSTALL), ("code", SETUP)]
+    return [("md", f"# {title}\n\n{intro}"), ("md", INSTALL_MD), ("code", SOURCE), ("code", INSTALL),
+            ("code", SETUP)]
 
 
 # --------------------------------------------------------------------------------------
@@ -697,12 +715,114 @@ else:
 '''),
 ]
 
+# --------------------------------------------------------------------------------------
+# 06 differentiable
+# --------------------------------------------------------------------------------------
+
+DIFFERENTIABLE = header(
+    "06 — Differentiating through the solver: inverse optimal control and co-design",
+    """`jax.grad` of anything computed from a solve's result — states, controls, the optimal cost
+— with respect to the parameters, the initial state and the phase durations is one call. The
+derivative is that of the **converged** solution (the implicit function theorem at the optimum:
+one adjoint LQR about the solution, about the cost of one solver iteration), not of the
+iterations that found it. A solve that did not converge gives NaN gradients, never a silently
+wrong number.
+
+Two uses: recovering a cost weight from a demonstration (inverse optimal control), and the
+MACCEPA co-design of `vsa-bench codesign` in short.""") + [
+    ("md", """## Inverse optimal control on the one-link reaching task
+
+The one-link MACCEPA arm with variable damping reaches q* = 30 deg; its running cost is
+`(q - q*)^2 + eps |u|^2`. A demonstration is made with a known effort weight `eps_true`; starting
+from a weight ten times smaller, gradient descent through `solve` on the trajectory mismatch
+`mean |x - x_demo|^2` recovers it (optimised in log space with optax)."""),
+    ("code", r'''
+import optax
+from vsa_jax.experiments import reaching
+
+N, T = 100, 2.0
+problem = reaching.reaching_problem(N, False)
+x0 = reaching.initial_state(False)
+u_init = jnp.tile(jnp.array([0.0, 0.3, 0.3]), (N, 1))
+options = vj.ILQROptions(max_iter=500, tol=1e-12)      # tight: gradients are as accurate as the solve
+
+eps_true = 1e-2
+demo = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=eps_true), T, options)
+print("demonstration:", vj.status_name(demo.status), f"J = {float(demo.cost):.4f}")
+
+
+def mismatch(log_eps):
+    sol = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=jnp.exp(log_eps)), T, options)
+    return jnp.mean(jnp.sum((sol.x - demo.x) ** 2, axis=1)), sol
+
+
+step = jax.jit(jax.value_and_grad(mismatch, has_aux=True))
+log_eps = jnp.log(1e-3)
+opt = optax.adam(0.2)
+state = opt.init(log_eps)
+path = []
+for i in range(15 if QUICK else 40):
+    (loss, sol), g = step(log_eps)
+    path.append((float(jnp.exp(log_eps)), float(loss), vj.status_name(sol.status)))
+    updates, state = opt.update(g, state)
+    log_eps = optax.apply_updates(log_eps, updates)
+print(f"recovered eps = {float(jnp.exp(log_eps)):.4g} (true {eps_true:g}); statuses: {sorted(set(p[2] for p in path))}")
+'''),
+    ("code", r'''
+eps_path, loss_path, _ = zip(*path)
+fitted = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=jnp.exp(log_eps)), T, options)
+t = np.linspace(0.0, T, N + 1)
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
+axes[0].semilogy(eps_path, "o-", label="estimate")
+axes[0].axhline(eps_true, color="k", ls=":", label="true weight")
+axes[0].set(title="Effort weight during the fit", xlabel="gradient step", ylabel="eps")
+axes[0].legend()
+axes[1].plot(t, np.rad2deg(demo.x[:, 0]), "k", lw=3, alpha=0.4, label="demonstration")
+axes[1].plot(t, np.rad2deg(fitted.x[:, 0]), "C3", label="fitted weight")
+axes[1].set(title="Joint angle", xlabel="time (s)", ylabel="q (deg)")
+axes[1].legend()
+fig.tight_layout()
+'''),
+    ("md", """## Co-design of the brachiator's MACCEPA, in short
+
+`vsa-bench codesign` optimises the actuator a builder could change — spring constant, lever
+length, pin offset, drum radius, each within 0.5-2x of the thesis' design — together with the
+swing time, with the gradient of the optimal cost `J*(design, T)` from one `jax.grad` through
+`solve` (by the envelope theorem that gradient is the partial derivative at the optimal
+controls). Below: the gradient at the thesis' design, checked against a central finite
+difference of re-solved problems."""),
+    ("code", r'''
+from vsa_jax.experiments import brachiation_tasks as bt
+
+swing, xs0, sparams = bt.single_swing(num_steps=100 if QUICK else 400)
+soptions = vj.ILQROptions(max_iter=500, tol=1e-12)
+u_swing = jnp.zeros((swing.num_steps, 2))
+
+
+def optimal_cost(kappa_s, T):
+    robot = sparams["robot"][0]
+    robot = robot._replace(maccepa=robot.maccepa._replace(kappa_s=kappa_s))
+    return vj.solve(swing, xs0, u_swing, {**sparams, "robot": (robot,)}, T, soptions).cost
+
+
+kappa, T_swing = 771.0, 0.81
+dJ_dkappa, dJ_dT = jax.grad(optimal_cost, argnums=(0, 1))(kappa, T_swing)
+h = 1.0
+fd = (float(optimal_cost(kappa + h, T_swing)) - float(optimal_cost(kappa - h, T_swing))) / (2 * h)
+print(f"J* = {float(optimal_cost(kappa, T_swing)):.4f}; dJ*/dkappa_s = {float(dJ_dkappa):.6g} per N/m "
+      f"(finite difference {fd:.6g}); dJ*/dT = {float(dJ_dT):.4g} per s")
+'''),
+    ("md", "The full co-design (design path, J* before and after, the reach range 0.38-0.58 m): `vsa-bench codesign`."),
+]
+
+
 NOTEBOOKS = {
     "01_quickstart.ipynb": QUICKSTART,
     "02_brachiation.ipynb": BRACHIATION,
     "03_hopper.ipynb": HOPPER,
     "04_learned_dynamics.ipynb": LEARNING,
     "05_batch_multistart.ipynb": BATCH,
+    "06_differentiable.ipynb": DIFFERENTIABLE,
 }
 
 

@@ -5,11 +5,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from finite_differences import central_jacobian
 
 from vsa_jax import actuators as act
 from vsa_jax.integrators import rk4
 from vsa_jax.models import brachiation as br
-from finite_differences import central_jacobian
 
 P = br.BrachiationParams()
 PASSIVE = P._replace(

@@ -5,10 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from finite_differences import central_jacobian
 
 from vsa_jax.integrators import rk4
 from vsa_jax.models import hopper as hp
-from finite_differences import central_jacobian
 
 P = hp.HopperParams()
 PASSIVE_U = jnp.array([0.0, 0.0, 10.0, 17000.0])

@@ -93,7 +93,8 @@ def test_acceleration_error_is_exact_model_difference(swing_run):
     y = ld.acceleration_error(task.problem, jnp.asarray(x), jnp.asarray(u), task.params, task.true_params)
     f = task.problem.phases[0].dynamics
     k = 7
-    ref = f(jnp.asarray(x[k]), jnp.asarray(u[k]), task.true_params) - f(jnp.asarray(x[k]), jnp.asarray(u[k]), task.params)
+    xk, uk = jnp.asarray(x[k]), jnp.asarray(u[k])
+    ref = f(xk, uk, task.true_params) - f(xk, uk, task.params)
     np.testing.assert_allclose(y[k], ref[2:4], rtol=1e-12, atol=1e-12)
     assert y.shape == (u.shape[0], 2)
 

@@ -10,8 +10,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsa_jax import (HybridProblem, ILQROptions, Phase, io, optimise_durations, random_initial_controls,
-                     solve, solve_batch)
+from vsa_jax import (
+    HybridProblem,
+    ILQROptions,
+    Phase,
+    io,
+    optimise_durations,
+    random_initial_controls,
+    solve,
+    solve_batch,
+)
 from vsa_jax.multistart import take
 
 

@@ -1,4 +1,4 @@
-"""Execute every tutorial notebook top to bottom in quick mode (issue 8, item 4).
+"""Execute every tutorial notebook top to bottom in quick mode.
 
 Each notebook runs in a fresh ``python3`` kernel (ipykernel, from the dev extra) with
 ``VSA_QUICK=1`` and ``notebooks/`` as its working directory; any cell error fails the test.
@@ -22,7 +22,8 @@ CELL_TIMEOUT_S = 240
 
 def test_all_notebooks_are_present():
     assert NOTEBOOKS == ["01_quickstart.ipynb", "02_brachiation.ipynb", "03_hopper.ipynb",
-                         "04_learned_dynamics.ipynb", "05_batch_multistart.ipynb"]
+                         "04_learned_dynamics.ipynb", "05_batch_multistart.ipynb",
+                         "06_differentiable.ipynb"]
 
 
 def test_committed_notebooks_match_the_generator_and_have_no_outputs():
@@ -43,13 +44,19 @@ def test_committed_notebooks_match_the_generator_and_have_no_outputs():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_notebook_runs_in_quick_mode(name, monkeypatch, request):
+def test_notebook_runs_in_quick_mode(name, monkeypatch, request, tmp_path_factory):
     # The kernel inherits this process' environment. Quick mode is dominated by compiles:
     # XLA's cheaper optimisation level takes roughly a third less time on this 2-core CPU, and
-    # a persistent compilation cache under .pytest_cache makes reruns faster still.
+    # a persistent compilation cache makes reruns faster still: under .pytest_cache, or without
+    # pytest's cache plugin (-p no:cacheprovider) the one conftest.py sets for the whole run.
     monkeypatch.setenv("VSA_QUICK", "1")
     monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(request.config.cache.mkdir("jax_compilation_cache")))
+    cache = getattr(request.config, "cache", None)
+    if cache is not None:
+        cache_dir = cache.mkdir("jax_compilation_cache")
+    else:
+        cache_dir = os.environ.get("JAX_COMPILATION_CACHE_DIR") or tmp_path_factory.mktemp("jax_compilation_cache")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(cache_dir))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     monkeypatch.setenv("XLA_FLAGS", os.environ.get(
         "XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false"))

@@ -4,11 +4,11 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+from finite_differences import central_jacobian
 
 from vsa_jax import actuators as act
 from vsa_jax.integrators import rk4
 from vsa_jax.models import one_link as ol
-from finite_differences import central_jacobian
 
 P = ol.OneLinkParams()
 

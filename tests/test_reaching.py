@@ -9,7 +9,6 @@ import pytest
 from scipy.optimize import brentq
 
 from vsa_jax.experiments import reaching as R
-from vsa_jax.models import one_link as ol
 
 Q_STAR, E0 = 0.5, 0.5  # oscillators start at q = 0 at rest, target q* = 0.5
 

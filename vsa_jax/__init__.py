@@ -10,14 +10,19 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from importlib.metadata import PackageNotFoundError, version as _version
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 
 try:
     __version__ = _version("vsa_jax")
 except PackageNotFoundError:  # running from a source tree without installation
     __version__ = "0.0.0"
 
-from . import integrators, xla_tuning  # noqa: E402
+from . import (  # noqa: E402
+    integrators,
+    io,  # noqa: E402
+    xla_tuning,
+)
 from .ilqr import (  # noqa: E402
     BoundsMode,
     ILQROptions,
@@ -25,8 +30,8 @@ from .ilqr import (  # noqa: E402
     Status,
     backward_pass,
     closed_loop_rollout,
-    linearize,
     line_search,
+    linearize,
     policy,
     rollout,
     solve,
@@ -34,6 +39,8 @@ from .ilqr import (  # noqa: E402
     trajectory_cost,
 )
 from .integrators import RK4, Euler, SemiImplicitEuler, euler, rk4  # noqa: E402
+from .multistart import BatchResult, random_initial_controls, solve_batch  # noqa: E402
+from .orbit import PeriodicGains, periodic_gains, saltation_matrix  # noqa: E402
 from .problem import HybridProblem, Phase, single_phase_problem  # noqa: E402
 from .timing import (  # noqa: E402
     TimingMethod,
@@ -43,6 +50,3 @@ from .timing import (  # noqa: E402
     optimise_durations,
     policy_cost,
 )
-from .multistart import BatchResult, random_initial_controls, solve_batch  # noqa: E402
-from . import io  # noqa: E402
-from .orbit import PeriodicGains, periodic_gains, saltation_matrix  # noqa: E402

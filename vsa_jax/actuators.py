@@ -30,7 +30,7 @@ Assumptions
 
 from __future__ import annotations
 
-from typing import NamedTuple, Union
+from typing import NamedTuple
 
 import jax.numpy as jnp
 
@@ -151,7 +151,7 @@ class RbfDampingParams(NamedTuple):
     weights: jnp.ndarray = 0.06 * jnp.linspace(0.0, 1.0, 6)
 
 
-AnyDampingParams = Union[DampingParams, RbfDampingParams]
+AnyDampingParams = DampingParams | RbfDampingParams
 
 
 def damping_coefficient_linear(u3, p: DampingParams):

@@ -39,7 +39,8 @@ model-specific.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Optional, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -105,8 +106,8 @@ def _event_matrix(phase_before, phase_after, transition, guard, x_minus, u_minus
     return saltation_matrix(D, f_minus, f_plus, jax.grad(guard)(x_minus, params), clock_reset=clock_reset)
 
 
-def periodic_gains(problem: HybridProblem, solution, params, guards: Sequence[Optional[Callable]],
-                   cycle_map: Optional[Callable] = None, *, clock_reset: bool = True,
+def periodic_gains(problem: HybridProblem, solution, params, guards: Sequence[Callable | None],
+                   cycle_map: Callable | None = None, *, clock_reset: bool = True,
                    options: ILQROptions = ILQROptions(), max_cycles: int = 200, tol: float = 1e-10,
                    durations=None) -> PeriodicGains:
     """Feedback gains of the plan ``solution`` repeated as a periodic, event-switched cycle.

@@ -16,7 +16,7 @@ no factor 1/2 (that is how the thesis' J = 2.979 for the single swing is reprodu
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax.numpy as jnp
 import numpy as np

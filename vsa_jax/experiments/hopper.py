@@ -95,10 +95,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import io, orbit
 from ..ilqr import ILQROptions
 from ..integrators import rk4
 from ..models import hopper as hp
-from .. import io, orbit
 from ..problem import HybridProblem, Phase
 from ..timing import TimingOptions, optimise_durations
 from .common import comparison_table, progress, relative_gap, write_json
@@ -469,7 +469,8 @@ def _summary(plan, sim, status, max_hops, params):
 def _bound_fractions(u, problem: HybridProblem):
     """Fraction of each phase's steps with each command on a bound (bang-bang check)."""
     u = np.asarray(u)
-    at = np.isclose(u, problem.lower, rtol=0, atol=1e-9 * 25000) | np.isclose(u, problem.upper, rtol=0, atol=1e-9 * 25000)
+    atol = 1e-9 * 25000
+    at = np.isclose(u, problem.lower, rtol=0, atol=atol) | np.isclose(u, problem.upper, rtol=0, atol=atol)
     return {ph.name: at[problem.phase_slice(j)].mean(axis=0).tolist() for j, ph in enumerate(problem.phases)}
 
 

@@ -81,7 +81,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import io
-from ..ilqr import ILQROptions, solve
+from ..ilqr import ILQROptions
 from ..learning import ilqg_ld as ld
 from ..learning import local_regression as lr
 from ..models import brachiation as br
@@ -385,7 +385,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         arrays[f"{key}_u"] = np.asarray(r.solution.u)
         arrays[f"{key}_x_plan"] = np.asarray(r.solution.x)
         arrays[f"{key}_oracle_x"] = np.asarray(r.oracle.x)
-        for i, (x, u) in enumerate(r.executed):
+        for i, (x, _u) in enumerate(r.executed):
             arrays[f"{key}_executed{i}_x"] = x
     for key, sol in (("multiphase_learned", joint), ("multiphase_unified", uni)):
         arrays[f"{key}_u"] = np.asarray(sol.u)

@@ -74,8 +74,9 @@ import functools
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -198,7 +199,7 @@ def _servo_dynamics(x, u, prm):
     return ol.dynamics_servo(x, applied_controls(x, u, prm), prm["robot"])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def reaching_problem(num_steps: int, servo: bool, integrator: Callable | None = None) -> HybridProblem:
     """The (cached: identity-hashed, so built once per structure) reaching problem.
 

@@ -149,7 +149,8 @@ def _reference_cell(ref) -> str:
         return "-"
     if "iterations" not in ref:
         return f"not reached (J {ref['reference_cost']:.4g})"
-    return f"{ref['iterations']} / {ref['solve_s']:.3f} (J {ref['reference_cost']:.4g} in {ref['reference_iterations']})"
+    return (f"{ref['iterations']} / {ref['solve_s']:.3f} "
+            f"(J {ref['reference_cost']:.4g} in {ref['reference_iterations']})")
 
 
 def _no_recompile_check(problem, x0, u0, params, new_params, durations, options) -> bool:

@@ -46,8 +46,8 @@ import numpy as np
 
 from .. import io
 from ..ilqr import ILQROptions, Solution, closed_loop_rollout, solve
-from ..multistart import smooth_noise
 from ..models import brachiation as br
+from ..multistart import smooth_noise
 from ..plotting import brachiation as plots
 from ..timing import TimingOptions, optimise_durations
 from . import brachiation_tasks as bt
@@ -65,7 +65,7 @@ T_BOUNDS = (0.3, 2.0)
 # --------------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def swing_problem(num_steps: int, hold_u2: bool = False):
     """The single-swing problem, built once per structure: the solver compiles per problem
     object, and targets, T, x0 and c are traced, so every experiment shares this one."""

@@ -39,7 +39,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Callable, NamedTuple, Optional
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,7 +68,7 @@ def residual_input(x, u):
     return jnp.concatenate([x, u], axis=-1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def composite_problem(problem: HybridProblem, config: lr.LocalRegressionConfig) -> HybridProblem:
     """The problem with every phase's dynamics replaced by the composite model (6.1).
 
@@ -187,7 +188,7 @@ class LearningTask(NamedTuple):
     durations: jax.Array
     u_init: jax.Array
     task_error: Callable
-    perturb: Optional[Callable] = None
+    perturb: Callable | None = None
 
 
 @dataclasses.dataclass
@@ -220,7 +221,7 @@ class LearningResult:
     data: dict
     oracle: Solution
     converged: bool
-    episodes_to_target: Optional[int]
+    episodes_to_target: int | None
 
 
 def _samples(problem, x, u, params, true_params, stride=1):
@@ -300,7 +301,7 @@ def analytic_solve(problem: HybridProblem, config: lr.LocalRegressionConfig, x0,
 
 
 def oracle_solution(task: LearningTask, options: ILQROptions,
-                    config: Optional[lr.LocalRegressionConfig] = None) -> Solution:
+                    config: lr.LocalRegressionConfig | None = None) -> Solution:
     """The true plant's optimum (warm started from the analytic plan): the nMSE test set.
     With ``config``, solved through ``analytic_solve`` (shares the composite program)."""
     if config is not None:
@@ -310,8 +311,8 @@ def oracle_solution(task: LearningTask, options: ILQROptions,
 
 
 def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDOptions = ILQGLDOptions(),
-          learners: Optional[tuple] = None, shared: bool = False, oracle: Optional[Solution] = None,
-          progress: Optional[Callable] = None) -> LearningResult:
+          learners: tuple | None = None, shared: bool = False, oracle: Solution | None = None,
+          progress: Callable | None = None) -> LearningResult:
     """Algorithm 3 on ``task`` (module docstring).
 
     Args:

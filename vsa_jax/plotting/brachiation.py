@@ -12,8 +12,8 @@ Inputs are NumPy arrays; the physical quantities come from ``models.brachiation`
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp

@@ -14,7 +14,6 @@ import numpy as np
 
 from . import save_figure
 
-
 _LABELS = {"fixed_xi": r"fixed $\xi = 1$", "fixed_b": "optimal fixed b", "variable_b": "optimal variable b"}
 
 
