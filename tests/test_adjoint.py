@@ -11,8 +11,9 @@ from vsa_jax import HybridProblem, ILQROptions, Phase, Status, rollout, solve
 from vsa_jax.experiments import brachiation_tasks as bt
 
 TIGHT = ILQROptions(max_iter=1000, tol=1e-14)
-# An LQ solve reaches the exact optimum once the regularisation has dropped to zero.
-EXACT = ILQROptions(max_iter=400, tol=1e-15)
+# Unregularised steps are exact Newton steps on an LQ problem: a few iterations (to settle
+# the active set) reach its optimum to rounding.
+EXACT = ILQROptions(max_iter=400, tol=1e-15, beta_init=0.0)
 
 # --------------------------------------------------------------------------------------
 # LQ problems: every parameter enters the dynamics, costs, via costs or transitions

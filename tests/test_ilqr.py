@@ -1,4 +1,4 @@
-"""The hybrid iLQR against independent solutions and its contracts (issue 2)."""
+"""The hybrid iLQR against independent solutions and its contracts."""
 
 import jax
 import jax.numpy as jnp
@@ -7,8 +7,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 import vsa_jax
-from vsa_jax import (BoundsMode, HybridProblem, ILQROptions, Phase, Status, integrators, linearize,
-                     rollout, solve)
+from vsa_jax import BoundsMode, HybridProblem, ILQROptions, Phase, Status, integrators, linearize, rollout, solve
 from vsa_jax import ilqr as ilqr_mod
 
 # --------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Temporal optimisation (SPEC 1.4): autodiff duration derivatives and Algorithm 2."""
+"""Temporal optimisation: autodiff duration derivatives and Algorithm 2."""
 
 import jax
 import jax.numpy as jnp
@@ -6,8 +6,18 @@ import numpy as np
 import optax
 import pytest
 
-from vsa_jax import (HybridProblem, ILQROptions, Phase, TimingMethod, TimingOptions,
-                     duration_derivatives, optimise_durations, policy_cost, rk4, solve)
+from vsa_jax import (
+    HybridProblem,
+    ILQROptions,
+    Phase,
+    TimingMethod,
+    TimingOptions,
+    duration_derivatives,
+    optimise_durations,
+    policy_cost,
+    rk4,
+    solve,
+)
 
 
 def oscillator(x, u, p):

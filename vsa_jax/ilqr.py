@@ -1,4 +1,4 @@
-"""Iterative LQR for hybrid systems with time-based switching (SPEC 1.2-1.3).
+"""Iterative LQR for hybrid systems with time-based switching.
 
 Building blocks, each usable and tested on its own:
 
@@ -24,6 +24,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+import math
+import weakref
 from typing import NamedTuple
 
 import jax
@@ -32,19 +34,28 @@ import numpy as np
 
 from . import xla_tuning
 from .boxqp import solve_box_qp
-from .problem import HybridProblem
+from .problem import ArgumentTypeError, HybridProblem, ProblemFunctionError, _describe, _is_int
 from .smallmat import clamp_eigenvalues, inverse_spd
 
 
 class Status(enum.IntEnum):
-    """Why the solver stopped (``Solution.status``)."""
+    """Why the solver stopped (``Solution.status``).
+
+    ``INVALID_INPUT`` is the run-time form of the value checks :func:`solve` makes on
+    concrete inputs, for inputs that are only known inside a caller's ``jit``, ``vmap`` or
+    ``grad``: a non-finite entry of x0 or u_init, a non-finite or non-positive duration,
+    or a non-finite floating-point leaf of params. (Shapes and dtypes, options and the
+    shapes the problem functions return are checked while tracing, so those raise even
+    under a transformation.) Such a solve runs no iteration and returns the inputs'
+    rollout.
+    """
 
     RUNNING = 0
     CONVERGED = 1
     MAX_ITER = 2
     REGULARISATION_LIMIT = 3
     NON_FINITE = 4
-    INVALID_INPUT = 5  # a traced input failed the checks solve() makes on concrete ones
+    INVALID_INPUT = 5
 
 
 class BoundsMode(enum.Enum):
@@ -54,30 +65,118 @@ class BoundsMode(enum.Enum):
     CLAMP = "clamp"  # the thesis: unconstrained step, clamp u, zero gains of clamped u
 
 
+# --------------------------------------------------------------------------------------
+# Checks of option fields (shared with vsa_jax.timing)
+# --------------------------------------------------------------------------------------
+
+_MAX_ITER_LIMIT = 1_000_000  # History holds max_iter entries per field
+_MAX_QP_ITERATIONS = 1000
+
+
+def _concrete_real(value, name: str):
+    """A real number from a Python/NumPy scalar or a 0-d real array; refuses bools,
+    strings, complex numbers and traced values (options are static)."""
+    if isinstance(value, jax.core.Tracer):
+        raise ArgumentTypeError(f"{name} must be a concrete number (options are static, part of the "
+                                "compiled program), got a traced value")
+    if isinstance(value, (bool, np.bool_)):
+        raise ArgumentTypeError(f"{name} must be a real number, got the bool {value!r}")
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return float(value)
+    if isinstance(value, (np.ndarray, jax.Array)) and value.shape == () and value.dtype.kind in "iuf":
+        return float(value)
+    raise ArgumentTypeError(f"{name} must be a real number, got {_describe(value)}")
+
+
+def _interval(lo, hi, lo_open, hi_open) -> str:
+    left = "(" if lo_open else "["
+    right = ")" if hi_open else "]"
+    lo_s = "-inf" if lo is None else f"{lo:g}"
+    hi_s = "inf" if hi is None else f"{hi:g}"
+    return f"{left}{lo_s}, {hi_s}{right}"
+
+
+def _option_float(name: str, value, lo=None, hi=None, *, lo_open=False, hi_open=False) -> float:
+    """``value`` as a finite float in the interval given (None: unbounded on that side)."""
+    v = _concrete_real(value, name)
+    rng = _interval(lo, hi, lo_open, hi_open)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number in {rng}, got {v!r}")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise ValueError(f"{name} must lie in {rng}, got {v!r}")
+    if hi is not None and (v > hi or (hi_open and v == hi)):
+        raise ValueError(f"{name} must lie in {rng}, got {v!r}")
+    return v
+
+
+def _option_int(name: str, value, lo: int, hi: int | None = None) -> int:
+    """``value`` as an int in [lo, hi]; a bool, a float (even 10.0) or a string is refused."""
+    if not _is_int(value):
+        raise ArgumentTypeError(f"{name} must be an int, got {_describe(value)}")
+    v = int(value)
+    if v < lo or (hi is not None and v > hi):
+        raise ValueError(f"{name} must be an int in [{lo}, {'inf' if hi is None else hi}], got {v}")
+    return v
+
+
+def _option_bool(name: str, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ArgumentTypeError(f"{name} must be True or False, got {_describe(value)}")
+    return bool(value)
+
+
+def _option_enum(name: str, value, enum_cls):
+    """An ``enum_cls`` member, given as one or as its string value (case-insensitive)."""
+    if isinstance(value, enum_cls):
+        return value
+    allowed = ", ".join(repr(e.value) for e in enum_cls)
+    if isinstance(value, str):
+        key = value.strip().lower()
+        for member in enum_cls:
+            if key in (str(member.value).lower(), member.name.lower()):
+                return member
+        raise ValueError(f"{name} must be a {enum_cls.__name__} or one of {allowed}, got {value!r}")
+    raise ArgumentTypeError(f"{name} must be a {enum_cls.__name__} or one of {allowed}, got {_describe(value)}")
+
+
 @dataclasses.dataclass(frozen=True)
 class ILQROptions:
     """Solver settings (static: a new value compiles a new program).
 
+    Every field is checked at construction; an error names the field and the values it
+    accepts. Numbers are converted to Python ``int``/``float``/``bool`` (so that equal
+    settings hash equally), ``bounds`` may be given as its string value.
+
     Attributes:
-        max_iter: iteration limit.
+        max_iter: iteration limit, an int in [1, 1e6].
         tol: stop when an accepted step changes the cost by less than ``tol`` relative,
-            or when the expected reduction of a full step is below ``tol`` relative.
-        bounds: :class:`BoundsMode`.
+            or when the expected reduction of a full step is below ``tol`` relative;
+            in [0, 1) (0: run until ``max_iter`` or the regularisation limit).
+        bounds: :class:`BoundsMode`, or its value ``"box_qp"`` / ``"clamp"``.
         beta_init, beta_min, beta_max, beta_factor: Levenberg-Marquardt regularisation
             beta of (2.30) and its schedule (decrease on success, increase on failure;
-            below beta_min it is set to 0; above beta_max the solver stops).
-        alphas: step sizes tried by the line search (the forward pass), largest first.
+            below beta_min it is set to 0; above beta_max the solver stops with
+            ``REGULARISATION_LIMIT``). All finite: beta_init, beta_min >= 0,
+            beta_max > 0 with beta_min <= beta_max and beta_init <= beta_max (a large
+            beta_max such as 1e30 practically disables the limit; inf is refused: the
+            solver could then never stop for regularisation while beta overflows to inf),
+            beta_factor > 1.
+        alphas: step sizes tried by the line search (the forward pass), in the order
+            given (largest first by convention; duplicates are harmless); a non-empty
+            tuple of numbers in (0, 1] whose largest is at least ``alpha_decrease``
+            (otherwise no step could ever lower the regularisation).
         parallel_line_search: evaluate all alphas at once with ``vmap`` and keep the
             lowest acceptable cost (one program for all step sizes, for where a rollout is
             latency-bound, e.g. on a GPU); otherwise (the default) backtrack from the
-            largest alpha and take the first acceptable one (Tassa et al., Crocoddyl),
+            first alpha and take the first acceptable one (Tassa et al., Crocoddyl),
             which on CPU is usually a single rollout per iteration and, on the acrobot and
-            swing benchmarks, also needs fewer iterations (issue 8).
+            swing benchmarks, also needs fewer iterations.
         accept_ratio: minimum ratio of actual to expected cost reduction (sufficient
-            decrease condition).
+            decrease condition), in [0, 1).
         alpha_decrease, alpha_increase: an accepted step of at least ``alpha_decrease``
-            lowers beta; one of at most ``alpha_increase`` raises it (between: unchanged).
-        qp_iterations: projected-Newton iterations of the box QP.
+            lowers beta; one of at most ``alpha_increase`` raises it (between:
+            unchanged). alpha_decrease in (0, 1], alpha_increase in [0, alpha_decrease).
+        qp_iterations: projected-Newton iterations of the box QP, an int in [1, 1000].
         final_gains: after convergence recompute the gains at the final trajectory, so
             that the feedback law u_opt + L (x - x_opt) is expanded about x_opt itself.
     """
@@ -98,15 +197,51 @@ class ILQROptions:
     final_gains: bool = True
 
     def __post_init__(self):
-        if self.max_iter < 1:
-            raise ValueError("max_iter must be >= 1")
-        if not self.alphas or any(a <= 0 for a in self.alphas):
-            raise ValueError("alphas must be a non-empty tuple of positive step sizes")
-        if not isinstance(self.bounds, BoundsMode):
-            raise ValueError(f"bounds must be a BoundsMode, got {self.bounds!r}")
-        if not (0 <= self.beta_min <= self.beta_max) or self.beta_factor <= 1:
-            raise ValueError("need 0 <= beta_min <= beta_max and beta_factor > 1")
-        object.__setattr__(self, "alphas", tuple(float(a) for a in self.alphas))
+        def put(field, value):
+            object.__setattr__(self, field, value)
+
+        name = "ILQROptions."
+        put("max_iter", _option_int(name + "max_iter", self.max_iter, 1, _MAX_ITER_LIMIT))
+        put("tol", _option_float(name + "tol", self.tol, 0.0, 1.0, hi_open=True))
+        put("bounds", _option_enum(name + "bounds", self.bounds, BoundsMode))
+        put("beta_init", _option_float(name + "beta_init", self.beta_init, 0.0))
+        put("beta_min", _option_float(name + "beta_min", self.beta_min, 0.0))
+        put("beta_max", _option_float(name + "beta_max", self.beta_max, 0.0, lo_open=True))
+        put("beta_factor", _option_float(name + "beta_factor", self.beta_factor, 1.0, lo_open=True))
+        if self.beta_min > self.beta_max:
+            raise ValueError(f"ILQROptions.beta_min ({self.beta_min:g}) must not exceed "
+                             f"ILQROptions.beta_max ({self.beta_max:g})")
+        if self.beta_init > self.beta_max:
+            raise ValueError(f"ILQROptions.beta_init ({self.beta_init:g}) must not exceed "
+                             f"ILQROptions.beta_max ({self.beta_max:g})")
+        put("parallel_line_search", _option_bool(name + "parallel_line_search", self.parallel_line_search))
+        put("accept_ratio", _option_float(name + "accept_ratio", self.accept_ratio, 0.0, 1.0, hi_open=True))
+        put("alpha_decrease", _option_float(name + "alpha_decrease", self.alpha_decrease, 0.0, 1.0,
+                                           lo_open=True))
+        put("alpha_increase", _option_float(name + "alpha_increase", self.alpha_increase, 0.0, 1.0,
+                                           hi_open=True))
+        if not self.alpha_increase < self.alpha_decrease:
+            raise ValueError(f"ILQROptions.alpha_increase ({self.alpha_increase:g}) must be smaller than "
+                             f"ILQROptions.alpha_decrease ({self.alpha_decrease:g})")
+        put("qp_iterations", _option_int(name + "qp_iterations", self.qp_iterations, 1, _MAX_QP_ITERATIONS))
+        put("final_gains", _option_bool(name + "final_gains", self.final_gains))
+        put("alphas", self._checked_alphas(self.alphas))
+
+    def _checked_alphas(self, alphas) -> tuple:
+        name = "ILQROptions.alphas"
+        if isinstance(alphas, np.ndarray) and alphas.ndim == 1:
+            alphas = alphas.tolist()
+        if not isinstance(alphas, (tuple, list)):
+            raise ArgumentTypeError(f"{name} must be a non-empty tuple of step sizes in (0, 1], "
+                                    f"got {_describe(alphas)}")
+        if not alphas:
+            raise ValueError(f"{name} must be a non-empty tuple of step sizes in (0, 1], got ()")
+        out = tuple(_option_float(f"{name}[{i}]", a, 0.0, 1.0, lo_open=True) for i, a in enumerate(alphas))
+        if max(out) < self.alpha_decrease:
+            raise ValueError(f"the largest of ILQROptions.alphas ({max(out):g}) must be at least "
+                             f"ILQROptions.alpha_decrease ({self.alpha_decrease:g}): with shorter steps "
+                             "only, the regularisation could never decrease")
+        return out
 
 
 class History(NamedTuple):
@@ -158,6 +293,149 @@ class Derivatives(NamedTuple):
     psi_xx: jax.Array  # (K, n, n)
     phi_x: jax.Array  # (n,)       terminal cost derivatives
     phi_xx: jax.Array  # (n, n)
+
+
+# --------------------------------------------------------------------------------------
+# Trace-time checks of the problem functions and of array arguments
+# --------------------------------------------------------------------------------------
+
+# problem -> the params signatures (tree structure, leaf shapes and dtypes) its functions
+# have been checked with; weak keys, so a problem that is no longer used is forgotten.
+_FUNCTIONS_CHECKED: weakref.WeakKeyDictionary[HybridProblem, set] = weakref.WeakKeyDictionary()
+
+
+def _params_signature(params):
+    """A hashable summary of what the problem functions see of ``params`` (None if the
+    tree cannot be hashed, which only disables the cache)."""
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    sig = []
+    for leaf in leaves:
+        weak = isinstance(leaf, (bool, int, float, complex))
+        sig.append((tuple(np.shape(leaf)), str(jnp.result_type(leaf)), weak))
+    key = (treedef, tuple(sig))
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+def _struct_text(struct) -> str:
+    return f"{struct.dtype}[{', '.join(str(d) for d in struct.shape)}]"
+
+
+def _check_output(name: str, out, expected: tuple) -> None:
+    want = "a scalar ()" if expected == () else f"an array of shape {expected}"
+    if out is None:
+        raise ProblemFunctionError(f"{name} returned None, expected {want}")
+    if not isinstance(out, jax.ShapeDtypeStruct):
+        raise ProblemFunctionError(
+            f"{name} returned a {type(out).__name__}, expected {want}, a single array "
+            "(build arrays with jnp.array / jnp.stack)")
+    dtype = out.dtype
+    if not jnp.issubdtype(dtype, jnp.floating):
+        if jnp.issubdtype(dtype, jnp.complexfloating):
+            hint = "complex values are not supported"
+        elif jnp.issubdtype(dtype, jnp.bool_):
+            hint = "a comparison instead of a number?"
+        elif jnp.issubdtype(dtype, jnp.integer):
+            hint = "write 0.0 rather than 0"
+        else:
+            hint = "not a number"
+        what = "scalar" if expected == () else f"array of shape {expected}"
+        raise ProblemFunctionError(
+            f"{name} returned dtype {dtype}, expected a real floating-point {what} ({hint})")
+    if tuple(out.shape) != tuple(expected):
+        if expected == ():
+            raise ProblemFunctionError(f"{name} returned shape {tuple(out.shape)}, expected a scalar ()")
+        raise ProblemFunctionError(f"{name} returned shape {tuple(out.shape)}, expected {expected}")
+
+
+def _trace_call(name: str, fn, args: tuple, arg_text: str, expected: tuple) -> None:
+    try:
+        out = jax.eval_shape(fn, *args)
+    except ProblemFunctionError:
+        raise
+    except Exception as err:  # noqa: BLE001 - re-raised with the function named
+        raise ProblemFunctionError(
+            f"{name} raised {type(err).__name__}: {err} (traced with {arg_text})") from err
+    _check_output(name, out, expected)
+
+
+def check_problem_functions(problem: HybridProblem, params) -> None:
+    """Trace every function of ``problem`` once on abstract inputs and check what it returns.
+
+    Dynamics, transitions and the integrator must return a real floating-point (n,)
+    array, the running, via, terminal and duration costs a real floating-point scalar.
+    ``jax.eval_shape`` runs no computation, and the result is cached per problem and
+    per tree structure, shapes and dtypes of ``params``, so repeated solves pay only a
+    dictionary look-up. It works on traced ``params`` too (only shapes are used).
+
+    Raises:
+        ProblemFunctionError: (a ``ValueError``) naming the function, e.g.
+            ``phases[1].dynamics returned shape (1,), expected (2,)``; an exception raised
+            inside a function while it is traced is chained to one naming it.
+    """
+    key = _params_signature(params)
+    seen = _FUNCTIONS_CHECKED.setdefault(problem, set())
+    if key is not None and key in seen:
+        return
+    n, m, K1 = problem.state_dim, problem.control_dim, problem.num_phases
+    f64 = jnp.float64
+    x = jax.ShapeDtypeStruct((n,), f64)
+    u = jax.ShapeDtypeStruct((m,), f64)
+    dt = jax.ShapeDtypeStruct((), f64)
+    T = jax.ShapeDtypeStruct((K1,), f64)
+    xs, us, ts = _struct_text(x), _struct_text(u), _struct_text(T)
+    for j, phase in enumerate(problem.phases):
+        at = f"phases[{j}]"
+        _trace_call(f"{at}.dynamics", phase.dynamics, (x, u, params),
+                    f"x: {xs}, u: {us} and params", (n,))
+        _trace_call(f"integrator (stepping {at}.dynamics)",
+                    lambda x_, u_, dt_, p_, f=phase.dynamics: problem.integrator(f, x_, u_, dt_, p_),
+                    (x, u, dt, params), f"f, x: {xs}, u: {us}, dt: float64[] and params", (n,))
+        _trace_call(f"{at}.running_cost", phase.running_cost, (x, u, params),
+                    f"x: {xs}, u: {us} and params", ())
+        if phase.via_cost is not None:
+            _trace_call(f"{at}.via_cost", phase.via_cost, (x, params), f"x: {xs} and params", ())
+        if phase.transition is not None:
+            _trace_call(f"{at}.transition", phase.transition, (x, params), f"x: {xs} and params", (n,))
+    _trace_call("terminal_cost", problem.terminal_cost, (x, params), f"x: {xs} and params", ())
+    if problem.duration_cost is not None:
+        _trace_call("duration_cost", problem.duration_cost, (T, params), f"durations: {ts} and params", ())
+    if key is not None:
+        seen.add(key)
+
+
+def _check_problem(problem) -> None:
+    if not isinstance(problem, HybridProblem):
+        raise ArgumentTypeError(f"problem must be a HybridProblem, got {type(problem).__name__}")
+
+
+def _check_array_arg(name: str, value, shapes: tuple) -> None:
+    """Trace-time check of an argument of the jitted building blocks: real dtype and one
+    of the allowed shapes."""
+    dtype = jnp.result_type(value)
+    if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
+        raise ArgumentTypeError(f"{name} must hold real numbers, got dtype {dtype}")
+    shape = tuple(np.shape(value))
+    if shape not in shapes:
+        want = " or ".join(str(s) for s in shapes)
+        raise ValueError(f"{name} must have shape {want}, got {shape}")
+
+
+def _check_trajectory_args(problem, params, **arrays) -> None:
+    """Shapes of x0 (n,), u (N, m), x (N+1, n), x_pre (K, n), gains (N, m, n) and
+    durations (K+1,) (or () for one phase), then the problem functions."""
+    _check_problem(problem)
+    n, m, N, K1 = problem.state_dim, problem.control_dim, problem.num_steps, problem.num_phases
+    allowed = {"x0": ((n,),), "u": ((N, m),), "u_bar": ((N, m),), "feedforward": ((N, m),),
+               "x": ((N + 1, n),), "x_bar": ((N + 1, n),), "x_pre": ((K1 - 1, n),),
+               "gains": ((N, m, n),), "durations": ((K1,), ()) if K1 == 1 else ((K1,),)}
+    for name, value in arrays.items():
+        if value is not None:
+            _check_array_arg(name, value, allowed[name])
+    check_problem_functions(problem, params)
 
 
 # --------------------------------------------------------------------------------------
@@ -221,7 +499,12 @@ def _run(problem: HybridProblem, x0, params, durations, control_law):
 
 @functools.partial(jax.jit, static_argnums=0)
 def rollout(problem: HybridProblem, x0, u, params, durations):
-    """Open-loop rollout of controls u (N, m). Returns (x, x_pre, cost)."""
+    """Open-loop rollout of controls u (N, m). Returns (x, x_pre, cost).
+
+    Shapes and dtypes of the arguments and of what the problem functions return are
+    checked while tracing (a named ``ValueError``); values are not checked.
+    """
+    _check_trajectory_args(problem, params, x0=x0, u=u, durations=durations)
     x, x_pre, _, cost = _run(problem, x0, params, durations, lambda k, _x: u[k])
     return x, x_pre, cost
 
@@ -232,8 +515,11 @@ def closed_loop_rollout(problem: HybridProblem, x0, u_bar, x_bar, gains, params,
     """Rollout of the feedback law u_k = clip(u_bar_k + alpha l_k + L_k (x_k - x_bar_k)).
 
     This is the forward pass of iLQR (with ``feedforward`` l) and, with l = None, the
-    execution of a time-indexed feedback policy. Returns (x, x_pre, u, cost).
+    execution of a time-indexed feedback policy. Returns (x, x_pre, u, cost). Shapes are
+    checked while tracing, as for :func:`rollout`.
     """
+    _check_trajectory_args(problem, params, x0=x0, u_bar=u_bar, x_bar=x_bar, gains=gains,
+                           durations=durations, feedforward=feedforward)
     lower, upper = jnp.asarray(problem.lower), jnp.asarray(problem.upper)
 
     def law(k, x):
@@ -247,7 +533,9 @@ def closed_loop_rollout(problem: HybridProblem, x0, u_bar, x_bar, gains, params,
 
 @functools.partial(jax.jit, static_argnums=0)
 def trajectory_cost(problem: HybridProblem, x, x_pre, u, params, durations):
-    """The composite cost (4.9) of a given trajectory (no simulation)."""
+    """The composite cost (4.9) of a given trajectory (no simulation); shapes are checked
+    while tracing, as for :func:`rollout`."""
+    _check_trajectory_args(problem, params, x=x, x_pre=x_pre, u=u, durations=durations)
     dts = phase_dts(problem, durations)
     cost = jnp.zeros((), x.dtype)
     for j, phase in enumerate(problem.phases):
@@ -270,8 +558,10 @@ def trajectory_cost(problem: HybridProblem, x, x_pre, u, params, durations):
 
 @functools.partial(jax.jit, static_argnums=0)
 def linearize(problem: HybridProblem, x, x_pre, u, params, durations) -> Derivatives:
-    """Jacobians of the discrete dynamics and derivatives of the costs along (x, u)."""
-    n, m = problem.state_dim, problem.control_dim
+    """Jacobians of the discrete dynamics and derivatives of the costs along (x, u); shapes
+    are checked while tracing, as for :func:`rollout`."""
+    _check_trajectory_args(problem, params, x=x, x_pre=x_pre, u=u, durations=durations)
+    n = problem.state_dim
     dts = phase_dts(problem, durations)
     parts = {k: [] for k in ("A", "B", "lx", "lu", "lxx", "luu", "lux")}
     gammas, psi_x, psi_xx = [], [], []
@@ -626,7 +916,9 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
 
 def _inputs_valid(x0, u_init, params, durations):
     """The value checks of :func:`validate_inputs`, as a traced boolean (for inputs that
-    are only known inside a user's ``jit``/``vmap``/``grad``)."""
+    are only known inside a user's ``jit``/``vmap``/``grad``): x0, u_init and durations
+    finite, durations positive, floating-point params leaves finite. (Everything else
+    :func:`validate_inputs` checks is a shape or dtype and is checked while tracing.)"""
     ok = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(u_init))
     ok = ok & jnp.all(jnp.isfinite(durations)) & jnp.all(durations > 0)
     for leaf in jax.tree_util.tree_leaves(params):
@@ -680,46 +972,73 @@ def _under_transformation(tree) -> bool:
 # --------------------------------------------------------------------------------------
 
 
-def _check_finite_tree(tree, name):
-    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
-        arr = np.asarray(leaf) if not isinstance(leaf, jax.core.Tracer) else None
-        if arr is not None and arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
-            where = jax.tree_util.keystr(path)
-            raise ValueError(f"{name}{where} contains non-finite values")
+def _check_params(params) -> None:
+    """Every params leaf must be a (concrete or traced) array of bools, ints or floats;
+    concrete floating-point leaves must be finite. Names the pytree path."""
+    for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+        where = "params" + jax.tree_util.keystr(path)
+        if isinstance(leaf, jax.core.Tracer):
+            dtype = leaf.dtype
+        else:
+            try:
+                dtype = leaf.dtype if isinstance(leaf, jax.Array) else np.asarray(leaf).dtype
+            except (TypeError, ValueError) as err:
+                raise ArgumentTypeError(f"{where} is not an array: {err}") from None
+        if jax.dtypes.issubdtype(dtype, jax.dtypes.extended):  # e.g. PRNG keys
+            continue
+        kind = np.dtype(dtype).kind
+        if kind not in "biuf":
+            raise ArgumentTypeError(
+                f"{where} must be an array of bools, ints or real floats, got {_describe(leaf)} "
+                f"of dtype {dtype}")
+        if kind == "f" and not isinstance(leaf, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(leaf))):
+            raise ValueError(f"{where} contains non-finite values")
 
 
 def _real_array(value, name):
-    """(float64 jax array, its NumPy value or None when traced); refuses non-real dtypes."""
+    """(float64 jax array, its NumPy value or None when traced); refuses non-real dtypes
+    (bool, complex, strings, objects) and ragged nestings, naming the argument."""
     traced = isinstance(value, jax.core.Tracer)
+    if value is None:
+        raise ArgumentTypeError(f"{name} must be an array of real numbers, got None")
     try:
-        dtype = value.dtype if traced else np.asarray(value).dtype
+        dtype = value.dtype if traced or isinstance(value, jax.Array) else np.asarray(value).dtype
     except (TypeError, ValueError) as err:
-        raise ValueError(f"{name} must be an array of real numbers: {err}") from None
-    if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
-        raise ValueError(f"{name} must hold real numbers, got dtype {dtype}")
+        raise ArgumentTypeError(f"{name} must be an array of real numbers: {err}") from None
+    if jax.dtypes.issubdtype(dtype, jax.dtypes.extended) or not (
+            jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
+        raise ArgumentTypeError(f"{name} must hold real numbers (int or float), got dtype {dtype}")
     if traced:
         return jnp.asarray(value, jnp.float64), None
     concrete = np.asarray(value, np.float64)
     return jnp.asarray(concrete), concrete
 
 
-def validate_inputs(problem: HybridProblem, x0, u_init, params, durations):
-    """Check shapes and values before anything is compiled; returns cleaned arrays.
+def validate_inputs(problem: HybridProblem, x0, u_init, params, durations, *, u_name: str = "u_init"):
+    """Check an argument set of :func:`solve` before anything is compiled; returns the
+    cleaned (x0, u_init, durations) as float64 arrays.
 
-    Controls outside the bounds are clipped into them (the solver only ever evaluates
-    admissible controls).
+    Checked always (also on traced inputs, by shape and dtype): ``problem`` is a
+    :class:`~vsa_jax.problem.HybridProblem`; x0 (n,), u_init (N, m) or (m,), durations
+    (K+1,) (or a scalar for one phase) hold real numbers (not bools, complex numbers or
+    strings); every params leaf is an array of bools, ints or real floats; and the
+    problem functions return what they must (:func:`check_problem_functions`, cached).
+    Checked on concrete inputs only: x0, u_init, durations and floating-point params
+    leaves are finite and the durations positive — traced inputs get the same checks at
+    run time (``Status.INVALID_INPUT``). Every error is a ``ValueError`` naming the
+    argument (and the pytree path in params). Controls outside the bounds are clipped
+    into them (the solver only ever evaluates admissible controls).
     """
-    if not isinstance(problem, HybridProblem):
-        raise ValueError("problem must be a HybridProblem")
+    _check_problem(problem)
     n, m, N, K1 = problem.state_dim, problem.control_dim, problem.num_steps, problem.num_phases
     x0, x0_np = _real_array(x0, "x0")
     if x0.shape != (n,):
         raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
-    u_init, u_np = _real_array(u_init, "u_init")
+    u_init, u_np = _real_array(u_init, u_name)
     if u_init.ndim == 1 and u_init.shape == (m,):
         u_init = jnp.broadcast_to(u_init, (N, m))
     if u_init.shape != (N, m):
-        raise ValueError(f"u_init must have shape ({N}, {m}) (or ({m},)), got {u_init.shape}")
+        raise ValueError(f"{u_name} must have shape ({N}, {m}) (or ({m},)), got {u_init.shape}")
     durations, d_np = _real_array(durations, "durations")
     if durations.ndim == 0 and K1 == 1:
         durations = durations[None]
@@ -727,14 +1046,20 @@ def validate_inputs(problem: HybridProblem, x0, u_init, params, durations):
         raise ValueError(f"durations must have shape ({K1},), one per phase, got {durations.shape}")
     # Value checks on concrete inputs here; traced ones are checked inside the program
     # (Status.INVALID_INPUT).
-    for name, arr in (("x0", x0_np), ("u_init", u_np), ("durations", d_np)):
+    for name, arr in (("x0", x0_np), (u_name, u_np), ("durations", d_np)):
         if arr is not None and not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name} contains non-finite values")
+            bad = np.argwhere(~np.isfinite(np.atleast_1d(arr)))[0].tolist()
+            raise ValueError(f"{name} contains non-finite values (first at index {tuple(bad)})")
     if d_np is not None and np.any(d_np <= 0):
         raise ValueError(f"durations must be positive, got {np.atleast_1d(d_np).tolist()}")
-    _check_finite_tree(params, "params")
-    u_init = jnp.clip(u_init, problem.lower, problem.upper)
-    return x0, u_init, durations
+    _check_params(params)
+    check_problem_functions(problem, params)
+    clipped = jnp.clip(u_init, problem.lower, problem.upper)
+    if u_np is None:
+        # Traced: clipping would turn -inf/+inf into a bound and hide them from the
+        # run-time check (Status.INVALID_INPUT); keep them non-finite.
+        clipped = jnp.where(jnp.isfinite(u_init), clipped, jnp.nan)
+    return x0, clipped, durations
 
 
 def solve(problem: HybridProblem, x0, u_init, params, durations, options: ILQROptions = ILQROptions(),
@@ -745,15 +1070,31 @@ def solve(problem: HybridProblem, x0, u_init, params, durations, options: ILQROp
         problem: the static task structure (:class:`~vsa_jax.problem.HybridProblem`).
         x0: (n,) initial state.
         u_init: (N, m) initial controls (or (m,) held constant); ignored if ``warm_start``.
-        params: the model/cost parameter pytree handed to every problem function.
+        params: the model/cost parameter pytree handed to every problem function (leaves:
+            arrays of bools, ints or real floats).
         durations: (K+1,) phase durations T_j in seconds (a scalar for one phase).
         options: :class:`ILQROptions`.
-        warm_start: a previous :class:`Solution` whose controls start this solve.
+        warm_start: a previous :class:`Solution` of this problem whose controls start
+            this solve.
 
     Returns:
         :class:`Solution`. ``status`` says why it stopped; the returned iterate is always
         the last one with a finite cost (unless the initial rollout itself was not finite,
         then ``status == Status.NON_FINITE`` and the initial rollout is returned).
+
+    Raises:
+        ValueError: naming the argument, before anything is compiled: for wrong shapes or
+            dtypes (bools, complex numbers, strings), non-finite x0 / u_init / durations /
+            params leaves, non-positive durations, a wrong ``options`` or ``warm_start``,
+            and for problem functions that return the wrong shape or dtype or raise while
+            traced (:func:`check_problem_functions`, e.g. ``phases[1].dynamics returned
+            shape (1,), expected (2,)``).
+
+    Under a transformation (inputs traced by a caller's ``jit``/``vmap``/``grad``) the
+    shape, dtype, options and problem-function checks still raise while tracing; the
+    value checks cannot, so an input that fails them gives ``Status.INVALID_INPUT``
+    (see :class:`Status`) instead of an exception, never ``CONVERGED``. Derivatives are
+    reverse-mode (``jax.grad``/``vjp``/``jacrev``); forward mode raises a named error.
 
     Examples:
         >>> import jax.numpy as jnp
@@ -766,18 +1107,80 @@ def solve(problem: HybridProblem, x0, u_init, params, durations, options: ILQROp
         >>> int(sol.status)
         1
     """
-    if warm_start is not None:
-        u_init = warm_start.u
-    x0, u_init, durations = validate_inputs(problem, x0, u_init, params, durations)
+    _check_problem(problem)
     if not isinstance(options, ILQROptions):
-        raise ValueError("options must be an ILQROptions")
+        raise ArgumentTypeError(f"options must be an ILQROptions, got {type(options).__name__}")
+    u_name = "u_init"
+    if warm_start is not None:
+        if not isinstance(warm_start, Solution):
+            raise ArgumentTypeError(f"warm_start must be a Solution (or None), got {type(warm_start).__name__}")
+        u_init, u_name = warm_start.u, "warm_start.u"
+    x0, u_init, durations = validate_inputs(problem, x0, u_init, params, durations, u_name=u_name)
     if _under_transformation((x0, u_init, params, durations)):
-        return _solve_traced(problem, options, x0, u_init, params, durations)
+        try:
+            return _solve_traced(problem, options, x0, u_init, params, durations)
+        except TypeError as err:
+            if "forward-mode" not in str(err):
+                raise
+            raise ArgumentTypeError(
+                "solve is differentiable in reverse mode only (jax.grad, jax.vjp, jax.jacrev), with "
+                "the implicit gradient at the solution; forward mode (jax.jvp, jax.jacfwd) is not "
+                "supported") from err
     return _solve_jit(problem, options, x0, u_init, params, durations)
 
 
+class StepIndexError(IndexError, ValueError):
+    """A step index outside the horizon [0, N) (also a ``ValueError``)."""
+
+
+def _step_index(k, N: int):
+    """A concrete step index checked against [0, N), or a traced integer clamped into it."""
+    if isinstance(k, jax.core.Tracer):
+        if not jnp.issubdtype(k.dtype, jnp.integer) or k.shape != ():
+            raise ArgumentTypeError(f"k must be an integer scalar step index, got a traced "
+                                    f"{k.dtype}{list(k.shape)}")
+        return jnp.clip(k, 0, N - 1)
+    if isinstance(k, (np.ndarray, jax.Array)) and k.shape == () and jnp.issubdtype(k.dtype, jnp.integer):
+        k = int(k)
+    if not _is_int(k):
+        raise ArgumentTypeError(f"k must be an integer step index in [0, {N}), got {_describe(k)}")
+    k = int(k)
+    if not 0 <= k < N:
+        raise StepIndexError(f"k = {k} is outside the horizon: step indices run from 0 to N - 1 = {N - 1} "
+                             f"(N = {N} steps)")
+    return k
+
+
 def policy(problem: HybridProblem, solution: Solution, x, k):
-    """Time-indexed feedback law u = clip(u_opt[k] + L[k] (x - x_opt[k])) at global step k."""
+    """Time-indexed feedback law u = clip(u_opt[k] + L[k] (x - x_opt[k])) at global step k.
+
+    Args:
+        problem: the problem ``solution`` solves.
+        solution: a (single, not batched) :class:`Solution` of ``problem``.
+        x: (n,) the current state (real numbers; a concrete non-finite x is refused).
+        k: the global step index, an int in [0, N). A concrete k outside that range
+            (negative ones included: no wrap-around) raises :class:`StepIndexError`, an
+            ``IndexError`` and ``ValueError``; a traced integer k (inside ``jit``/
+            ``vmap``/``scan``) cannot be checked and is clamped into [0, N - 1].
+
+    Shapes are checked while tracing, so ``policy`` stays jittable.
+    """
+    _check_problem(problem)
+    n, m, N = problem.state_dim, problem.control_dim, problem.num_steps
+    expect = {"u": (N, m), "x": (N + 1, n), "gains": (N, m, n)}
+    for field, shape in expect.items():
+        value = getattr(solution, field, None)
+        if value is None:
+            raise ArgumentTypeError(f"solution must be a Solution, got {type(solution).__name__}")
+        if tuple(np.shape(value)) != shape:
+            raise ValueError(f"solution.{field} has shape {tuple(np.shape(value))}, expected {shape}: "
+                             "solution must be a single (not batched) Solution of this problem")
+    x, x_np = _real_array(x, "x")
+    if x.shape != (n,):
+        raise ValueError(f"x must have shape ({n},), got {x.shape}")
+    if x_np is not None and not np.all(np.isfinite(x_np)):
+        raise ValueError("x contains non-finite values")
+    k = _step_index(k, N)
     u = solution.u[k] + solution.gains[k] @ (x - solution.x[k])
     return jnp.clip(u, jnp.asarray(problem.lower)[k], jnp.asarray(problem.upper)[k])
 

@@ -1,4 +1,4 @@
-"""The static structure of a hybrid optimal-control task (SPEC 1.1).
+"""The static structure of a hybrid optimal-control task.
 
 A task is a known sequence of phases j = 0..K. Phase j has its own continuous dynamics
 x' = f_j(x, u, params), N_j time steps, a running cost r_j(x, u, params) (integrated as
@@ -24,17 +24,68 @@ The pre-transition states x^-_j (j < K) are kept separately as ``x_pre`` (K, n).
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import numpy as np
 
 from .integrators import euler
 
 
+class ArgumentTypeError(TypeError, ValueError):
+    """An argument of the wrong type (a string where a number belongs, a non-callable
+    where a function belongs, ...).
+
+    It is both a ``TypeError`` and a ``ValueError``, so that ``except ValueError`` catches
+    every invalid input of this library, whichever of the two a caller expects.
+    """
+
+
+class ProblemFunctionError(TypeError, ValueError):
+    """A problem function (dynamics, a cost, a transition, the integrator) returned the
+    wrong shape or dtype, or raised while being traced; the message names the function
+    (``phases[1].dynamics``, ``terminal_cost``, ...). Also a ``ValueError``."""
+
+
+def _is_int(value) -> bool:
+    """A real integer: Python or NumPy int, not a bool (``True`` is not a step count)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _describe(value, limit: int = 60) -> str:
+    """``repr(value) (type)``, the repr shortened to ``limit`` characters."""
+    text = repr(value)
+    if len(text) > limit:
+        text = text[:limit - 3] + "..."
+    return f"{text} ({type(value).__name__})"
+
+
+def _check_callable(value, name: str, optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    if not callable(value):
+        what = "a callable or None" if optional else "a callable"
+        raise ArgumentTypeError(f"{name} must be {what}, got {_describe(value)}")
+
+
 def _as_bounds(value, m: int, name: str) -> np.ndarray:
-    arr = np.broadcast_to(np.asarray(value, dtype=np.float64), (m,)).copy()
+    """A control bound as a read-only float64 (m,) array.
+
+    Accepts a real scalar or a real (m,) array; +-inf means "no bound". Refuses NaN,
+    booleans, complex numbers, strings, other shapes.
+    """
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise ArgumentTypeError(f"{name} must be a real number or an array of shape ({m},): {err}") from None
+    if raw.dtype.kind not in "iuf":
+        raise ArgumentTypeError(
+            f"{name} must hold real numbers (int or float), got {_describe(value)} of dtype {raw.dtype}")
+    if raw.shape not in ((), (m,)):
+        raise ValueError(f"{name} must be a scalar or have shape ({m},) (one per control), "
+                         f"got shape {raw.shape}")
+    arr = np.broadcast_to(raw.astype(np.float64), (m,)).copy()
     if np.any(np.isnan(arr)):
-        raise ValueError(f"{name} must not contain NaN")
+        raise ValueError(f"{name} must not contain NaN, got {arr.tolist()}")
     arr.setflags(write=False)
     return arr
 
@@ -45,13 +96,19 @@ class Phase:
 
     Args:
         dynamics: ``f(x, u, params) -> xdot``, shapes (n,), (m,) -> (n,).
-        num_steps: N_j >= 1, the number of time steps of this phase.
+        num_steps: N_j >= 1, the number of time steps of this phase (an int, not a bool
+            or a float).
         running_cost: ``r(x, u, params) -> scalar`` cost *rate*; a step costs r dt.
-        u_min, u_max: control bounds, shape (m,) or scalars (+-inf for none).
+        u_min, u_max: control bounds, real scalars or shape (m,) (-inf / +inf for none;
+            ``u_min = +inf`` or ``u_max = -inf`` admit no control and are refused).
         via_cost: ``psi(x_minus, params) -> scalar`` at the end of the phase (4.9).
         transition: ``Delta(x_minus, params) -> x_plus`` at the end of the phase; None
             means identity (continuous state across the switch).
         name: for reports.
+
+    The arguments are checked here (types) and in :class:`HybridProblem` (bounds against
+    the control dimension); the shapes and dtypes the functions return are checked once
+    per problem and parameter structure when :func:`vsa_jax.solve` first sees them.
 
     Identity, not value, decides equality: two phases are the same compiled program only
     if they are the same object, which keeps hashing cheap and well defined.
@@ -62,58 +119,92 @@ class Phase:
     running_cost: Callable
     u_min: object = -np.inf
     u_max: object = np.inf
-    via_cost: Optional[Callable] = None
-    transition: Optional[Callable] = None
+    via_cost: Callable | None = None
+    transition: Callable | None = None
     name: str = ""
 
     def __post_init__(self):
-        if not isinstance(self.num_steps, (int, np.integer)) or isinstance(self.num_steps, bool):
-            raise ValueError(f"num_steps must be a positive int, got {self.num_steps!r}")
+        _check_callable(self.dynamics, "Phase.dynamics")
+        _check_callable(self.running_cost, "Phase.running_cost")
+        _check_callable(self.via_cost, "Phase.via_cost", optional=True)
+        _check_callable(self.transition, "Phase.transition", optional=True)
+        if not _is_int(self.num_steps):
+            raise ArgumentTypeError(
+                f"Phase.num_steps must be a positive int, got {_describe(self.num_steps)}")
         if self.num_steps < 1:
-            raise ValueError(f"num_steps must be a positive int, got {self.num_steps}")
+            raise ValueError(f"Phase.num_steps must be a positive int, got {self.num_steps}")
+        if not isinstance(self.name, str):
+            raise ArgumentTypeError(f"Phase.name must be a str, got {_describe(self.name)}")
         object.__setattr__(self, "num_steps", int(self.num_steps))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class HybridProblem:
-    """A sequence of phases with a terminal cost (SPEC 1.1).
+    """A sequence of phases with a terminal cost.
 
     Args:
-        phases: the phases in order; all share the state and control dimensions.
+        phases: the phases in order (a tuple or list of :class:`Phase`); all share the
+            state and control dimensions.
         terminal_cost: ``phi(x_final, params) -> scalar``.
-        state_dim, control_dim: n and m.
+        state_dim, control_dim: n and m (positive ints, not bools).
         duration_cost: optional ``c(durations, params) -> scalar`` (time costs, e.g.
             w_T * T_1 on a swing-up), durations of shape (K+1,).
         integrator: a hashable ``step(f, x, u, dt, params)`` from
             :mod:`vsa_jax.integrators`; explicit Euler (2.17) by default.
+
+    Errors name the offending argument, for phases with their index
+    (``phases[1].u_min``).
     """
 
     phases: tuple
     terminal_cost: Callable
     state_dim: int
     control_dim: int
-    duration_cost: Optional[Callable] = None
+    duration_cost: Callable | None = None
     integrator: Callable = euler
 
     def __post_init__(self):
+        if isinstance(self.phases, Phase):
+            raise ArgumentTypeError("phases must be a tuple of Phase objects, got a single Phase "
+                                    "(write phases=(phase,))")
+        if not isinstance(self.phases, (tuple, list)):
+            raise ArgumentTypeError(
+                f"phases must be a tuple of Phase objects, got {type(self.phases).__name__}")
         phases = tuple(self.phases)
         if not phases:
             raise ValueError("phases must hold at least one Phase")
         for j, ph in enumerate(phases):
             if not isinstance(ph, Phase):
-                raise ValueError(f"phases[{j}] is not a Phase")
+                raise ArgumentTypeError(f"phases[{j}] is not a Phase, got {type(ph).__name__}")
+            for field in ("dynamics", "running_cost"):
+                _check_callable(getattr(ph, field), f"phases[{j}].{field}")
+            for field in ("via_cost", "transition"):
+                _check_callable(getattr(ph, field), f"phases[{j}].{field}", optional=True)
         if phases[-1].transition is not None:
-            raise ValueError("the last phase cannot have a transition: it ends with terminal_cost")
+            raise ValueError(f"phases[{len(phases) - 1}].transition must be None: the last phase "
+                             "cannot have a transition, it ends with terminal_cost")
         object.__setattr__(self, "phases", phases)
+        _check_callable(self.terminal_cost, "terminal_cost")
+        _check_callable(self.duration_cost, "duration_cost", optional=True)
+        _check_callable(self.integrator, "integrator")
         for name in ("state_dim", "control_dim"):
             v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or v < 1:
+            if not _is_int(v):
+                raise ArgumentTypeError(f"{name} must be a positive int, got {_describe(v)}")
+            if v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
+            object.__setattr__(self, name, int(v))
         m = self.control_dim
         lower, upper = [], []
         for j, ph in enumerate(phases):
             lo = _as_bounds(ph.u_min, m, f"phases[{j}].u_min")
             hi = _as_bounds(ph.u_max, m, f"phases[{j}].u_max")
+            if np.any(lo == np.inf):
+                raise ValueError(f"phases[{j}].u_min must not be +inf (no control would be admissible), "
+                                 f"got {lo.tolist()}")
+            if np.any(hi == -np.inf):
+                raise ValueError(f"phases[{j}].u_max must not be -inf (no control would be admissible), "
+                                 f"got {hi.tolist()}")
             if np.any(lo > hi):
                 bad = np.flatnonzero(lo > hi).tolist()
                 raise ValueError(
