@@ -738,6 +738,7 @@ from a weight ten times smaller, gradient descent through `solve` on the traject
 `mean |x - x_demo|^2` recovers it (optimised in log space with optax)."""),
     ("code", r'''
 import optax
+
 from vsa_jax.experiments import reaching
 
 N, T = 100, 2.0

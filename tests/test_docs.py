@@ -95,15 +95,11 @@ def _user_facing_sources() -> list:
             + _docs_sources())
 
 
-@pytest.mark.xfail(strict=False, reason="the package's docstrings, comments and notebooks are still "
-                                        "being cleaned of references to the internal notes")
 def test_repository_does_not_mention_internal_notes():
     hits = _hits(_user_facing_sources(), INTERNAL_NOTES)
     assert not hits, "user-facing files refer to the internal notes:\n" + "\n".join(hits)
 
 
-@pytest.mark.xfail(strict=False, reason="the package's docstrings still cite sections of the internal "
-                                        "specification ('SPEC 3.2'); they are being rewritten")
-def test_package_does_not_cite_internal_spec_sections():
-    hits = _hits(_user_facing_sources(), re.compile(r"\bSPEC\b"))
+def test_package_does_not_cite_internal_spec_sections_or_development_history():
+    hits = _hits(_user_facing_sources(), re.compile(r"\bSPEC\b|\b[Ii]ssue \d+|\b[Tt]his session"))
     assert not hits, "user-facing files cite sections of the internal specification:\n" + "\n".join(hits)

@@ -107,6 +107,7 @@ def main(argv=None) -> int:
         if problem:
             print(f"vsa-bench: {problem}", file=sys.stderr)
             return 2
+        os.environ.setdefault("MPLBACKEND", "Agg")  # files only: no window, also without a display
         _one_device_per_core()
         _enable_compilation_cache()
         names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]

@@ -1,10 +1,8 @@
 """Figures of the experiments, one module per domain (brachiation, reaching, hopper,
-learning). Everything uses matplotlib's non-interactive Agg backend; figures are written
-atomically in the format their file name's suffix names (PNG for the experiments)."""
-
-import matplotlib
-
-matplotlib.use("Agg")
+learning). Importing them leaves matplotlib's backend alone (notebooks keep their inline
+backend; ``vsa-bench`` selects the non-interactive Agg backend for its own process).
+Figures are written atomically in the format their file name's suffix names (PNG for the
+experiments)."""
 
 
 def save_figure(fig, path, dpi: int = 110):
