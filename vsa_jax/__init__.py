@@ -28,7 +28,9 @@ from .ilqr import (  # noqa: E402
     ILQROptions,
     Solution,
     Status,
+    StepIndexError,
     backward_pass,
+    check_problem_functions,
     closed_loop_rollout,
     line_search,
     linearize,
@@ -41,8 +43,9 @@ from .ilqr import (  # noqa: E402
 from .integrators import RK4, Euler, SemiImplicitEuler, euler, rk4  # noqa: E402
 from .multistart import BatchResult, random_initial_controls, solve_batch  # noqa: E402
 from .orbit import PeriodicGains, periodic_gains, saltation_matrix  # noqa: E402
-from .problem import HybridProblem, Phase, single_phase_problem  # noqa: E402
+from .problem import ArgumentTypeError, HybridProblem, Phase, ProblemFunctionError, single_phase_problem  # noqa: E402
 from .timing import (  # noqa: E402
+    STOP_REASONS,
     TimingMethod,
     TimingOptions,
     TimingResult,
