@@ -113,6 +113,7 @@ from .. import io, xla_tuning
 from ..ilqr import ILQROptions, Solution, Status, solve
 from ..models import brachiation as br
 from ..plotting import codesign as plots
+from ..plotting.brachiation import actuator_profiles
 from . import brachiation_tasks as bt
 from . import reach_range
 from .common import comparison_table, progress, write_json
@@ -150,8 +151,7 @@ def cost_and_gradient(num_steps: int, max_iter: int, tol: float):
 
     z (4,) the log design relative to the thesis' one, log_T the log swing time,
     u_init (N, 2) the initial controls, target (1, 4) the swing target. aux: the
-    Solution, the final gripper-to-bar distance "miss" (m) and the elbow "stiffness"
-    (N m/rad) and spring "tension" (N) along the solution's states."""
+    Solution and the final gripper-to-bar distance "miss" (m)."""
     problem = swing_problem(num_steps)
     _, x0, params = bt.single_swing(num_steps)
     d0 = jnp.asarray(thesis_design())
@@ -162,10 +162,7 @@ def cost_and_gradient(num_steps: int, max_iter: int, tol: float):
         p = dict(params, robot=(robot,), target=target)
         sol = solve(problem, x0, u_init, p, jnp.exp(log_T)[None], options)
         miss = jnp.linalg.norm(br.gripper_position(sol.x[-1], robot) - target[0, :2])
-        per_state = lambda f: jax.vmap(f, in_axes=(0, None))(sol.x, robot)  # noqa: E731
-        aux = {"solution": sol, "miss": miss, "stiffness": per_state(br.joint_stiffness),
-               "tension": per_state(br.spring_tension)}
-        return sol.cost, aux
+        return sol.cost, {"solution": sol, "miss": miss}
 
     return jax.jit(jax.value_and_grad(optimal_cost, argnums=(0, 1), has_aux=True),
                    **xla_tuning.jit_kwargs())
@@ -182,7 +179,6 @@ class Point(NamedTuple):
     solution: Solution
     status: int
     miss: float
-    profiles: dict
 
     @property
     def ok(self) -> bool:
@@ -196,6 +192,11 @@ class Point(NamedTuple):
     @property
     def design(self) -> np.ndarray:
         return design_from_z(self.z)
+
+    @property
+    def profiles(self) -> dict:
+        """Elbow torque (N m), spring tension (N) and stiffness (N m/rad) along the states."""
+        return actuator_profiles(self.solution.x, robot_with(self.design))
 
 
 class _Evaluator:
@@ -213,7 +214,7 @@ class _Evaluator:
         self.counter["solves"] += 1
         sol = aux["solution"]
         return Point(z, log_T, float(cost), np.asarray(g_z), float(g_T), sol, int(sol.status),
-                     float(aux["miss"]), {"stiffness": aux["stiffness"], "tension": aux["tension"]})
+                     float(aux["miss"]))
 
 
 def _better(a: Point | None, b: Point | None) -> Point | None:
