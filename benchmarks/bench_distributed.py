@@ -107,9 +107,8 @@ def main(argv=None):
             label = f"{processes} process(es) x {per} device(s)"
             print(f"{'':{len(args.problem) + 1}s} {label:24s} {B:4d} {seconds:8.3f} {row['solves_per_s']:9.1f} "
                   f"{row['iterations_mean']:8.1f}", flush=True)
-    with io.atomic_open(args.out, "w") as f:
-        json.dump({"jax": jax.__version__, "cpu_count": os.cpu_count(), "repeats": args.repeats,
-                   "rows": rows}, f, indent=1)
+    io.write_text(args.out, json.dumps({"jax": jax.__version__, "cpu_count": os.cpu_count(),
+                                        "repeats": args.repeats, "rows": rows}, indent=1))
     print(f"wrote {args.out}")
 
 

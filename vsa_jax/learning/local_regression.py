@@ -103,7 +103,7 @@ import numpy as np
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from ..io import atomic_open
+from ..io import save_arrays
 
 _FORMAT_VERSION = 1
 
@@ -735,13 +735,12 @@ def _check_arrays(arrays, config, source):
 
 def save(state: LocalRegressionState, path, config: LocalRegressionConfig) -> None:
     """Write the state's arrays and the config (JSON) to one .npz file at exactly ``path``;
-    lossless. Atomic (:func:`vsa_jax.io.atomic_open`): a crash or a concurrent reader sees the
+    lossless. Atomic (``vsa_jax.io.save_arrays``): a crash or a concurrent reader sees the
     old file or the complete new one, never a partial one. The state must match ``config``."""
     arrays = {name: np.asarray(value) for name, value in state._asdict().items()}
     _check_arrays(arrays, config, "state")
     metadata = {"format_version": _FORMAT_VERSION, "config": json.loads(config.to_json())}
-    with atomic_open(path, "wb") as f:  # a file object keeps np.savez from appending ".npz"
-        np.savez(f, __metadata__=np.array(json.dumps(metadata)), **arrays)
+    save_arrays(path, __metadata__=np.array(json.dumps(metadata)), **arrays)
 
 
 def load(path) -> tuple[LocalRegressionState, LocalRegressionConfig]:
