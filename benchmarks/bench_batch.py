@@ -99,12 +99,12 @@ def main(argv=None):
         us = random_initial_controls(0, B, prob, centre=np.zeros((N, 1)), amplitude=0.1)
         singles = None
         for strategy in ("vmap", "map"):
-            run = lambda: solve_batch(prob, x0, us, prm, T, opts, strategy=strategy)  # noqa: E731
+            run = lambda: solve_batch(prob, x0, us, prm, T, options=opts, strategy=strategy)  # noqa: E731
             res = run()
             jax.block_until_ready(res.solutions)
             seconds = _best(lambda: run().solutions, args.repeats)
             if singles is None:  # every member's own solve, for the bit comparison
-                singles = np.stack([np.asarray(solve(prob, x0, us[i], prm, T, opts).u) for i in range(B)])
+                singles = np.stack([np.asarray(solve(prob, x0, us[i], prm, T, options=opts).u) for i in range(B)])
             its = np.asarray(res.solutions.iterations)
             row = {"B": B, "strategy": strategy, "devices": jax.local_device_count(), "seconds": seconds,
                    "solves_per_s": B / seconds, "iterations_mean": float(its.mean()),

@@ -65,7 +65,7 @@ def measure(problem: str, batches, repeats: int) -> dict:
     seconds, iterations = {}, {}
     for B in batches:
         us = random_initial_controls(0, B, prob, **init)
-        run = lambda: solve_batch(prob, x0, us, params, durations, options)  # noqa: E731
+        run = lambda: solve_batch(prob, x0, us, params, durations, options=options)  # noqa: E731
         res = run()  # compile and warm up
         times = []
         for _ in range(repeats):

@@ -63,7 +63,7 @@ def collect(seed=0, train_per_bar=TRAIN_PER_BAR):
     for d in BARS:
         params = bt.task_params((d,))
         true_params = dict(params, robot=bt.robots_for_phases(1, true_robot))
-        sol = solve(problem, x0, u_init, params, T, opts)
+        sol = solve(problem, x0, u_init, params, T, options=opts)
         noise = np.stack([ld.smooth_noise(rng, N, 10, (0.15, 0.1)) for _ in range(train_per_bar + TEST_PER_BAR)])
         xs, _, us, _ = ld._execute_noisy(problem, x0, sol.u, sol.x, sol.gains, jnp.asarray(noise), true_params, T)
         for i, (x, u) in enumerate(zip(xs, us)):

@@ -143,7 +143,7 @@ controls `u` (N, m), states `x` (N+1, n) (the post-impact state at a phase start
 pre-impact states `x_pre`, feedback gains `gains` (N, m, n), the cost, a `status` code and a
 per-iteration `history`."""),
     ("code", r'''
-sol = vj.solve(problem, x0, jnp.zeros((problem.num_steps, 1)), params, durations, options)
+sol = vj.solve(problem, x0, jnp.zeros((problem.num_steps, 1)), params, durations, options=options)
 print(f"status {vj.status_name(sol.status)}, J = {float(sol.cost):.4f}, iterations {int(sol.iterations)}")
 print("pre-impact state:", np.asarray(sol.x_pre[0]), " final state:", np.asarray(sol.x[-1]))
 assert np.isfinite(float(sol.cost))
@@ -240,7 +240,7 @@ the compiled program (it runs in milliseconds). Durations can also be *optimised
 import time
 
 t0 = time.perf_counter()
-sol2 = vj.solve(problem, x0, sol.u, dict(params, apex=jnp.asarray(1.5)), jnp.array([0.45, 0.7]), options)
+sol2 = vj.solve(problem, x0, sol.u, dict(params, apex=jnp.asarray(1.5)), jnp.array([0.45, 0.7]), options=options)
 print(f"new target: J = {float(sol2.cost):.4f}, final height {float(sol2.x[-1, 0]):.3f} m, "
       f"{time.perf_counter() - t0:.2f} s (no recompile)")
 '''),
@@ -328,14 +328,15 @@ omega = mp.natural_frequency(mparams["robot"][0])
 u_pump = mp.pumping_starts(steps[0], mp.FIXED_DURATIONS[0], omega, [1.0], [0.0])[0][1]
 u_init = np.concatenate([u_pump, np.zeros((steps[1] + steps[2], 2))])
 moptions = vj.ILQROptions(max_iter=40 if QUICK else 500)
-joint = vj.solve(mproblem, mx0, u_init, mparams, fixed, moptions)
+joint = vj.solve(mproblem, mx0, u_init, mparams, fixed, options=moptions)
 print(f"fixed switching times {np.cumsum(mp.FIXED_DURATIONS)} s: J = {float(joint.cost):.3f} "
       f"({vj.status_name(joint.status)}, {int(joint.iterations)} iterations), "
       f"misses {np.round(bt.miss_distance(mproblem, joint, mparams) * 100, 2)} cm")
 multi, mdur = joint, np.asarray(mp.FIXED_DURATIONS)
 if not QUICK:
-    r7 = vj.optimise_durations(mproblem, mx0, joint.u, mparams, mp.FIXED_DURATIONS, mp.DURATION_MIN,
-                               mp.DURATION_MAX, vj.TimingOptions(max_outer=12, ilqr=moptions))
+    r7 = vj.optimise_durations(mproblem, mx0, joint.u, mparams, mp.FIXED_DURATIONS,
+                               duration_min=mp.DURATION_MIN, duration_max=mp.DURATION_MAX,
+                               options=vj.TimingOptions(max_outer=12, ilqr=moptions))
     multi, mdur = r7.solution, r7.durations
     print(f"optimised: T = {np.round(r7.switching_times, 3)} s, J = {r7.cost:.3f} (thesis 37.815)")
 assert np.isfinite(float(multi.cost))
@@ -394,7 +395,7 @@ iterations."""),
     ("code", r'''
 if QUICK:
     options = vj.ILQROptions(max_iter=25, tol=1e-6)
-    plan = vj.solve(problems.joint, x0, u_guess, params, jnp.asarray(hx.DURATIONS_GUESS), options)
+    plan = vj.solve(problems.joint, x0, u_guess, params, jnp.asarray(hx.DURATIONS_GUESS), options=options)
 else:
     result = hx.optimise_joint(problems, params, quick=False)
     plan = result.solution
@@ -538,7 +539,7 @@ N = 100 if QUICK else 400
 problem, x0, params = bt.single_swing(N)
 T = jnp.array([0.806])
 options = vj.ILQROptions(max_iter=40 if QUICK else 150)
-nominal = vj.solve(problem, x0, jnp.zeros((N, 2)), params, T, options)
+nominal = vj.solve(problem, x0, jnp.zeros((N, 2)), params, T, options=options)
 true_params = dict(params, robot=bt.robots_for_phases(1, true_robot_kappa(650.0)))
 task = ld.LearningTask(problem, x0, params, true_params, T, nominal.u, gripper_errors(problem),
                        perturb=None if QUICK else jitter_targets(0.02))
@@ -572,7 +573,7 @@ is data in `params["learner"]`."""),
     ("code", r'''
 comp = ld.composite_problem(problem, ld.default_config(max_fields=16 if QUICK else 64))
 p_learned = ld.with_learners(params, (learned.learner,))
-replan = vj.solve(comp, x0, learned.solution.u, p_learned, T, options)
+replan = vj.solve(comp, x0, learned.solution.u, p_learned, T, options=options)
 x_true, x_pre_true, _, cost_true = ld.execute_on_plant(problem, replan, x0, true_params, T)
 print(f"re-planned with the learned model: plan cost {float(replan.cost):.3f}, true-plant cost "
       f"{float(cost_true):.3f}, miss {float(gripper_errors(problem)(x_true, x_pre_true, params)[-1]) * 100:.2f} cm")
@@ -621,7 +622,7 @@ print(u0.shape, "(B, N, m); member 0 is the all-zero sequence")
 import time
 
 t0 = time.perf_counter()
-res = vj.solve_batch(problem, jnp.zeros(2), u0, params, T, options)
+res = vj.solve_batch(problem, jnp.zeros(2), u0, params, T, options=options)
 jax.block_until_ready(res.solutions.cost)
 print(f"B = {B}: {time.perf_counter() - t0:.1f} s including the compile")
 costs = np.asarray(res.solutions.cost)
@@ -652,7 +653,7 @@ traced data, so any new set of targets reuses this compiled program."""),
 targets = jnp.linspace(np.pi / 2, np.pi, 4 if QUICK else 16)
 batched = {"target": targets, "wind": jnp.full(targets.shape, 0.3)}
 u_zero = np.zeros((targets.shape[0], N, 1))
-res_t = vj.solve_batch(problem, jnp.zeros(2), u_zero, batched, T, options, batch_params=True)
+res_t = vj.solve_batch(problem, jnp.zeros(2), u_zero, batched, T, options=options, batch_params=True)
 for target, xf, c in zip(np.asarray(targets), np.asarray(res_t.solutions.x[:, -1, 0]), np.asarray(res_t.solutions.cost)):
     print(f"target {target:.3f} rad -> final angle {xf:.3f} rad, J = {c:.3f}")
 '''),
@@ -678,7 +679,7 @@ devices and B is a multiple of their number; by default it uses all local device
 multi-GPU machine (or a TPU) nothing changes in the call. On one device it runs unchanged:"""),
     ("code", r'''
 devices = jax.local_devices()
-res_d = vj.solve_batch(problem, jnp.zeros(2), u0, params, T, options, devices=devices)
+res_d = vj.solve_batch(problem, jnp.zeros(2), u0, params, T, options=options, devices=devices)
 print(f"{len(devices)} device(s): best J = {float(res_d.best.cost):.4f}")
 assert np.array_equal(np.asarray(res_d.solutions.u), np.asarray(res.solutions.u))
 '''),
@@ -701,7 +702,7 @@ script = textwrap.dedent("""
                                upright, 2, 1)
     u0 = vj.random_initial_controls(seed=0, batch=8, problem=problem, amplitude=3.0)
     params = {"target": jnp.asarray(np.pi), "wind": jnp.asarray(0.3)}
-    res = vj.solve_batch(problem, jnp.zeros(2), u0, params, 4.0, vj.ILQROptions(max_iter=200))
+    res = vj.solve_batch(problem, jnp.zeros(2), u0, params, 4.0, options=vj.ILQROptions(max_iter=200))
     print(len(jax.devices()), "devices; sharding of the results:", res.solutions.u.sharding)
     print("best member", res.best_index, "J =", float(res.best.cost))
 """)
@@ -748,12 +749,12 @@ u_init = jnp.tile(jnp.array([0.0, 0.3, 0.3]), (N, 1))
 options = vj.ILQROptions(max_iter=500, tol=1e-12)      # tight: gradients are as accurate as the solve
 
 eps_true = 1e-2
-demo = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=eps_true), T, options)
+demo = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=eps_true), T, options=options)
 print("demonstration:", vj.status_name(demo.status), f"J = {float(demo.cost):.4f}")
 
 
 def mismatch(log_eps):
-    sol = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=jnp.exp(log_eps)), T, options)
+    sol = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=jnp.exp(log_eps)), T, options=options)
     return jnp.mean(jnp.sum((sol.x - demo.x) ** 2, axis=1)), sol
 
 
@@ -771,7 +772,7 @@ print(f"recovered eps = {float(jnp.exp(log_eps)):.4g} (true {eps_true:g}); statu
 '''),
     ("code", r'''
 eps_path, loss_path, _ = zip(*path)
-fitted = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=jnp.exp(log_eps)), T, options)
+fitted = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=jnp.exp(log_eps)), T, options=options)
 t = np.linspace(0.0, T, N + 1)
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
 axes[0].semilogy(eps_path, "o-", label="estimate")
@@ -803,7 +804,7 @@ u_swing = jnp.zeros((swing.num_steps, 2))
 def optimal_cost(kappa_s, T):
     robot = sparams["robot"][0]
     robot = robot._replace(maccepa=robot.maccepa._replace(kappa_s=kappa_s))
-    return vj.solve(swing, xs0, u_swing, {**sparams, "robot": (robot,)}, T, soptions).cost
+    return vj.solve(swing, xs0, u_swing, {**sparams, "robot": (robot,)}, T, options=soptions).cost
 
 
 kappa, T_swing = 771.0, 0.81

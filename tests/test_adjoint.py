@@ -13,7 +13,7 @@ from vsa_jax.experiments import brachiation_tasks as bt
 TIGHT = ILQROptions(max_iter=1000, tol=1e-14)
 # Unregularised steps are exact Newton steps on an LQ problem: a few iterations (to settle
 # the active set) reach its optimum to rounding.
-EXACT = ILQROptions(max_iter=400, tol=1e-15, beta_init=0.0)
+EXACT = ILQROptions(max_iter=400, tol=1e-15, mu_init=0.0)
 
 # --------------------------------------------------------------------------------------
 # LQ problems: every parameter enters the dynamics, costs, via costs or transitions
@@ -87,7 +87,7 @@ def test_lq_gradients_equal_the_dense_kkt_sensitivity(num_phases, steps):
     problem, x0, params, durations = _lq(num_phases, steps)
     target = jnp.array([0.5, -0.2, 0.1])
     u0 = jnp.zeros((problem.num_steps, N_U))
-    sol = solve(problem, x0, u0, params, durations, EXACT)
+    sol = solve(problem, x0, u0, params, durations, options=EXACT)
     assert int(sol.status) == Status.CONVERGED
     lower, upper = problem.lower, problem.upper
     at_lower, at_upper = np.asarray(sol.u <= lower), np.asarray(sol.u >= upper)
@@ -99,7 +99,7 @@ def test_lq_gradients_equal_the_dense_kkt_sensitivity(num_phases, steps):
     assert np.all(np.asarray(grad)[at_lower] > 0) and np.all(np.asarray(grad)[at_upper] < 0)
 
     def via_solver(x0, params, durations):
-        s = solve(problem, x0, u0, params, durations, EXACT)
+        s = solve(problem, x0, u0, params, durations, options=EXACT)
         return _loss(s.x, s.x_pre, s.u, s.cost, target)
 
     def via_dense(x0, params, durations):
@@ -116,8 +116,8 @@ def test_lq_gradients_equal_the_dense_kkt_sensitivity(num_phases, steps):
 def test_gradient_of_the_optimal_cost_is_the_envelope_partial():
     problem, x0, params, durations = _lq(3, (6, 5, 7), seed=3)
     u0 = jnp.zeros((problem.num_steps, N_U))
-    sol = solve(problem, x0, u0, params, durations, EXACT)
-    got = jax.grad(lambda p, d: solve(problem, x0, u0, p, d, EXACT).cost, argnums=(0, 1))(params, durations)
+    sol = solve(problem, x0, u0, params, durations, options=EXACT)
+    got = jax.grad(lambda p, d: solve(problem, x0, u0, p, d, options=EXACT).cost, argnums=(0, 1))(params, durations)
     partial = jax.grad(lambda p, d: rollout(problem, x0, sol.u, p, d)[2], argnums=(0, 1))(params, durations)
     for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(partial)):
         np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-9)
@@ -154,7 +154,7 @@ def test_pendulum_swing_up_with_active_bounds_matches_finite_differences():
     c = jnp.array([3.0, 0.1])
 
     def loss(p, x0, T):
-        s = solve(problem, x0, jnp.zeros((N, 1)), p, T, TIGHT)
+        s = solve(problem, x0, jnp.zeros((N, 1)), p, T, options=TIGHT)
         return jnp.sum((s.x[-1] - c) ** 2) + jnp.sum(s.u**2), s
 
     (_, sol), (g_p, g_x0, g_T) = jax.value_and_grad(lambda *a: loss(*a), argnums=(0, 1, 2), has_aux=True)(
@@ -187,7 +187,7 @@ def test_brachiation_swing_matches_finite_differences():
         return {**params, "robot": (robot,)}
 
     def loss(mass, kappa, T):
-        s = solve(problem, x0, u0, with_design(mass, kappa), T, options)
+        s = solve(problem, x0, u0, with_design(mass, kappa), T, options=options)
         return jnp.sum((s.x[-1] - c) ** 2) + jnp.sum(s.u**2) + s.cost, s
 
     m0, k0 = float(params["robot"][0].links.m[0]), float(params["robot"][0].maccepa.kappa_s)
@@ -211,7 +211,7 @@ def test_vjp_vmaps_over_a_batch_and_solve_runs_inside_jit():
 
     def cost(target):
         return solve(problem, x0, jnp.zeros((N, 1)), {"target": target, "mass": 1.0, "length": 1.0},
-                     3.0, TIGHT).cost
+                     3.0, options=TIGHT).cost
 
     targets = jnp.array([2.5, 3.0, jnp.pi])
     batched = jax.vmap(jax.grad(cost))(targets)
@@ -227,7 +227,7 @@ def test_non_converged_or_untracked_outputs_give_nan_not_a_wrong_number():
     p = {"target": jnp.pi, "mass": 1.0, "length": 1.0}
 
     def cost(target, options):
-        return solve(problem, x0, jnp.zeros((N, 1)), {**p, "target": target}, 3.0, options)
+        return solve(problem, x0, jnp.zeros((N, 1)), {**p, "target": target}, 3.0, options=options)
 
     assert int(cost(jnp.pi, ILQROptions(max_iter=3)).status) == Status.MAX_ITER
     assert np.isnan(jax.grad(lambda t: cost(t, ILQROptions(max_iter=3)).cost)(jnp.pi))

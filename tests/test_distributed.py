@@ -29,7 +29,7 @@ def batch_results(batch=BATCH, strategies=STRATEGIES):
     x0 = np.stack([np.zeros(2), *[np.array([0.1 * k, 0.0]) for k in range(1, batch)]])
     out = {"processes": jax.process_count(), "devices": len(jax.devices())}
     for strategy in strategies:
-        res = solve_batch(PROBLEM, x0, u0, {"target": jnp.asarray(np.pi)}, 2.5, OPTIONS,
+        res = solve_batch(PROBLEM, x0, u0, {"target": jnp.asarray(np.pi)}, 2.5, options=OPTIONS,
                           batch_x0=True, strategy=strategy)
         s = res.solutions
         out[strategy] = {"cost": np.asarray(s.cost), "u": np.asarray(s.u), "status": np.asarray(s.status),
@@ -114,7 +114,7 @@ def mismatched_inputs():
     """Each process passes a different batch: solve_batch must refuse, in every process."""
     u0 = np.full((2, 50, 1), float(jax.process_index()))
     try:
-        solve_batch(PROBLEM, np.zeros(2), u0, {"target": np.pi}, 2.5, OPTIONS)
+        solve_batch(PROBLEM, np.zeros(2), u0, {"target": np.pi}, 2.5, options=OPTIONS)
     except ValueError as e:
         return str(e)
     return None

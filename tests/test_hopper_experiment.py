@@ -22,7 +22,7 @@ def quick_cycle():
     u0 = jnp.broadcast_to(jnp.asarray(hx.U_GUESS), (sum(QUICK_STEPS), 4))
     # durations near the optimum of the full experiment (T1 = 0.409 s, T_f - T1 = 0.090 s)
     sol = solve(problems.joint, params["x0"], u0, params, jnp.asarray([0.409, 0.090]),
-                ILQROptions(max_iter=100, tol=1e-7))
+                options=ILQROptions(max_iter=100, tol=1e-7))
     return problems, params, sol
 
 

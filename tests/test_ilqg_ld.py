@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import vsa_jax.ilqr as ilqr
+from vsa_jax import compile_count
 from vsa_jax.experiments import brachiation_tasks as bt
 from vsa_jax.experiments import learning
 from vsa_jax.experiments.swing import swing_problem, swing_starts
@@ -76,15 +77,15 @@ def test_replanning_after_update_does_not_recompile(swing_run):
     task, res = swing_run
     comp = ld.composite_problem(task.problem, CONFIG)
     assert ld.composite_problem(task.problem, CONFIG) is comp
-    size = ilqr._solve_jit._cache_size()
+    size = compile_count()
     # A batch of the training batches' size (no new compile of the learner update either).
     n = task.problem.num_steps
     z, y = res.data["z"][:n], res.data["y"][:n]
     learner = lr.update(res.learner, z + 0.01, y, CONFIG)
     sol = ilqr.solve(comp, task.x0, res.solution.u, ld.with_learners(task.params, (learner,)),
-                     task.durations, OPTS)
+                     task.durations, options=OPTS)
     assert np.isfinite(float(sol.cost))
-    assert ilqr._solve_jit._cache_size() == size
+    assert compile_count() == size
 
 
 def test_acceleration_error_is_exact_model_difference(swing_run):

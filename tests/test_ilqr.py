@@ -7,8 +7,18 @@ import pytest
 from scipy.optimize import lsq_linear
 
 import vsa_jax
-from vsa_jax import BoundsMode, HybridProblem, ILQROptions, Phase, Status, integrators, linearize, rollout, solve
-from vsa_jax import ilqr as ilqr_mod
+from vsa_jax import (
+    BoundsMode,
+    HybridProblem,
+    ILQROptions,
+    Phase,
+    Status,
+    compile_count,
+    integrators,
+    linearize,
+    rollout,
+    solve,
+)
 
 # --------------------------------------------------------------------------------------
 # A linear-quadratic hybrid problem and its dense least-squares solution
@@ -93,8 +103,8 @@ def test_unconstrained_lq_matches_dense_solution_in_one_iteration(num_phases, st
     durations = np.array([0.8, 0.5, 0.6][:num_phases])
     problem = _lq_problem(ph, term, steps)
     u_ref, J_ref = _dense_lq(ph, term, steps, durations)
-    opts = ILQROptions(beta_init=0.0, beta_min=0.0, max_iter=5)
-    sol = solve(problem, term["x0"], np.zeros((sum(steps), N_U)), {}, durations, opts)
+    opts = ILQROptions(mu_init=0.0, mu_min=0.0, max_iter=5)
+    sol = solve(problem, term["x0"], np.zeros((sum(steps), N_U)), {}, durations, options=opts)
     assert int(sol.status) == Status.CONVERGED
     # A single Newton step of iLQR is exact on an LQ problem.
     assert abs(float(sol.history.cost[0]) - J_ref) <= 1e-8 * J_ref
@@ -119,7 +129,7 @@ def test_box_constrained_lq(mode):
     u_free, J_free = _dense_lq(ph, term, steps, durations)
     assert np.max(np.abs(u_free)) > 1.5 * bound, "test problem must have active bounds"
     sol = solve(problem, term["x0"], np.zeros((sum(steps), N_U)), {}, durations,
-                ILQROptions(bounds=mode, max_iter=200, tol=1e-12))
+                options=ILQROptions(bounds=mode, max_iter=200, tol=1e-12))
     u = np.asarray(sol.u)
     assert np.all(u <= bound + 1e-12) and np.all(u >= -bound - 1e-12)
     assert np.isfinite(float(sol.cost))
@@ -136,7 +146,7 @@ def test_box_constrained_lq(mode):
 def test_cost_history_of_constrained_lq_is_monotone():
     ph, term = _lq_data(1, seed=3)
     problem = _lq_problem(ph, term, (30,))
-    sol = solve(problem, term["x0"], np.zeros((30, N_U)), {}, 1.0, ILQROptions(max_iter=50))
+    sol = solve(problem, term["x0"], np.zeros((30, N_U)), {}, 1.0, options=ILQROptions(max_iter=50))
     c = np.asarray(sol.history.cost)[: int(sol.iterations)]
     assert np.all(np.diff(c) <= 1e-12 * np.abs(c[:-1]))
 
@@ -207,7 +217,7 @@ def test_pendulum_swing_up_converges_monotonically(parallel):
     problem = _swingup_problem()
     params = {"g_over_l": 9.81, "target": jnp.pi}
     sol = solve(problem, jnp.zeros(2), np.zeros((150, 1)), params, 3.0,
-                ILQROptions(max_iter=300, parallel_line_search=parallel))
+                options=ILQROptions(max_iter=300, parallel_line_search=parallel))
     assert int(sol.status) == Status.CONVERGED, vsa_jax.status_name(sol.status)
     c = np.asarray(sol.history.cost)[: int(sol.iterations)]
     assert np.all(np.diff(c) <= 0.0)
@@ -222,7 +232,7 @@ def test_pendulum_swing_up_converges_monotonically(parallel):
 def test_feedback_policy_reproduces_the_optimum_and_rejects_disturbance():
     problem = _swingup_problem()
     params = {"g_over_l": 9.81, "target": jnp.pi}
-    sol = solve(problem, jnp.zeros(2), np.zeros((150, 1)), params, 3.0, ILQROptions(max_iter=300))
+    sol = solve(problem, jnp.zeros(2), np.zeros((150, 1)), params, 3.0, options=ILQROptions(max_iter=300))
     u0 = vsa_jax.policy(problem, sol, sol.x[0], 0)
     np.testing.assert_allclose(u0, sol.u[0], atol=1e-12)
     x0_pert = jnp.array([0.05, 0.0])
@@ -235,8 +245,8 @@ def test_feedback_policy_reproduces_the_optimum_and_rejects_disturbance():
 def test_warm_start_from_a_solution_converges_immediately():
     problem = _swingup_problem()
     params = {"g_over_l": 9.81, "target": jnp.pi}
-    sol = solve(problem, jnp.zeros(2), np.zeros((150, 1)), params, 3.0, ILQROptions(max_iter=300))
-    again = solve(problem, jnp.zeros(2), None, params, 3.0, ILQROptions(max_iter=300, beta_init=1e-6),
+    sol = solve(problem, jnp.zeros(2), np.zeros((150, 1)), params, 3.0, options=ILQROptions(max_iter=300))
+    again = solve(problem, jnp.zeros(2), None, params, 3.0, options=ILQROptions(max_iter=300, mu_init=1e-6),
                   warm_start=sol)
     assert int(again.iterations) <= 3
     assert float(again.cost) <= float(sol.cost) * (1 + 1e-9)
@@ -249,7 +259,7 @@ def test_model_with_nan_region_gives_finite_result_and_honest_status():
 
     problem = HybridProblem((Phase(f, 50, lambda x, u, p: 1e-3 * u @ u),),
                             lambda x, p: 100.0 * (x[0] - 2.0) ** 2, 2, 1)
-    sol = solve(problem, jnp.zeros(2), np.zeros((50, 1)), {}, 1.0, ILQROptions(max_iter=60))
+    sol = solve(problem, jnp.zeros(2), np.zeros((50, 1)), {}, 1.0, options=ILQROptions(max_iter=60))
     assert np.isfinite(float(sol.cost))
     assert np.all(np.isfinite(np.asarray(sol.x))) and np.all(np.isfinite(np.asarray(sol.u)))
     assert int(sol.status) in (Status.CONVERGED, Status.MAX_ITER, Status.REGULARISATION_LIMIT)
@@ -305,8 +315,8 @@ def test_bad_inputs_name_the_argument():
 def test_new_targets_parameters_durations_do_not_recompile():
     problem = _swingup_problem(N=30)
     opts = ILQROptions(max_iter=5)
-    solve(problem, jnp.zeros(2), np.zeros((30, 1)), {"g_over_l": 9.81, "target": 3.0}, 2.0, opts)
-    before = ilqr_mod._solve_jit._cache_size()
-    solve(problem, jnp.array([0.1, 0.0]), np.ones((30, 1)), {"g_over_l": 5.0, "target": 2.0}, 2.5, opts)
-    solve(problem, jnp.zeros(2), np.zeros((30, 1)), {"g_over_l": 9.0, "target": -1.0}, 1.5, opts)
-    assert ilqr_mod._solve_jit._cache_size() == before
+    solve(problem, jnp.zeros(2), np.zeros((30, 1)), {"g_over_l": 9.81, "target": 3.0}, 2.0, options=opts)
+    before = compile_count()
+    solve(problem, jnp.array([0.1, 0.0]), np.ones((30, 1)), {"g_over_l": 5.0, "target": 2.0}, 2.5, options=opts)
+    solve(problem, jnp.zeros(2), np.zeros((30, 1)), {"g_over_l": 9.0, "target": -1.0}, 1.5, options=opts)
+    assert compile_count() == before

@@ -177,7 +177,7 @@ def test_result_named_tuples_round_trip(tmp_path):
     sol = Solution(u=rng.normal(size=(6, 2)), x=rng.normal(size=(7, 3)), x_pre=np.zeros((0, 3)),
                    gains=rng.normal(size=(6, 2, 3)), feedforward=rng.normal(size=(6, 2)),
                    cost=np.asarray(1.25), status=np.asarray(1, np.int32), iterations=np.asarray(4),
-                   beta=np.float64(1e-6), durations=np.array([0.5, 0.7]), history=history)
+                   mu=np.float64(1e-6), durations=np.array([0.5, 0.7]), history=history)
     timing = TimingResult(solution=sol, durations=np.array([0.5, 0.7]), switching_times=np.array([0.5, 1.2]),
                           cost=1.25, outer_iterations=3, converged=True,
                           history={"cost": [np.float64(2.0), np.float64(1.25)], "stopped": "tol"})

@@ -39,10 +39,10 @@ def test_batch_equals_individual_solves_and_picks_the_best(strategy):
     assert u0.shape == (4, 60, 1) and np.all(u0 == np.clip(u0, -5, 5))
     assert np.all(u0[0] == 0.0)
     params = {"target": jnp.asarray(np.pi)}
-    res = solve_batch(PROBLEM, jnp.zeros(2), u0, params, 2.0, OPTIONS, strategy=strategy)
+    res = solve_batch(PROBLEM, jnp.zeros(2), u0, params, 2.0, options=OPTIONS, strategy=strategy)
     costs = []
     for i in range(4):
-        single = solve(PROBLEM, jnp.zeros(2), u0[i], params, 2.0, OPTIONS)
+        single = solve(PROBLEM, jnp.zeros(2), u0[i], params, 2.0, options=OPTIONS)
         member = take(res.solutions, i)
         if strategy == "map":  # the single-solve program, member by member: the same bits
             np.testing.assert_array_equal(member.u, single.u)
@@ -58,7 +58,7 @@ def test_batched_targets_and_durations(strategy):
     targets = jnp.array([1.0, 2.0, 3.0])
     u0 = np.zeros((3, 60, 1))
     res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": targets}, jnp.array([[1.5], [2.0], [2.5]]),
-                      OPTIONS, batch_params=True, batch_durations=True, strategy=strategy)
+                      options=OPTIONS, batch_params=True, batch_durations=True, strategy=strategy)
     final = np.asarray(res.solutions.x[:, -1, 0])
     np.testing.assert_allclose(final, targets, atol=0.05)
 
@@ -84,7 +84,7 @@ SHARDED_SCRIPT = textwrap.dedent("""
     u0 = random_initial_controls(1, 4, PROBLEM, amplitude=2.0)
     us = []
     for strategy in ("vmap", "map"):
-        res = solve_batch(PROBLEM, jnp.zeros(2), u0, {{"target": jnp.asarray(np.pi)}}, 2.0, OPTIONS,
+        res = solve_batch(PROBLEM, jnp.zeros(2), u0, {{"target": jnp.asarray(np.pi)}}, 2.0, options=OPTIONS,
                           strategy=strategy)
         assert len(res.solutions.u.sharding.device_set) == 2
         us.append(np.asarray(res.solutions.u))
@@ -103,13 +103,13 @@ def test_sharded_over_two_cpu_devices_equals_single_device(tmp_path):
     u0 = random_initial_controls(1, 4, PROBLEM, amplitude=2.0)
     sharded = np.load(out)
     for k, strategy in enumerate(("vmap", "map")):
-        res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": jnp.asarray(np.pi)}, 2.0, OPTIONS,
+        res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": jnp.asarray(np.pi)}, 2.0, options=OPTIONS,
                           strategy=strategy)
         np.testing.assert_allclose(sharded[k], np.asarray(res.solutions.u), rtol=1e-9, atol=1e-10)
 
 
 def test_solution_and_timing_result_round_trip_bit_identical(tmp_path):
-    sol = solve(PROBLEM, jnp.zeros(2), np.zeros((60, 1)), {"target": 2.0}, 2.0, ILQROptions(max_iter=20))
+    sol = solve(PROBLEM, jnp.zeros(2), np.zeros((60, 1)), {"target": 2.0}, 2.0, options=ILQROptions(max_iter=20))
     path = io.save(tmp_path / "sol.npz", sol, {"settings": {"N": 60}})
     back, meta = io.load(path)
     assert type(back).__name__ == "Solution" and meta["settings"] == {"N": 60}

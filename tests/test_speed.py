@@ -19,7 +19,7 @@ PARAMS = {"target": jnp.asarray(np.pi)}
 
 def test_time_problem_reports_the_solve_and_the_time_to_a_reference_cost():
     options = ILQROptions(max_iter=80)
-    full = solve(PROBLEM, jnp.zeros(2), jnp.zeros((60, 1)), PARAMS, 2.0, options)
+    full = solve(PROBLEM, jnp.zeros(2), jnp.zeros((60, 1)), PARAMS, 2.0, options=options)
     history = np.asarray(full.history.cost)[: int(full.iterations)]
     reference = {"iterations": 7, "cost": float(history[3])}  # what "another solver" stopped at
     row = speed.time_problem("pendulum", PROBLEM, jnp.zeros(2), jnp.zeros((60, 1)), PARAMS, 2.0, options,

@@ -85,7 +85,7 @@ def test_duration_gradient_per_phase_matches_finite_differences():
     x0 = br.start_state(0.42, params["robot"][0])
     durations = jnp.array([0.8, 0.75, 0.8])
     u0 = jnp.zeros((sum(steps), 2)).at[:, 0].set(jnp.linspace(-1.0, 1.0, sum(steps)))
-    sol = solve(problem, x0, u0, params, durations, ILQROptions(max_iter=10))
+    sol = solve(problem, x0, u0, params, durations, options=ILQROptions(max_iter=10))
     J, _, _ = duration_derivatives(problem, sol, x0, params, durations, hessian=False)
     assert float(J) == pytest.approx(float(sol.cost), rel=1e-9)
     # Controls resting exactly on a bound sit on the kink of the policy's clip, where

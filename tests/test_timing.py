@@ -62,7 +62,7 @@ def test_duration_gradient_and_hessian_match_finite_differences():
     params = {"k": 4.0}
     x0 = jnp.array([0.2, 0.0])
     durations = jnp.array([0.6, 0.4, 0.5])
-    sol = solve(problem, x0, jnp.zeros((75, 1)), params, durations, ILQROptions(max_iter=30))
+    sol = solve(problem, x0, jnp.zeros((75, 1)), params, durations, options=ILQROptions(max_iter=30))
     J, g, H = duration_derivatives(problem, sol, x0, params, durations)
     assert float(J) == pytest.approx(float(sol.cost), rel=1e-10)
     eps = 1e-5
@@ -84,10 +84,10 @@ def test_multiphase_temporal_optimisation_lowers_the_cost_and_respects_bounds():
     params = {"k": 4.0}
     x0 = jnp.array([0.2, 0.0])
     lo, hi = np.array([0.3, 0.3, 0.3]), np.array([0.55, 1.0, 1.0])
-    res = optimise_durations(problem, x0, jnp.zeros((75, 1)), params, [0.5, 0.4, 0.5], lo, hi,
-                             TimingOptions(max_outer=15, ilqr=ILQROptions(max_iter=50)))
+    res = optimise_durations(problem, x0, jnp.zeros((75, 1)), params, [0.5, 0.4, 0.5], duration_min=lo, duration_max=hi,
+                             options=TimingOptions(max_outer=15, ilqr=ILQROptions(max_iter=50)))
     start = solve(problem, x0, jnp.zeros((75, 1)), params, jnp.array([0.5, 0.4, 0.5]),
-                  ILQROptions(max_iter=50))
+                  options=ILQROptions(max_iter=50))
     assert res.cost < float(start.cost)
     assert np.all(res.durations >= lo - 1e-12) and np.all(res.durations <= hi + 1e-12)
     assert np.all(np.diff(res.history["cost"]) <= 1e-12)
@@ -110,4 +110,4 @@ def test_bad_duration_inputs():
         optimise_durations(problem, jnp.zeros(2), jnp.zeros((75, 1)), {"k": 1.0}, [0.5, -0.5, 0.5])
     with pytest.raises(ValueError, match="duration_min > duration_max"):
         optimise_durations(problem, jnp.zeros(2), jnp.zeros((75, 1)), {"k": 1.0}, [0.5, 0.5, 0.5],
-                           [0.6, 0.1, 0.1], [0.5, 1.0, 1.0])
+                           duration_min=[0.6, 0.1, 0.1], duration_max=[0.5, 1.0, 1.0])

@@ -58,7 +58,7 @@ PROBLEM = HybridProblem((Phase(pendulum, N, running, -3.0, 3.0),), terminal, 2, 
 PARAMS = {"g": 9.81, "target": jnp.array([np.pi, 0.0])}
 X0 = jnp.zeros(2)
 U0 = jnp.zeros((N, 1))
-SOLUTION = solve(PROBLEM, X0, U0, PARAMS, 1.0, OPTS)
+SOLUTION = solve(PROBLEM, X0, U0, PARAMS, 1.0, options=OPTS)
 
 
 def _good_functions():
@@ -80,7 +80,7 @@ def _two_phase(**override):
 
 
 def _solve_two_phase(problem):
-    return solve(problem, X0, jnp.zeros((8, 1)), PARAMS, jnp.array([0.5, 0.5]), OPTS)
+    return solve(problem, X0, jnp.zeros((8, 1)), PARAMS, jnp.array([0.5, 0.5]), options=OPTS)
 
 
 def test_the_good_two_phase_problem_passes_the_checks():
@@ -177,8 +177,8 @@ def test_function_checks_run_in_every_entry_point(entry):
         "trajectory_cost": lambda: trajectory_cost(problem, jnp.zeros((N + 1, 2)), jnp.zeros((0, 2)), U0,
                                                    PARAMS, d),
         "linearize": lambda: linearize(problem, jnp.zeros((N + 1, 2)), jnp.zeros((0, 2)), U0, PARAMS, d),
-        "solve_jit": lambda: jax.jit(lambda x0: solve(problem, x0, U0, PARAMS, 1.0, OPTS).cost)(X0),
-        "solve_vmap": lambda: jax.vmap(lambda p: solve(problem, X0, U0, p, 1.0, OPTS).cost)(
+        "solve_jit": lambda: jax.jit(lambda x0: solve(problem, x0, U0, PARAMS, 1.0, options=OPTS).cost)(X0),
+        "solve_vmap": lambda: jax.vmap(lambda p: solve(problem, X0, U0, p, 1.0, options=OPTS).cost)(
             {"g": jnp.ones(2), "target": jnp.zeros((2, 2))}),
     }
     with pytest.raises(ValueError, match=r"phases\[0\]\.dynamics returned shape \(1,\), expected \(2,\)"):
@@ -318,16 +318,16 @@ BAD_ILQR_OPTIONS = [
     (dict(bounds="newton"), r"ILQROptions\.bounds must be a BoundsMode or one of 'box_qp', 'clamp'"),
     (dict(bounds=1), r"ILQROptions\.bounds must be a BoundsMode"),
     (dict(bounds=TimingMethod.NEWTON), r"ILQROptions\.bounds must be a BoundsMode"),
-    (dict(beta_init=-1.0), r"ILQROptions\.beta_init must lie in \[0, inf\]"),
-    (dict(beta_init=np.nan), r"ILQROptions\.beta_init must be a finite number"),
-    (dict(beta_init=1e12), r"ILQROptions\.beta_init .* must not exceed ILQROptions\.beta_max"),
-    (dict(beta_min=-1e-6), r"ILQROptions\.beta_min must lie in"),
-    (dict(beta_min=1e11), r"ILQROptions\.beta_min .* must not exceed ILQROptions\.beta_max"),
-    (dict(beta_max=np.inf), r"ILQROptions\.beta_max must be a finite number"),
-    (dict(beta_max=0.0), r"ILQROptions\.beta_max must lie in \(0, inf\]"),
-    (dict(beta_factor=1.0), r"ILQROptions\.beta_factor must lie in \(1, inf\]"),
-    (dict(beta_factor=0.5), r"ILQROptions\.beta_factor must lie in"),
-    (dict(beta_factor=np.inf), r"ILQROptions\.beta_factor must be a finite number"),
+    (dict(mu_init=-1.0), r"ILQROptions\.mu_init must lie in \[0, inf\]"),
+    (dict(mu_init=np.nan), r"ILQROptions\.mu_init must be a finite number"),
+    (dict(mu_init=1e12), r"ILQROptions\.mu_init .* must not exceed ILQROptions\.mu_max"),
+    (dict(mu_min=-1e-6), r"ILQROptions\.mu_min must lie in"),
+    (dict(mu_min=1e11), r"ILQROptions\.mu_min .* must not exceed ILQROptions\.mu_max"),
+    (dict(mu_max=np.inf), r"ILQROptions\.mu_max must be a finite number"),
+    (dict(mu_max=0.0), r"ILQROptions\.mu_max must lie in \(0, inf\]"),
+    (dict(mu_factor=1.0), r"ILQROptions\.mu_factor must lie in \(1, inf\]"),
+    (dict(mu_factor=0.5), r"ILQROptions\.mu_factor must lie in"),
+    (dict(mu_factor=np.inf), r"ILQROptions\.mu_factor must be a finite number"),
     (dict(alphas=()), r"ILQROptions\.alphas must be a non-empty tuple"),
     (dict(alphas=0.5), r"ILQROptions\.alphas must be a non-empty tuple"),
     (dict(alphas="1"), r"ILQROptions\.alphas must be a non-empty tuple"),
@@ -366,13 +366,13 @@ def test_ilqr_options_accept_enum_values_as_strings_and_keep_defaults():
     assert ILQROptions(bounds="box_qp") == ILQROptions()
     assert ILQROptions(bounds="clamp").bounds is BoundsMode.CLAMP
     assert ILQROptions(bounds="CLAMP").bounds is BoundsMode.CLAMP
-    opts = ILQROptions(max_iter=np.int64(7), tol=np.float64(1e-6), beta_init=0, alphas=[1, 0.5, 0.5],
+    opts = ILQROptions(max_iter=np.int64(7), tol=np.float64(1e-6), mu_init=0, alphas=[1, 0.5, 0.5],
                        parallel_line_search=np.bool_(True))
-    assert type(opts.max_iter) is int and type(opts.tol) is float and type(opts.beta_init) is float
+    assert type(opts.max_iter) is int and type(opts.tol) is float and type(opts.mu_init) is float
     assert opts.alphas == (1.0, 0.5, 0.5) and opts.parallel_line_search is True
     hash(opts)
     d = ILQROptions()
-    assert (d.max_iter, d.tol, d.bounds, d.beta_init, d.beta_min, d.beta_max, d.beta_factor) == (
+    assert (d.max_iter, d.tol, d.bounds, d.mu_init, d.mu_min, d.mu_max, d.mu_factor) == (
         100, 1e-7, BoundsMode.BOX_QP, 1.0, 1e-6, 1e10, 1.6)
     assert d.alphas == (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.01, 0.001)
     assert (d.accept_ratio, d.alpha_decrease, d.alpha_increase, d.qp_iterations) == (1e-4, 0.5, 0.01, 8)
@@ -479,7 +479,7 @@ def test_bad_solve_arguments_are_named(kw, match):
     args.update(kw)
     with pytest.raises(ValueError, match=match):
         solve(args["problem"], args["x0"], args["u_init"], args["params"], args["durations"],
-              args["options"], warm_start=args["warm_start"])
+              options=args["options"], warm_start=args["warm_start"])
 
 
 BAD_ROLLOUT_ARGS = [
@@ -505,10 +505,10 @@ def test_bad_rollout_arguments_are_named(kw, match):
 
 @jax.jit
 def _jit_status(x0, u, params, durations):
-    return solve(PROBLEM, x0, u, params, durations, OPTS).status
+    return solve(PROBLEM, x0, u, params, durations, options=OPTS).status
 
 
-_vmap_status = jax.vmap(lambda x0, u, params, durations: solve(PROBLEM, x0, u, params, durations, OPTS).status)
+_vmap_status = jax.vmap(lambda x0, u, params, durations: solve(PROBLEM, x0, u, params, durations, options=OPTS).status)
 
 
 def _batch(good, bad):
@@ -541,7 +541,7 @@ def test_traced_invalid_values_give_invalid_input(case):
 
 def test_forward_mode_through_solve_is_refused_with_a_named_error():
     with pytest.raises(ValueError, match=r"solve is differentiable in reverse mode only"):
-        jax.jacfwd(lambda x0: solve(PROBLEM, x0, U0, PARAMS, 1.0, OPTS).cost)(X0)
+        jax.jacfwd(lambda x0: solve(PROBLEM, x0, U0, PARAMS, 1.0, options=OPTS).cost)(X0)
 
 
 @pytest.mark.parametrize("kw, match", [
@@ -557,7 +557,7 @@ def test_traced_shape_and_dtype_errors_still_raise(kw, match):
     args = dict(x0=X0, u=U0, params={"g": jnp.asarray(9.81), "target": PARAMS["target"]},
                 durations=jnp.array([1.0]))
     args.update(kw)
-    fn = jax.jit(lambda x0, u, p, d: solve(PROBLEM, x0, u, p, d, OPTS).status)
+    fn = jax.jit(lambda x0, u, p, d: solve(PROBLEM, x0, u, p, d, options=OPTS).status)
     with pytest.raises(ValueError, match=match):
         fn(args["x0"], args["u"], args["params"], args["durations"])
 
@@ -697,7 +697,7 @@ LQ = HybridProblem((Phase(_lq_dynamics, N, lambda x, u, p: 0.1 * u @ u),),
                    lambda x, p: 10.0 * jnp.sum((x - jnp.array([1.0, 0.0])) ** 2), 2, 1,
                    duration_cost=_lq_duration_cost)
 LQ_TIMING = TimingOptions(method="gradient", max_outer=3, backtracks=2,
-                          ilqr=ILQROptions(max_iter=50, beta_init=0.0, beta_min=0.0))
+                          ilqr=ILQROptions(max_iter=50, mu_init=0.0, mu_min=0.0))
 
 
 def test_candidates_that_all_fail_are_not_a_local_optimum():
@@ -767,7 +767,7 @@ def _call(mode, inputs):
     x0, u, d = inputs["x0"], inputs["u"], inputs["durations"]
     params = {"g": inputs["g"], "target": inputs["target"]}
     if mode == "eager":
-        return solve(PROBLEM, x0, u, params, d, OPTS).status
+        return solve(PROBLEM, x0, u, params, d, options=OPTS).status
     if mode == "jit":
         return _jit_status(jnp.asarray(x0), jnp.asarray(u), jax.tree_util.tree_map(jnp.asarray, params),
                            jnp.asarray(d))

@@ -31,7 +31,7 @@ rollout); memory does not depend on how many iterations the solve took.
 Honest answers: the product is NaN — never a silently wrong number — when the solve did
 not converge (``Solution.status`` is not ``CONVERGED``), when the Hessian on the free
 controls is not positive definite (not a strict local minimum), or when the loss depends
-on ``gains``, ``feedforward``, ``beta`` or ``history``, which are not differentiated.
+on ``gains``, ``feedforward``, ``mu`` or ``history``, which are not differentiated.
 The initial guess u_init gets a zero cotangent: a converged solution does not depend on
 it locally.
 """
@@ -182,7 +182,7 @@ def solution_vjp(problem: HybridProblem, solution: ilqr.Solution, x0, params, du
 
     # Only a converged, strict local minimum has these gradients; a loss that looks at
     # the parts of the result that are not differentiated gets no number either.
-    untracked = [cotangent.gains, cotangent.feedforward, cotangent.beta, *cotangent.history]
+    untracked = [cotangent.gains, cotangent.feedforward, cotangent.mu, *cotangent.history]
     clean = jnp.all(jnp.array([jnp.all(t == 0) for t in untracked
                                if jnp.issubdtype(jnp.result_type(t), jnp.inexact)]))
     valid = (solution.status == ilqr.Status.CONVERGED) & bw.ok & jnp.all(jnp.isfinite(w)) & clean

@@ -139,7 +139,7 @@ def _option_enum(name: str, value, enum_cls):
     raise ArgumentTypeError(f"{name} must be a {enum_cls.__name__} or one of {allowed}, got {_describe(value)}")
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class ILQROptions:
     """Solver settings (static: a new value compiles a new program).
 
@@ -153,14 +153,14 @@ class ILQROptions:
             or when the expected reduction of a full step is below ``tol`` relative;
             in [0, 1) (0: run until ``max_iter`` or the regularisation limit).
         bounds: :class:`BoundsMode`, or its value ``"box_qp"`` / ``"clamp"``.
-        beta_init, beta_min, beta_max, beta_factor: Levenberg-Marquardt regularisation
-            beta of (2.30) and its schedule (decrease on success, increase on failure;
-            below beta_min it is set to 0; above beta_max the solver stops with
-            ``REGULARISATION_LIMIT``). All finite: beta_init, beta_min >= 0,
-            beta_max > 0 with beta_min <= beta_max and beta_init <= beta_max (a large
-            beta_max such as 1e30 practically disables the limit; inf is refused: the
-            solver could then never stop for regularisation while beta overflows to inf),
-            beta_factor > 1.
+        mu_init, mu_min, mu_max, mu_factor: Levenberg-Marquardt regularisation
+            mu of (2.30) and its schedule (decrease on success, increase on failure;
+            below mu_min it is set to 0; above mu_max the solver stops with
+            ``REGULARISATION_LIMIT``). All finite: mu_init, mu_min >= 0,
+            mu_max > 0 with mu_min <= mu_max and mu_init <= mu_max (a large
+            mu_max such as 1e30 practically disables the limit; inf is refused: the
+            solver could then never stop for regularisation while mu overflows to inf),
+            mu_factor > 1.
         alphas: step sizes tried by the line search (the forward pass), in the order
             given (largest first by convention; duplicates are harmless); a non-empty
             tuple of numbers in (0, 1] whose largest is at least ``alpha_decrease``
@@ -174,7 +174,7 @@ class ILQROptions:
         accept_ratio: minimum ratio of actual to expected cost reduction (sufficient
             decrease condition), in [0, 1).
         alpha_decrease, alpha_increase: an accepted step of at least ``alpha_decrease``
-            lowers beta; one of at most ``alpha_increase`` raises it (between:
+            lowers mu; one of at most ``alpha_increase`` raises it (between:
             unchanged). alpha_decrease in (0, 1], alpha_increase in [0, alpha_decrease).
         qp_iterations: projected-Newton iterations of the box QP, an int in [1, 1000].
         final_gains: after convergence recompute the gains at the final trajectory, so
@@ -184,10 +184,10 @@ class ILQROptions:
     max_iter: int = 100
     tol: float = 1e-7
     bounds: BoundsMode = BoundsMode.BOX_QP
-    beta_init: float = 1.0
-    beta_min: float = 1e-6
-    beta_max: float = 1e10
-    beta_factor: float = 1.6
+    mu_init: float = 1.0
+    mu_min: float = 1e-6
+    mu_max: float = 1e10
+    mu_factor: float = 1.6
     alphas: tuple = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.01, 0.001)
     parallel_line_search: bool = False
     accept_ratio: float = 1e-4
@@ -204,16 +204,16 @@ class ILQROptions:
         put("max_iter", _option_int(name + "max_iter", self.max_iter, 1, _MAX_ITER_LIMIT))
         put("tol", _option_float(name + "tol", self.tol, 0.0, 1.0, hi_open=True))
         put("bounds", _option_enum(name + "bounds", self.bounds, BoundsMode))
-        put("beta_init", _option_float(name + "beta_init", self.beta_init, 0.0))
-        put("beta_min", _option_float(name + "beta_min", self.beta_min, 0.0))
-        put("beta_max", _option_float(name + "beta_max", self.beta_max, 0.0, lo_open=True))
-        put("beta_factor", _option_float(name + "beta_factor", self.beta_factor, 1.0, lo_open=True))
-        if self.beta_min > self.beta_max:
-            raise ValueError(f"ILQROptions.beta_min ({self.beta_min:g}) must not exceed "
-                             f"ILQROptions.beta_max ({self.beta_max:g})")
-        if self.beta_init > self.beta_max:
-            raise ValueError(f"ILQROptions.beta_init ({self.beta_init:g}) must not exceed "
-                             f"ILQROptions.beta_max ({self.beta_max:g})")
+        put("mu_init", _option_float(name + "mu_init", self.mu_init, 0.0))
+        put("mu_min", _option_float(name + "mu_min", self.mu_min, 0.0))
+        put("mu_max", _option_float(name + "mu_max", self.mu_max, 0.0, lo_open=True))
+        put("mu_factor", _option_float(name + "mu_factor", self.mu_factor, 1.0, lo_open=True))
+        if self.mu_min > self.mu_max:
+            raise ValueError(f"ILQROptions.mu_min ({self.mu_min:g}) must not exceed "
+                             f"ILQROptions.mu_max ({self.mu_max:g})")
+        if self.mu_init > self.mu_max:
+            raise ValueError(f"ILQROptions.mu_init ({self.mu_init:g}) must not exceed "
+                             f"ILQROptions.mu_max ({self.mu_max:g})")
         put("parallel_line_search", _option_bool(name + "parallel_line_search", self.parallel_line_search))
         put("accept_ratio", _option_float(name + "accept_ratio", self.accept_ratio, 0.0, 1.0, hi_open=True))
         put("alpha_decrease", _option_float(name + "alpha_decrease", self.alpha_decrease, 0.0, 1.0,
@@ -248,7 +248,7 @@ class History(NamedTuple):
     """Per-iteration record, fixed size ``max_iter`` (NaN after the last iteration)."""
 
     cost: jax.Array  # cost after the iteration
-    beta: jax.Array  # regularisation used in the iteration
+    mu: jax.Array  # regularisation used in the iteration
     alpha: jax.Array  # accepted step size (NaN if rejected)
     expected: jax.Array  # expected reduction of the accepted (or best) step
     actual: jax.Array  # actual reduction
@@ -261,7 +261,7 @@ class Solution(NamedTuple):
     u: (N, m) optimal controls. x: (N+1, n) states (post-transition at phase starts).
     x_pre: (K, n) pre-transition states. gains: (N, m, n) feedback gains L. feedforward:
     (N, m) last feedforward step l. cost: J (4.9). status: :class:`Status` code.
-    iterations: iterations run. beta: final regularisation. durations: (K+1,) phase
+    iterations: iterations run. mu: final regularisation. durations: (K+1,) phase
     durations used. history: :class:`History`.
     """
 
@@ -273,7 +273,7 @@ class Solution(NamedTuple):
     cost: jax.Array
     status: jax.Array
     iterations: jax.Array
-    beta: jax.Array
+    mu: jax.Array
     durations: jax.Array
     history: History
 
@@ -626,10 +626,10 @@ class BackwardResult(NamedTuple):
     s0: jax.Array  # (n,)   value gradient at step 0
 
 
-def _control_step(H, g, G, lo, hi, l_warm, beta, bounds: BoundsMode, qp_iterations: int):
+def _control_step(H, g, G, lo, hi, l_warm, mu, bounds: BoundsMode, qp_iterations: int):
     """The per-step control update du = l + L dx for one stage."""
     m = H.shape[0]
-    H_reg = clamp_eigenvalues(H) + beta * jnp.eye(m, dtype=H.dtype)
+    H_reg = clamp_eigenvalues(H) + mu * jnp.eye(m, dtype=H.dtype)
     if bounds is BoundsMode.BOX_QP and m == 1:
         # One control: the box QP's solution is the clipped Newton step, and the control
         # is free unless it sits on a bound.
@@ -672,7 +672,7 @@ def _exact_step(H, g, G, lo, hi):
     return -H_inv @ g, -H_inv @ G, H
 
 
-def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, beta,
+def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, mu,
                   options: ILQROptions, *, exact: bool = False, box=None) -> BackwardResult:
     """Riccati recursion with box-constrained steps; the value function is
     v_k(dx) = 1/2 dx' S_k dx + dx' s_k, S_N = phi_xx, s_N = phi_x.
@@ -714,7 +714,7 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, beta,
         if exact:
             l, L, H_reg = _exact_step(H, g, G, lo, hi)
         else:
-            l, L, H_reg = _control_step(H, g, G, lo, hi, lw, beta, options.bounds, options.qp_iterations)
+            l, L, H_reg = _control_step(H, g, G, lo, hi, lw, mu, options.bounds, options.qp_iterations)
         LH = L.T @ H
         S_new = lxx + A.T @ SA + LH @ L + L.T @ G + G.T @ L
         s_new = lx + A.T @ s + LH @ l + L.T @ g + G.T @ l
@@ -816,8 +816,8 @@ class _Carry(NamedTuple):
     cost: jax.Array
     l: jax.Array
     L: jax.Array
-    beta: jax.Array
-    dbeta: jax.Array
+    mu: jax.Array
+    dmu: jax.Array
     it: jax.Array
     status: jax.Array
     pending: jax.Array  # the stop status waiting for the gains at the final trajectory
@@ -835,16 +835,16 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
     carry = _Carry(
         u=u_init, x=x, x_pre=x_pre, cost=cost,
         l=jnp.zeros((N, m), dtype), L=jnp.zeros((N, m, n), dtype),
-        beta=jnp.asarray(options.beta_init, dtype), dbeta=jnp.asarray(1.0, dtype),
+        mu=jnp.asarray(options.mu_init, dtype), dmu=jnp.asarray(1.0, dtype),
         it=jnp.asarray(0), status=status0,
         pending=jnp.asarray(Status.RUNNING), history=History(nan, nan, nan, nan, nan,
                                                              jnp.zeros((options.max_iter,), bool)),
     )
-    f = options.beta_factor
+    f = options.mu_factor
 
     def iteration(c: _Carry) -> _Carry:
         d = linearize(problem, c.x, c.x_pre, c.u, params, durations)
-        bw = backward_pass(problem, d, c.u, c.l, c.beta, options)
+        bw = backward_pass(problem, d, c.u, c.l, c.mu, options)
         l_new = jnp.where(bw.ok, bw.feedforward, c.l)
         L_new = jnp.where(bw.ok, bw.gains, c.L)
         finishing = c.pending != Status.RUNNING
@@ -866,24 +866,24 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
                                 options))
         accepted = ls.accepted & ~skip
         reduction = c.cost - ls.cost
-        # Tassa's schedule: shrink beta geometrically faster on repeated success.
-        dbeta_ok = jnp.minimum(c.dbeta / f, 1.0 / f)
-        beta_ok = c.beta * dbeta_ok
-        beta_ok = jnp.where(beta_ok < options.beta_min, 0.0, beta_ok)
-        dbeta_bad = jnp.maximum(c.dbeta * f, f)
-        beta_bad = jnp.maximum(c.beta * dbeta_bad, options.beta_min)
+        # Tassa's schedule: shrink mu geometrically faster on repeated success.
+        dmu_ok = jnp.minimum(c.dmu / f, 1.0 / f)
+        mu_ok = c.mu * dmu_ok
+        mu_ok = jnp.where(mu_ok < options.mu_min, 0.0, mu_ok)
+        dmu_bad = jnp.maximum(c.dmu * f, f)
+        mu_bad = jnp.maximum(c.mu * dmu_bad, options.mu_min)
         # Step-length rules (as in Crocoddyl): only a long accepted step shows the local
         # model is trusted enough to regularise less; a short one asks for more.
         good = stationary | (accepted & (ls.alpha >= options.alpha_decrease))
         bad = ~accepted & ~stationary | (accepted & (ls.alpha <= options.alpha_increase))
-        new_beta = jnp.where(good, beta_ok, jnp.where(bad, beta_bad, c.beta))
-        new_dbeta = jnp.where(good, dbeta_ok, jnp.where(bad, dbeta_bad, c.dbeta))
+        new_mu = jnp.where(good, mu_ok, jnp.where(bad, mu_bad, c.mu))
+        new_dmu = jnp.where(good, dmu_ok, jnp.where(bad, dmu_bad, c.dmu))
         new_cost = jnp.where(accepted, ls.cost, c.cost)
         small = reduction < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12)
         it = c.it + 1
         stop = jnp.where(
             stationary | (accepted & small), Status.CONVERGED,
-            jnp.where(~accepted & (new_beta > options.beta_max), Status.REGULARISATION_LIMIT,
+            jnp.where(~accepted & (new_mu > options.mu_max), Status.REGULARISATION_LIMIT,
                       jnp.where(it >= options.max_iter, Status.MAX_ITER, Status.RUNNING)))
         # After an accepted step the gains of this iteration belong to the previous
         # trajectory: defer the stop by one (gains-only) iteration if asked to.
@@ -895,7 +895,7 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         record = lambda arr, value: jnp.where(finishing, arr, arr.at[i].set(value))  # noqa: E731
         history = History(
             cost=record(h.cost, new_cost),
-            beta=record(h.beta, c.beta),
+            mu=record(h.mu, c.mu),
             alpha=record(h.alpha, jnp.where(accepted, ls.alpha, jnp.nan)),
             expected=record(h.expected, jnp.where(stationary, full_expected, ls.expected)),
             actual=record(h.actual, jnp.where(stationary, 0.0, reduction)),
@@ -904,13 +904,13 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         pick = lambda new, old: jnp.where(accepted, new, old)  # noqa: E731
         return _Carry(
             u=pick(ls.u, c.u), x=pick(ls.x, c.x), x_pre=pick(ls.x_pre, c.x_pre), cost=new_cost,
-            l=l_new, L=L_new, beta=jnp.where(finishing, c.beta, new_beta),
-            dbeta=jnp.where(finishing, c.dbeta, new_dbeta), it=jnp.where(finishing, c.it, it),
+            l=l_new, L=L_new, mu=jnp.where(finishing, c.mu, new_mu),
+            dmu=jnp.where(finishing, c.dmu, new_dmu), it=jnp.where(finishing, c.it, it),
             status=status, pending=pending, history=history)
 
     c = jax.lax.while_loop(lambda c: c.status == Status.RUNNING, iteration, carry)
     return Solution(u=c.u, x=c.x, x_pre=c.x_pre, gains=c.L, feedforward=c.l, cost=c.cost,
-                    status=c.status, iterations=c.it, beta=c.beta, durations=durations,
+                    status=c.status, iterations=c.it, mu=c.mu, durations=durations,
                     history=c.history)
 
 
@@ -1062,7 +1062,7 @@ def validate_inputs(problem: HybridProblem, x0, u_init, params, durations, *, u_
     return x0, clipped, durations
 
 
-def solve(problem: HybridProblem, x0, u_init, params, durations, options: ILQROptions = ILQROptions(),
+def solve(problem: HybridProblem, x0, u_init, params, durations, *, options: ILQROptions = ILQROptions(),
           warm_start: Solution | None = None) -> Solution:
     """Solve the hybrid optimal-control problem with iLQR.
 
@@ -1127,6 +1127,36 @@ def solve(problem: HybridProblem, x0, u_init, params, durations, options: ILQROp
                 "the implicit gradient at the solution; forward mode (jax.jvp, jax.jacfwd) is not "
                 "supported") from err
     return _solve_jit(problem, options, x0, u_init, params, durations)
+
+
+def lower_solve(problem: HybridProblem, x0, u_init, params, durations, *,
+                options: ILQROptions = ILQROptions()) -> jax.stages.Lowered:
+    """The program :func:`solve` runs for these arguments, lowered but not run.
+
+    ``.compile()`` gives the executable (call it with ``(x0, u_init, params, durations)``
+    to time a solve without any Python-side checks), ``.as_text()`` its HLO and
+    ``.compile().cost_analysis()`` XLA's estimates. The arguments are validated as by
+    :func:`solve`.
+    """
+    _check_problem(problem)
+    if not isinstance(options, ILQROptions):
+        raise ArgumentTypeError(f"options must be an ILQROptions, got {type(options).__name__}")
+    x0, u_init, durations = validate_inputs(problem, x0, u_init, params, durations)
+    return _solve_jit.lower(problem, options, x0, u_init, params, durations)
+
+
+def compile_count() -> int:
+    """How many solver programs this process has compiled so far (single and batched
+    solves, at the top level and inside a caller's transformation).
+
+    A program is specific to a problem structure, its options and the argument shapes;
+    new values (targets, masses, durations, initial states) reuse it. Compare the count
+    before and after a call to check that it did not recompile.
+    """
+    from . import multistart  # builds on this module
+
+    jitted = (_solve_jit, _solve_traced, *multistart._BATCH_PROGRAMS)
+    return sum(f._cache_size() for f in jitted)
 
 
 class StepIndexError(IndexError, ValueError):

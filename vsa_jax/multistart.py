@@ -111,6 +111,7 @@ _batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4))
 SMALL_BATCH = 8
 _single_like_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2, 3, 4),
                                          **xla_tuning.jit_kwargs())
+_BATCH_PROGRAMS = (_batched_solve_jit, _single_like_batched_solve_jit)  # for ilqr.compile_count
 
 
 def _batched_jit(batch: int, strategy: str):
@@ -219,8 +220,8 @@ def _check_same_inputs(*trees) -> None:
                          "different ones than process 0")
 
 
-def solve_batch(problem: HybridProblem, x0, u_init, params, durations,
-                options: ILQROptions = ILQROptions(), *, batch_x0: bool = False,
+def solve_batch(problem: HybridProblem, x0, u_init, params, durations, *,
+                options: ILQROptions = ILQROptions(), batch_x0: bool = False,
                 batch_params: bool = False, batch_durations: bool = False,
                 devices=None, strategy: str = "auto") -> BatchResult:
     """Solve a batch of problems in one compiled call.

@@ -47,7 +47,7 @@ class TimingMethod(enum.Enum):
     OPTAX = "optax"
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class TimingOptions:
     """Settings of the outer (duration) loop.
 
@@ -236,7 +236,7 @@ def _usable(cand: Solution, current_converged: bool) -> bool:
     return not current_converged and status in (Status.MAX_ITER, Status.REGULARISATION_LIMIT)
 
 
-def optimise_durations(problem: HybridProblem, x0, u_init, params, durations,
+def optimise_durations(problem: HybridProblem, x0, u_init, params, durations, *,
                        duration_min=None, duration_max=None, options: TimingOptions = TimingOptions(),
                        fixed=None, progress=None) -> TimingResult:
     """Algorithm 2: alternate iLQR and duration updates until the durations settle.
@@ -309,7 +309,7 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations,
     hist = {"durations": [], "cost": [], "grad": [], "inner_iterations": [], "inner_status": [],
             "seconds": [], "candidates": [], "stopped": "max_outer", "final_status": None}
     t0 = time.perf_counter()
-    sol = solve(problem, x0, u_init, params, durations, options.ilqr)
+    sol = solve(problem, x0, u_init, params, durations, options=options.ilqr)
     if int(sol.status) == Status.NON_FINITE:
         raise ValueError("the initial rollout (x0, u_init, params, durations) is not finite; "
                          "cannot optimise durations")
@@ -375,7 +375,7 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations,
                                                   jnp.asarray(proposal))
             if not np.all(np.isfinite(np.asarray(u_warm))):
                 u_warm = sol.u
-            cand = solve(problem, x0, u_warm, params, proposal, options.ilqr)
+            cand = solve(problem, x0, u_warm, params, proposal, options=options.ilqr)
             usable = _usable(cand, current_converged)
             usable_seen |= usable
             ok = usable and float(cand.cost) <= float(sol.cost)

@@ -160,7 +160,7 @@ def cost_and_gradient(num_steps: int, max_iter: int, tol: float):
     def optimal_cost(z, log_T, u_init, target):
         robot = robot_with(d0 * jnp.exp(z), params["robot"][0])
         p = dict(params, robot=(robot,), target=target)
-        sol = solve(problem, x0, u_init, p, jnp.exp(log_T)[None], options)
+        sol = solve(problem, x0, u_init, p, jnp.exp(log_T)[None], options=options)
         miss = jnp.linalg.norm(br.gripper_position(sol.x[-1], robot) - target[0, :2])
         return sol.cost, {"solution": sol, "miss": miss}
 

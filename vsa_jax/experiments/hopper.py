@@ -251,7 +251,7 @@ def optimise_joint(problems: CycleProblems, params, quick=False, verbose=True):
     n = sum(problems.steps)
     u0 = jnp.broadcast_to(jnp.asarray(U_GUESS), (n, 4))
     return optimise_durations(problems.joint, params["x0"], u0, params, DURATIONS_GUESS,
-                              DURATION_MIN, DURATION_MAX, _timing_options(quick),
+                              duration_min=DURATION_MIN, duration_max=DURATION_MAX, options=_timing_options(quick),
                               progress=_progress_printer("joint", verbose))
 
 
@@ -267,12 +267,13 @@ def optimise_individual(problems: CycleProblems, params, quick=False, verbose=Tr
     flight = optimise_durations(
         problems.flight, params["x0"], jnp.broadcast_to(jnp.asarray(U_GUESS), (n1, 4)), params,
         DURATIONS_GUESS[:1] if flight_time is None else (float(flight_time),),
-        DURATION_MIN[:1], DURATION_MAX[:1], opts, fixed=None if flight_time is None else (True,),
+        duration_min=DURATION_MIN[:1], duration_max=DURATION_MAX[:1], options=opts,
+        fixed=None if flight_time is None else (True,),
         progress=_progress_printer(f"{label} flight", verbose))
     x_td = hp.touchdown(flight.solution.x[-1], params["robot"])
     stance = optimise_durations(
         problems.stance, x_td, jnp.broadcast_to(jnp.asarray(U_GUESS), (n2, 4)), params,
-        DURATIONS_GUESS[1:], DURATION_MIN[1:], DURATION_MAX[1:], opts,
+        DURATIONS_GUESS[1:], duration_min=DURATION_MIN[1:], duration_max=DURATION_MAX[1:], options=opts,
         progress=_progress_printer(f"{label} stance", verbose))
     return flight, stance, x_td
 

@@ -115,7 +115,7 @@ def sequential(steps, x0, params, durations, opts: ILQROptions, starts_up, scree
         T = jnp.array([durations[j]])
         if j == 0:
             sol, starts_table = best_of(up, x_start, starts_up, pj, T, screen, "swing-up starts", show)
-            sol = solve(up, x_start, sol.u, pj, T, opts)
+            sol = solve(up, x_start, sol.u, pj, T, options=opts)
             prob = up
         else:
             sol, starts_table = best_of(swing, x_start, swing_starts(steps[j], 0, seed), pj, T, opts,
@@ -145,15 +145,16 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
                                   opts, starts_up, s["screen_iter"], seed)
     x_seq, xpre_seq, J_seq = rollout(problem, x0, jnp.asarray(u_seq), params, fixed_d)
     miss_seq = _misses(problem, x_seq, xpre_seq, params)
-    joint = solve(problem, x0, u_seq, params, fixed_d, opts)
+    joint = solve(problem, x0, u_seq, params, fixed_d, options=opts)
     miss_joint = bt.miss_distance(problem, joint, params)
 
     # R7: temporal optimisation of all three durations from the R8 joint solution.
     timing = TimingOptions(ilqr=opts, max_outer=s["max_outer"])
     bar = progress(range(s["max_outer"]), "R7 duration loop")
     it = iter(bar)
-    r7 = optimise_durations(problem, x0, joint.u, params, FIXED_DURATIONS, DURATION_MIN, DURATION_MAX,
-                            timing, progress=lambda *a: next(it, None))
+    r7 = optimise_durations(problem, x0, joint.u, params, FIXED_DURATIONS,
+                            duration_min=DURATION_MIN, duration_max=DURATION_MAX,
+                            options=timing, progress=lambda *a: next(it, None))
     if hasattr(bar, "close"):
         bar.close()
     miss7 = bt.miss_distance(problem, r7.solution, params)

@@ -344,7 +344,7 @@ def r1(settings: Settings = Settings(), robot: ol.OneLinkParams = ol.OneLinkPara
 
     prm = reaching_params(robot, fixed=(1.0, 1.0, 0.0))
     u_init = u_base.at[:, 2].set(u3)
-    sol = solve(problem, x0, u_init, prm, T, settings.ilqr)
+    sol = solve(problem, x0, u_init, prm, T, options=settings.ilqr)
     out["variable_b"] = _record(problem, sol.x, sol.u, prm, sol.cost, T,
                                 {"status": status_name(sol.status), "iterations": int(sol.iterations)})
     return out
@@ -373,7 +373,7 @@ def r2(servo: bool, settings: Settings = Settings(), robot: ol.OneLinkParams = o
         return reaching_params(robot, fixed=(0.0, 0.0, 1.0), u_fixed=(0.0, 0.0, u3))
 
     def solve_fixed(u3):
-        return solve(problem, x0, u_guess.at[:, 2].set(u3), fixed_params(u3), T, opts)
+        return solve(problem, x0, u_guess.at[:, 2].set(u3), fixed_params(u3), T, options=opts)
 
     u3, _, evals = golden_section(lambda v: float(solve_fixed(v).cost), 0.0, 1.0, settings.grid,
                                   settings.golden_iters, f"R2 {label} constant b", show)
@@ -387,7 +387,7 @@ def r2(servo: bool, settings: Settings = Settings(), robot: ol.OneLinkParams = o
         "status": status_name(sol.status), "iterations": int(sol.iterations)})}
 
     prm = reaching_params(robot)
-    sol = solve(problem, x0, u_fixed_sol, prm, T, opts)
+    sol = solve(problem, x0, u_fixed_sol, prm, T, options=opts)
     out["variable_b"] = _record(problem, sol.x, sol.u, prm, sol.cost, T,
                                 {"status": status_name(sol.status), "iterations": int(sol.iterations)})
     return out
@@ -452,7 +452,7 @@ def servo_bandwidth_check(settings: Settings, u3: float, bandwidths=(40.0, 80.0)
     for a in progress(bandwidths, "servo bandwidths", enabled=show):
         robot = ol.OneLinkParams()._replace(servo_a=a)
         prm = reaching_params(robot, fixed=(0.0, 0.0, 1.0), u_fixed=(0.0, 0.0, u3))
-        sol = solve(problem, x0, u_guess, prm, T, settings.ilqr)
+        sol = solve(problem, x0, u_guess, prm, T, options=settings.ilqr)
         rec = _record(problem, sol.x, sol.u.at[:, 2].set(u3), prm, sol.cost, T)
         out.append({"a": a, "u3": u3, "cost": rec["cost"], "settling_s": rec["settling_s"]})
     return out

@@ -23,9 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import adjoint, ilqr, xla_tuning
-from ..ilqr import ILQROptions, solve
+from ..ilqr import ILQROptions, compile_count, lower_solve, solve
 from ..models import acrobot
-from ..multistart import _batched_jit, random_initial_controls, resolve_strategy, solve_batch
+from ..multistart import random_initial_controls, resolve_strategy, solve_batch
 from . import brachiation_tasks as bt
 from . import multiphase
 from .common import comparison_table, progress, write_json
@@ -77,7 +77,7 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     x0 = jnp.asarray(x0, jnp.float64)
     u0 = jnp.asarray(u0, jnp.float64)
     t0 = time.perf_counter()
-    compiled = ilqr._solve_jit.lower(problem, options, x0, u0, params, durations).compile()
+    compiled = lower_solve(problem, x0, u0, params, durations, options=options).compile()
     compile_s = time.perf_counter() - t0
     sol = compiled(x0, u0, params, durations)
     jax.block_until_ready(sol)
@@ -89,19 +89,19 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
         reached = np.flatnonzero(np.asarray(sol.history.cost)[:iterations] <= reference["cost"])
         if reached.size:
             k = int(reached[0]) + 1
-            short = ilqr._solve_jit.lower(problem, dataclasses.replace(options, max_iter=k), x0, u0, params,
-                                          durations).compile()
+            short = lower_solve(problem, x0, u0, params, durations,
+                                options=dataclasses.replace(options, max_iter=k)).compile()
             cut = short(x0, u0, params, durations)
             to_reference.update(iterations=k, cost=float(cut.cost),
                                 solve_s=_median_time(lambda: short(x0, u0, params, durations), repeats))
 
     d = _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations)
-    bw = _backward(problem, d, sol.u, sol.feedforward, sol.beta, options)
+    bw = _backward(problem, d, sol.u, sol.feedforward, sol.mu, options)
     ls = _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost, params, durations, options)
     jax.block_until_ready((d, bw, ls))
     reps = 20
     lin_ms = 1e3 * _median_time(lambda: _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations), reps)
-    bw_ms = 1e3 * _median_time(lambda: _backward(problem, d, sol.u, sol.feedforward, sol.beta, options), reps)
+    bw_ms = 1e3 * _median_time(lambda: _backward(problem, d, sol.u, sol.feedforward, sol.mu, options), reps)
     fw_ms = 1e3 * _median_time(lambda: _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost,
                                                     params, durations, options), reps)
     # One reverse-mode gradient of a trajectory loss after the solve (the implicit VJP of
@@ -121,11 +121,11 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     batch = []
     for B in batch_sizes:
         us = random_initial_controls(seed, B, problem, centre=np.asarray(u0), amplitude=batch_amplitude)
-        res = solve_batch(problem, x0, us, params, durations, batch_options)  # compile, warm up
-        before_b = _batched_jit(B, strategy)._cache_size()
-        t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, batch_options).solutions,
+        res = solve_batch(problem, x0, us, params, durations, options=batch_options)  # compile, warm up
+        before_b = compile_count()
+        t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, options=batch_options).solutions,
                          1 if B >= 32 else max(1, min(3, repeats)))
-        assert _batched_jit(B, strategy)._cache_size() == before_b
+        assert compile_count() == before_b
         member_iterations = int(np.sum(np.asarray(res.solutions.iterations)))
         batch.append({"B": B, "strategy": strategy, "devices": jax.local_device_count(),
                       "solves_per_s": B / t, "seconds": t, "max_iter": batch_options.max_iter,
@@ -155,10 +155,10 @@ def _reference_cell(ref) -> str:
 
 def _no_recompile_check(problem, x0, u0, params, new_params, durations, options) -> bool:
     """True if solving with new (traced) targets/parameters compiled anything new."""
-    solve(problem, x0, u0, params, durations, options)
-    before = ilqr._solve_jit._cache_size()
-    solve(problem, x0, u0, new_params, durations, options)
-    return ilqr._solve_jit._cache_size() != before
+    solve(problem, x0, u0, params, durations, options=options)
+    before = compile_count()
+    solve(problem, x0, u0, new_params, durations, options=options)
+    return compile_count() != before
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -93,7 +93,7 @@ def best_of(problem, x0, starts, params, durations, options: ILQROptions, desc: 
     Returns (best Solution, list of {"start", "cost", "iterations", "status"})."""
     best, table = None, []
     for name, u in progress(starts, desc, enabled=show):
-        sol = solve(problem, x0, u, params, durations, options)
+        sol = solve(problem, x0, u, params, durations, options=options)
         c = float(sol.cost)
         table.append({"start": name, "cost": c, "iterations": int(sol.iterations),
                       "status": int(sol.status)})
@@ -118,7 +118,8 @@ c_derivatives.__doc__ = """(J, dJ/dc, d2J/dc2) of the closed-loop policy cost w.
 
 def optimise_at(problem, x0, u_init, params, T0, timing: TimingOptions):
     """Temporal optimisation of a one-phase swing from u_init; returns the TimingResult."""
-    return optimise_durations(problem, x0, u_init, params, [T0], T_BOUNDS[0], T_BOUNDS[1], timing)
+    return optimise_durations(problem, x0, u_init, params, [T0], duration_min=T_BOUNDS[0],
+                              duration_max=T_BOUNDS[1], options=timing)
 
 
 def optimise_pretension(problem, x0, params, u_inits, T0, timing: TimingOptions, c_grid,

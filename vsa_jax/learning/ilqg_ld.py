@@ -297,7 +297,7 @@ def analytic_solve(problem: HybridProblem, config: lr.LocalRegressionConfig, x0,
     composite problem and empty learners: the same compiled program as the iLQG-LD plans, so
     the analytic problem's solver never needs compiling (saves one solver compile per problem)."""
     return solve(composite_problem(problem, config), jnp.asarray(x0), u_init,
-                 with_learners(params, empty_learners(problem, config)), durations, options)
+                 with_learners(params, empty_learners(problem, config)), durations, options=options)
 
 
 def oracle_solution(task: LearningTask, options: ILQROptions,
@@ -307,7 +307,7 @@ def oracle_solution(task: LearningTask, options: ILQROptions,
     if config is not None:
         return analytic_solve(task.problem, config, task.x0, task.u_init, task.true_params, task.durations,
                               options)
-    return solve(task.problem, task.x0, task.u_init, task.true_params, task.durations, options)
+    return solve(task.problem, task.x0, task.u_init, task.true_params, task.durations, options=options)
 
 
 def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDOptions = ILQGLDOptions(),
@@ -346,7 +346,7 @@ def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDO
 
     # Before learning: the current model's plan (analytic if the learners are empty) on the true plant.
     t0 = time.perf_counter()
-    plan = solve(comp, x0, task.u_init, with_learners(task.params, learners), durations, options.ilqr)
+    plan = solve(comp, x0, task.u_init, with_learners(task.params, learners), durations, options=options.ilqr)
     x, x_pre, u, cost = _execute(problem, x0, plan.u, plan.x, plan.gains, task.true_params, durations)
     before = _episode_record(task, x, x_pre, cost, test, learners, config)
     before.update(plan_cost=float(plan.cost), iterations=int(plan.iterations), status=int(plan.status),
@@ -363,7 +363,7 @@ def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDO
         for _ in bar(range(options.pretrain_targets), "pre-training", options.pretrain_targets):
             p_model = task.perturb(task.params, rng)
             p_true = dict(task.true_params, **{k: v for k, v in p_model.items() if k != "robot"})
-            sol = solve(comp, x0, plan.u, with_learners(p_model, learners), durations, options.ilqr)
+            sol = solve(comp, x0, plan.u, with_learners(p_model, learners), durations, options=options.ilqr)
             noise = np.stack([smooth_noise(rng, problem.num_steps, options.noise_knots, options.noise_scale)
                               for _ in range(options.pretrain_sequences)])
             xs, _, us, _ = _execute_noisy(problem, x0, sol.u, sol.x, sol.gains, jnp.asarray(noise),
@@ -383,7 +383,7 @@ def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDO
     episodes, converged, to_target = [], False, None
     for ep in bar(range(1, options.max_episodes + 1), "iLQG-LD episodes", options.max_episodes):
         t0 = time.perf_counter()
-        plan = solve(comp, x0, plan.u, with_learners(task.params, learners), durations, options.ilqr)
+        plan = solve(comp, x0, plan.u, with_learners(task.params, learners), durations, options=options.ilqr)
         x, x_pre, u, cost = _execute(problem, x0, plan.u, plan.x, plan.gains, task.true_params, durations)
         executed.append((np.asarray(x), np.asarray(u)))
         z, y, ph = _samples(problem, x, u, task.params, task.true_params)
