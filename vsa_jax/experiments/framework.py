@@ -1,0 +1,432 @@
+"""The experiment framework: what an experiment returns and the one runner that saves it.
+
+An experiment is its science plus a declaration::
+
+    EXPERIMENT = Experiment(name="swing", description="R3, R4, R6: ...", thesis=THESIS,
+                            settings=settings, compute=compute, run_time="about 6 min")
+
+    def run(out_dir, quick=False, seed=0):
+        return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
+
+``settings(quick, seed)`` returns the settings dict (written to the JSON); ``compute(settings,
+progress)`` does the science and returns an :class:`ExperimentResult`: the JSON summary,
+the rows that compare our numbers with the thesis', the solutions behind the numbers (each
+able to replay itself), further arrays, and the figures. :func:`run` does everything else
+the same way for every experiment: the output directory, progress display (compiles
+included), the JSON file, one ``io.save`` file of solutions and arrays, the figures and the
+printed table.
+
+Every file is written atomically (through :mod:`vsa_jax.io` and
+:func:`vsa_jax.plotting.save_figure`), so an interrupted run leaves complete files only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import io
+from .common import comparison_table, write_json
+
+# --------------------------------------------------------------------------------------
+# What an experiment returns
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Quantity:
+    """One reproduced number next to the thesis' value.
+
+    label: what it is (``"R3 swing time T"``). ours: our value (a number, or text).
+    thesis: the thesis' value (a number or text, None where the thesis reports none).
+    unit: its unit (``"s"``, ``"m"``, ``"N m"``; ``""`` when dimensionless).
+    """
+
+    label: str
+    ours: Any
+    thesis: Any = None
+    unit: str = ""
+
+    def as_dict(self) -> dict:
+        return {"quantity": self.label, "unit": self.unit, "ours": self.ours, "thesis": self.thesis}
+
+
+@dataclasses.dataclass(frozen=True)
+class SavedSolution:
+    """A solution saved so that it replays, as saved, to the cost the JSON reports.
+
+    task: ``"module:function"`` of the task builder that makes the problem (it returns a
+    :class:`vsa_jax.tasks.Task`, or a tuple whose first element is the problem), with the
+    JSON-serialisable ``task_kwargs``. x0, u, durations, params: exactly what was applied:
+    ``rollout(problem, x0, u, params, durations)`` gives ``cost``. x: the states (saved for
+    plotting and for checking the replay).
+    """
+
+    task: str
+    task_kwargs: Mapping[str, Any]
+    x0: Any
+    u: Any
+    params: Any
+    durations: Any
+    cost: float
+    x: Any = None
+
+    def problem(self):
+        return build_task(self.task, self.task_kwargs)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentResult:
+    """What ``compute`` returns.
+
+    summary: the JSON body (the public keys of the experiment's result file).
+    comparison: the :class:`Quantity` rows printed and written under ``"comparison"``.
+    solutions: name -> :class:`SavedSolution`, saved in ``NAME_solutions.npz``.
+    arrays: further named arrays (or pytrees) for the same file.
+    figures: file name (``"swing_variable.png"``) -> a function drawing it to a path.
+    """
+
+    summary: Mapping[str, Any]
+    comparison: tuple[Quantity, ...] = ()
+    solutions: Mapping[str, SavedSolution] = dataclasses.field(default_factory=dict)
+    arrays: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    figures: Mapping[str, Callable[[Path], Any]] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """An experiment's declaration (see the module docstring).
+
+    name: the CLI name and the stem of its files. description: one line for ``--help``.
+    thesis: the thesis' values, the one source the comparison rows take them from; written
+    under ``"thesis"``. settings: ``(quick, seed) -> dict``. compute: ``(settings,
+    progress) -> ExperimentResult``. run_time: how long a full and a quick run take on
+    two CPU cores, for ``--help``.
+    """
+
+    name: str
+    description: str
+    settings: Callable[[bool, int], dict]
+    compute: Callable[[dict, Progress], ExperimentResult]
+    thesis: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    run_time: str = ""
+
+
+# --------------------------------------------------------------------------------------
+# Progress: one status line on stderr, with elapsed and compile time
+# --------------------------------------------------------------------------------------
+
+
+class _CompileClock:
+    """Seconds XLA spent compiling in this process (JAX's monitoring events)."""
+
+    seconds = 0.0
+    _installed = False
+
+    @classmethod
+    def install(cls) -> None:
+        if cls._installed:
+            return
+        import jax
+
+        def listener(event: str, duration: float, **_kw) -> None:
+            if event.endswith("backend_compile_duration"):
+                cls.seconds += duration
+
+        jax.monitoring.register_event_duration_secs_listener(listener)
+        cls._installed = True
+
+
+class _CompileWatch(logging.Handler):
+    """Turns JAX's compile log (``jax_log_compiles``) into "compiling NAME" on the status
+    line; every other JAX log record goes on to the handlers it would have reached."""
+
+    def __init__(self, progress: Progress):
+        super().__init__()
+        self.progress = progress
+
+    def emit(self, record: logging.LogRecord) -> None:
+        msg = record.getMessage()
+        if msg.startswith("Compiling "):
+            self.progress._compiling = msg.split(" ")[1]
+        elif msg.startswith("Finished XLA compilation"):
+            self.progress._compiling = None
+        elif msg.startswith("Finished ") or "with global shapes and types" in msg:
+            pass  # tracing and lowering timings of the same compile
+        else:
+            for handler in logging.getLogger().handlers or [logging.lastResort]:
+                if handler is not None and record.levelno >= handler.level:
+                    handler.handle(record)
+
+
+class Progress:
+    """Progress of a long run on one status line of stderr.
+
+    ``stage(desc)`` (a context manager) names what runs; ``bar(iterable, desc)`` counts
+    through a loop; ``callback(desc)`` gives a function that counts the calls of an
+    iterative routine (``optimise_durations(progress=...)``); ``write(text)`` prints a line
+    without garbling the status line. On a terminal the status line is redrawn twice a
+    second with the elapsed time, the compile time so far and, while XLA compiles,
+    ``compiling NAME`` (the first call of each solver program compiles it); elsewhere one
+    line is printed as each outer stage ends. ``enabled=False`` prints nothing.
+    """
+
+    def __init__(self, enabled: bool = True, stream=None):
+        self.enabled = enabled
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._stack: list[_Stage] = []
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread = None
+        self._compiling = None
+        self._watch = None
+        _CompileClock.install()
+
+    def __enter__(self) -> Progress:
+        if self.tty:
+            import jax
+
+            self._watch = (_CompileWatch(self), logging.getLogger("jax").propagate, jax.config.jax_log_compiles)
+            logger = logging.getLogger("jax")
+            logger.addHandler(self._watch[0])
+            logger.propagate = False
+            jax.config.update("jax_log_compiles", True)
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._tick, daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
+        if self._watch is not None:
+            import jax
+
+            handler, propagate, log_compiles = self._watch
+            logger = logging.getLogger("jax")
+            logger.removeHandler(handler)
+            logger.propagate = propagate
+            jax.config.update("jax_log_compiles", log_compiles)
+            self._watch = None
+        with self._lock:
+            self._clear()
+
+    # -- the status line -------------------------------------------------------------
+    def _line(self) -> str:
+        if not self._stack:
+            return ""
+        first = self._stack[0]
+        text = " > ".join(st.label() for st in self._stack)
+        text += f": {time.perf_counter() - first.t0:.0f} s (compile {_CompileClock.seconds - first.c0:.0f} s)"
+        if self._compiling:
+            text += f", compiling {self._compiling} ..."
+        return text
+
+    def _draw(self) -> None:
+        if self.tty:
+            width = 160
+            self.stream.write("\r\x1b[K" + self._line()[:width])
+            self.stream.flush()
+
+    def _clear(self) -> None:
+        if self.tty:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+
+    def _tick(self) -> None:
+        while not self._stop.wait(0.5):
+            with self._lock:
+                self._draw()
+
+    # -- the protocol the experiments use --------------------------------------------
+    def write(self, text: str) -> None:
+        """Print a line (to stdout) without garbling the status line."""
+        with self._lock:
+            self._clear()
+            print(text, flush=True)
+            self._draw()
+
+    def stage(self, desc: str, total: int | None = None) -> _Stage:
+        """Context manager: ``with progress.stage("R3 multi-start"): ...``."""
+        return _Stage(self, desc, total)
+
+    def bar(self, iterable: Iterable, desc: str, total: int | None = None):
+        """Iterate, counting ``desc i/total`` on the status line."""
+        if total is None and hasattr(iterable, "__len__"):
+            total = len(iterable)
+        with _Stage(self, desc, total) as st:
+            for item in iterable:
+                yield item
+                st.advance()
+
+    def callback(self, desc: str, total: int | None = None) -> Callable[..., None]:
+        """A function for an iterative routine's ``progress=`` argument: each call counts
+        one step under ``desc`` in the stage that is running when it is first called."""
+        stage = None
+
+        def advance(*_args, **_kwargs) -> None:
+            nonlocal stage
+            with self._lock:
+                if stage is None or stage not in self._stack:
+                    stage = _Stage(self, desc, total, quiet=True)
+                    stage.__enter__()
+                stage.advance()
+
+        return advance
+
+
+class _Stage:
+    def __init__(self, progress: Progress, desc: str, total: int | None, quiet: bool = False):
+        self.p, self.desc, self.total, self.quiet = progress, desc, total, quiet
+        self.count = None if total is None else 0
+        self.t0 = self.c0 = 0.0
+
+    def label(self) -> str:
+        if self.count is None:
+            return self.desc
+        return f"{self.desc} {self.count}/{self.total}" if self.total else f"{self.desc} {self.count}"
+
+    def __enter__(self) -> _Stage:
+        self.t0, self.c0 = time.perf_counter(), _CompileClock.seconds
+        with self.p._lock:
+            self.p._stack.append(self)
+            self.p._draw()
+        return self
+
+    def advance(self) -> None:
+        with self.p._lock:
+            self.count = (self.count or 0) + 1
+            self.p._draw()
+
+    def __exit__(self, *exc) -> None:
+        p = self.p
+        with p._lock:
+            if self in p._stack:
+                del p._stack[p._stack.index(self):]  # and the quiet counters opened inside it
+            if p.enabled and exc[0] is None and not self.quiet:
+                p._clear()
+                elapsed, compiled = time.perf_counter() - self.t0, _CompileClock.seconds - self.c0
+                print(f"{'  ' * len(p._stack)}{self.desc}: {elapsed:.1f} s (compile {compiled:.1f} s)",
+                      file=p.stream, flush=True)
+            p._draw()
+
+
+# --------------------------------------------------------------------------------------
+# Tasks, saving and replay
+# --------------------------------------------------------------------------------------
+
+
+def build_task(task: str, kwargs: Mapping[str, Any]):
+    """The problem of a saved solution: ``module:function(**kwargs)`` (or its first element)."""
+    module, _, function = task.partition(":")
+    built = getattr(importlib.import_module(module), function)(**dict(kwargs))
+    return getattr(built, "problem", None) or built[0]
+
+
+def _solutions_file(out_dir: Path, name: str) -> Path:
+    return Path(out_dir) / f"{name}_solutions.npz"
+
+
+def save_result(out_dir: Path, name: str, result: ExperimentResult) -> Path:
+    """One ``io.save`` file with every saved solution and array of ``result``."""
+    solutions = {k: {"x0": np.asarray(s.x0), "u": np.asarray(s.u), "params": _numpy_tree(s.params),
+                     "durations": np.atleast_1d(np.asarray(s.durations, np.float64)),
+                     **({} if s.x is None else {"x": np.asarray(s.x)})}
+                 for k, s in result.solutions.items()}
+    tasks = {k: {"task": s.task, "task_kwargs": dict(s.task_kwargs), "cost": float(s.cost)}
+             for k, s in result.solutions.items()}
+    arrays = {k: _numpy_tree(v) for k, v in result.arrays.items()}
+    return io.save(_solutions_file(out_dir, name), {"solutions": solutions, "arrays": arrays},
+                   metadata={"experiment": name, "tasks": tasks})
+
+
+def _numpy_tree(tree):
+    import jax
+
+    return jax.tree_util.tree_map(lambda a: np.asarray(a) if hasattr(a, "shape") or np.isscalar(a) else a,
+                                  tree)
+
+
+def load_result(out_dir, name: str) -> tuple[dict, dict]:
+    """(contents, metadata) of ``NAME_solutions.npz``: ``contents["solutions"][key]`` has
+    x0, u, params, durations (and x); ``metadata["tasks"][key]`` the task and its cost."""
+    return io.load(_solutions_file(Path(out_dir), name))
+
+
+def replay(out_dir, name: str) -> dict[str, tuple[float, float]]:
+    """Re-run every saved solution of experiment ``name`` open loop, as saved.
+
+    Returns key -> (replayed cost, reported cost): the saved controls through
+    ``rollout(problem, x0, u, params, durations)`` of the problem rebuilt from the task
+    layer, next to the cost the experiment's JSON reports for it.
+    """
+    import jax.numpy as jnp
+
+    from ..ilqr import rollout
+
+    contents, meta = load_result(out_dir, name)
+    reported = json.loads((Path(out_dir) / f"{name}.json").read_text())["solutions"]
+    out = {}
+    for key, sol in contents["solutions"].items():
+        task = meta["tasks"][key]
+        problem = build_task(task["task"], task["task_kwargs"])
+        _, _, cost = rollout(problem, jnp.asarray(sol["x0"]), jnp.asarray(sol["u"]), sol["params"],
+                             jnp.asarray(sol["durations"]))
+        out[key] = (float(cost), float(reported[key]["cost"]))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# The runner
+# --------------------------------------------------------------------------------------
+
+
+def run(experiment: Experiment, out_dir, *, quick: bool = False, seed: int = 0,
+        show_progress: bool = True) -> dict:
+    """Run ``experiment`` and write its files to ``out_dir``; returns the JSON data.
+
+    Files: ``NAME.json`` (the summary, ``"settings"`` with the wall and compile time,
+    ``"thesis"``, ``"comparison"`` rows and ``"solutions"``: key -> {"cost", "task"}),
+    ``NAME_solutions.npz`` (:func:`save_result`, read with :func:`load_result`) and the
+    figures (PNG). The comparison table is printed.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    settings = dict(experiment.settings(quick, seed))
+    t0 = time.perf_counter()
+    _CompileClock.install()
+    c0 = _CompileClock.seconds
+    with Progress(enabled=show_progress) as progress:
+        with progress.stage(experiment.name):
+            result = experiment.compute(settings, progress)
+        with progress.stage("saving results and figures"):
+            data = {**result.summary,
+                    "settings": {**settings, "quick": quick,
+                                 "wall_time_s": time.perf_counter() - t0,
+                                 "compile_time_s": _CompileClock.seconds - c0},
+                    "thesis": dict(experiment.thesis),
+                    "comparison": [q.as_dict() for q in result.comparison],
+                    "solutions": {k: {"cost": float(s.cost), "task": s.task}
+                                  for k, s in result.solutions.items()}}
+            save_result(out_dir, experiment.name, result)
+            for fname, draw in result.figures.items():
+                draw(out_dir / fname)
+            data["figures"] = sorted(result.figures)
+            write_json(out_dir, experiment.name, data)
+    rows = [(f"{q.label} ({q.unit})" if q.unit else q.label, q.ours, q.thesis) for q in result.comparison]
+    if rows:
+        print(comparison_table(rows))
+    return data
