@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import envelope
 from .ilqr import (
     ILQROptions,
     Solution,
@@ -141,30 +142,18 @@ class TimingResult(NamedTuple):
     history: dict
 
 
-def policy_cost(problem: HybridProblem, beta, solution: Solution, x0, params, durations):
-    """J(beta): cost of running the feedback policy of ``solution`` with dt_j / beta_j.
+def _time_scaled(time_scale, params, durations):
+    return params, durations / time_scale
+
+
+def policy_cost(problem: HybridProblem, time_scale, solution: Solution, x0, params, durations):
+    """J(beta): cost of running the feedback policy of ``solution`` with dt_j / beta_j,
+    where beta = ``time_scale`` (K+1,).
 
     The policy is time-indexed by step k, so scaling dt stretches it in time, which is
     exactly the thesis' reparametrisation (4.26).
     """
-    scaled = durations / beta
-    _, _, _, cost = closed_loop_rollout(problem, x0, solution.u, solution.x, solution.gains,
-                                        params, scaled)
-    return cost
-
-
-def _value_grad(problem, solution, x0, params, durations):
-    f = lambda b: policy_cost(problem, b, solution, x0, params, durations)  # noqa: E731
-    return jax.value_and_grad(f)(jnp.ones_like(durations))
-
-
-def _hessian(problem, solution, x0, params, durations):
-    f = lambda b: policy_cost(problem, b, solution, x0, params, durations)  # noqa: E731
-    return jax.hessian(f)(jnp.ones_like(durations))
-
-
-_value_grad_jit = jax.jit(_value_grad, static_argnums=0)
-_hessian_jit = jax.jit(_hessian, static_argnums=0)
+    return envelope.policy_cost(problem, solution, x0, *_time_scaled(time_scale, params, durations))
 
 
 def duration_derivatives(problem: HybridProblem, solution: Solution, x0, params, durations,
@@ -183,9 +172,8 @@ def duration_derivatives(problem: HybridProblem, solution: Solution, x0, params,
     if durations.shape != (problem.num_phases,):
         raise ValueError(f"durations must have shape ({problem.num_phases},), one per phase, "
                          f"got {durations.shape}")
-    args = (problem, solution, x0, params, durations)
-    J, g = _value_grad_jit(*args)
-    return J, g, (_hessian_jit(*args) if hessian else None)
+    return envelope.envelope_derivatives(problem, solution, x0, params, durations, vary=_time_scaled,
+                                         theta=jnp.ones_like(durations), hessian=hessian)
 
 
 def _positive_definite(H):
