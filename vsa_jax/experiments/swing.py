@@ -36,7 +36,6 @@ Method and assumptions
 
 from __future__ import annotations
 
-import functools
 import time
 from pathlib import Path
 
@@ -47,10 +46,10 @@ import numpy as np
 from .. import io
 from ..ilqr import ILQROptions, Solution, closed_loop_rollout, solve
 from ..models import brachiation as br
-from ..multistart import smooth_noise
 from ..plotting import brachiation as plots
+from ..tasks import brachiation as bt
+from ..tasks.brachiation import swing_problem, swing_starts  # noqa: F401  (re-exported)
 from ..timing import TimingOptions, optimise_durations
-from . import brachiation_tasks as bt
 from .common import comparison_table, progress, write_json
 
 NAME = "swing"
@@ -63,27 +62,6 @@ T_BOUNDS = (0.3, 2.0)
 # --------------------------------------------------------------------------------------
 # Helpers shared with reach_range.py and multiphase.py
 # --------------------------------------------------------------------------------------
-
-
-@functools.cache
-def swing_problem(num_steps: int, hold_u2: bool = False):
-    """The single-swing problem, built once per structure: the solver compiles per problem
-    object, and targets, T, x0 and c are traced, so every experiment shares this one."""
-    return bt.single_swing(num_steps, hold_u2=hold_u2)[0]
-
-
-def swing_starts(num_steps: int, num_random: int, seed: int) -> list[tuple[str, np.ndarray]]:
-    """Initial command sequences for a swing: zeros, a u1 ramp, smooth random ones."""
-    rng = np.random.default_rng(seed)
-    zeros = np.zeros((num_steps, 2))
-    ramp = zeros.copy()
-    ramp[:, 0] = np.linspace(-np.pi / 2, np.pi / 2, num_steps)
-    starts = [("zeros", zeros), ("ramp_u1", ramp)]
-    for i in range(num_random):
-        u = smooth_noise(rng, num_steps, 8, (0.5, 0.3))
-        u[:, 1] = np.abs(u[:, 1])
-        starts.append((f"random_{i}", u))
-    return starts
 
 
 def best_of(problem, x0, starts, params, durations, options: ILQROptions, desc: str = "starts",
