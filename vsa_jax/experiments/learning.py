@@ -196,8 +196,7 @@ def sequential_learned(phase_problems, phase_runs, x0, params, true_params, dura
             sol, starts_table = r.solution, [{"start": "individually learned plan (same start)"}]
         else:
             starts = [("individually learned plan", r.solution.u)] + swing_starts(prob.num_steps, 0, seed)
-            sol, starts_table = best_of(ld.composite_problem(prob, config), x_start, starts, learned, Tj, opts,
-                                        show=False)
+            sol, starts_table = best_of(ld.composite_problem(prob, config), x_start, starts, learned, Tj, opts)
         x, x_pre, _, cost = ld.execute_on_plant(prob, sol, x_start, tj, Tj)
         miss = float(np.asarray(gripper_errors(prob)(x, x_pre, pj))[-1])
         table.append({"phase": j, "start_state": np.asarray(x_start), "true_cost": float(cost),

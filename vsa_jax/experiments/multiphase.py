@@ -38,7 +38,6 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -46,10 +45,10 @@ from .. import io
 from ..ilqr import ILQROptions, rollout, solve
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
+from ..tasks.brachiation import best_of, natural_frequency, phase_params, pumping_starts, swing_starts  # noqa: F401
 from ..timing import TimingOptions, optimise_durations
 from . import brachiation_tasks as bt
 from .common import comparison_table, progress, write_json
-from .swing import best_of, swing_starts
 
 NAME = "multiphase"
 FIXED_DURATIONS = (5.2, 0.7, 0.8)
@@ -59,31 +58,6 @@ THESIS = {"optimised": {"T": [5.259, 6.033, 6.835], "durations": [5.259, 0.774, 
                         "cost": 37.815},
           "fixed_times": {"joint": {"cost": 50.228, "miss_m": "all < 0.01"},
                           "sequential": {"cost": 101.053, "miss_m_final": 0.0697}}}
-
-
-def natural_frequency(robot: br.BrachiationParams) -> float:
-    """Lowest oscillation frequency (rad/s) of the passive robot hanging still (x = 0)."""
-    A = jax.jacfwd(lambda x: br.dynamics(x, jnp.zeros(2), robot))(jnp.zeros(8))
-    ev = np.linalg.eigvals(np.asarray(A))
-    return float(np.min(np.abs(ev.imag[np.abs(ev.imag) > 1e-6])))
-
-
-def pumping_starts(num_steps: int, T: float, omega: float, amplitudes, phases):
-    """u1 = A sin(omega t + phi), u2 = 0, for every (A, phi): list of (name, (N, 2))."""
-    t = np.arange(num_steps) * T / num_steps
-    out = []
-    for a in amplitudes:
-        for phi in phases:
-            u = np.zeros((num_steps, 2))
-            u[:, 0] = np.clip(a * np.sin(omega * t + phi), -np.pi / 2, np.pi / 2)
-            out.append((f"pump_A{a:.2f}_phi{phi:.2f}", u))
-    return out
-
-
-def phase_params(params: dict, j: int) -> dict:
-    """The parameters of phase j of the multi-phase task as a one-phase task."""
-    return {"robot": (params["robot"][j],), "target": params["target"][j:j + 1],
-            "u2": params["u2"], "w_T": params["w_T"][j:j + 1], "w_q2": params["w_q2"]}
 
 
 def _settings(quick: bool, seed: int) -> dict:
@@ -114,12 +88,11 @@ def sequential(steps, x0, params, durations, opts: ILQROptions, starts_up, scree
         pj = phase_params(params, j)
         T = jnp.array([durations[j]])
         if j == 0:
-            sol, starts_table = best_of(up, x_start, starts_up, pj, T, screen, "swing-up starts", show)
+            sol, starts_table = best_of(up, x_start, starts_up, pj, T, screen, "swing-up starts")
             sol = solve(up, x_start, sol.u, pj, T, options=opts)
             prob = up
         else:
-            sol, starts_table = best_of(swing, x_start, swing_starts(steps[j], 0, seed), pj, T, opts,
-                                        show=False)
+            sol, starts_table = best_of(swing, x_start, swing_starts(steps[j], 0, seed), pj, T, opts)
             prob = swing
         miss = float(bt.miss_distance(prob, sol, pj)[-1])
         table.append({"phase": j, "cost": float(sol.cost), "miss_m": miss, "starts": starts_table})

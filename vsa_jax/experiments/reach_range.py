@@ -111,7 +111,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         T = s["T_init"] if prev is None else prev["T"]
         res, miss = None, np.inf
         for tr in tries:
-            sol0, _ = best_of(problem, x0, tr, p, jnp.array([T]), opts, show=False)
+            sol0, _ = best_of(problem, x0, tr, p, jnp.array([T]), opts)
             cand = optimise_at(problem, x0, sol0.u, p, T, timing)
             cand_miss = float(bt.miss_distance(problem, cand.solution, p)[-1])
             if cand_miss < miss:
@@ -129,8 +129,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         grid = s["c_grid"] if prev is None else [prev["u2"]]
         inits = [u for _, u in starts[:2]] if prev is None else [prev["u"]]
         T = s["T_init"] if prev is None else prev["T"]
-        best, _ = optimise_pretension(problem_c, x0, p, inits, T, timing, grid, s["newton_steps"],
-                                      show=False)
+        best, _ = optimise_pretension(problem_c, x0, p, inits, T, timing, grid, s["newton_steps"])
         p = dict(p, u2=jnp.asarray(best["c"]))
         sol = best["result"].solution
         miss = float(bt.miss_distance(problem_c, sol, p)[-1])

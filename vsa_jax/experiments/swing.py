@@ -39,112 +39,33 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import io
-from ..ilqr import ILQROptions, Solution, closed_loop_rollout, solve
-from ..models import brachiation as br
+from ..ilqr import ILQROptions
 from ..plotting import brachiation as plots
 from ..tasks import brachiation as bt
-from ..tasks.brachiation import swing_problem, swing_starts  # noqa: F401  (re-exported)
-from ..timing import TimingOptions, optimise_durations
+from ..tasks.brachiation import (  # noqa: F401  (re-exported)
+    T_BOUNDS,
+    best_of,
+    optimise_at,
+    optimise_pretension,
+    swing_problem,
+    swing_starts,
+)
+from ..timing import TimingOptions
 from .common import comparison_table, progress, write_json
 
 NAME = "swing"
 THESIS = {"variable": {"T": 0.806, "cost": 2.979},
           "fixed_stiffness": {"T": 0.723, "cost": 9.528},
           "sweep": "larger tension, stiffness and cost away from the optimal T"}
-T_BOUNDS = (0.3, 2.0)
 
 
 # --------------------------------------------------------------------------------------
 # Helpers shared with reach_range.py and multiphase.py
 # --------------------------------------------------------------------------------------
-
-
-def best_of(problem, x0, starts, params, durations, options: ILQROptions, desc: str = "starts",
-            show: bool = True):
-    """Solve from every (name, u_init) and keep the lowest finite cost.
-
-    Returns (best Solution, list of {"start", "cost", "iterations", "status"})."""
-    best, table = None, []
-    for name, u in progress(starts, desc, enabled=show):
-        sol = solve(problem, x0, u, params, durations, options=options)
-        c = float(sol.cost)
-        table.append({"start": name, "cost": c, "iterations": int(sol.iterations),
-                      "status": int(sol.status)})
-        if np.isfinite(c) and (best is None or c < float(best.cost)):
-            best = sol
-    return best, table
-
-
-def _c_derivatives(problem, sol: Solution, x0, params, durations):
-    def f(c):
-        _, _, _, cost = closed_loop_rollout(problem, x0, sol.u, sol.x, sol.gains,
-                                            dict(params, u2=c), durations)
-        return cost
-
-    c = params["u2"]
-    return f(c), jax.grad(f)(c), jax.grad(jax.grad(f))(c)
-
-
-c_derivatives = jax.jit(_c_derivatives, static_argnums=0)
-c_derivatives.__doc__ = """(J, dJ/dc, d2J/dc2) of the closed-loop policy cost w.r.t. params["u2"]."""
-
-
-def optimise_at(problem, x0, u_init, params, T0, timing: TimingOptions):
-    """Temporal optimisation of a one-phase swing from u_init; returns the TimingResult."""
-    return optimise_durations(problem, x0, u_init, params, [T0], duration_min=T_BOUNDS[0],
-                              duration_max=T_BOUNDS[1], options=timing)
-
-
-def optimise_pretension(problem, x0, params, u_inits, T0, timing: TimingOptions, c_grid,
-                        newton_steps: int = 3, show: bool = True):
-    """Jointly optimise (u1, T, c) of a hold_u2 swing (see the module docstring).
-
-    u_inits: command sequences tried at the first grid point (later points warm start
-    from the previous point's solution as well). Returns (best dict, grid table).
-    """
-    grid, prev = [], None
-    for c in progress(list(c_grid), "pretension grid", enabled=show):
-        p = dict(params, u2=jnp.asarray(c, jnp.float64))
-        cands = list(u_inits) if prev is None else [prev.solution.u] + list(u_inits)
-        T_start = T0 if prev is None else float(prev.durations[0])
-        sol0, _ = best_of(problem, x0, [(str(i), u) for i, u in enumerate(cands)], p,
-                          jnp.array([T_start]), timing.ilqr, show=False)
-        res = optimise_at(problem, x0, sol0.u, p, T_start, timing)
-        grid.append({"c": float(c), "T": float(res.durations[0]), "cost": res.cost, "result": res})
-        prev = res
-    # Backward pass: each point warm started from its right neighbour as well (a forward
-    # warm start alone can leave the low-c end in a poor local minimum).
-    for i in range(len(grid) - 2, -1, -1):
-        right = grid[i + 1]["result"]
-        p = dict(params, u2=jnp.asarray(grid[i]["c"], jnp.float64))
-        res = optimise_at(problem, x0, right.solution.u, p, float(right.durations[0]), timing)
-        if res.cost < grid[i]["cost"]:
-            grid[i] = {"c": grid[i]["c"], "T": float(res.durations[0]), "cost": res.cost, "result": res}
-    i = int(np.argmin([g["cost"] for g in grid]))
-    best = dict(grid[i])
-    # The bracket around the best grid point (the command bounds at the grid's ends).
-    lo = grid[i - 1]["c"] if i > 0 else float(br.U_MIN[1])
-    hi = grid[i + 1]["c"] if i + 1 < len(grid) else float(br.U_MAX[1])
-    for _ in range(newton_steps):
-        res = best["result"]
-        p = dict(params, u2=jnp.asarray(best["c"], jnp.float64))
-        _, g, h = (float(a) for a in c_derivatives(problem, res.solution, jnp.asarray(x0), p,
-                                                   jnp.asarray(res.durations)))
-        step = -g / h if h > 0 else -np.sign(g) * 0.25 * (hi - lo)
-        c_new = float(np.clip(best["c"] + step, lo, hi))
-        if abs(c_new - best["c"]) < 1e-4:
-            break
-        cand = optimise_at(problem, x0, res.solution.u, dict(params, u2=jnp.asarray(c_new)),
-                           float(res.durations[0]), timing)
-        if not cand.cost < best["cost"]:
-            break
-        best = {"c": c_new, "T": float(cand.durations[0]), "cost": cand.cost, "result": cand}
-    return best, [{k: v for k, v in g.items() if k != "result"} for g in grid]
 
 
 def peak_profiles(x, robot) -> dict:
@@ -203,7 +124,7 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     sweep, sweep_sols = [], []
     for T in progress(s["sweep_T"], "R6 sweep"):
         sol, _ = best_of(problem, x0, [("R3 optimum", r3.solution.u), ("best start", sol0.u)],
-                         params, jnp.array([T]), opts, show=False)
+                         params, jnp.array([T]), opts)
         sweep.append({"T": float(T), "cost": float(sol.cost),
                       "miss_m": float(bt.miss_distance(problem, sol, params)[-1]),
                       **peak_profiles(sol.x, robot)})

@@ -19,12 +19,16 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..envelope import envelope_derivatives
+from ..ilqr import ILQROptions, solve
 from ..models import brachiation as br
 from ..multistart import smooth_noise
 from ..problem import HybridProblem, Phase
+from ..timing import TimingOptions, optimise_durations
 
 Q_T = jnp.diag(jnp.array([1e4, 1e4, 10.0, 10.0]))
 R1 = jnp.diag(jnp.array([1e-4, 1e-4]))
@@ -32,6 +36,8 @@ R2 = 0.01
 Q2_LIMIT = np.deg2rad(100.0)
 
 SWING_D_L, SWING_D_R = 0.42, 0.46
+#: Bounds (s) of the single swing's duration in temporal optimisation.
+T_BOUNDS = (0.3, 2.0)
 MULTI_BARS = (0.40, 0.42, 0.46)
 
 
@@ -159,3 +165,120 @@ def swing_starts(num_steps: int, num_random: int, seed: int) -> list[tuple[str, 
         u[:, 1] = np.abs(u[:, 1])
         starts.append((f"random_{i}", u))
     return starts
+
+
+def natural_frequency(robot: br.BrachiationParams) -> float:
+    """Lowest oscillation frequency (rad/s) of the passive robot hanging still (x = 0)."""
+    A = jax.jacfwd(lambda x: br.dynamics(x, jnp.zeros(2), robot))(jnp.zeros(8))
+    ev = np.linalg.eigvals(np.asarray(A))
+    return float(np.min(np.abs(ev.imag[np.abs(ev.imag) > 1e-6])))
+
+
+def pumping_starts(num_steps: int, T: float, omega: float, amplitudes, phases):
+    """u1 = A sin(omega t + phi), u2 = 0, for every (A, phi): list of (name, (N, 2))."""
+    t = np.arange(num_steps) * T / num_steps
+    out = []
+    for a in amplitudes:
+        for phi in phases:
+            u = np.zeros((num_steps, 2))
+            u[:, 0] = np.clip(a * np.sin(omega * t + phi), -np.pi / 2, np.pi / 2)
+            out.append((f"pump_A{a:.2f}_phi{phi:.2f}", u))
+    return out
+
+
+def phase_params(params: dict, j: int) -> dict:
+    """The parameters of phase j of the multi-phase task as a one-phase task."""
+    return {"robot": (params["robot"][j],), "target": params["target"][j:j + 1],
+            "u2": params["u2"], "w_T": params["w_T"][j:j + 1], "w_q2": params["w_q2"]}
+
+
+# Solving the swing: multi-starts, temporal optimisation, the constant pre-tension (R4)
+
+
+def _counted(items, progress, desc: str):
+    return items if progress is None else progress.bar(items, desc)
+
+
+def best_of(problem, x0, starts, params, durations, options: ILQROptions, desc: str = "starts",
+            progress=None):
+    """Solve from every (name, u_init) and keep the lowest finite cost.
+
+    The starts are solved one after another by :func:`vsa_jax.solve`, which runs the one
+    compiled program every other solve of this problem uses (a batched solve would compile
+    a program per batch size, more than the few starts of a swing save). ``progress``: a
+    :class:`vsa_jax.experiments.framework.Progress` (or None). Returns (best Solution, list
+    of {"start", "cost", "iterations", "status"})."""
+    best, table = None, []
+    for name, u in _counted(starts, progress, desc):
+        sol = solve(problem, x0, u, params, durations, options=options)
+        c = float(sol.cost)
+        table.append({"start": name, "cost": c, "iterations": int(sol.iterations),
+                      "status": int(sol.status)})
+        if np.isfinite(c) and (best is None or c < float(best.cost)):
+            best = sol
+    return best, table
+
+
+def _with_pretension(c, params, durations):
+    return dict(params, u2=c), durations
+
+
+def optimise_at(problem, x0, u_init, params, T0, timing: TimingOptions):
+    """Temporal optimisation of a one-phase swing from u_init; returns the TimingResult."""
+    return optimise_durations(problem, x0, u_init, params, [T0], duration_min=T_BOUNDS[0],
+                              duration_max=T_BOUNDS[1], options=timing)
+
+
+def optimise_pretension(problem, x0, params, u_inits, T0, timing: TimingOptions, c_grid,
+                        newton_steps: int = 3, progress=None):
+    """Jointly optimise (u1, T, c) of a hold_u2 swing (R4).
+
+    J*(c) = min over (u1, T) is a 1-D function on [0, pi/2] with possibly several local
+    minima: a coarse grid brackets the best c (each point: temporal optimisation warm
+    started from its left neighbour and ``u_inits``, then again from its right neighbour,
+    keeping the better), then safeguarded Newton steps refine it with dJ*/dc from the
+    envelope theorem (:mod:`vsa_jax.envelope`: the policy cost's derivative in params["u2"]),
+    clamped to the bracket and accepted only if the re-optimised cost decreases.
+
+    u_inits: command sequences tried at the first grid point (later points warm start
+    from the previous point's solution as well). Returns (best dict, grid table).
+    """
+    grid, prev = [], None
+    for c in _counted(list(c_grid), progress, "pretension grid"):
+        p = dict(params, u2=jnp.asarray(c, jnp.float64))
+        cands = list(u_inits) if prev is None else [prev.solution.u] + list(u_inits)
+        T_start = T0 if prev is None else float(prev.durations[0])
+        sol0, _ = best_of(problem, x0, [(str(i), u) for i, u in enumerate(cands)], p,
+                          jnp.array([T_start]), timing.ilqr)
+        res = optimise_at(problem, x0, sol0.u, p, T_start, timing)
+        grid.append({"c": float(c), "T": float(res.durations[0]), "cost": res.cost, "result": res})
+        prev = res
+    # Backward pass: each point warm started from its right neighbour as well (a forward
+    # warm start alone can leave the low-c end in a poor local minimum).
+    for i in range(len(grid) - 2, -1, -1):
+        right = grid[i + 1]["result"]
+        p = dict(params, u2=jnp.asarray(grid[i]["c"], jnp.float64))
+        res = optimise_at(problem, x0, right.solution.u, p, float(right.durations[0]), timing)
+        if res.cost < grid[i]["cost"]:
+            grid[i] = {"c": grid[i]["c"], "T": float(res.durations[0]), "cost": res.cost, "result": res}
+    i = int(np.argmin([g["cost"] for g in grid]))
+    best = dict(grid[i])
+    # The bracket around the best grid point (the command bounds at the grid's ends).
+    lo = grid[i - 1]["c"] if i > 0 else float(br.U_MIN[1])
+    hi = grid[i + 1]["c"] if i + 1 < len(grid) else float(br.U_MAX[1])
+    for _ in range(newton_steps):
+        res = best["result"]
+        p = dict(params, u2=jnp.asarray(best["c"], jnp.float64))
+        _, g, h = (float(a) for a in envelope_derivatives(
+            problem, res.solution, jnp.asarray(x0), p, jnp.asarray(res.durations), vary=_with_pretension,
+            theta=p["u2"]))
+        step = -g / h if h > 0 else -np.sign(g) * 0.25 * (hi - lo)
+        c_new = float(np.clip(best["c"] + step, lo, hi))
+        if abs(c_new - best["c"]) < 1e-4:
+            break
+        cand = optimise_at(problem, x0, res.solution.u, dict(params, u2=jnp.asarray(c_new)),
+                           float(res.durations[0]), timing)
+        if not cand.cost < best["cost"]:
+            break
+        best = {"c": c_new, "T": float(cand.durations[0]), "cost": cand.cost, "result": cand}
+    return best, [{k: v for k, v in g.items() if k != "result"} for g in grid]
