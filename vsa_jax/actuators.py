@@ -33,6 +33,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 
 class MaccepaParams(NamedTuple):
@@ -146,9 +147,9 @@ class RbfDampingParams(NamedTuple):
     (b_min = 0, b_max = 0.06) at the centres.
     """
 
-    centres: jnp.ndarray = jnp.linspace(0.0, 1.0, 6)
-    widths: jnp.ndarray = jnp.full((6,), 0.15)
-    weights: jnp.ndarray = 0.06 * jnp.linspace(0.0, 1.0, 6)
+    centres: jnp.ndarray = np.linspace(0.0, 1.0, 6)
+    widths: jnp.ndarray = np.full((6,), 0.15)
+    weights: jnp.ndarray = 0.06 * np.linspace(0.0, 1.0, 6)
 
 
 AnyDampingParams = DampingParams | RbfDampingParams

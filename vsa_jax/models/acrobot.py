@@ -16,13 +16,14 @@ Assumptions: none beyond the definition above (friction d = 0).
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from ..integrators import SemiImplicitEuler
 from ..problem import HybridProblem, Phase
 from . import brachiation as br
 
-X0 = jnp.array([0.5, -1.0, 0.0, 0.0])
-TIP_TARGET = jnp.array([-0.46, 0.0])
+X0 = np.array([0.5, -1.0, 0.0, 0.0])
+TIP_TARGET = np.array([-0.46, 0.0])
 DT = 1e-3
 NUM_STEPS = 800
 TORQUE_LIMIT = 5.0

@@ -45,12 +45,13 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from vsa_jax import actuators
 from vsa_jax.actuators import MaccepaParams
 
-U_MIN = jnp.array([-jnp.pi / 2, 0.0])
-U_MAX = jnp.array([jnp.pi / 2, jnp.pi / 2])
+U_MIN = np.array([-np.pi / 2, 0.0])
+U_MAX = np.array([np.pi / 2, np.pi / 2])
 
 
 class LinkParams(NamedTuple):
@@ -65,11 +66,11 @@ class LinkParams(NamedTuple):
         d: viscous friction of joint i (N m s/rad): d[0] gripper pivot, d[1] elbow.
     """
 
-    m: jnp.ndarray = jnp.array([1.390, 0.527])
-    I: jnp.ndarray = jnp.array([0.0297, 0.0104])
-    l: jnp.ndarray = jnp.array([0.46, 0.46])
-    lc: jnp.ndarray = jnp.array([0.362, 0.233])
-    d: jnp.ndarray = jnp.array([0.03, 0.035])
+    m: jnp.ndarray = np.array([1.390, 0.527])
+    I: jnp.ndarray = np.array([0.0297, 0.0104])
+    l: jnp.ndarray = np.array([0.46, 0.46])
+    lc: jnp.ndarray = np.array([0.362, 0.233])
+    d: jnp.ndarray = np.array([0.03, 0.035])
 
 
 class BrachiationParams(NamedTuple):
@@ -84,7 +85,7 @@ class BrachiationParams(NamedTuple):
 
     links: LinkParams = LinkParams()
     maccepa: MaccepaParams = MaccepaParams(kappa_s=771.0, B=0.03, C=0.125, r_d=0.01)
-    servo_a: jnp.ndarray = jnp.array([20.0, 25.0])
+    servo_a: jnp.ndarray = np.array([20.0, 25.0])
     g: float = 9.81
 
 
@@ -228,10 +229,13 @@ def swap_links(p: BrachiationParams) -> BrachiationParams:
     )
 
 
-_GAMMA = jnp.zeros((8, 8))
-_GAMMA = _GAMMA.at[0, 0:2].set(jnp.array([1.0, 1.0])).at[1, 1].set(-1.0)
-_GAMMA = _GAMMA.at[4, 4].set(-1.0).at[5, 5].set(1.0).at[6, 6].set(-1.0).at[7, 7].set(1.0)
-_GAMMA_OFFSET = jnp.zeros(8).at[0].set(-jnp.pi)
+# NumPy constants: importing the model starts no JAX backend.
+_GAMMA = np.zeros((8, 8))
+_GAMMA[0, 0:2] = 1.0
+_GAMMA[1, 1] = -1.0
+_GAMMA[4:, 4:] = np.diag([-1.0, 1.0, -1.0, 1.0])
+_GAMMA_OFFSET = np.zeros(8)
+_GAMMA_OFFSET[0] = -np.pi
 
 
 def handhold_transition(x, p: BrachiationParams | None = None):
