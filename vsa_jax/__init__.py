@@ -23,6 +23,7 @@ from . import (  # noqa: E402
     io,  # noqa: E402
     xla_tuning,
 )
+from .envelope import envelope_derivatives  # noqa: E402
 from .ilqr import (  # noqa: E402
     BoundsMode,
     ILQROptions,
@@ -43,6 +44,7 @@ from .ilqr import (  # noqa: E402
     trajectory_cost,
 )
 from .integrators import RK4, Euler, SemiImplicitEuler, euler, rk4  # noqa: E402
+from .joining import join_solutions, time_grid  # noqa: E402
 from .multistart import BatchResult, random_initial_controls, solve_batch  # noqa: E402
 from .orbit import PeriodicGains, periodic_gains, saltation_matrix  # noqa: E402
 from .problem import ArgumentTypeError, HybridProblem, Phase, ProblemFunctionError, single_phase_problem  # noqa: E402
@@ -55,3 +57,14 @@ from .timing import (  # noqa: E402
     optimise_durations,
     policy_cost,
 )
+
+__all__ = [
+    "ArgumentTypeError", "BatchResult", "BoundsMode", "Euler", "HybridProblem", "ILQROptions",
+    "PeriodicGains", "Phase", "ProblemFunctionError", "RK4", "STOP_REASONS", "SemiImplicitEuler",
+    "Solution", "Status", "StepIndexError", "TimingMethod", "TimingOptions", "TimingResult",
+    "__version__", "backward_pass", "check_problem_functions", "closed_loop_rollout", "compile_count",
+    "duration_derivatives", "envelope_derivatives", "euler", "integrators", "io", "join_solutions",
+    "line_search", "linearize", "lower_solve", "optimise_durations", "periodic_gains", "policy",
+    "policy_cost", "random_initial_controls", "rk4", "rollout", "saltation_matrix", "single_phase_problem",
+    "solve", "solve_batch", "status_name", "time_grid", "trajectory_cost", "xla_tuning",
+]
