@@ -790,3 +790,13 @@ def test_random_bad_inputs_never_converge_and_are_named(case):
             _call(mode, inputs)
     else:
         assert int(_call(mode, inputs)) == Status.INVALID_INPUT
+
+
+@pytest.mark.parametrize("u_init", ["abc", [[["a"]]], np.zeros((2, N, 1), complex), None,
+                                    np.zeros((2, N, 1), bool)],
+                         ids=["string", "nested-strings", "complex", "none", "bool"])
+def test_solve_batch_names_a_non_real_u_init(u_init):
+    from vsa_jax import solve_batch
+
+    with pytest.raises(ArgumentTypeError, match="u_init"):
+        solve_batch(PROBLEM, X0, u_init, PARAMS, 1.0, options=OPTS)

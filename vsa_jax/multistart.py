@@ -48,8 +48,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import xla_tuning
-from .ilqr import ILQROptions, Solution, Status, _solve, validate_inputs
-from .problem import HybridProblem
+from .ilqr import ILQROptions, Solution, Status, _real_array, _solve, validate_inputs
+from .problem import ArgumentTypeError, HybridProblem
 
 try:  # jax >= 0.6
     from jax import shard_map as _shard_map
@@ -256,7 +256,9 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations, *,
     if not devices:
         raise ValueError("devices must name at least one device")
     strategy = resolve_strategy(strategy, devices)
-    u_init = jnp.asarray(u_init, jnp.float64)
+    if u_init is None:
+        raise ArgumentTypeError("u_init must be a (B, N, m) array of initial control sequences, got None")
+    u_init = _real_array(u_init, "u_init")[0]  # refuses strings, complex numbers, bools
     if u_init.ndim != 3:
         raise ValueError(f"u_init must have shape (B, N, m), got {u_init.shape}")
     B = u_init.shape[0]
