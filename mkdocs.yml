@@ -12,6 +12,7 @@ validation:
 
 nav:
   - Home: index.md
+  - Finding your way around: architecture.md
   - Concepts: concepts.md
   - Models: models.md
   - Experiments: experiments.md
