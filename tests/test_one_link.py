@@ -1,14 +1,16 @@
-"""Tests for vsa_jax.models.one_link (thesis ch. 3)."""
-
+"""Tests for vsa_jax.models.one_link and the reaching task vsa_jax.tasks.one_link (thesis ch. 3)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from finite_differences import central_jacobian
 
+from vsa_jax import ILQROptions, rollout, solve
 from vsa_jax import actuators as act
 from vsa_jax.integrators import rk4
 from vsa_jax.models import one_link as ol
+from vsa_jax.tasks import one_link as tasks
 
 P = ol.OneLinkParams()
 
@@ -97,3 +99,56 @@ def test_undamped_joint_conserves_energy_and_damping_dissipates():
     e_damped = run(u.at[2].set(1.0))
     assert np.all(np.diff(np.asarray(e_damped)) <= 1e-15)
     assert e_damped[-1] < 0.5 * energy(x0)
+
+
+# --------------------------------------------------------------------------------------
+# The reaching task (vsa_jax.tasks.one_link)
+# --------------------------------------------------------------------------------------
+
+
+def test_coupled_scheme_is_critically_damped_where_not_clipped():
+    """Scheme (i): xi = 1 wherever 0 < u3 < 1, b = b_max where the command saturates."""
+    N = 200
+    task = tasks.reaching_task(N)
+    prm = tasks.r1_params("fixed_xi")
+    u = tasks.held_controls(N, tasks.U1_FIXED, tasks.U2_FIXED, 0.0)
+    x, _, _ = rollout(task.problem, task.x0, u, prm, task.durations)
+    ue, b, _, xi = (np.asarray(a) for a in tasks.actuator_profiles(x, u, prm))
+    inside = (ue[:, 2] > 1e-9) & (ue[:, 2] < 1 - 1e-9)
+    saturated = ue[:, 2] >= 1 - 1e-9
+    assert inside.sum() > N // 2 and saturated.any()  # both regimes occur on this motion
+    np.testing.assert_allclose(xi[inside], 1.0, rtol=1e-10)
+    np.testing.assert_allclose(b[saturated], 0.06, rtol=1e-12)
+    assert np.all(xi[saturated] < 1.0)
+
+
+def test_held_commands_replace_the_decisions_and_problem_is_built_once():
+    prm = tasks.r1_params("variable_b")
+    ue = tasks.applied_controls(jnp.zeros(2), jnp.array([0.9, 0.1, 0.4]), prm)
+    np.testing.assert_allclose(ue, [tasks.U1_FIXED, tasks.U2_FIXED, 0.4])
+    ue = tasks.applied_controls(jnp.zeros(6), jnp.array([0.9, 0.1, 0.4]), tasks.r2_params(u3=0.25))
+    np.testing.assert_allclose(ue, [0.9, 0.1, 0.25])
+    assert tasks.reaching_problem(50, False) is tasks.reaching_problem(50, False)
+    assert tasks.reaching_task(50, True).problem is tasks.reaching_problem(num_steps=50, servo=True)
+    assert tasks.reaching_task(50, integrator="rk4").problem.integrator is rk4
+    with pytest.raises(ValueError, match="scheme"):
+        tasks.r1_params("fixed")
+
+
+def test_fully_held_scheme_solves_to_the_rollout_of_its_commands():
+    """With every command held nothing is left to optimise: the solver returns the rollout
+    of the held commands with zero feedback gains (the open-loop policy)."""
+    N = 200  # the quick experiment's problem and options: one compiled solver for both
+    task = tasks.reaching_task(N)
+    for scheme in ("fixed_xi", "fixed_b"):
+        prm = tasks.r1_params(scheme, u3=0.4)
+        u = tasks.held_controls(N, tasks.U1_FIXED, tasks.U2_FIXED, 0.4 * (scheme == "fixed_b"))
+        sol = solve(task.problem, task.x0, u, prm, task.durations, options=ILQROptions(max_iter=40, tol=1e-7))
+        x, _, cost = rollout(task.problem, task.x0, u, prm, task.durations)
+        np.testing.assert_array_equal(sol.u, u)
+        np.testing.assert_allclose(sol.x, x, rtol=1e-14, atol=1e-15)
+        assert float(sol.cost) == pytest.approx(float(cost), rel=1e-14)
+        np.testing.assert_array_equal(sol.gains, 0.0)
+    # the two schemes' costs differ (the held u3 = 0.4 is not the coupled command)
+    assert float(sol.cost) != pytest.approx(float(rollout(task.problem, task.x0, u, tasks.r1_params("fixed_xi"),
+                                                          task.durations)[2]), rel=1e-3)

@@ -269,6 +269,16 @@ def _not_result_file(path, reason) -> ValueError:
     return ValueError(f"{path}: not a vsa_jax result file ({reason})")
 
 
+def load_metadata(path) -> dict:
+    """The metadata ``save`` stored in ``path``, without decoding the object (e.g. to
+    import the modules that register the types it holds before :func:`load`)."""
+    with np.load(Path(path), allow_pickle=False) as data:
+        if _HEADER not in data.files:
+            raise _not_result_file(path, "an .npz archive without the vsa_jax header")
+        header = json.loads(bytes(data[_HEADER]).decode())
+    return dict(header.get("metadata", {}))
+
+
 def load(path):
     """Read what ``save`` wrote: returns (obj, metadata); arrays come back as numpy.
 

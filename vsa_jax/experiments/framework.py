@@ -363,7 +363,11 @@ def _numpy_tree(tree):
 def load_result(out_dir, name: str) -> tuple[dict, dict]:
     """(contents, metadata) of ``NAME_solutions.npz``: ``contents["solutions"][key]`` has
     x0, u, params, durations (and x); ``metadata["tasks"][key]`` the task and its cost."""
-    return io.load(_solutions_file(Path(out_dir), name))
+    path = _solutions_file(Path(out_dir), name)
+    # The task modules register the parameter types the file holds (robot parameters).
+    for task in io.load_metadata(path).get("tasks", {}).values():
+        importlib.import_module(task["task"].partition(":")[0])
+    return io.load(path)
 
 
 def replay(out_dir, name: str) -> dict[str, tuple[float, float]]:

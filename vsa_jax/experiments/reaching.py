@@ -1,10 +1,11 @@
 """Variable damping in rapid reaching: the one-link MACCEPA-VD results R1 and R2 (ch. 3).
 
-Task (3.18): move the link from rest at q = 0 to q* = pi/6 and hold it there,
+Task (3.18), :mod:`vsa_jax.tasks.one_link`: move the link from rest at q = 0 to
+q* = pi/6 and hold it there,
 
     J = int_0^T (q - q*)^2 + eps u'u dt,   eps = 1e-8,  T = 2 s,
 
-on the one-link model of ``vsa_jax.models.one_link``.
+on the one-link model of :mod:`vsa_jax.models.one_link`.
 
 - R1 (Table 3.1): u1 = pi/6 and u2 = pi/8 fixed; three damping schemes
   (i) ``fixed_xi``: damping coupled to the state- and control-dependent stiffness,
@@ -15,35 +16,37 @@ on the one-link model of ``vsa_jax.models.one_link``.
   optimal variable damping, with ideal ("fast") servos and with the second-order servo
   model (4.7) at a = 20 rad/s ("slow").
 
-One ``HybridProblem`` per state layout (ideal servo, n = 2; servo,
-n = 6) serves every scheme: which commands are fixed, their values, and whether u3 is
-coupled to the stiffness are *traced* parameters (``reaching_params``), so switching
-scheme, target or damping value never recompiles. A fixed command replaces the decision
-inside the dynamics and cost (like a "hold" parameter); its dead decision variable gets
-a tiny quadratic pull to the fixed value (weight eps) so the control Hessian of the
-backward pass stays positive definite — it is exactly zero along the solution.
+Method
+------
+One problem per state layout (ideal servos, n = 2; servos, n = 6) serves every scheme:
+which commands are held, their values and whether u3 is coupled to the stiffness are
+traced parameters (``tasks.one_link.reaching_params``), so one compiled solver per layout
+runs the whole experiment. With every command held (R1's schemes (i) and (ii)) nothing is
+left to optimise: the solver stops at once and its solution is the rollout of the held
+commands, with zero feedback gains.
 
 Optimal constant damping: an outer bounded 1-D search (a grid over the whole range
 [0, 1] of u3, then golden-section refinement in the bracket of the best grid point). In
-R1 each evaluation is a plain rollout (nothing else is free); in R2 it is a full iLQR
-solve of u1(t), u2(t) from the same initial guess, so J*(u3) is a well-defined function.
-We prefer this to a gradient step on the envelope gradient dJ*/du3 because J*(u3) has a
-one-dimensional, bounded domain (the grid sees the whole range, so a local minimum or a
-flat, clipped region cannot trap it) and costs only a few dozen warm compiled solves; the
-envelope gradient (``jax.grad`` of the closed-loop cost with the policy fixed) is still
-computed at the optimum and reported as a check that it vanishes there (or points out of
-the range when the optimum is at a bound).
+R1 each evaluation is the rollout of the held commands (nothing else is free); in R2 it is
+a full iLQR solve of u1(t), u2(t) from the same initial guess, so J*(u3) is a well-defined
+function. We prefer this to a gradient step on the envelope gradient dJ*/du3 because
+J*(u3) has a one-dimensional, bounded domain (the grid sees the whole range, so a local
+minimum or a flat, clipped region cannot trap it) and costs only a few dozen warm compiled
+solves; the envelope gradient (:func:`vsa_jax.envelope.envelope_derivatives`: the
+closed-loop policy cost differentiated in the held u3, policy fixed) is still computed at
+the optimum and reported as a check that it vanishes there (or points out of the range
+when the optimum is at a bound).
 
 Settling time: the first time after which |q - q*| < 0.01 rad and
-|q'| < 0.02 rad/s for good — ``settling_time``.
+|q'| < 0.02 rad/s for good (:func:`settling_time`).
 
 Assumptions
 -----------
-- The model assumptions of ``vsa_jax.models.one_link`` (kappa_s = 566 N/m,
+- The model assumptions of :mod:`vsa_jax.models.one_link` (kappa_s = 566 N/m,
   M = 0.00545 kg m^2, linear damping b in [0, 0.06] N m s/rad); the experiment also
   reports the sensitivity of the R1 costs to M and kappa_s, the two values the thesis
   does not give.
-- Explicit Euler (2.17), dt = 2 ms (quick: 5 ms). The stiffest joint here has
+- Explicit Euler (2.17), dt = 2 ms (quick: 10 ms). The stiffest joint here has
   k <= 0.35 N m/rad (alpha = pi/6, u2 = pi/8; at most ~0.9 at the R2 bounds), so
   omega = sqrt(k/M) <= 13 rad/s and omega dt <= 0.026 (stable, Euler's amplitude drift
   < 1e-4 per step); b/M <= 11 1/s and the servo poles at -a = -20 1/s are far inside
@@ -71,35 +74,30 @@ Known gaps (full run, dt = 2 ms; see ``checks`` in reaching.json)
 from __future__ import annotations
 
 import functools
-import json
 import math
 import time
 from collections.abc import Callable
-from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import io
-from ..ilqr import ILQROptions, closed_loop_rollout, rollout, solve, status_name
-from ..integrators import rk4
+from ..envelope import envelope_derivatives
+from ..ilqr import ILQROptions, rollout, solve, status_name
+from ..joining import time_grid
 from ..models import one_link as ol
-from ..problem import HybridProblem, Phase
-from .common import comparison_table, progress, to_jsonable, write_json
+from ..tasks import one_link as tasks
+from ..tasks.one_link import EPS, HORIZON, Q_TARGET, SLOW_SERVO_A, U1_FIXED, U2_FIXED, U_LOWER, U_UPPER
+from . import framework
+from .common import comparison_table
 
-Q_TARGET = math.pi / 6
-U1_FIXED = math.pi / 6
-U2_FIXED = math.pi / 8
-HORIZON = 2.0
-EPS = 1e-8
+NAME = "reaching"
+TASK = "vsa_jax.tasks.one_link:reaching_task"
 POS_TOL = 0.01
 VEL_TOL = 0.02
-SLOW_SERVO_A = 20.0
-# R2 bounds; R1's fixed commands lie inside them, so one problem serves both.
-U_LOWER = (-math.pi / 3, 0.0, 0.0)
-U_UPPER = (math.pi / 3, math.pi / 4, 1.0)
+SCHEMES = tasks.R1_SCHEMES
+SPEEDS = {"fast": False, "slow": True}  # R2 servo label -> with the servo model
+COST_UNIT = "rad^2 s"
 
 THESIS = {
     "fixed_xi": {"cost": 0.068, "settling_s": 1.80},
@@ -115,7 +113,7 @@ THESIS = {
 
 
 # --------------------------------------------------------------------------------------
-# Settling time
+# Settling time and the constant-damping search
 # --------------------------------------------------------------------------------------
 
 
@@ -148,161 +146,27 @@ def settling_time(t, q, qd, q_target, pos_tol=POS_TOL, vel_tol=VEL_TOL) -> float
     return float(t[i] + frac * (t[i + 1] - t[i]))
 
 
-# --------------------------------------------------------------------------------------
-# The problem
-# --------------------------------------------------------------------------------------
-
-
-def reaching_params(robot: ol.OneLinkParams = ol.OneLinkParams(), *, q_target=Q_TARGET,
-                    fixed=(0.0, 0.0, 0.0), u_fixed=(U1_FIXED, U2_FIXED, 0.0), coupled=0.0,
-                    xi=1.0, eps=EPS) -> dict:
-    """The traced parameters of the reaching problem.
-
-    Args:
-        robot: ``vsa_jax.models.one_link.OneLinkParams``.
-        q_target: q* (rad).
-        fixed: (3,) 1 where the command is held at ``u_fixed`` instead of optimised.
-        u_fixed: (3,) the held command values.
-        coupled: 1 to replace u3 by the xi-coupled command b = 2 xi sqrt(k M) (scheme (i));
-            set ``fixed[2] = 1`` with it (the decision u3 is then dead).
-        xi: damping ratio of the coupled scheme.
-        eps: control-cost weight of (3.18).
-    """
-    f64 = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
-    return {"robot": jax.tree_util.tree_map(f64, robot), "q_target": f64(q_target),
-            "fixed": f64(fixed), "u_fixed": f64(u_fixed), "coupled": f64(coupled), "xi": f64(xi),
-            "eps": f64(eps)}
-
-
-def applied_controls(x, u, prm):
-    """The commands the plant sees: held ones replaced, u3 coupled where asked. (3,)."""
-    ue = prm["fixed"] * prm["u_fixed"] + (1.0 - prm["fixed"]) * u
-    u3c = ol.coupled_damping_command(x, ue, prm["robot"], prm["xi"])
-    return ue.at[2].set(prm["coupled"] * u3c + (1.0 - prm["coupled"]) * ue[2])
-
-
-def _running_cost(x, u, prm):
-    ue = applied_controls(x, u, prm)
-    dead = prm["fixed"] * (u - prm["u_fixed"]) ** 2
-    return (x[0] - prm["q_target"]) ** 2 + prm["eps"] * (ue @ ue + jnp.sum(dead))
-
-
-def _terminal_cost(x, prm):
-    return jnp.zeros((), x.dtype)
-
-
-def _ideal_dynamics(x, u, prm):
-    return ol.dynamics(x, applied_controls(x, u, prm), prm["robot"])
-
-
-def _servo_dynamics(x, u, prm):
-    return ol.dynamics_servo(x, applied_controls(x, u, prm), prm["robot"])
-
-
-@functools.cache
-def reaching_problem(num_steps: int, servo: bool, integrator: Callable | None = None) -> HybridProblem:
-    """The (cached: identity-hashed, so built once per structure) reaching problem.
-
-    servo=False: x = (q, q') (2,); servo=True: x = (q, q', qm1, qm2, qm1', qm2') (6,).
-    u = (u1, u2, u3) raw decisions in [U_LOWER, U_UPPER]; see ``applied_controls``.
-    """
-    f = _servo_dynamics if servo else _ideal_dynamics
-    phase = Phase(f, num_steps, _running_cost, np.array(U_LOWER), np.array(U_UPPER), name="reach")
-    kwargs = {} if integrator is None else {"integrator": integrator}
-    return HybridProblem((phase,), _terminal_cost, 6 if servo else 2, 3, **kwargs)
-
-
-def initial_state(servo: bool) -> jnp.ndarray:
-    """At rest at q = 0; motors (servo model) at rest at qm = (0, 0)."""
-    return jnp.zeros(6 if servo else 2)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _trajectory_extras(problem, x, u, prm):
-    """Applied commands, damping b, stiffness k and damping ratio xi along (x, u)."""
-    ue = jax.vmap(applied_controls, in_axes=(0, 0, None))(x[:-1], u, prm)
-    robot = prm["robot"]
-    b = jax.vmap(lambda v: ol.damping_coefficient(v, robot.damping))(ue[:, 2])
-    k = jax.vmap(ol.joint_stiffness, in_axes=(0, 0, None))(x[:-1], ue, robot)
-    xi = jax.vmap(ol.damping_ratio, in_axes=(0, 0, None))(x[:-1], ue, robot)
-    return ue, b, k, xi
-
-
-_rollout = jax.jit(rollout, static_argnums=0)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _envelope_gradient(problem, u_bar, x_bar, gains, x0, prm, T):
-    """dJ/du3 of the closed-loop policy u_bar + L (x - x_bar) with the held damping
-    command u3 = prm["u_fixed"][2]; the policy is held fixed (envelope argument)."""
-    def cost(u3):
-        p = dict(prm, u_fixed=prm["u_fixed"].at[2].set(u3))
-        return closed_loop_rollout(problem, x0, u_bar, x_bar, gains, p, T)[3]
-    return jax.grad(cost)(prm["u_fixed"][2])
-
-
-# --------------------------------------------------------------------------------------
-# Settings and results
-# --------------------------------------------------------------------------------------
-
-
-class Settings(NamedTuple):
-    """Discretisation and search settings (JSON-able)."""
-
-    dt: float = 0.002
-    horizon: float = HORIZON
-    max_iter: int = 200
-    tol: float = 1e-9
-    grid: int = 6  # constant-damping grid over [0, 1]
-    golden_iters: int = 12  # golden-section refinements in the best grid bracket
-    servo_a: float = SLOW_SERVO_A
-
-    @property
-    def num_steps(self) -> int:
-        return int(round(self.horizon / self.dt))
-
-    @property
-    def ilqr(self) -> ILQROptions:
-        return ILQROptions(max_iter=self.max_iter, tol=self.tol)
-
-
-QUICK = Settings(dt=0.01, max_iter=40, tol=1e-7, grid=3, golden_iters=2)
-
-
-def _record(problem, x, u, prm, cost, T, extra=None) -> dict:
-    """Result of one scheme: scalars for the JSON, trajectories for npz and plots."""
-    ue, b, k, xi = (np.asarray(a) for a in _trajectory_extras(problem, x, u, prm))
-    x = np.asarray(x)
-    t = np.linspace(0.0, float(T), x.shape[0])
-    q_target = float(prm["q_target"])
-    # x[N] lies outside the integral (3.18) (no terminal cost), so the last control is
-    # free to kick it: settle on the costed states x[0..N-1].
-    settle = settling_time(t[:-1], x[:-1, 0], x[:-1, 1], q_target)
-    rec = {"cost": float(cost), "settling_s": settle,
-           "t": t, "x": x, "u": ue, "b": b, "k": k, "xi": xi}
-    rec.update(extra or {})
-    return rec
-
-
 def golden_section(f: Callable[[float], float], lo: float, hi: float, grid: int, iters: int,
-                   desc: str = "", show: bool = True):
-    """Minimise f on [lo, hi]: a uniform grid, then golden-section search in the bracket
-    of the best grid point. Returns (x_best, f_best, evaluations [(x, f), ...])."""
+                   progress: framework.Progress, desc: str = ""):
+    """Minimise f on [lo, hi]: a uniform grid of ``grid`` points, then ``iters``
+    golden-section steps in the bracket of the best grid point.
+
+    Returns (x_best, f_best, evaluations [(x, f), ...])."""
     xs = np.linspace(lo, hi, grid)
-    evals = [(float(x), float(f(x))) for x in progress(xs, f"{desc} grid", enabled=show)]
+    evals = [(float(x), float(f(x))) for x in progress.bar(xs, f"{desc} grid")]
     i = int(np.argmin([v for _, v in evals]))
     a, c = xs[max(i - 1, 0)], xs[min(i + 1, grid - 1)]
     r = (math.sqrt(5.0) - 1.0) / 2.0
     x1, x2 = c - r * (c - a), a + r * (c - a)
     f1, f2 = f(x1), f(x2)
     evals += [(x1, f1), (x2, f2)]
-    for _ in progress(range(iters), f"{desc} golden", enabled=show):
-        if f1 <= f2:
+    for _ in progress.bar(range(iters), f"{desc} golden"):
+        if f1 <= f2:  # the minimum lies in [a, x2]
             c, x2, f2 = x2, x1, f1
             x1 = c - r * (c - a)
             f1 = f(x1)
             evals.append((x1, f1))
-        else:
+        else:  # in [x1, c]
             a, x1, f1 = x1, x2, f2
             x2 = a + r * (c - a)
             f2 = f(x2)
@@ -311,42 +175,92 @@ def golden_section(f: Callable[[float], float], lo: float, hi: float, grid: int,
     return float(x_best), float(f_best), evals
 
 
+class _Cheapest:
+    """Cost function of the constant-damping search that keeps the cheapest solution it
+    has seen and its u3 (so the optimum is not solved a second time)."""
+
+    def __init__(self, solve_at: Callable):
+        self.solve_at, self.best, self.u3, self.cost = solve_at, None, None, math.inf
+
+    def __call__(self, u3) -> float:
+        sol = self.solve_at(float(u3))
+        cost = float(sol.cost)
+        if cost < self.cost:
+            self.best, self.u3, self.cost = sol, float(u3), cost
+        return cost
+
+
+def _with_damping_command(u3, params, durations):
+    """Where the envelope derivative's theta enters: the held damping command u3."""
+    return dict(params, u_fixed=params["u_fixed"].at[2].set(u3)), durations
+
+
+def envelope_gradient(problem, sol, x0, prm, T) -> float:
+    """dJ/du3 of the closed-loop policy of ``sol`` with the held damping command
+    prm["u_fixed"][2] (the envelope theorem: the policy is held fixed)."""
+    _, grad, _ = envelope_derivatives(problem, sol, x0, prm, T, vary=_with_damping_command,
+                                      theta=prm["u_fixed"][2], hessian=False)
+    return float(grad)
+
+
+# --------------------------------------------------------------------------------------
+# Records: the numbers of one scheme, its trajectories and its saved solution
+# --------------------------------------------------------------------------------------
+
+
+def _options(s: dict) -> ILQROptions:
+    return ILQROptions(max_iter=s["max_iter"], tol=s["tol"])
+
+
+def _record(task_kwargs: dict, x, u, prm, cost, T, extra: dict | None = None) -> dict:
+    """Result of one scheme: scalars for the JSON, trajectories for the plots, and the
+    solution (decisions u, which the problem turns into the applied commands) to save."""
+    ue, b, k, xi = (np.asarray(a) for a in tasks.actuator_profiles(x, u, prm))
+    x = np.asarray(x)
+    t = time_grid([x.shape[0] - 1], [T])
+    # x[N] lies outside the integral (3.18) (no terminal cost), so the last control is
+    # free to kick it: settle on the costed states x[0..N-1].
+    settle = settling_time(t[:-1], x[:-1, 0], x[:-1, 1], float(prm["q_target"]))
+    x0 = tasks.initial_state(task_kwargs["servo"])
+    saved = framework.SavedSolution(TASK, task_kwargs, x0, np.asarray(u), prm, np.array([float(T)]),
+                                    float(cost), x)
+    return {"cost": float(cost), "settling_s": settle, "t": t, "x": x, "u": ue, "b": b, "k": k, "xi": xi,
+            "solution": saved, **(extra or {})}
+
+
+def _solver_stats(sol) -> dict:
+    return {"status": status_name(sol.status), "iterations": int(sol.iterations)}
+
+
 # --------------------------------------------------------------------------------------
 # R1: fixed motor commands, three damping schemes
 # --------------------------------------------------------------------------------------
 
 
-def r1(settings: Settings = Settings(), robot: ol.OneLinkParams = ol.OneLinkParams(),
-       show: bool = True, integrator: Callable | None = None) -> dict:
+def r1(s: dict, robot: ol.OneLinkParams, progress: framework.Progress) -> dict:
     """Table 3.1: fixed xi = 1 vs optimal constant b vs optimal variable b(t)."""
-    N, T = settings.num_steps, jnp.asarray(settings.horizon)
-    problem = reaching_problem(N, False, integrator)
-    x0 = initial_state(False)
-    u_base = jnp.broadcast_to(jnp.array([U1_FIXED, U2_FIXED, 0.0]), (N, 3))
-    out = {}
+    N, T = s["num_steps"], s["horizon"]
+    kwargs = {"num_steps": N, "servo": False, "integrator": "euler"}
+    task = tasks.reaching_task(**kwargs)
 
-    prm = reaching_params(robot, fixed=(1.0, 1.0, 1.0), coupled=1.0, xi=1.0)
-    x, _, cost = _rollout(problem, x0, u_base, prm, T)
-    out["fixed_xi"] = _record(problem, x, u_base, prm, cost, T)
+    def solve_scheme(scheme, u3):
+        prm = tasks.r1_params(scheme, robot, u3)
+        u_init = tasks.held_controls(N, U1_FIXED, U2_FIXED, u3)
+        return prm, solve(task.problem, task.x0, u_init, prm, T, options=_options(s))
 
-    def fixed_cost(u3):
-        p = reaching_params(robot, fixed=(1.0, 1.0, 1.0), u_fixed=(U1_FIXED, U2_FIXED, u3))
-        return float(_rollout(problem, x0, u_base, p, T)[2])
+    prm, sol = solve_scheme("fixed_xi", 0.0)
+    out = {"fixed_xi": _record(kwargs, sol.x, sol.u, prm, sol.cost, T)}
 
-    u3, _, evals = golden_section(fixed_cost, 0.0, 1.0, settings.grid, settings.golden_iters,
-                                  "R1 constant b", show)
-    prm = reaching_params(robot, fixed=(1.0, 1.0, 1.0), u_fixed=(U1_FIXED, U2_FIXED, u3))
-    x, _, cost = _rollout(problem, x0, u_base, prm, T)
-    grad = float(_envelope_gradient(problem, u_base, x, jnp.zeros((N, 3, 2)), x0, prm, T))
-    out["fixed_b"] = _record(problem, x, u_base, prm, cost, T,
-                             {"u3": u3, "b_const": float(ol.damping_coefficient(u3, robot.damping)),
-                              "dJ_du3": grad, "evaluations": len(evals)})
+    cheapest = _Cheapest(lambda u3: solve_scheme("fixed_b", u3)[1])
+    _, _, evals = golden_section(cheapest, 0.0, 1.0, s["grid"], s["golden_iters"], progress, "R1 constant b")
+    sol, u3 = cheapest.best, cheapest.u3
+    prm = tasks.r1_params("fixed_b", robot, u3)
+    out["fixed_b"] = _record(kwargs, sol.x, sol.u, prm, sol.cost, T, {
+        "u3": u3, "b_const": float(ol.damping_coefficient(u3, robot.damping)),
+        "dJ_du3": envelope_gradient(task.problem, sol, task.x0, prm, T), "evaluations": len(evals)})
 
-    prm = reaching_params(robot, fixed=(1.0, 1.0, 0.0))
-    u_init = u_base.at[:, 2].set(u3)
-    sol = solve(problem, x0, u_init, prm, T, options=settings.ilqr)
-    out["variable_b"] = _record(problem, sol.x, sol.u, prm, sol.cost, T,
-                                {"status": status_name(sol.status), "iterations": int(sol.iterations)})
+    prm, sol = solve_scheme("variable_b", u3)
+    out["variable_b"] = _record(kwargs, sol.x, sol.u, prm, sol.cost, T, _solver_stats(sol))
     return out
 
 
@@ -355,41 +269,42 @@ def r1(settings: Settings = Settings(), robot: ol.OneLinkParams = ol.OneLinkPara
 # --------------------------------------------------------------------------------------
 
 
-def r2(servo: bool, settings: Settings = Settings(), robot: ol.OneLinkParams = ol.OneLinkParams(),
-       show: bool = True) -> dict:
+def solve_constant_damping(s: dict, servo: bool, robot: ol.OneLinkParams, u3: float):
+    """R2's constant scheme at damping command u3: iLQR over u1(t), u2(t) from the guess
+    u = (q*, pi/8, u3). Returns (Solution with the held u3 in u[:, 2], params)."""
+    N, T = s["num_steps"], s["horizon"]
+    task = tasks.reaching_task(N, servo)
+    prm = tasks.r2_params(robot, u3)
+    sol = solve(task.problem, task.x0, tasks.held_controls(N, Q_TARGET, U2_FIXED, u3), prm, T,
+                options=_options(s))
+    # Store what was applied: u3 is held, so its column is the held value.
+    return sol._replace(u=sol.u.at[:, 2].set(u3)), prm
+
+
+def r2(servo: bool, s: dict, robot: ol.OneLinkParams, progress: framework.Progress) -> dict:
     """Optimal constant vs variable damping with u1(t), u2(t) optimised.
 
-    servo=False: ideal ("fast") servos; True: second-order servos at ``settings.servo_a``.
+    servo=False: ideal ("fast") servos; True: second-order servos at ``s["servo_a"]``.
     """
-    N, T = settings.num_steps, jnp.asarray(settings.horizon)
-    problem = reaching_problem(N, servo)
-    robot = robot._replace(servo_a=settings.servo_a)
-    x0 = initial_state(servo)
-    u_guess = jnp.broadcast_to(jnp.array([Q_TARGET, U2_FIXED, 0.0]), (N, 3))
-    opts = settings.ilqr
+    T = s["horizon"]
+    kwargs = {"num_steps": s["num_steps"], "servo": servo, "integrator": "euler"}
+    task = tasks.reaching_task(**kwargs)
+    robot = robot._replace(servo_a=s["servo_a"])
     label = "slow" if servo else "fast"
 
-    def fixed_params(u3):
-        return reaching_params(robot, fixed=(0.0, 0.0, 1.0), u_fixed=(0.0, 0.0, u3))
-
-    def solve_fixed(u3):
-        return solve(problem, x0, u_guess.at[:, 2].set(u3), fixed_params(u3), T, options=opts)
-
-    u3, _, evals = golden_section(lambda v: float(solve_fixed(v).cost), 0.0, 1.0, settings.grid,
-                                  settings.golden_iters, f"R2 {label} constant b", show)
-    prm = fixed_params(u3)
-    sol = solve_fixed(u3)
-    u_fixed_sol = sol.u.at[:, 2].set(u3)
-    out = {"fixed_b": _record(problem, sol.x, u_fixed_sol, prm, sol.cost, T, {
+    cheapest = _Cheapest(lambda u3: solve_constant_damping(s, servo, robot, u3)[0])
+    _, _, evals = golden_section(cheapest, 0.0, 1.0, s["grid"], s["golden_iters"], progress,
+                                 f"R2 {label} constant b")
+    sol, u3 = cheapest.best, cheapest.u3
+    prm = tasks.r2_params(robot, u3)
+    out = {"fixed_b": _record(kwargs, sol.x, sol.u, prm, sol.cost, T, {
         "u3": u3, "b_const": float(ol.damping_coefficient(u3, robot.damping)),
-        "dJ_du3": float(_envelope_gradient(problem, sol.u, sol.x, sol.gains, x0, prm, T)),
-        "evaluations": len(evals),
-        "status": status_name(sol.status), "iterations": int(sol.iterations)})}
+        "dJ_du3": envelope_gradient(task.problem, sol, task.x0, prm, T), "evaluations": len(evals),
+        **_solver_stats(sol)})}
 
-    prm = reaching_params(robot)
-    sol = solve(problem, x0, u_fixed_sol, prm, T, options=opts)
-    out["variable_b"] = _record(problem, sol.x, sol.u, prm, sol.cost, T,
-                                {"status": status_name(sol.status), "iterations": int(sol.iterations)})
+    prm = tasks.r2_params(robot)
+    sol = solve(task.problem, task.x0, sol.u, prm, T, options=_options(s))
+    out["variable_b"] = _record(kwargs, sol.x, sol.u, prm, sol.cost, T, _solver_stats(sol))
     return out
 
 
@@ -398,30 +313,27 @@ def r2(servo: bool, settings: Settings = Settings(), robot: ol.OneLinkParams = o
 # --------------------------------------------------------------------------------------
 
 
-def integrator_check(r1_out: dict, settings: Settings, refine: int = 4,
-                     robot: ol.OneLinkParams = ol.OneLinkParams()) -> dict:
-    """R1 costs and settling times of the same commands re-simulated with RK4 at dt/refine
+_rollout = jax.jit(rollout, static_argnums=0)
+
+
+def integrator_check(r1_out: dict, s: dict, robot: ol.OneLinkParams, refine: int = 4) -> dict:
+    """R1 costs and settling times of the same decisions re-simulated with RK4 at dt/refine
     (the coupled scheme keeps its state feedback; the others replay u(t))."""
-    N, T = settings.num_steps * refine, jnp.asarray(settings.horizon)
-    problem = reaching_problem(N, False, rk4)
-    x0 = initial_state(False)
-    schemes = {
-        "fixed_xi": reaching_params(robot, fixed=(1.0, 1.0, 1.0), coupled=1.0),
-        "fixed_b": reaching_params(robot, fixed=(1.0, 1.0, 1.0),
-                                   u_fixed=(U1_FIXED, U2_FIXED, r1_out["fixed_b"]["u3"])),
-        "variable_b": reaching_params(robot, fixed=(1.0, 1.0, 0.0)),
-    }
+    T = s["horizon"]
+    kwargs = {"num_steps": s["num_steps"] * refine, "servo": False, "integrator": "rk4"}
+    task = tasks.reaching_task(**kwargs)
     out = {}
-    for name, prm in schemes.items():
-        u = jnp.repeat(jnp.asarray(r1_out[name]["u"]), refine, axis=0)
-        x, _, cost = _rollout(problem, x0, u, prm, T)
-        rec = _record(problem, x, u, prm, cost, T)
-        out[name] = {"cost": rec["cost"], "settling_s": rec["settling_s"],
-                     "cost_change_pct": 100.0 * (rec["cost"] / r1_out[name]["cost"] - 1.0)}
+    for scheme in SCHEMES:
+        prm = tasks.r1_params(scheme, robot, r1_out["fixed_b"]["u3"])
+        u = jnp.repeat(jnp.asarray(r1_out[scheme]["solution"].u), refine, axis=0)
+        x, _, cost = _rollout(task.problem, task.x0, u, prm, T)
+        rec = _record(kwargs, x, u, prm, cost, T)
+        out[scheme] = {"cost": rec["cost"], "settling_s": rec["settling_s"],
+                       "cost_change_pct": _pct(rec["cost"], r1_out[scheme]["cost"]), "solution": rec["solution"]}
     return out
 
 
-def sensitivity(settings: Settings, factors=(0.8, 1.25), show: bool = True) -> dict:
+def sensitivity(s: dict, progress: framework.Progress, factors=(0.8, 1.25)) -> list:
     """R1 (costs, settling times) with M or kappa_s scaled — the two values the thesis omits.
 
     Only kappa_s / M and b / M shape the motion, so scaling M by f is the same as scaling
@@ -429,33 +341,44 @@ def sensitivity(settings: Settings, factors=(0.8, 1.25), show: bool = True) -> d
     """
     base = ol.OneLinkParams()
     cases = [("M", f, base._replace(M=base.M * f)) for f in factors]
-    cases += [("kappa_s", f, base._replace(maccepa=base.maccepa._replace(
-        kappa_s=base.maccepa.kappa_s * f))) for f in factors]
+    cases += [("kappa_s", f, base._replace(maccepa=base.maccepa._replace(kappa_s=base.maccepa.kappa_s * f)))
+              for f in factors]
     out = []
-    for name, f, robot in progress(cases, "R1 sensitivity", enabled=show):
-        res = r1(settings, robot, show=False)
-        out.append({"param": name, "factor": f, **{
-            k: {"cost": res[k]["cost"], "settling_s": res[k]["settling_s"]}
-            for k in ("fixed_xi", "fixed_b", "variable_b")}})
+    for name, f, robot in progress.bar(cases, "R1 sensitivity"):
+        res = r1(s, robot, progress)
+        out.append({"param": name, "factor": f, **{k: _scalars(res[k], ("cost", "settling_s", "solution"))
+                                                  for k in SCHEMES}})
     return out
 
 
-def servo_bandwidth_check(settings: Settings, u3: float, bandwidths=(40.0, 80.0),
-                          show: bool = True) -> list:
+def servo_bandwidth_check(s: dict, u3: float, progress: framework.Progress, bandwidths=(40.0, 80.0)) -> list:
     """R2 with constant damping u3 and second-order servos of other bandwidths a: how the
     cost and settling time move between the slow (a = 20) and ideal servos."""
-    N, T = settings.num_steps, jnp.asarray(settings.horizon)
-    problem = reaching_problem(N, True)
-    x0 = initial_state(True)
-    u_guess = jnp.broadcast_to(jnp.array([Q_TARGET, U2_FIXED, u3]), (N, 3))
+    kwargs = {"num_steps": s["num_steps"], "servo": True, "integrator": "euler"}
     out = []
-    for a in progress(bandwidths, "servo bandwidths", enabled=show):
-        robot = ol.OneLinkParams()._replace(servo_a=a)
-        prm = reaching_params(robot, fixed=(0.0, 0.0, 1.0), u_fixed=(0.0, 0.0, u3))
-        sol = solve(problem, x0, u_guess, prm, T, options=settings.ilqr)
-        rec = _record(problem, sol.x, sol.u.at[:, 2].set(u3), prm, sol.cost, T)
-        out.append({"a": a, "u3": u3, "cost": rec["cost"], "settling_s": rec["settling_s"]})
+    for a in progress.bar(bandwidths, "servo bandwidths"):
+        sol, prm = solve_constant_damping(s, True, ol.OneLinkParams()._replace(servo_a=a), u3)
+        rec = _record(kwargs, sol.x, sol.u, prm, sol.cost, s["horizon"])
+        out.append({"a": a, "u3": u3, "cost": rec["cost"], "settling_s": rec["settling_s"],
+                    "solution": rec["solution"]})
     return out
+
+
+def run_checks(s: dict, res1: dict, servo: dict, progress: framework.Progress) -> dict:
+    """The checks of the assumptions (full runs only), with their tables printed."""
+    checks = {"integrator_rk4": integrator_check(res1, s, ol.OneLinkParams()),
+              "sensitivity": sensitivity(s, progress),
+              "servo_bandwidth": servo_bandwidth_check(s, servo["fast"]["fixed_b"]["u3"], progress)}
+    progress.write("RK4 at dt/4, change of the R1 costs (%): "
+                   + str({k: round(v["cost_change_pct"], 3) for k, v in checks["integrator_rk4"].items()}))
+    progress.write(comparison_table(
+        [(f"{c['param']} x{c['factor']}", *(c[k]["cost"] for k in SCHEMES), *(c[k]["settling_s"] for k in SCHEMES))
+         for c in checks["sensitivity"]],
+        header=("R1 sensitivity", "J xi=1", "J fixed b", "J var b", "Ts xi=1", "Ts fixed b", "Ts var b")))
+    progress.write(comparison_table([(f"a = {c['a']:g} rad/s", c["cost"], c["settling_s"])
+                                     for c in checks["servo_bandwidth"]],
+                                    header=("R2 fixed b, servo bandwidth", "cost", "settling (s)")))
+    return checks
 
 
 # --------------------------------------------------------------------------------------
@@ -465,95 +388,115 @@ def servo_bandwidth_check(settings: Settings, u3: float, bandwidths=(40.0, 80.0)
 _SCALARS = ("cost", "settling_s", "u3", "b_const", "dJ_du3", "status", "iterations", "evaluations")
 
 
-def _scalars(rec: dict) -> dict:
-    return {k: rec[k] for k in _SCALARS if k in rec}
+def _scalars(rec: dict, keys=_SCALARS) -> dict:
+    return {k: rec[k] for k in keys if k in rec}
 
 
 def _pct(a, b) -> float:
     return 100.0 * (a / b - 1.0)
 
 
-def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
-    """R1 and R2: print ours vs the thesis, write reaching.json, reaching_solutions.npz and
-    the figures to ``out_dir``. ``seed`` is recorded only (the experiment is deterministic)."""
+def _settings(quick: bool, seed: int) -> dict:
+    """Discretisation and search settings. ``seed`` is recorded only (deterministic)."""
+    if quick:
+        search = {"dt": 0.01, "max_iter": 40, "tol": 1e-7, "grid": 3, "golden_iters": 2}
+    else:
+        search = {"dt": 0.002, "max_iter": 200, "tol": 1e-9, "grid": 6, "golden_iters": 12}
+    robot = {k: (v._asdict() if hasattr(v, "_asdict") else v) for k, v in ol.OneLinkParams()._asdict().items()}
+    return {**search, "horizon": HORIZON, "servo_a": SLOW_SERVO_A, "num_steps": int(round(HORIZON / search["dt"])),
+            "integrator": "euler", "q_target": Q_TARGET, "u_fixed_r1": [U1_FIXED, U2_FIXED], "eps": EPS,
+            "u_lower": U_LOWER, "u_upper": U_UPPER, "pos_tol": POS_TOL, "vel_tol": VEL_TOL, "robot": robot,
+            "run_checks": not quick, "seed": seed}
+
+
+def _comparison(res1: dict, servo: dict) -> tuple[framework.Quantity, ...]:
+    """Our numbers next to the thesis' (THESIS; None where it gives none)."""
+    Q = framework.Quantity
+    rows = []
+    for name in SCHEMES:
+        rows += [Q(f"R1 {name} cost", res1[name]["cost"], THESIS[name]["cost"], COST_UNIT),
+                 Q(f"R1 {name} settling", res1[name]["settling_s"], THESIS[name]["settling_s"], "s")]
+    for label in SPEEDS:
+        ref = THESIS["servo"][label]
+        for name in ("fixed_b", "variable_b"):
+            rec = servo[label][name]
+            rows += [Q(f"R2 {label} {name} cost", rec["cost"], ref[name].get("cost"), COST_UNIT),
+                     Q(f"R2 {label} {name} settling", rec["settling_s"], ref[name].get("settling_s"), "s")]
+        rows.append(Q(f"R2 {label} fixed cost worse", servo[label]["fixed_cost_worse_pct"],
+                      ref.get("fixed_cost_worse_pct"), "%"))
+    return tuple(rows)
+
+
+def _solutions(res1: dict, servo: dict, checks: dict) -> dict:
+    """Every solution behind a reported number, by key."""
+    out = {f"r1_{k}": res1[k]["solution"] for k in SCHEMES}
+    out.update({f"r2_{label}_{k}": servo[label][k]["solution"] for label in servo for k in ("fixed_b", "variable_b")})
+    for k, c in checks.get("integrator_rk4", {}).items():
+        out[f"rk4_{k}"] = c["solution"]
+    for c in checks.get("sensitivity", []):
+        out.update({f"sensitivity_{c['param']}_x{c['factor']:g}_{k}": c[k]["solution"] for k in SCHEMES})
+    for c in checks.get("servo_bandwidth", []):
+        out[f"servo_a{c['a']:g}_fixed_b"] = c["solution"]
+    return out
+
+
+def _strip_solutions(tree):
+    """The JSON view of ``checks``: the saved solutions are in the solutions file."""
+    if isinstance(tree, dict):
+        return {k: _strip_solutions(v) for k, v in tree.items() if k != "solution"}
+    if isinstance(tree, list):
+        return [_strip_solutions(v) for v in tree]
+    return tree
+
+
+def _trajectories(res1: dict, servo: dict) -> dict:
+    """The plotted trajectories: r1_SCHEME_KEY and r2_SPEED_SCHEME_KEY."""
+    keys = ("t", "x", "u", "b", "k", "xi")
+    out = {f"r1_{n}_{k}": res1[n][k] for n in SCHEMES for k in keys}
+    out.update({f"r2_{label}_{n}_{k}": servo[label][n][k] for label in servo for n in ("fixed_b", "variable_b")
+                for k in keys})
+    return out
+
+
+def compute(s: dict, progress: framework.Progress) -> framework.ExperimentResult:
+    """R1, R2 and (full runs) the checks of the assumptions."""
     from ..plotting import reaching as plots
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    settings = QUICK if quick else Settings()
-    timings = {}
+    robot, timings = ol.OneLinkParams(), {}
     t0 = time.perf_counter()
-    res1 = r1(settings)
+    with progress.stage("R1"):
+        res1 = r1(s, robot, progress)
     timings["r1_s"] = time.perf_counter() - t0
     servo = {}
-    for label, with_servo in (("fast", False), ("slow", True)):
+    for label, with_servo in SPEEDS.items():
         t0 = time.perf_counter()
-        servo[label] = r2(with_servo, settings)
+        with progress.stage(f"R2 {label} servos"):
+            servo[label] = r2(with_servo, s, robot, progress)
+        servo[label]["fixed_cost_worse_pct"] = _pct(servo[label]["fixed_b"]["cost"], servo[label]["variable_b"]["cost"])
         timings[f"r2_{label}_s"] = time.perf_counter() - t0
-    for label in servo:
-        fb, vb = servo[label]["fixed_b"]["cost"], servo[label]["variable_b"]["cost"]
-        servo[label]["fixed_cost_worse_pct"] = _pct(fb, vb)
     checks = {}
-    if not quick:
+    if s["run_checks"]:
         t0 = time.perf_counter()
-        checks["integrator_rk4"] = integrator_check(res1, settings)
-        checks["sensitivity"] = sensitivity(settings)
-        checks["servo_bandwidth"] = servo_bandwidth_check(settings, servo["fast"]["fixed_b"]["u3"])
+        with progress.stage("checks"):
+            checks = run_checks(s, res1, servo, progress)
         timings["checks_s"] = time.perf_counter() - t0
+    summary = {**{k: _scalars(res1[k]) for k in SCHEMES},
+               "servo": {label: {"fixed_b": _scalars(v["fixed_b"]), "variable_b": _scalars(v["variable_b"]),
+                                 "fixed_cost_worse_pct": v["fixed_cost_worse_pct"]} for label, v in servo.items()},
+               "checks": _strip_solutions(checks), "timings": timings}
+    figures = {f"{NAME}_r1.png": functools.partial(plots.plot_r1, res1, q_target=Q_TARGET),
+               f"{NAME}_r2.png": functools.partial(plots.plot_r2, servo, q_target=Q_TARGET,
+                                                       servo_a=s["servo_a"])}
+    return framework.ExperimentResult(summary, _comparison(res1, servo), _solutions(res1, servo, checks),
+                                      _trajectories(res1, servo), figures)
 
-    result = {
-        **{k: _scalars(res1[k]) for k in ("fixed_xi", "fixed_b", "variable_b")},
-        "servo": {label: {"fixed_b": _scalars(s["fixed_b"]), "variable_b": _scalars(s["variable_b"]),
-                          "fixed_cost_worse_pct": s["fixed_cost_worse_pct"]}
-                  for label, s in servo.items()},
-        "settings": {**settings._asdict(), "num_steps": settings.num_steps, "integrator": "euler",
-                     "q_target": Q_TARGET, "u_fixed_r1": [U1_FIXED, U2_FIXED], "eps": EPS,
-                     "u_lower": U_LOWER, "u_upper": U_UPPER, "pos_tol": POS_TOL, "vel_tol": VEL_TOL,
-                     "robot": ol.OneLinkParams()._asdict(), "quick": quick, "seed": seed},
-        "thesis": THESIS,
-        "checks": checks,
-        "timings": timings,
-    }
-    result["settings"]["robot"] = {k: (v._asdict() if hasattr(v, "_asdict") else v)
-                                   for k, v in result["settings"]["robot"].items()}
-    write_json(out_dir, "reaching", result)
 
-    arrays = {}
-    for name in ("fixed_xi", "fixed_b", "variable_b"):
-        for key in ("t", "x", "u", "b", "k", "xi"):
-            arrays[f"r1_{name}_{key}"] = res1[name][key]
-    for label, s in servo.items():
-        for name in ("fixed_b", "variable_b"):
-            for key in ("t", "x", "u", "b", "k", "xi"):
-                arrays[f"r2_{label}_{name}_{key}"] = s[name][key]
-    arrays["settings_json"] = np.asarray(json.dumps(to_jsonable(result["settings"])))
-    io.save_arrays(out_dir / "reaching_solutions.npz", **arrays)
+EXPERIMENT = framework.Experiment(
+    name=NAME, description="R1, R2: one-link MACCEPA-VD rapid reaching, variable damping",
+    settings=_settings, compute=compute, thesis=THESIS, run_time="about 2-4 min (--quick: about 20 s)")
 
-    plots.plot_r1(res1, out_dir / "reaching_r1.png", Q_TARGET)
-    plots.plot_r2(servo, out_dir / "reaching_r2.png", Q_TARGET)
 
-    th = THESIS
-    rows = []
-    for name in ("fixed_xi", "fixed_b", "variable_b"):
-        rows.append((f"R1 {name} cost", res1[name]["cost"], th[name]["cost"]))
-        rows.append((f"R1 {name} settling (s)", res1[name]["settling_s"], th[name]["settling_s"]))
-    for label in ("fast", "slow"):
-        for name in ("fixed_b", "variable_b"):
-            rec, ref = servo[label][name], th["servo"][label][name]
-            rows.append((f"R2 {label} {name} cost", rec["cost"], ref.get("cost")))
-            rows.append((f"R2 {label} {name} settling (s)", rec["settling_s"], ref.get("settling_s")))
-        rows.append((f"R2 {label} fixed cost worse (%)", servo[label]["fixed_cost_worse_pct"],
-                     th["servo"]["slow"]["fixed_cost_worse_pct"] if label == "slow" else
-                     _pct(th["servo"]["fast"]["fixed_b"]["cost"], th["servo"]["fast"]["variable_b"]["cost"])))
-    print(comparison_table(rows), flush=True)
-    if checks:
-        print("RK4 at dt/4, change of the R1 costs (%):",
-              {k: round(v["cost_change_pct"], 3) for k, v in checks["integrator_rk4"].items()})
-        print(comparison_table(
-            [(f"{c['param']} x{c['factor']}", *(c[k]["cost"] for k in ("fixed_xi", "fixed_b", "variable_b")),
-              *(c[k]["settling_s"] for k in ("fixed_xi", "fixed_b", "variable_b"))) for c in checks["sensitivity"]],
-            header=("R1 sensitivity", "J xi=1", "J fixed b", "J var b", "Ts xi=1", "Ts fixed b", "Ts var b")))
-        print(comparison_table([(f"a = {c['a']:g} rad/s", c["cost"], c["settling_s"])
-                                for c in checks["servo_bandwidth"]],
-                               header=("R2 fixed b, servo bandwidth", "cost", "settling (s)")))
-    return result
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    """R1 and R2: print ours vs the thesis, write reaching.json, reaching_solutions.npz and
+    the figures to ``out_dir``."""
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
