@@ -218,3 +218,35 @@ def test_jacobians_match_finite_differences():
         np.testing.assert_allclose(
             jax.jit(jax.jacfwd(fun))(x, P), central_jacobian(fun, 0, x, P), rtol=1e-6, atol=1e-8
         )
+
+
+def test_miss_distance_reads_each_phase_end_with_its_robot():
+    """Phase j ends in x_pre[j] (robot j, target j), the last phase in x[-1]."""
+    from vsa_jax.tasks import brachiation as bt
+
+    params = bt.task_params((0.40, 0.42))
+    robots = params["robot"]
+    on_first = _arrival_state(0.40, robots[0], qd=(0.5, -0.2), qm_d=(0.0, 0.0))
+    on_second = _arrival_state(0.42, robots[1], qd=(0.0, 0.0), qm_d=(0.0, 0.0))
+    x = jnp.stack([jnp.zeros(8), br.handhold_transition(on_first, robots[0]), on_second])
+    np.testing.assert_allclose(bt.miss_distance(x, on_first[None], params), [0.0, 0.0], atol=1e-12)
+    # The second phase's end 1 cm short of its bar, the first phase's end on the wrong bar.
+    short = _arrival_state(0.41, robots[1], qd=(0.0, 0.0), qm_d=(0.0, 0.0))
+    miss = bt.miss_distance(x.at[-1].set(short), on_second[None], params)
+    np.testing.assert_allclose(miss, [0.02, 0.01], atol=1e-9)
+    # A one-phase plan: no pre-transition states.
+    single = bt.task_params((0.42,), robots[1])
+    np.testing.assert_allclose(bt.miss_distance(x[-1:], jnp.zeros((0, 8)), single), [0.0], atol=1e-12)
+
+
+def test_swing_tasks_share_one_problem_per_structure():
+    from vsa_jax.tasks import Task
+    from vsa_jax.tasks import brachiation as bt
+
+    task = bt.swing_task(50, hold_u2=True)
+    assert isinstance(task, Task) and task.durations.tolist() == [bt.SWING_T]
+    assert task.problem is bt.swing_problem(50, hold_u2=True) is bt.single_swing(50, hold_u2=True)[0]
+    assert task.problem is not bt.swing_problem(50)
+    multi = bt.multiphase_swing_task([40, 10, 10])
+    assert multi.problem is bt.multiphase_task((40, 10, 10))[0]
+    assert multi.durations.tolist() == list(bt.MULTI_DURATIONS) and multi.params["w_T"].tolist() == [1.0, 0.0, 0.0]

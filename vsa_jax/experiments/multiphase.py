@@ -13,161 +13,179 @@ Method and assumptions
 - Discretisation: explicit Euler; N = (2000, 300, 300) steps, dt ~ 2.6 ms at the R8
   durations (the thesis does not state its step).
 - Start: hanging still by link 1, x = 0 (angles, velocities and motor states);
-  q2-limit weight w_q2 = 1e3 on (|q2| - 100 deg)_+^2 (``brachiation_tasks.multiphase_task``).
+  q2-limit weight w_q2 = 1e3 on (|q2| - 100 deg)_+^2
+  (``tasks.brachiation.multiphase_swing_task``).
 - Multi-start for the swing-up (local method, many local minima = numbers of pumping
   cycles): u1 = A sin(omega t + phi) pumping at the natural frequency omega of the
   hanging robot (lowest oscillatory eigenvalue of the passive dynamics linearised at
   x = 0), for several amplitudes A and phases phi, u2 = 0, each solved for the
   swing-up phase alone at T1 = 5.2 s with a reduced iteration budget; the best is
   finished with the full budget. The count is in ``settings["swing_up_starts"]``.
-  The swings start from zeros and a u1 ramp (``swing.swing_starts``) and keep the best.
+  The swings start from zeros and a u1 ramp (``tasks.brachiation.swing_starts``) and
+  keep the best. The starts are solved one after another with the solver program each
+  phase needs anyway (a batched solve would compile another).
 - Sequential (R8): phase j's one-phase problem has exactly that phase's running and
   end cost (4.42)/(4.46) and starts from the transition map applied to the previous
-  phase's end state; the concatenated commands are rolled out open loop on the
-  multi-phase problem, which reproduces the phase trajectories exactly (same dynamics,
-  steps and transitions), and that rollout's cost is the reported J.
+  phase's end state. Joined (``vsa_jax.joining.join_solutions``) they form a plan of the
+  multi-phase problem (same dynamics, steps and transitions) whose cost, the sum of the
+  phases' costs, is its composite cost (4.46): the reported J, to which its commands
+  replay open loop on the multi-phase problem.
 - Joint at fixed times (R8): multi-phase iLQR warm-started from the sequential commands.
 - R7: Algorithm 2 on the multi-phase problem from the R8 joint solution at the R8
   durations, durations bounded to [2, 10] x [0.3, 2] x [0.3, 2] s.
+- Quick mode (``--quick``, for tests) keeps the procedure on a coarse grid: the swing-up
+  starts are screened with the full iteration budget (one compiled solver for the
+  swing-up instead of two) and R7 takes gradient steps on the durations, which need no
+  compiled Hessian through the three-phase rollout (``settings["R7_timing_method"]``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
-from pathlib import Path
-from types import SimpleNamespace
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import io
-from ..ilqr import ILQROptions, rollout, solve
+from ..ilqr import ILQROptions, solve
+from ..joining import join_solutions
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
-from ..tasks.brachiation import best_of, natural_frequency, phase_params, pumping_starts, swing_starts  # noqa: F401
-from ..timing import TimingOptions, optimise_durations
-from . import brachiation_tasks as bt
-from .common import comparison_table, progress, write_json
+from ..tasks import brachiation as bt
+from ..tasks.brachiation import natural_frequency, pumping_starts  # noqa: F401  (also importable here)
+from ..timing import TimingMethod, TimingOptions, optimise_durations
+from . import framework
+from .framework import Quantity, SavedSolution
 
 NAME = "multiphase"
-FIXED_DURATIONS = (5.2, 0.7, 0.8)
-DURATION_MIN = (2.0, 0.3, 0.3)
-DURATION_MAX = (10.0, 2.0, 2.0)
+TASK = "vsa_jax.tasks.brachiation:multiphase_swing_task"
+FIXED_DURATIONS = bt.MULTI_DURATIONS
+DURATION_MIN = bt.MULTI_DURATION_MIN
+DURATION_MAX = bt.MULTI_DURATION_MAX
 THESIS = {"optimised": {"T": [5.259, 6.033, 6.835], "durations": [5.259, 0.774, 0.802],
-                        "cost": 37.815},
+                        "cost": 37.815, "miss_m": "all < 0.01"},
           "fixed_times": {"joint": {"cost": 50.228, "miss_m": "all < 0.01"},
                           "sequential": {"cost": 101.053, "miss_m_final": 0.0697}}}
 
+_handhold_transition = jax.jit(br.handhold_transition)
 
-def _settings(quick: bool, seed: int) -> dict:
+
+def settings(quick: bool, seed: int) -> dict:
     if quick:
-        return {"steps": [200, 30, 30], "max_iter": 60, "screen_iter": 20, "max_outer": 2,
-                "amplitudes": [1.0], "phases": [0.0, np.pi], "seed": seed}
-    return {"steps": [2000, 300, 300], "max_iter": 500, "screen_iter": 150, "max_outer": 12,
-            "amplitudes": [0.5, 1.0], "phases": [0.0, np.pi / 2, np.pi, 1.5 * np.pi],
-            "seed": seed}
+        s = {"steps": [200, 30, 30], "max_iter": 60, "screen_iter": 60, "max_outer": 2,
+             "amplitudes": [1.0], "phases": [0.0, np.pi], "R7_timing_method": TimingMethod.GRADIENT.value}
+    else:
+        s = {"steps": [2000, 300, 300], "max_iter": 500, "screen_iter": 150, "max_outer": 12,
+             "amplitudes": [0.5, 1.0], "phases": [0.0, np.pi / 2, np.pi, 1.5 * np.pi],
+             "R7_timing_method": TimingMethod.NEWTON.value}
+    task = bt.multiphase_swing_task(s["steps"])
+    return {**s, "seed": seed, "bars": bt.MULTI_BARS, "w_T": float(task.params["w_T"][0]),
+            "w_q2": float(task.params["w_q2"]),
+            "dt_fixed_times": [d / n for d, n in zip(FIXED_DURATIONS, s["steps"])],
+            "natural_frequency_rad_s": natural_frequency(task.params["robot"][0]),
+            "swing_up_starts": len(s["amplitudes"]) * len(s["phases"]), "swing_starts": 2,
+            "duration_min": DURATION_MIN, "duration_max": DURATION_MAX, "integrator": "euler"}
 
 
-def _misses(problem, x, x_pre, params):
-    return bt.miss_distance(problem, SimpleNamespace(x=x, x_pre=x_pre), params)
+def _misses(solution, params) -> np.ndarray:
+    return bt.miss_distance(solution.x, solution.x_pre, params)
 
 
-def sequential(steps, x0, params, durations, opts: ILQROptions, starts_up, screen_iter: int,
-               seed: int, show=True):
-    """Each phase optimised alone from where the previous ended (after the transition).
-
-    Returns (concatenated controls (N, 2), per-phase table)."""
+def solve_phase(j: int, s: dict, x_start, params, options: ILQROptions, progress):
+    """Phase j of the task alone (its own running and end cost) from x_start at its R8
+    duration, best of its starts: (Solution, table of the starts)."""
+    steps, pj, T = s["steps"], bt.phase_params(params, j), jnp.array([FIXED_DURATIONS[j]])
+    if j > 0:
+        return bt.best_of(bt.swing_problem(steps[j]), x_start, bt.swing_starts(steps[j], 0, s["seed"]), pj, T,
+                          options)
     up = bt.task_problem((steps[0],), swing_up_first=True, time_cost=True)
-    swing = bt.task_problem((steps[1],))
-    if steps[2] != steps[1]:
-        raise ValueError("the sequential solution shares one swing problem: steps[1] == steps[2]")
-    screen = dataclasses.replace(opts, max_iter=screen_iter)
-    us, table, x_start = [], [], jnp.asarray(x0)
-    for j in range(len(steps)):
-        pj = phase_params(params, j)
-        T = jnp.array([durations[j]])
-        if j == 0:
-            sol, starts_table = best_of(up, x_start, starts_up, pj, T, screen, "swing-up starts")
-            sol = solve(up, x_start, sol.u, pj, T, options=opts)
-            prob = up
-        else:
-            sol, starts_table = best_of(swing, x_start, swing_starts(steps[j], 0, seed), pj, T, opts)
-            prob = swing
-        miss = float(bt.miss_distance(prob, sol, pj)[-1])
+    starts = pumping_starts(steps[0], FIXED_DURATIONS[0], s["natural_frequency_rad_s"], s["amplitudes"],
+                            s["phases"])
+    screen = dataclasses.replace(options, max_iter=s["screen_iter"])
+    sol, table = bt.best_of(up, x_start, starts, pj, T, screen, "swing-up starts", progress)
+    return solve(up, x_start, sol.u, pj, T, options=options), table
+
+
+def sequential(s: dict, x0, params, options: ILQROptions, progress):
+    """R8 sequential: each phase optimised alone from where the previous ended (after the
+    handhold change), joined into one plan of the multi-phase problem.
+
+    Returns (joined Solution, per-phase table)."""
+    parts, table, x_start = [], [], jnp.asarray(x0)
+    for j in progress.bar(range(len(s["steps"])), "sequential phases"):
+        sol, starts_table = solve_phase(j, s, x_start, params, options, progress)
+        miss = float(_misses(sol, bt.phase_params(params, j))[-1])
         table.append({"phase": j, "cost": float(sol.cost), "miss_m": miss, "starts": starts_table})
-        us.append(np.asarray(sol.u))
-        x_start = br.handhold_transition(sol.x[-1])
-    return np.concatenate(us), table
+        parts.append(sol)
+        x_start = _handhold_transition(sol.x[-1])
+    return join_solutions(parts), table
+
+
+def optimise_all_durations(problem, x0, u_init, params, s: dict, timing: TimingOptions, progress):
+    """R7: Algorithm 2 on all three durations from the R8 durations, within the bounds."""
+    with progress.stage("R7 temporal optimisation"):
+        return optimise_durations(problem, x0, u_init, params, FIXED_DURATIONS, duration_min=DURATION_MIN,
+                                  duration_max=DURATION_MAX, options=timing,
+                                  progress=progress.callback("outer iterations", s["max_outer"]))
+
+
+def comparison(optimised: dict, joint: dict, seq: dict) -> tuple[Quantity, ...]:
+    t7, t8 = THESIS["optimised"], THESIS["fixed_times"]
+    T7 = optimised["T"]
+    return (Quantity("R7 T1", T7[0], t7["T"][0], "s"), Quantity("R7 T2", T7[1], t7["T"][1], "s"),
+            Quantity("R7 Tf", T7[2], t7["T"][2], "s"), Quantity("R7 J", optimised["cost"], t7["cost"]),
+            Quantity("R7 max miss", float(np.max(optimised["miss_m"])), t7["miss_m"], "m"),
+            Quantity("R8 joint J", joint["cost"], t8["joint"]["cost"]),
+            Quantity("R8 joint max miss", float(np.max(joint["miss_m"])), t8["joint"]["miss_m"], "m"),
+            Quantity("R8 sequential J", seq["cost"], t8["sequential"]["cost"]),
+            Quantity("R8 sequential final miss", float(seq["miss_m"][-1]), t8["sequential"]["miss_m_final"], "m"))
+
+
+def figures(s: dict, params, solutions: dict) -> dict:
+    """The three plans (fig. 4.10-4.12 style): R7 optimised, R8 joint and sequential."""
+    def draw(key):
+        sol = solutions[key]
+        title = f"{key}: T = {np.round(np.cumsum(sol.durations), 3).tolist()} s, J = {sol.cost:.3f}"
+        return lambda path: plots.plot_swing(path, sol.x, sol.u, s["steps"], sol.durations, params["robot"],
+                                             bt.MULTI_BARS, title=title)
+
+    return {f"{NAME}_{key}.png": draw(key) for key in solutions}
+
+
+def compute(s: dict, progress) -> framework.ExperimentResult:
+    task = bt.multiphase_swing_task(s["steps"])
+    problem, x0, params = task.problem, task.x0, task.params
+    opts = ILQROptions(max_iter=s["max_iter"])
+    fixed_d = jnp.asarray(FIXED_DURATIONS)
+    with progress.stage("R8 sequential"):
+        seq, seq_table = sequential(s, x0, params, opts, progress)
+    with progress.stage("R8 joint"):
+        joint = solve(problem, x0, seq.u, params, fixed_d, options=opts)
+    timing = TimingOptions(ilqr=opts, max_outer=s["max_outer"], method=s["R7_timing_method"])
+    r7 = optimise_all_durations(problem, x0, joint.u, params, s, timing, progress)
+    optimised = {"T": r7.switching_times, "durations": r7.durations, "cost": r7.cost,
+                 "miss_m": _misses(r7.solution, params), "outer_iterations": r7.outer_iterations,
+                 "converged": bool(r7.converged), "stopped": r7.history["stopped"]}
+    joint_row = {"cost": float(joint.cost), "miss_m": _misses(joint, params), "iterations": int(joint.iterations),
+                 "status": int(joint.status)}
+    seq_row = {"cost": float(seq.cost), "miss_m": _misses(seq, params), "phases": seq_table}
+    plans = {"optimised": (r7.solution, r7.durations, r7.cost), "joint_fixed": (joint, FIXED_DURATIONS, joint.cost),
+             "sequential_fixed": (seq, FIXED_DURATIONS, seq.cost)}
+    solutions = {k: SavedSolution(TASK, {"steps": list(s["steps"])}, x0, sol.u, params,
+                                  np.asarray(d, np.float64), float(J), sol.x) for k, (sol, d, J) in plans.items()}
+    summary = {"optimised": optimised,
+               "fixed_times": {"T": np.cumsum(FIXED_DURATIONS), "durations": FIXED_DURATIONS,
+                               "joint": joint_row, "sequential": seq_row}}
+    return framework.ExperimentResult(
+        summary=summary, comparison=comparison(optimised, joint_row, seq_row), solutions=solutions,
+        arrays={"x0": np.asarray(x0)}, figures=figures(s, params, solutions))
+
+
+EXPERIMENT = framework.Experiment(
+    name=NAME, description="R7, R8: swing-up and two swings, joint vs sequential",
+    settings=settings, compute=compute, thesis=THESIS, run_time="about 1 min (--quick: 30 s)")
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    s = _settings(quick, seed)
-    steps = tuple(s["steps"])
-    t_start = time.perf_counter()
-    opts = ILQROptions(max_iter=s["max_iter"])
-    problem, x0, params = bt.multiphase_task(steps)
-    fixed_d = jnp.asarray(FIXED_DURATIONS)
-    omega = natural_frequency(params["robot"][0])
-    starts_up = pumping_starts(steps[0], FIXED_DURATIONS[0], omega, s["amplitudes"], s["phases"])
-
-    # R8 sequential, then joint from the sequential commands.
-    u_seq, seq_table = sequential(steps, x0, params, FIXED_DURATIONS,
-                                  opts, starts_up, s["screen_iter"], seed)
-    x_seq, xpre_seq, J_seq = rollout(problem, x0, jnp.asarray(u_seq), params, fixed_d)
-    miss_seq = _misses(problem, x_seq, xpre_seq, params)
-    joint = solve(problem, x0, u_seq, params, fixed_d, options=opts)
-    miss_joint = bt.miss_distance(problem, joint, params)
-
-    # R7: temporal optimisation of all three durations from the R8 joint solution.
-    timing = TimingOptions(ilqr=opts, max_outer=s["max_outer"])
-    bar = progress(range(s["max_outer"]), "R7 duration loop")
-    it = iter(bar)
-    r7 = optimise_durations(problem, x0, joint.u, params, FIXED_DURATIONS,
-                            duration_min=DURATION_MIN, duration_max=DURATION_MAX,
-                            options=timing, progress=lambda *a: next(it, None))
-    if hasattr(bar, "close"):
-        bar.close()
-    miss7 = bt.miss_distance(problem, r7.solution, params)
-
-    result = {
-        "optimised": {"T": r7.switching_times, "durations": r7.durations, "cost": r7.cost,
-                      "miss_m": miss7, "outer_iterations": r7.outer_iterations,
-                      "converged": bool(r7.converged), "stopped": r7.history["stopped"]},
-        "fixed_times": {"T": np.cumsum(FIXED_DURATIONS), "durations": FIXED_DURATIONS,
-                        "joint": {"cost": float(joint.cost), "miss_m": miss_joint,
-                                  "iterations": int(joint.iterations), "status": int(joint.status)},
-                        "sequential": {"cost": float(J_seq), "miss_m": miss_seq,
-                                       "phases": seq_table}},
-        "settings": {**s, "bars": bt.MULTI_BARS, "w_T": 1.0, "w_q2": float(params["w_q2"]),
-                     "dt_fixed_times": [d / n for d, n in zip(FIXED_DURATIONS, steps)],
-                     "natural_frequency_rad_s": omega, "swing_up_starts": len(starts_up),
-                     "swing_starts": 2, "duration_min": DURATION_MIN, "duration_max": DURATION_MAX,
-                     "integrator": "euler", "wall_time_s": time.perf_counter() - t_start},
-        "thesis": THESIS,
-    }
-    write_json(out_dir, NAME, result)
-    arrays = {"x0": np.asarray(x0)}
-    for k, (u, x, d) in {"optimised": (r7.solution.u, r7.solution.x, r7.durations),
-                         "joint_fixed": (joint.u, joint.x, FIXED_DURATIONS),
-                         "sequential_fixed": (u_seq, x_seq, FIXED_DURATIONS)}.items():
-        arrays.update({f"{k}_u": np.asarray(u), f"{k}_x": np.asarray(x), f"{k}_durations": np.asarray(d)})
-    io.save_arrays(out_dir / f"{NAME}_solutions.npz", **arrays)
-    robots = params["robot"]
-    for k, (u, x, d, J) in {"optimised": (r7.solution.u, r7.solution.x, r7.durations, r7.cost),
-                            "joint_fixed": (joint.u, joint.x, FIXED_DURATIONS, float(joint.cost)),
-                            "sequential_fixed": (u_seq, x_seq, FIXED_DURATIONS, float(J_seq))}.items():
-        plots.plot_swing(out_dir / f"{NAME}_{k}.png", x, u, steps, d, robots, bt.MULTI_BARS,
-                         title=f"{k}: T = {np.round(np.cumsum(d), 3).tolist()} s, J = {J:.3f}")
-
-    T7 = r7.switching_times
-    print(comparison_table([
-        ("R7 T1 (s)", T7[0], 5.259), ("R7 T2 (s)", T7[1], 6.033), ("R7 Tf (s)", T7[2], 6.835),
-        ("R7 J", r7.cost, 37.815), ("R7 max miss (m)", float(np.max(miss7)), "< 0.01"),
-        ("R8 joint J", float(joint.cost), 50.228),
-        ("R8 joint max miss (m)", float(np.max(miss_joint)), "< 0.01"),
-        ("R8 sequential J", float(J_seq), 101.053),
-        ("R8 sequential final miss (m)", float(miss_seq[-1]), 0.0697)]))
-    return result
+    """Run R7 and R8 and write their files to ``out_dir``; returns the JSON data."""
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)

@@ -17,7 +17,9 @@ Method and assumptions
   all zeros, a linear ramp of u1 across its range (the elbow swings from the rear to
   the front bar), and smooth random perturbations of zeros (seeded NumPy RNG, knots
   linearly interpolated) — and the best converged solution starts the temporal
-  optimisation. The count is in ``settings["starts"]``.
+  optimisation. The count is in ``settings["starts"]``. The starts are solved one after
+  another with the solver program that the temporal optimisation needs anyway
+  (``tasks.brachiation.best_of``); a batched solve would compile a second program.
 - Optimising the constant pre-tension c (R4): J*(c) = min over (u1, T) is a 1-D
   function on the bounded interval [0, pi/2]. It can have several local minima, so a
   coarse grid brackets the best c (each grid point: temporal optimisation, warm
@@ -32,43 +34,76 @@ Method and assumptions
 - Sweep (R6): each fixed T is solved from the R3 optimum's commands (the policy is
   step-indexed, so they time-scale) and from the best multi-start guess; the lower
   cost is kept.
+- Saved solutions (``swing_solutions.npz``) hold the commands as applied: the R4 swing's
+  pre-tension column is the constant c, so every one replays open loop to its cost.
 """
 
 from __future__ import annotations
 
-import time
-from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from .. import io
 from ..ilqr import ILQROptions
 from ..plotting import brachiation as plots
 from ..tasks import brachiation as bt
-from ..tasks.brachiation import (  # noqa: F401  (re-exported)
-    T_BOUNDS,
-    best_of,
-    optimise_at,
-    optimise_pretension,
-    swing_problem,
-    swing_starts,
-)
-from ..timing import TimingOptions
-from .common import comparison_table, progress, write_json
+from ..tasks.brachiation import T_BOUNDS, best_of, swing_problem, swing_starts  # noqa: F401  (also importable here)
+from ..timing import TimingMethod, TimingOptions
+from . import framework
+from .framework import Quantity, SavedSolution
 
 NAME = "swing"
-THESIS = {"variable": {"T": 0.806, "cost": 2.979},
+TASK = "vsa_jax.tasks.brachiation:swing_task"
+THESIS = {"variable": {"T": 0.806, "cost": 2.979, "torque_start_end_Nm": "~0"},
           "fixed_stiffness": {"T": 0.723, "cost": 9.528},
           "sweep": "larger tension, stiffness and cost away from the optimal T"}
 
 
-# --------------------------------------------------------------------------------------
-# Helpers shared with reach_range.py and multiphase.py
-# --------------------------------------------------------------------------------------
+def settings(quick: bool, seed: int) -> dict:
+    if quick:
+        s = {"num_steps": 100, "max_iter": 100, "num_random_starts": 0, "max_outer": 4,
+             "c_grid": [0.0, 0.8], "newton_steps": 0, "sweep_T": [0.70, 0.80, 0.90]}
+    else:
+        s = {"num_steps": 400, "max_iter": 500, "num_random_starts": 2, "max_outer": 30,
+             "c_grid": list(np.linspace(0.0, np.pi / 2, 7)), "newton_steps": 3,
+             "sweep_T": [0.70, 0.75, 0.80, 0.85, 0.90]}
+    names = [n for n, _ in swing_starts(s["num_steps"], s["num_random_starts"], seed)]
+    return {**s, "T_init": bt.SWING_T, "seed": seed, "d_L": bt.SWING_D_L, "d_R": bt.SWING_D_R,
+            "starts": len(names), "start_names": names, "integrator": "euler", "T_bounds": T_BOUNDS,
+            "timing_method": TimingMethod.NEWTON.value,
+            "fixed_stiffness_search": "c grid + envelope-gradient Newton"}
+
+
+class Swing(NamedTuple):
+    """What every solve of the swing shares."""
+
+    settings: dict
+    x0: Any
+    params: dict
+    options: ILQROptions
+    timing: TimingOptions
+    starts: list
+
+    def saved(self, result, cost: float, hold_u2: bool = False, params=None) -> SavedSolution:
+        """A solution (u, x, durations of ``result``) as applied, for replay."""
+        params = self.params if params is None else params
+        u = np.array(result.u, dtype=np.float64)
+        if hold_u2:  # the problem applies params["u2"] in place of u[:, 1]
+            u[:, 1] = float(params["u2"])
+        return SavedSolution(TASK, {"num_steps": self.settings["num_steps"], "hold_u2": hold_u2}, self.x0, u,
+                             params, np.asarray(result.durations), cost, result.x)
+
+
+def setup(s: dict) -> Swing:
+    task = bt.swing_task(s["num_steps"])
+    options = ILQROptions(max_iter=s["max_iter"])
+    return Swing(s, task.x0, task.params, options, TimingOptions(ilqr=options, max_outer=s["max_outer"]),
+                 swing_starts(s["num_steps"], s["num_random_starts"], s["seed"]))
 
 
 def peak_profiles(x, robot) -> dict:
+    """Peak spring tension and elbow stiffness, and the elbow torque at start, end and peak."""
     prof = plots.actuator_profiles(x, robot)
     return {"peak_tension_N": float(np.max(np.abs(prof["tension"]))),
             "peak_stiffness_Nm_per_rad": float(np.max(np.abs(prof["stiffness"]))),
@@ -77,96 +112,105 @@ def peak_profiles(x, robot) -> dict:
             "peak_torque_Nm": float(np.max(np.abs(prof["torque"])))}
 
 
-def _settings(quick: bool, seed: int) -> dict:
-    if quick:
-        return {"num_steps": 100, "max_iter": 100, "num_random_starts": 0, "max_outer": 4,
-                "c_grid": [0.0, 0.8], "newton_steps": 0, "sweep_T": [0.70, 0.80, 0.90],
-                "T_init": 0.8, "seed": seed}
-    return {"num_steps": 400, "max_iter": 500, "num_random_starts": 2, "max_outer": 30,
-            "c_grid": list(np.linspace(0.0, np.pi / 2, 7)), "newton_steps": 3,
-            "sweep_T": [0.70, 0.75, 0.80, 0.85, 0.90], "T_init": 0.8, "seed": seed}
+def _final_miss(solution, params) -> float:
+    return float(bt.miss_distance(solution.x, solution.x_pre, params)[-1])
+
+
+def variable_stiffness(sw: Swing, progress):
+    """R3: the multi-start at T_init, then temporal optimisation from the best start.
+
+    Returns (TimingResult, best start's Solution, table of the starts)."""
+    problem = swing_problem(sw.settings["num_steps"])
+    with progress.stage("R3 variable stiffness"):
+        sol0, table = best_of(problem, sw.x0, sw.starts, sw.params, jnp.array([sw.settings["T_init"]]),
+                              sw.options, "R3 starts", progress)
+        r3 = bt.optimise_at(problem, sw.x0, sol0.u, sw.params, sw.settings["T_init"], sw.timing, progress)
+    return r3, sol0, table
+
+
+def fixed_stiffness(sw: Swing, u_inits, T0: float, progress):
+    """R4: the constant pre-tension c, u1 and T optimised jointly (grid, then Newton in c).
+
+    Returns (best {"c", "T", "cost", "result"}, the grid's table, the params at c)."""
+    problem = swing_problem(sw.settings["num_steps"], hold_u2=True)
+    with progress.stage("R4 constant pre-tension"):
+        best, grid = bt.optimise_pretension(problem, sw.x0, sw.params, u_inits, T0, sw.timing,
+                                            sw.settings["c_grid"], sw.settings["newton_steps"], progress)
+    return best, grid, dict(sw.params, u2=jnp.asarray(best["c"]))
+
+
+def sweep(sw: Swing, u_inits, progress) -> list:
+    """R6: every fixed T solved from each of ``u_inits``, the lower cost kept: [(T, Solution)]."""
+    problem = swing_problem(sw.settings["num_steps"])
+    out = []
+    for T in progress.bar(sw.settings["sweep_T"], "R6 sweep"):
+        sol, _ = best_of(problem, sw.x0, u_inits, sw.params, jnp.array([T]), sw.options)
+        out.append((float(T), sol))
+    return out
+
+
+def comparison(variable: dict, fixed: dict, sweep_rows: list) -> tuple[Quantity, ...]:
+    tv, tf = THESIS["variable"], THESIS["fixed_stiffness"]
+    torque = f"{variable['torque_start_Nm']:.3f}/{variable['torque_end_Nm']:.3f}"
+    return (Quantity("R3 T", variable["T"], tv["T"], "s"),
+            Quantity("R3 J", variable["cost"], tv["cost"]),
+            Quantity("R3 miss", variable["miss_m"], None, "m"),
+            Quantity("R3 torque start/end", torque, tv["torque_start_end_Nm"], "N m"),
+            Quantity("R4 T", fixed["T"], tf["T"], "s"),
+            Quantity("R4 J", fixed["cost"], tf["cost"]),
+            Quantity("R4 u2", fixed["u2"], None, "rad"),
+            Quantity("R4 miss", fixed["miss_m"], None, "m"),
+            Quantity("R4 / R3 cost", fixed["cost"] / variable["cost"], tf["cost"] / tv["cost"]),
+            *(Quantity(f"R6 J at T = {r['T']:.2f} s", r["cost"], None) for r in sweep_rows))
+
+
+def figures(sw: Swing, solutions: dict, summary: dict) -> dict:
+    """The swing with variable and with fixed stiffness (fig. 4.6 style), and the R6 sweep."""
+    robot, N = sw.params["robot"][0], sw.settings["num_steps"]
+    v, f = summary["variable"], summary["fixed_stiffness"]
+    titles = {"variable": f"R3 variable stiffness: T = {v['T']:.3f} s, J = {v['cost']:.3f}",
+              "fixed_stiffness": f"R4 constant u2 = {f['u2']:.3f} rad: T = {f['T']:.3f} s, J = {f['cost']:.3f}"}
+
+    def swing_figure(key):
+        s = solutions[key]
+        return lambda path: plots.plot_swing(path, s.x, s.u, [N], s.durations, [robot], [bt.SWING_D_R],
+                                             d_rear=bt.SWING_D_L, title=titles[key])
+
+    return {f"{NAME}_variable.png": swing_figure("variable"),
+            f"{NAME}_fixed_stiffness.png": swing_figure("fixed_stiffness"),
+            f"{NAME}_sweep.png": lambda path: plots.plot_sweep(path, summary["sweep"], v["T"], v["cost"])}
+
+
+def compute(s: dict, progress) -> framework.ExperimentResult:
+    sw = setup(s)
+    robot = sw.params["robot"][0]
+    r3, sol0, start_table = variable_stiffness(sw, progress)
+    variable = {"T": float(r3.durations[0]), "cost": r3.cost, "miss_m": _final_miss(r3.solution, sw.params),
+                "outer_iterations": r3.outer_iterations, "converged": bool(r3.converged),
+                **peak_profiles(r3.solution.x, robot)}
+    r4, c_table, params_c = fixed_stiffness(sw, [sol0.u, sw.starts[0][1]], variable["T"], progress)
+    r4_sol = r4["result"].solution
+    fixed = {"T": r4["T"], "cost": r4["cost"], "u2": r4["c"], "miss_m": _final_miss(r4_sol, params_c),
+             **peak_profiles(r4_sol.x, robot)}
+    swept = sweep(sw, [("R3 optimum", r3.solution.u), ("best start", sol0.u)], progress)
+    sweep_rows = [{"T": T, "cost": float(sol.cost), "miss_m": _final_miss(sol, sw.params),
+                   **peak_profiles(sol.x, robot)} for T, sol in swept]
+    solutions = {"variable": sw.saved(r3.solution, r3.cost),
+                 "fixed_stiffness": sw.saved(r4_sol, r4["cost"], hold_u2=True, params=params_c),
+                 **{f"sweep_T{T:.2f}": sw.saved(sol, float(sol.cost)) for T, sol in swept}}
+    summary = {"variable": variable, "fixed_stiffness": fixed, "sweep": sweep_rows,
+               "fixed_stiffness_grid": c_table, "starts": start_table}
+    return framework.ExperimentResult(
+        summary=summary, comparison=comparison(variable, fixed, sweep_rows), solutions=solutions,
+        arrays={"x0": np.asarray(sw.x0), "fixed_stiffness_u2": r4["c"]},
+        figures=figures(sw, solutions, summary))
+
+
+EXPERIMENT = framework.Experiment(
+    name=NAME, description="R3, R4, R6: single brachiation swing, temporal optimisation",
+    settings=settings, compute=compute, thesis=THESIS, run_time="about 40 s (--quick: 25 s)")
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    s = _settings(quick, seed)
-    N = s["num_steps"]
-    t_start = time.perf_counter()
-    opts = ILQROptions(max_iter=s["max_iter"])
-    timing = TimingOptions(ilqr=opts, max_outer=s["max_outer"])
-    problem = swing_problem(N)
-    _, x0, params = bt.single_swing(N)
-    robot = params["robot"][0]
-    starts = swing_starts(N, s["num_random_starts"], seed)
-
-    # R3: multi-start at the initial T, then temporal optimisation from the best start.
-    sol0, start_table = best_of(problem, x0, starts, params, jnp.array([s["T_init"]]), opts,
-                                "R3 starts")
-    r3 = optimise_at(problem, x0, sol0.u, params, s["T_init"], timing)
-    miss3 = float(bt.miss_distance(problem, r3.solution, params)[-1])
-    variable = {"T": float(r3.durations[0]), "cost": r3.cost, "miss_m": miss3,
-                "outer_iterations": r3.outer_iterations, "converged": bool(r3.converged),
-                **peak_profiles(r3.solution.x, robot)}
-
-    # R4: constant pre-tension c, optimised together with u1 and T.
-    problem_c = swing_problem(N, hold_u2=True)
-    params_c = params
-    r4, c_table = optimise_pretension(problem_c, x0, params_c, [sol0.u, starts[0][1]],
-                                      variable["T"], timing, s["c_grid"], s["newton_steps"])
-    r4_sol = r4["result"].solution
-    params_c = dict(params_c, u2=jnp.asarray(r4["c"]))
-    fixed = {"T": r4["T"], "cost": r4["cost"], "u2": r4["c"],
-             "miss_m": float(bt.miss_distance(problem_c, r4_sol, params_c)[-1]),
-             **peak_profiles(r4_sol.x, robot)}
-
-    # R6: fixed-T sweep.
-    sweep, sweep_sols = [], []
-    for T in progress(s["sweep_T"], "R6 sweep"):
-        sol, _ = best_of(problem, x0, [("R3 optimum", r3.solution.u), ("best start", sol0.u)],
-                         params, jnp.array([T]), opts)
-        sweep.append({"T": float(T), "cost": float(sol.cost),
-                      "miss_m": float(bt.miss_distance(problem, sol, params)[-1]),
-                      **peak_profiles(sol.x, robot)})
-        sweep_sols.append(sol)
-
-    result = {
-        "variable": variable,
-        "fixed_stiffness": fixed,
-        "sweep": sweep,
-        "fixed_stiffness_grid": c_table,
-        "starts": start_table,
-        "settings": {**s, "d_L": bt.SWING_D_L, "d_R": bt.SWING_D_R, "starts": len(starts),
-                     "start_names": [n for n, _ in starts], "integrator": "euler",
-                     "T_bounds": T_BOUNDS, "timing_method": timing.method.value,
-                     "fixed_stiffness_search": "c grid + envelope-gradient Newton",
-                     "wall_time_s": time.perf_counter() - t_start},
-        "thesis": THESIS,
-    }
-    write_json(out_dir, NAME, result)
-    sols = {"variable": (r3.solution, r3.durations), "fixed_stiffness": (r4_sol, r4["result"].durations)}
-    sols.update({f"sweep_T{T:.2f}": (sol, np.array([T])) for T, sol in zip(s["sweep_T"], sweep_sols)})
-    arrays = {"x0": np.asarray(x0), "fixed_stiffness_u2": r4["c"]}
-    for k, (sol, dur) in sols.items():
-        arrays.update({f"{k}_u": np.asarray(sol.u), f"{k}_x": np.asarray(sol.x),
-                       f"{k}_durations": np.asarray(dur)})
-    io.save_arrays(out_dir / f"{NAME}_solutions.npz", **arrays)
-
-    plots.plot_swing(out_dir / f"{NAME}_variable.png", r3.solution.x, r3.solution.u, [N],
-                     r3.durations, [robot], [bt.SWING_D_R], d_rear=bt.SWING_D_L,
-                     title=f"R3 variable stiffness: T = {variable['T']:.3f} s, J = {variable['cost']:.3f}")
-    plots.plot_swing(out_dir / f"{NAME}_fixed_stiffness.png", r4_sol.x, r4_sol.u, [N],
-                     r4["result"].durations, [robot], [bt.SWING_D_R], d_rear=bt.SWING_D_L,
-                     hold_u2=r4["c"],
-                     title=f"R4 constant u2 = {r4['c']:.3f}: T = {fixed['T']:.3f} s, J = {fixed['cost']:.3f}")
-    plots.plot_sweep(out_dir / f"{NAME}_sweep.png", sweep, variable["T"], variable["cost"])
-
-    rows = [("R3 T (s)", variable["T"], 0.806), ("R3 J", variable["cost"], 2.979),
-            ("R3 miss (m)", miss3, None),
-            ("R3 torque start/end (N m)", f"{variable['torque_start_Nm']:.3f}/{variable['torque_end_Nm']:.3f}", "~0"),
-            ("R4 T (s)", fixed["T"], 0.723), ("R4 J", fixed["cost"], 9.528),
-            ("R4 u2 (rad)", fixed["u2"], None), ("R4 miss (m)", fixed["miss_m"], None),
-            ("R4 / R3 cost", fixed["cost"] / variable["cost"], 9.528 / 2.979)]
-    rows += [(f"R6 J at T = {r['T']:.2f}", r["cost"], None) for r in sweep]
-    print(comparison_table(rows))
-    return result
+    """Run R3, R4 and R6 and write their files to ``out_dir``; returns the JSON data."""
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)

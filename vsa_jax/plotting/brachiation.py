@@ -7,7 +7,8 @@
 - ``plot_reach``: final miss distance versus bar distance, variable vs constant
   stiffness (R5).
 
-Inputs are NumPy arrays; the physical quantities come from ``models.brachiation``.
+Inputs are NumPy arrays; the physical quantities come from ``models.brachiation``, each
+evaluated along a whole trajectory by one compiled function.
 """
 
 from __future__ import annotations
@@ -20,16 +21,18 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ..joining import time_grid
 from ..models import brachiation as br
 from . import save_figure
 
+#: Times (s) of the N+1 state nodes of a plan: :func:`vsa_jax.joining.time_grid`.
+phase_times = time_grid
 
-def phase_times(steps: Sequence[int], durations) -> np.ndarray:
-    """Start time of every step and the final time, (N+1,), s."""
-    t = [0.0]
-    for n, T in zip(steps, np.asarray(durations, float)):
-        t.extend(t[-1] + (np.arange(1, n + 1) * T / n))
-    return np.asarray(t)
+
+@jax.jit
+def _profiles(xs, robot):
+    along = lambda fn: jax.vmap(fn, in_axes=(0, None))(xs, robot)  # noqa: E731
+    return along(br.joint_torque), along(br.spring_tension), along(br.joint_stiffness)
 
 
 def actuator_profiles(x, robot: br.BrachiationParams) -> dict:
@@ -38,10 +41,14 @@ def actuator_profiles(x, robot: br.BrachiationParams) -> dict:
     The MACCEPA is the same in every phase (``swap_links`` swaps only the links), so one
     parameter set serves a whole multi-phase trajectory.
     """
-    xs = jnp.asarray(x)
-    f = lambda fn: np.asarray(jax.vmap(fn, in_axes=(0, None))(xs, robot))  # noqa: E731
-    return {"torque": f(br.joint_torque), "tension": f(br.spring_tension),
-            "stiffness": f(br.joint_stiffness)}
+    torque, tension, stiffness = (np.asarray(a) for a in _profiles(jnp.asarray(x), robot))
+    return {"torque": torque, "tension": tension, "stiffness": stiffness}
+
+
+@jax.jit
+def _elbows_and_grippers(xs, robot):
+    return (jax.vmap(br.elbow_position, in_axes=(0, None))(xs, robot),
+            jax.vmap(br.gripper_position, in_axes=(0, None))(xs, robot))
 
 
 def _world_pivots(bars: Sequence[float]) -> np.ndarray:
@@ -61,10 +68,9 @@ def draw_sticks(ax, x, steps: Sequence[int], robots: Sequence[br.BrachiationPara
     cmap = plt.get_cmap("viridis")
     for j, n in enumerate(steps):
         idx = np.linspace(k0, k0 + n, frames).round().astype(int)
-        for i, k in enumerate(idx):
-            xk = jnp.asarray(x[k])
-            e = np.asarray(br.elbow_position(xk, robots[j])) + [pivots[j], 0.0]
-            g = np.asarray(br.gripper_position(xk, robots[j])) + [pivots[j], 0.0]
+        elbows, grippers = (np.asarray(a) + [pivots[j], 0.0]
+                            for a in _elbows_and_grippers(jnp.asarray(np.asarray(x)[idx]), robots[j]))
+        for i, (e, g) in enumerate(zip(elbows, grippers)):
             c = cmap(0.15 + 0.75 * i / max(frames - 1, 1))
             ax.plot([pivots[j], e[0], g[0]], [0.0, e[1], g[1]], "-", color=c, lw=1.5, alpha=0.8)
             ax.plot([e[0]], [e[1]], "o", color=c, ms=3)
@@ -79,38 +85,21 @@ def plot_swing(path: Path, x, u, steps: Sequence[int], durations, robots, bars, 
                d_rear: float | None = None, hold_u2: float | None = None) -> Path:
     """Stick figures plus angles, torque, tension and stiffness over time (fig. 4.6 style).
 
-    x (N+1, 8) states, u (N, 2) commands; ``hold_u2`` the constant pre-tension (R4),
-    drawn instead of u[:, 1].
+    x (N+1, 8) states, u (N, 2) the commands applied; ``hold_u2`` a constant pre-tension
+    (R4) drawn instead of u[:, 1].
     """
-    x, u = np.asarray(x), np.asarray(u)
-    t = phase_times(steps, durations)
+    x, u = np.asarray(x), np.array(u, dtype=np.float64)
+    t = time_grid(steps, durations)
     prof = actuator_profiles(x, robots[0])
-    u_eff = u.copy()
     if hold_u2 is not None:
-        u_eff[:, 1] = hold_u2
-    fig = plt.figure(figsize=(11, 8))
+        u[:, 1] = hold_u2
+    fig = plt.figure(figsize=(11, 8.5))
     gs = fig.add_gridspec(3, 2, height_ratios=[1.3, 1, 1])
-    draw_sticks(fig.add_subplot(gs[0, :]), x, steps, robots, bars, d_rear)
-    ax = fig.add_subplot(gs[1, 0])
-    ax.plot(t, x[:, 0], label="q1")
-    ax.plot(t, x[:, 1], label="q2")
-    ax.set_ylabel("joint angle (rad)")
-    ax.legend(fontsize=8)
-    ax = fig.add_subplot(gs[1, 1])
-    for i, name in enumerate(("qm1", "qm2")):
-        line, = ax.plot(t, x[:, 4 + i], label=name)
-        ax.step(t[:-1], u_eff[:, i], where="post", ls=":", color=line.get_color(), label=f"u{i + 1}")
-    ax.set_ylabel("motor angle (rad)")
-    ax.legend(fontsize=8, ncol=2)
-    ax = fig.add_subplot(gs[2, 0])
-    ax.plot(t, prof["torque"], color="C3")
-    ax.set_ylabel("elbow torque (N m)")
-    ax2 = ax.twinx()
-    ax2.plot(t, prof["tension"], color="C4", ls="--")
-    ax2.set_ylabel("spring tension (N)", color="C4")
-    ax = fig.add_subplot(gs[2, 1])
-    ax.plot(t, prof["stiffness"], color="C2")
-    ax.set_ylabel("stiffness (N m/rad)")
+    ax = fig.add_subplot(gs[0, :])
+    draw_sticks(ax, x, steps, robots, bars, d_rear)
+    ax.set_title("postures (darker: later in each phase), bars as dots")
+    _plot_angles(fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[1, 1]), t, x, u)
+    _plot_elbow(fig.add_subplot(gs[2, 0]), fig.add_subplot(gs[2, 1]), t, prof)
     for a in fig.axes[1:]:
         a.set_xlabel("time (s)")
         for tj in np.cumsum(durations)[:-1]:
@@ -118,6 +107,31 @@ def plot_swing(path: Path, x, u, steps: Sequence[int], durations, robots, bars, 
         a.grid(alpha=0.3)
     fig.suptitle(title)
     return save_figure(fig, path)
+
+
+def _plot_angles(ax_joints, ax_motors, t, x, u) -> None:
+    """Joint angles; motor angles with the servo commands they track (dotted)."""
+    ax_joints.plot(t, x[:, 0], label="q1 (shoulder)")
+    ax_joints.plot(t, x[:, 1], label="q2 (elbow)")
+    ax_joints.set(ylabel="joint angle (rad)", title="joint angles")
+    ax_joints.legend(fontsize=8)
+    for i, name in enumerate(("qm1 (equilibrium)", "qm2 (pre-tension)")):
+        line, = ax_motors.plot(t, x[:, 4 + i], label=name)
+        ax_motors.step(t[:-1], u[:, i], where="post", ls=":", color=line.get_color(), label=f"u{i + 1} command")
+    ax_motors.set(ylabel="motor angle (rad)", title="servo motors and commands")
+    ax_motors.legend(fontsize=8, ncol=2)
+
+
+def _plot_elbow(ax_torque, ax_stiffness, t, prof) -> None:
+    """Elbow torque with the spring tension (twin axis), and the joint stiffness."""
+    torque, = ax_torque.plot(t, prof["torque"], color="C3", label="elbow torque")
+    ax_torque.set(ylabel="elbow torque (N m)", title="MACCEPA torque and spring tension")
+    ax_tension = ax_torque.twinx()
+    tension, = ax_tension.plot(t, prof["tension"], color="C4", ls="--", label="spring tension")
+    ax_tension.set_ylabel("spring tension (N)", color="C4")
+    ax_torque.legend(handles=[torque, tension], fontsize=8)
+    ax_stiffness.plot(t, prof["stiffness"], color="C2")
+    ax_stiffness.set(ylabel="stiffness (N m/rad)", title="elbow stiffness")
 
 
 def plot_sweep(path: Path, sweep: Sequence[dict], T_opt: float, J_opt: float) -> Path:
@@ -131,8 +145,9 @@ def plot_sweep(path: Path, sweep: Sequence[dict], T_opt: float, J_opt: float) ->
         ax.set_ylabel(label)
         ax.axvline(T_opt, color="C3", ls="--", label=f"optimal T = {T_opt:.3f} s")
         ax.grid(alpha=0.3)
-    axes[0].plot([T_opt], [J_opt], "r*", ms=12)
+    axes[0].plot([T_opt], [J_opt], "r*", ms=12, label=f"optimum J = {J_opt:.3f}")
     axes[0].legend(fontsize=8)
+    fig.suptitle("R6: swings of fixed duration T around the optimal one")
     return save_figure(fig, path)
 
 

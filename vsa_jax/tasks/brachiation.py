@@ -12,6 +12,14 @@ Parameters pytree shared by all phases (traced: new targets or masses never reco
 
 Cost of phase j: int (u' R1 u + R2 F^2) dt + (y(T_j^-) - y*_j)' Q_T (y(T_j^-) - y*_j),
 no factor 1/2 (that is how the thesis' J = 2.979 for the single swing is reproduced).
+
+The tasks (:class:`vsa_jax.tasks.Task`, one problem object per structure):
+:func:`swing_task`, the single swing 0.42 -> 0.46 m (R3-R6), and
+:func:`multiphase_swing_task`, the swing-up and two swings (4.46) (R7, R8);
+:func:`single_swing` and :func:`multiphase_task` give their (problem, x0, params).
+Below them, what solving a swing takes: the initial command sequences, the multi-start
+(:func:`best_of`), temporal optimisation (:func:`optimise_at`) and the constant
+pre-tension search (:func:`optimise_pretension`), and :func:`miss_distance`.
 """
 
 from __future__ import annotations
@@ -23,12 +31,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import io
+from ..actuators import MaccepaParams
 from ..envelope import envelope_derivatives
 from ..ilqr import ILQROptions, solve
 from ..models import brachiation as br
 from ..multistart import smooth_noise
 from ..problem import HybridProblem, Phase
 from ..timing import TimingOptions, optimise_durations
+from . import Task
 
 Q_T = jnp.diag(jnp.array([1e4, 1e4, 10.0, 10.0]))
 R1 = jnp.diag(jnp.array([1e-4, 1e-4]))
@@ -36,9 +47,20 @@ R2 = 0.01
 Q2_LIMIT = np.deg2rad(100.0)
 
 SWING_D_L, SWING_D_R = 0.42, 0.46
+#: The single swing's nominal duration (s): where its temporal optimisation starts.
+SWING_T = 0.8
 #: Bounds (s) of the single swing's duration in temporal optimisation.
 T_BOUNDS = (0.3, 2.0)
 MULTI_BARS = (0.40, 0.42, 0.46)
+#: The multi-phase task's nominal durations (s): the thesis' fixed switching times
+#: T1 = 5.2, T2 = 5.9, T_f = 6.7 s (R8), and the bounds of its temporal optimisation (R7).
+MULTI_DURATIONS = (5.2, 0.7, 0.8)
+MULTI_DURATION_MIN = (2.0, 0.3, 0.3)
+MULTI_DURATION_MAX = (10.0, 2.0, 2.0)
+
+# The robot's parameter types sit in the tasks' params, so saved solutions hold them.
+for _cls in (br.BrachiationParams, br.LinkParams, MaccepaParams):
+    io.register(_cls)
 
 
 def _effective_u(u, prm, hold_u2: bool):
@@ -83,7 +105,16 @@ def _time_cost(durations, prm):
 
 def task_problem(steps: Sequence[int], *, hold_u2: bool = False, swing_up_first: bool = False,
                  time_cost: bool = False) -> HybridProblem:
-    """A chain of swings (with a swing-up first if ``swing_up_first``)."""
+    """A chain of swings (with a swing-up first if ``swing_up_first``).
+
+    Built once per structure: the solver compiles per problem object, and targets,
+    durations, x0 and the pre-tension are traced, so every caller asking for the same
+    structure shares one compiled solver."""
+    return _task_problem(tuple(int(n) for n in steps), bool(hold_u2), bool(swing_up_first), bool(time_cost))
+
+
+@functools.cache
+def _task_problem(steps: tuple, hold_u2: bool, swing_up_first: bool, time_cost: bool) -> HybridProblem:
     K1 = len(steps)
     phases = tuple(
         swing_phase(j, n, hold_u2=hold_u2, q2_limit=swing_up_first and j == 0, last=j == K1 - 1,
@@ -116,41 +147,63 @@ def task_params(bars: Sequence[float], robot: br.BrachiationParams | None = None
     }
 
 
-def single_swing(num_steps: int = 400, d_L: float = SWING_D_L, d_R: float = SWING_D_R,
-                 hold_u2: bool = False, robot: br.BrachiationParams | None = None):
-    """The single swing d_L -> d_R (R3-R6): (problem, x0, params)."""
+def swing_task(num_steps: int = 400, *, hold_u2: bool = False, d_L: float = SWING_D_L,
+               d_R: float = SWING_D_R, robot: br.BrachiationParams | None = None) -> Task:
+    """The single swing d_L -> d_R (R3-R6) at the nominal duration :data:`SWING_T`.
+
+    hold_u2: the pre-tension command is held at ``params["u2"]`` (R4)."""
     problem = task_problem((num_steps,), hold_u2=hold_u2)
     params = task_params((d_R,), robot)
-    x0 = br.start_state(d_L, params["robot"][0])
-    return problem, x0, params
+    return Task(problem, br.start_state(d_L, params["robot"][0]), params, jnp.array([SWING_T]))
 
 
-def multiphase_task(steps: Sequence[int] = (2000, 300, 300), bars: Sequence[float] = MULTI_BARS,
-                    w_T: float = 1.0, w_q2: float = 1e3, robot: br.BrachiationParams | None = None):
-    """Swing-up from hanging still to bars[0], then swings to bars[1], bars[2] (4.46):
-    (problem, x0, params). The time cost w_T T_1 applies to the swing-up only."""
+def single_swing(num_steps: int = 400, d_L: float = SWING_D_L, d_R: float = SWING_D_R,
+                 hold_u2: bool = False, robot: br.BrachiationParams | None = None):
+    """(problem, x0, params) of :func:`swing_task`."""
+    return tuple(swing_task(num_steps, hold_u2=hold_u2, d_L=d_L, d_R=d_R, robot=robot))[:3]
+
+
+def multiphase_swing_task(steps: Sequence[int] = (2000, 300, 300), *, bars: Sequence[float] = MULTI_BARS,
+                          w_T: float = 1.0, w_q2: float = 1e3, robot: br.BrachiationParams | None = None) -> Task:
+    """Swing-up from hanging still to bars[0], then swings to bars[1], bars[2] (4.46), at
+    the nominal durations :data:`MULTI_DURATIONS`. The time cost w_T T_1 applies to the
+    swing-up only; w_q2 weighs its elbow-limit penalty."""
     problem = task_problem(steps, swing_up_first=True, time_cost=True)
     w = np.zeros(len(steps))
     w[0] = w_T
     params = task_params(bars, robot, w_T=w, w_q2=w_q2)
-    return problem, jnp.zeros(8), params
+    return Task(problem, jnp.zeros(8), params, jnp.asarray(MULTI_DURATIONS))
 
 
-def miss_distance(problem: HybridProblem, solution, params) -> np.ndarray:
-    """Gripper-to-bar distance at the end of each phase (m), shape (K+1,)."""
-    ends = list(np.asarray(solution.x_pre)) + [np.asarray(solution.x[-1])]
-    out = []
-    for j, x in enumerate(ends):
-        r = br.gripper_position(jnp.asarray(x), params["robot"][j])
-        out.append(float(jnp.linalg.norm(r - params["target"][j][:2])))
-    return np.asarray(out)
+def multiphase_task(steps: Sequence[int] = (2000, 300, 300), bars: Sequence[float] = MULTI_BARS,
+                    w_T: float = 1.0, w_q2: float = 1e3, robot: br.BrachiationParams | None = None):
+    """(problem, x0, params) of :func:`multiphase_swing_task`."""
+    return tuple(multiphase_swing_task(steps, bars=bars, w_T=w_T, w_q2=w_q2, robot=robot))[:3]
 
 
-@functools.cache
+def miss_distance(x, x_pre, params) -> np.ndarray:
+    """Gripper-to-bar distance (m) at the end of each phase, shape (K+1,).
+
+    x: (N+1, n) states, x_pre: (K, n) pre-transition states (the layout of
+    :class:`vsa_jax.Solution`): phase j < K ends in x_pre[j], before its handhold
+    change, the last phase in x[-1]. The call ``miss_distance(problem, solution, params)``
+    reads both from the solution."""
+    if isinstance(x, HybridProblem):
+        x, x_pre = x_pre.x, x_pre.x_pre
+    ends = jnp.concatenate([jnp.reshape(jnp.asarray(x_pre), (-1, 8)), jnp.asarray(x)[-1:]])
+    return np.asarray(_gripper_misses(ends, tuple(params["robot"]), params["target"]))
+
+
+@jax.jit
+def _gripper_misses(ends, robots, targets):
+    # One robot per phase (links swapped at every handhold change): K+1 <= a few phases.
+    r = jnp.stack([br.gripper_position(ends[j], robot) for j, robot in enumerate(robots)])
+    return jnp.linalg.norm(r - targets[:, :2], axis=1)
+
+
 def swing_problem(num_steps: int, hold_u2: bool = False) -> HybridProblem:
-    """The single-swing problem, built once per structure: the solver compiles per problem
-    object, and targets, T, x0 and c are traced, so every experiment shares this one."""
-    return single_swing(num_steps, hold_u2=hold_u2)[0]
+    """The single-swing problem (one per structure, shared by every experiment)."""
+    return task_problem((num_steps,), hold_u2=hold_u2)
 
 
 def swing_starts(num_steps: int, num_random: int, seed: int) -> list[tuple[str, np.ndarray]]:
@@ -167,10 +220,14 @@ def swing_starts(num_steps: int, num_random: int, seed: int) -> list[tuple[str, 
     return starts
 
 
+@jax.jit
+def _hanging_jacobian(robot):
+    return jax.jacfwd(lambda x: br.dynamics(x, jnp.zeros(2), robot))(jnp.zeros(8))
+
+
 def natural_frequency(robot: br.BrachiationParams) -> float:
     """Lowest oscillation frequency (rad/s) of the passive robot hanging still (x = 0)."""
-    A = jax.jacfwd(lambda x: br.dynamics(x, jnp.zeros(2), robot))(jnp.zeros(8))
-    ev = np.linalg.eigvals(np.asarray(A))
+    ev = np.linalg.eigvals(np.asarray(_hanging_jacobian(robot)))
     return float(np.min(np.abs(ev.imag[np.abs(ev.imag) > 1e-6])))
 
 
@@ -223,10 +280,13 @@ def _with_pretension(c, params, durations):
     return dict(params, u2=c), durations
 
 
-def optimise_at(problem, x0, u_init, params, T0, timing: TimingOptions):
-    """Temporal optimisation of a one-phase swing from u_init; returns the TimingResult."""
+def optimise_at(problem, x0, u_init, params, T0, timing: TimingOptions, progress=None):
+    """Temporal optimisation of a one-phase swing from u_init within :data:`T_BOUNDS`;
+    returns the TimingResult. ``progress``: a framework Progress (or None) that counts the
+    outer iterations."""
     return optimise_durations(problem, x0, u_init, params, [T0], duration_min=T_BOUNDS[0],
-                              duration_max=T_BOUNDS[1], options=timing)
+                              duration_max=T_BOUNDS[1], options=timing,
+                              progress=None if progress is None else progress.callback("outer iterations"))
 
 
 def optimise_pretension(problem, x0, params, u_inits, T0, timing: TimingOptions, c_grid,
@@ -243,32 +303,53 @@ def optimise_pretension(problem, x0, params, u_inits, T0, timing: TimingOptions,
     u_inits: command sequences tried at the first grid point (later points warm start
     from the previous point's solution as well). Returns (best dict, grid table).
     """
+    grid = _pretension_grid(problem, x0, params, u_inits, T0, timing, c_grid, progress)
+    i = int(np.argmin([g["cost"] for g in grid]))
+    # The bracket around the best grid point (the command bounds at the grid's ends).
+    lo = grid[i - 1]["c"] if i > 0 else float(br.U_MIN[1])
+    hi = grid[i + 1]["c"] if i + 1 < len(grid) else float(br.U_MAX[1])
+    best = _newton_in_pretension(problem, x0, params, dict(grid[i]), (lo, hi), timing, newton_steps)
+    return best, [{k: v for k, v in g.items() if k != "result"} for g in grid]
+
+
+def _at_pretension(params, c) -> dict:
+    return dict(params, u2=jnp.asarray(c, jnp.float64))
+
+
+def _grid_point(c: float, res) -> dict:
+    return {"c": float(c), "T": float(res.durations[0]), "cost": res.cost, "result": res}
+
+
+def _pretension_grid(problem, x0, params, u_inits, T0, timing: TimingOptions, c_grid, progress) -> list:
+    """Each c of the grid temporally optimised, warm started from its left neighbour (and
+    ``u_inits``), then from its right neighbour, keeping the better."""
     grid, prev = [], None
     for c in _counted(list(c_grid), progress, "pretension grid"):
-        p = dict(params, u2=jnp.asarray(c, jnp.float64))
+        p = _at_pretension(params, c)
         cands = list(u_inits) if prev is None else [prev.solution.u] + list(u_inits)
         T_start = T0 if prev is None else float(prev.durations[0])
         sol0, _ = best_of(problem, x0, [(str(i), u) for i, u in enumerate(cands)], p,
                           jnp.array([T_start]), timing.ilqr)
-        res = optimise_at(problem, x0, sol0.u, p, T_start, timing)
-        grid.append({"c": float(c), "T": float(res.durations[0]), "cost": res.cost, "result": res})
-        prev = res
-    # Backward pass: each point warm started from its right neighbour as well (a forward
-    # warm start alone can leave the low-c end in a poor local minimum).
+        prev = optimise_at(problem, x0, sol0.u, p, T_start, timing)
+        grid.append(_grid_point(c, prev))
+    # Backward pass: a forward warm start alone can leave the low-c end in a poor local minimum.
     for i in range(len(grid) - 2, -1, -1):
         right = grid[i + 1]["result"]
-        p = dict(params, u2=jnp.asarray(grid[i]["c"], jnp.float64))
-        res = optimise_at(problem, x0, right.solution.u, p, float(right.durations[0]), timing)
+        res = optimise_at(problem, x0, right.solution.u, _at_pretension(params, grid[i]["c"]),
+                          float(right.durations[0]), timing)
         if res.cost < grid[i]["cost"]:
-            grid[i] = {"c": grid[i]["c"], "T": float(res.durations[0]), "cost": res.cost, "result": res}
-    i = int(np.argmin([g["cost"] for g in grid]))
-    best = dict(grid[i])
-    # The bracket around the best grid point (the command bounds at the grid's ends).
-    lo = grid[i - 1]["c"] if i > 0 else float(br.U_MIN[1])
-    hi = grid[i + 1]["c"] if i + 1 < len(grid) else float(br.U_MAX[1])
-    for _ in range(newton_steps):
+            grid[i] = _grid_point(grid[i]["c"], res)
+    return grid
+
+
+def _newton_in_pretension(problem, x0, params, best: dict, bracket, timing: TimingOptions, steps: int) -> dict:
+    """Safeguarded Newton steps on c from the grid point ``best``: the envelope derivatives
+    of the policy cost in c, the step clamped to ``bracket``, kept only if the re-optimised
+    cost is lower."""
+    lo, hi = bracket
+    for _ in range(steps):
         res = best["result"]
-        p = dict(params, u2=jnp.asarray(best["c"], jnp.float64))
+        p = _at_pretension(params, best["c"])
         _, g, h = (float(a) for a in envelope_derivatives(
             problem, res.solution, jnp.asarray(x0), p, jnp.asarray(res.durations), vary=_with_pretension,
             theta=p["u2"]))
@@ -280,5 +361,5 @@ def optimise_pretension(problem, x0, params, u_inits, T0, timing: TimingOptions,
                            float(res.durations[0]), timing)
         if not cand.cost < best["cost"]:
             break
-        best = {"c": c_new, "T": float(cand.durations[0]), "cost": cand.cost, "result": cand}
-    return best, [{k: v for k, v in g.items() if k != "result"} for g in grid]
+        best = _grid_point(c_new, cand)
+    return best
