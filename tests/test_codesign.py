@@ -1,6 +1,6 @@
 """MACCEPA co-design (``vsa-bench codesign``), quick settings: result contract, the
 re-solved design is no worse than the thesis' one, the implicit gradient of the optimal
-cost matches finite differences, figures and solutions are written."""
+cost matches finite differences, figures and solutions are written and replay."""
 
 import json
 import math
@@ -8,8 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from vsa_jax import io
-from vsa_jax.experiments import codesign
+from vsa_jax.experiments import codesign, framework
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -28,7 +27,9 @@ def test_json_contract(quick):
     out, res = quick
     data = json.loads((out / "codesign.json").read_text())
     assert data.keys() == res.keys()
-    assert {"design_names", "initial", "final", "history", "range", "gradient_check"} <= data.keys()
+    assert {"design_names", "initial", "final", "history", "range", "gradient_check", "thesis", "comparison",
+            "solutions"} <= data.keys()
+    assert data["settings"]["solves"] > 0 and data["settings"]["first_point_s"] > 0
     names = data["design_names"]
     assert names == list(codesign.DESIGN_NAMES) and all(isinstance(n, str) for n in names)
     for key in ("initial", "final"):
@@ -74,15 +75,51 @@ def test_gradient_matches_finite_differences(quick):
     assert g["rel_err"] < 1e-4
 
 
+def test_comparison_rows_have_units_and_the_thesis_values(quick):
+    _, res = quick
+    rows = {r["quantity"]: r for r in res["comparison"]}
+    row = rows["J* of the thesis' design at its optimal T"]
+    assert row["ours"] == res["initial"]["cost"] and row["thesis"] == codesign.THESIS["swing"]["cost"]
+    assert rows["T of the thesis' design"]["unit"] == "s"
+    assert rows["T of the thesis' design"]["thesis"] == codesign.THESIS["swing"]["T"]
+    for name, unit in zip(codesign.DESIGN_NAMES, codesign.DESIGN_UNITS):
+        assert rows[f"co-designed {name}"]["unit"] == unit
+        assert rows[f"co-designed {name}"]["thesis"] == codesign.THESIS["design"][name]
+    # THESIS holds Table 4.1, which is the model's default MACCEPA
+    table_4_1 = [codesign.THESIS["design"][n] for n in codesign.DESIGN_NAMES]
+    np.testing.assert_array_equal(codesign.thesis_design(), table_4_1)
+    assert all(r["unit"] in ("", "s", "m", "N/m") for r in rows.values())
+
+
 def test_files(quick):
     out, res = quick
     pngs = sorted(out.glob("codesign*.png"))
-    assert {p.name for p in pngs} >= {"codesign_history.png", "codesign_profiles.png"}
+    assert {p.name for p in pngs} == {"codesign_history.png", "codesign_profiles.png", "codesign_range.png"}
     for p in pngs:
         assert p.read_bytes()[:8] == PNG
-    sols, meta = io.load(out / "codesign_solutions.npz")
+    contents, meta = framework.load_result(out, "codesign")
     assert meta["experiment"] == "codesign"
     N = res["settings"]["num_steps"]
     for key in ("initial", "final"):
-        assert sols[key].u.shape == (N, 2) and sols[key].x.shape == (N + 1, 8)
-    np.testing.assert_allclose(float(sols["final"].cost), res["final"]["cost_resolved"])
+        sol = contents["solutions"][key]
+        assert sol["u"].shape == (N, 2) and sol["x"].shape == (N + 1, 8)
+    np.testing.assert_allclose(contents["arrays"]["final_design"], res["final"]["design"])
+    assert res["solutions"]["final"]["cost"] == res["final"]["cost_resolved"]
+    assert res["solutions"]["initial"]["cost"] == res["initial"]["cost"]
+
+
+def test_saved_solutions_replay_to_the_reported_costs(quick):
+    out, res = quick
+    costs = framework.replay(out, "codesign")
+    ranges = {f"range_{key}_d{d:.2f}" for key in ("initial", "final") for d in res["settings"]["range_d_R"]}
+    assert set(costs) == {"initial", "final"} | ranges
+    for key, (replayed, reported) in costs.items():
+        assert replayed == pytest.approx(reported, rel=1e-9), key
+    for row in res["range"]:
+        for key in ("initial", "final"):
+            assert costs[f"range_{key}_d{row['d_R']:.2f}"][1] == row[f"cost_{key}"]
+    # each swing is saved with its own robot: the co-designed MACCEPA for "final"
+    contents, _ = framework.load_result(out, "codesign")
+    maccepa = contents["solutions"]["final"]["params"]["robot"][0].maccepa
+    np.testing.assert_allclose([float(getattr(maccepa, n)) for n in codesign.DESIGN_NAMES], res["final"]["design"],
+                               rtol=1e-14)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
 import time
@@ -29,6 +30,9 @@ EXPERIMENTS = {
     "speed": ("vsa_jax.experiments.speed", "solver speed: acrobot, swing, multi-phase, batched multi-start"),
 }
 DEFAULT = "swing"
+#: Experiments whose sweep is split over processes: ``--processes N`` local ones, or the
+#: processes of a SLURM job step (``srun vsa-bench reach-range``).
+SPLIT_OVER_PROCESSES = ("reach-range",)
 
 
 def _one_device_per_core() -> None:
@@ -67,6 +71,37 @@ def _seed(text: str) -> int:
     return seed
 
 
+def _processes(text: str) -> int:
+    """argparse type of --processes: a positive integer."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return n
+
+
+def _run_in_process(module: str, out: str, quick: bool, seed: int) -> dict:
+    """One of the ``--processes`` workers (already joined by ``jax.distributed``)."""
+    _enable_compilation_cache()
+    return importlib.import_module(module).run(Path(out), quick=quick, seed=seed)
+
+
+def _run_over_processes(module: str, out: Path, args) -> None:
+    """Run ``module`` in ``args.processes`` local processes and print its comparison table
+    (the workers' own output is not shown; process 0 writes the files)."""
+    from .distributed import launch_local
+    from .experiments.common import comparison_table
+
+    data = launch_local(args.processes, "vsa_jax.cli:_run_in_process", (module, str(out), args.quick, args.seed),
+                        timeout=math.inf)[0]
+    rows = [(f"{q['quantity']} ({q['unit']})" if q["unit"] else q["quantity"], q["ours"], q["thesis"])
+            for q in data.get("comparison", [])]
+    print(comparison_table(rows))
+    print(f"{args.processes} processes, {data['settings']['wall_time_s']:.1f} s in the experiment", flush=True)
+
+
 def _unwritable(out: Path) -> str | None:
     """Why results cannot be written to ``out`` (None if they can): creates it and writes,
     then removes, a probe file the way the experiments write, so that an unusable --out
@@ -96,7 +131,14 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="results", help="output directory (default: results/)")
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
     parser.add_argument("--list", action="store_true", help="list the experiments and exit")
+    parser.add_argument("--processes", type=_processes, default=1, metavar="N",
+                        help=f"split the sweep of {', '.join(SPLIT_OVER_PROCESSES)} over N local processes "
+                             "(jax.distributed; under srun the job step's processes share it instead)")
     args = parser.parse_args(argv)
+    names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+    split = len(names) == 1 and names[0] in SPLIT_OVER_PROCESSES
+    if args.processes > 1 and not split:
+        parser.error(f"--processes applies to {', '.join(SPLIT_OVER_PROCESSES)} only")
     if args.list:
         for name, (_, desc) in EXPERIMENTS.items():
             print(f"{name:12s} {desc}")
@@ -108,14 +150,21 @@ def main(argv=None) -> int:
             print(f"vsa-bench: {problem}", file=sys.stderr)
             return 2
         os.environ.setdefault("MPLBACKEND", "Agg")  # files only: no window, also without a display
-        _one_device_per_core()
+        if args.processes == 1:
+            _one_device_per_core()  # the workers of --processes have one device each
         _enable_compilation_cache()
-        names = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+        if split and args.processes == 1:
+            from .distributed import initialize
+
+            initialize()  # an srun job step: join its processes (nothing to do otherwise)
         for name in names:
             module, desc = EXPERIMENTS[name]
             print(f"== {name}: {desc}{' (quick)' if args.quick else ''}", flush=True)
             t0 = time.perf_counter()
-            importlib.import_module(module).run(out, quick=args.quick, seed=args.seed)
+            if args.processes > 1:
+                _run_over_processes(module, out, args)
+            else:
+                importlib.import_module(module).run(out, quick=args.quick, seed=args.seed)
             print(f"== {name} finished in {time.perf_counter() - t0:.1f} s; results in {out}/", flush=True)
     except KeyboardInterrupt:
         print("vsa-bench: interrupted", file=sys.stderr)

@@ -69,8 +69,8 @@ to ~1e-6.
 
 Reach range
 -----------
-Both designs then swing to every target bar d_R in 0.38-0.58 m (as in ``reach_range.py``,
-whose target construction, tolerance and reach interval are reused). Each target is
+Both designs then swing to every target bar d_R in 0.38-0.58 m (reached within the 1 cm
+of R5, ``reach_range``, whose reach interval is reused). Each target is
 solved at its own optimal swing time: the 1-D secant on dJ*/dlog T above (not the
 policy-Newton temporal optimisation of ``timing``, so everything stays on the one
 compiled program), starting from the neighbouring target's solution and T and from the
@@ -95,13 +95,16 @@ Assumptions
   (the command term is negligible; ``cost_terms`` splits J*) -- not of, e.g., energy.
 - J* is a local optimum (iLQR), and the design optimum found is local as well.
 - Quick mode: N = 100 Euler steps, few design iterations; full mode: N = 400 as in R3.
+
+Saved solutions: the thesis' design ("initial") and the co-designed one ("final", the
+re-solved swing), and every swing of the range (``range_initial_d0.46``, ...), each with
+the robot, target and T it was solved with.
 """
 
 from __future__ import annotations
 
 import functools
 import time
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -109,21 +112,27 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import io, xla_tuning
+from .. import xla_tuning
 from ..ilqr import ILQROptions, Solution, Status, solve
 from ..models import brachiation as br
 from ..plotting import codesign as plots
 from ..plotting.brachiation import actuator_profiles
-from . import brachiation_tasks as bt
-from . import reach_range
-from .common import comparison_table, progress, write_json
-from .swing import T_BOUNDS, swing_problem, swing_starts
+from ..tasks import brachiation as bt
+from ..tasks.brachiation import T_BOUNDS, swing_starts
+from . import framework
+from .common import comparison_table
+from .framework import Quantity, SavedSolution
+from .reach_range import TOLERANCE, reach_interval
 
 NAME = "codesign"
 DESIGN_NAMES = ("kappa_s", "B", "C", "r_d")
 DESIGN_UNITS = ("N/m", "m", "m", "m")
 BOUND_FACTORS = (0.5, 2.0)
 CHECK_VARIABLE = "B"
+#: The thesis' MACCEPA (Table 4.1) and the optimal single swing it gives (4.4.1, R3).
+THESIS = {"design": {"kappa_s": 771.0, "B": 0.03, "C": 0.125, "r_d": 0.01},
+          "swing": {"T": 0.806, "cost": 2.979}}
+TASK = "vsa_jax.tasks.brachiation:swing_task"
 
 
 def thesis_design() -> np.ndarray:
@@ -152,8 +161,7 @@ def cost_and_gradient(num_steps: int, max_iter: int, tol: float):
     z (4,) the log design relative to the thesis' one, log_T the log swing time,
     u_init (N, 2) the initial controls, target (1, 4) the swing target. aux: the
     Solution and the final gripper-to-bar distance "miss" (m)."""
-    problem = swing_problem(num_steps)
-    _, x0, params = bt.single_swing(num_steps)
+    problem, x0, params, _ = bt.swing_task(num_steps)
     d0 = jnp.asarray(thesis_design())
     options = ILQROptions(max_iter=max_iter, tol=tol)
 
@@ -292,7 +300,7 @@ def _row(iteration: int, p: Point, stage: str, backtracks: int = 0) -> dict:
             "stage": stage}
 
 
-def codesign_path(ev: _Evaluator, start: Point, s: dict):
+def codesign_path(ev: _Evaluator, start: Point, s: dict, progress):
     """Joint projected Adam on (z, log T) from ``start`` (see the module docstring).
 
     Returns (last accepted point, history rows, why it stopped)."""
@@ -306,7 +314,7 @@ def codesign_path(ev: _Evaluator, start: Point, s: dict):
     state = opt.init({"design": jnp.asarray(start.z), "log_T": jnp.asarray(np.float64(start.log_T))})
     update = jax.jit(opt.update)
     cur, history, reason = start, [_row(0, start, "initial")], "iteration limit"
-    for k in progress(range(1, n + 1), "co-design"):
+    for k in progress.bar(range(1, n + 1), "Adam"):
         grads = {"design": jnp.asarray(cur.g_z), "log_T": jnp.asarray(np.float64(cur.g_log_T))}
         upd, state = update(grads, state)
         dz = np.clip(cur.z + np.asarray(upd["design"]), z_lo, z_hi) - cur.z
@@ -349,17 +357,17 @@ def gradient_check(ev: _Evaluator, p: Point, rel_step: float) -> list[dict]:
     return out
 
 
-def range_sweep(program, params, z, log_T0: float, d_values, starts, s: dict, desc: str,
+def range_sweep(program, z, log_T0: float, d_values, starts, s: dict, progress, desc: str,
                 counter: dict | None = None) -> dict:
     """d_R -> Point at the per-target optimal T, marching outwards from the nominal bar
     (each target also warm started from its neighbour's solution and T)."""
     ds = sorted(d_values)
     chains = ([d for d in ds if d >= bt.SWING_D_R], [d for d in reversed(ds) if d < bt.SWING_D_R])
     out, first = {}, None
-    for chain in chains:
+    for chain, side in zip(chains, (f"d_R >= {bt.SWING_D_R} m", f"d_R < {bt.SWING_D_R} m")):
         prev = first
-        for d in progress(chain, desc):
-            ev = _Evaluator(program, reach_range._target_params(params, d)["target"], counter)
+        for d in progress.bar(chain, f"{desc}, {side}"):
+            ev = _Evaluator(program, br.target(d)[None], counter)
             guesses = [u for _, u in starts] + ([] if prev is None else [prev.solution.u])
             log_T = log_T0 if prev is None else prev.log_T
             p = minimise_T(ev, best_start(ev, z, log_T, guesses), s["T_evals"])
@@ -369,138 +377,187 @@ def range_sweep(program, params, z, log_T0: float, d_values, starts, s: dict, de
     return out
 
 
-def _settings(quick: bool, seed: int) -> dict:
+def settings(quick: bool, seed: int) -> dict:
     if quick:
-        return {"num_steps": 100, "max_iter": 300, "tol": 1e-12, "design_iterations": 12,
-                "lr_design": 0.08, "lr_T": 0.008, "backtracks": 3, "T_evals": 5,
-                "range_d_R": [0.38, 0.46, 0.58], "fd_rel_step": 1e-4, "T_init": 0.8,
-                "num_random_starts": 0, "seed": seed}
-    return {"num_steps": 400, "max_iter": 500, "tol": 1e-12, "design_iterations": 40,
-            "lr_design": 0.05, "lr_T": 0.005, "backtracks": 4, "T_evals": 8,
-            "range_d_R": [round(float(d), 2) for d in np.linspace(0.38, 0.58, 11)],
-            "fd_rel_step": 1e-4, "T_init": 0.8, "num_random_starts": 0, "seed": seed}
+        s = {"num_steps": 100, "max_iter": 300, "tol": 1e-12, "design_iterations": 12,
+             "lr_design": 0.08, "lr_T": 0.008, "backtracks": 3, "T_evals": 5,
+             "range_d_R": [0.38, 0.46, 0.58], "fd_rel_step": 1e-4, "T_init": bt.SWING_T,
+             "num_random_starts": 0, "seed": seed}
+    else:
+        s = {"num_steps": 400, "max_iter": 500, "tol": 1e-12, "design_iterations": 40,
+             "lr_design": 0.05, "lr_T": 0.005, "backtracks": 4, "T_evals": 8,
+             "range_d_R": [round(float(d), 2) for d in np.linspace(0.38, 0.58, 11)],
+             "fd_rel_step": 1e-4, "T_init": bt.SWING_T, "num_random_starts": 0, "seed": seed}
+    names = [n for n, _ in swing_starts(s["num_steps"], s["num_random_starts"], seed)]
+    return {**s, "d_L": bt.SWING_D_L, "d_R": bt.SWING_D_R, "bound_factors": BOUND_FACTORS,
+            "T_bounds": T_BOUNDS, "parametrisation": "z = log(d / d_thesis), log T",
+            "optimiser": "optax.adam per group (cosine decay), projected, monotone backtracking",
+            "start_names": names}
 
 
-def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    s = _settings(quick, seed)
-    N = s["num_steps"]
-    t_start = time.perf_counter()
-    program = cost_and_gradient(N, s["max_iter"], s["tol"])
-    _, _, params = bt.single_swing(N)
-    ev = _Evaluator(program, params["target"])
-    starts = swing_starts(N, s["num_random_starts"], seed)
-    guesses = [u for _, u in starts]
+def thesis_design_point(ev: _Evaluator, s: dict, guesses) -> tuple[Point, Point]:
+    """(1) The thesis' design at its optimal swing time, re-solved there from the guesses.
+
+    Returns (that point, the end of the T search it was re-solved from)."""
     z0 = np.zeros(len(DESIGN_NAMES))
-
-    # (1) The thesis' design at its optimal swing time, re-solved there from the guesses.
     first = best_start(ev, z0, np.log(s["T_init"]), guesses)
     if not first.ok:
         raise RuntimeError(f"the thesis' design did not converge (status {first.status})")
     searched = minimise_T(ev, first, s["T_evals"])
     initial = best_start(ev, z0, searched.log_T, guesses)
-    if not initial.ok:  # keep the warm-started one if the fresh solve failed
-        initial = searched
-    t_first = time.perf_counter() - t_start
+    return (initial if initial.ok else searched), searched  # keep the warm-started one if the fresh solve failed
 
-    # Gradient check at the initial point.
-    checks = gradient_check(ev, initial, s["fd_rel_step"])
-    check = next(c for c in checks if c["variable"] == CHECK_VARIABLE)
 
-    # (2) Joint design + T optimisation, (3) T polish, (4) re-solve from the guesses.
-    path_end, history, reason = codesign_path(ev, initial, s)
+def optimise_design(ev: _Evaluator, initial: Point, s: dict, guesses, progress):
+    """(2) joint design and T optimisation, (3) T polish, (4) re-solve from the guesses.
+
+    Returns (end of the path, its re-solved point, history rows, why the path stopped)."""
+    path_end, history, reason = codesign_path(ev, initial, s, progress)
     final = minimise_T(ev, path_end, s["T_evals"])
     if final is not path_end:
         history.append(_row(history[-1]["iteration"] + 1, final, "T polish"))
-    final_re = best_start(ev, final.z, final.log_T, guesses)
+    return final, best_start(ev, final.z, final.log_T, guesses), history, reason
 
-    # Reach range: both designs at the per-target optimal T.
-    rng = {key: range_sweep(program, params, p.z, p.log_T, s["range_d_R"], starts, s,
-                            f"range ({label})", ev.counter)
-           for key, p, label in (("initial", initial, "thesis design"), ("final", final_re, "co-designed"))}
-    range_rows = []
-    for d in sorted(s["range_d_R"]):
+
+def range_table(rng: dict, d_values) -> tuple[list[dict], dict]:
+    """Both designs across the bars: the JSON rows and their summary (reach intervals)."""
+    rows = []
+    for d in sorted(d_values):
         a, b = rng["initial"][d], rng["final"][d]
-        range_rows.append({"d_R": d, "cost_initial": a.cost, "cost_final": b.cost,
-                           "T_initial": a.T, "T_final": b.T, "miss_initial_m": a.miss,
-                           "miss_final_m": b.miss, "converged_initial": a.ok, "converged_final": b.ok})
-    better = [r["cost_final"] < r["cost_initial"] for r in range_rows]
+        rows.append({"d_R": d, "cost_initial": a.cost, "cost_final": b.cost, "T_initial": a.T, "T_final": b.T,
+                     "miss_initial_m": a.miss, "miss_final_m": b.miss, "converged_initial": a.ok,
+                     "converged_final": b.ok})
+    better = [r["cost_final"] < r["cost_initial"] for r in rows]
     reach = {}
     for key in ("initial", "final"):
-        rows = [{"d_R": r["d_R"], "miss_m": r[f"miss_{key}_m"]} for r in range_rows]
-        lo, hi = reach_range.reach_interval(rows, bt.SWING_D_R)
+        lo, hi = reach_interval([{"d_R": r["d_R"], "miss_m": r[f"miss_{key}_m"]} for r in rows], bt.SWING_D_R)
         reach[key] = {"min_m": lo, "max_m": hi}
+    return rows, {"final_better_at": int(sum(better)), "targets": len(better),
+                  "final_better_everywhere": bool(all(better)), "reach": reach, "tolerance_m": TOLERANCE,
+                  "T_mode": "per-target optimal T (secant on dJ*/dlog T)"}
 
+
+def design_summaries(initial: Point, searched: Point, final: Point, final_re: Point) -> dict:
+    """The JSON's "initial" (the thesis' design) and "final" (the co-designed one)."""
     z_lo, z_hi = np.log(BOUND_FACTORS[0]), np.log(BOUND_FACTORS[1])
-    at_bound = [("lower" if np.isclose(z, z_lo) else "upper" if np.isclose(z, z_hi) else None)
-                for z in final.z]
-    result = {
-        "design_names": list(DESIGN_NAMES),
-        "design_units": list(DESIGN_UNITS),
-        "design_bounds": [[BOUND_FACTORS[0] * v, BOUND_FACTORS[1] * v] for v in thesis_design()],
+    at_bound = [("lower" if np.isclose(z, z_lo) else "upper" if np.isclose(z, z_hi) else None) for z in final.z]
+    return {
         "initial": {"design": initial.design.tolist(), "cost": initial.cost, "T": initial.T,
-                    "cost_resolved": initial.cost, "cost_T_search": searched.cost,
-                    "status": initial.status, "miss_m": initial.miss,
-                    "cost_terms": cost_terms(initial),
-                    "grad_z": initial.g_z.tolist(), "grad_log_T": initial.g_log_T},
+                    "cost_resolved": initial.cost, "cost_T_search": searched.cost, "status": initial.status,
+                    "miss_m": initial.miss, "cost_terms": cost_terms(initial), "grad_z": initial.g_z.tolist(),
+                    "grad_log_T": initial.g_log_T},
         "final": {"design": final.design.tolist(), "cost": final.cost, "T": final.T,
-                  "cost_resolved": final_re.cost, "status": final.status,
-                  "status_resolved": final_re.status, "miss_m": final_re.miss,
-                  "cost_terms": cost_terms(final_re),
-                  "design_ratio": np.exp(final.z).tolist(), "at_bound": at_bound,
-                  "grad_z": final_re.g_z.tolist(), "grad_log_T": final_re.g_log_T,
-                  "improvement": 1.0 - final_re.cost / initial.cost},
-        "history": history,
-        "stop_reason": reason,
-        "range": range_rows,
-        "range_summary": {"final_better_at": int(sum(better)), "targets": len(better),
-                          "final_better_everywhere": bool(all(better)), "reach": reach,
-                          "tolerance_m": reach_range.TOLERANCE,
-                          "T_mode": "per-target optimal T (secant on dJ*/dlog T)"},
-        "gradient_check": check,
-        "gradient_check_all": checks,
-        "settings": {**s, "d_L": bt.SWING_D_L, "d_R": bt.SWING_D_R, "bound_factors": BOUND_FACTORS,
-                     "T_bounds": T_BOUNDS, "parametrisation": "z = log(d / d_thesis), log T",
-                     "optimiser": "optax.adam per group (cosine decay), projected, monotone backtracking",
-                     "start_names": [n for n, _ in starts],
-                     "solves": ev.counter["solves"],
-                     "first_point_s": t_first, "wall_time_s": time.perf_counter() - t_start},
+                  "cost_resolved": final_re.cost, "status": final.status, "status_resolved": final_re.status,
+                  "miss_m": final_re.miss, "cost_terms": cost_terms(final_re),
+                  "design_ratio": np.exp(final.z).tolist(), "at_bound": at_bound, "grad_z": final_re.g_z.tolist(),
+                  "grad_log_T": final_re.g_log_T, "improvement": 1.0 - final_re.cost / initial.cost},
     }
-    write_json(out_dir, NAME, result)
-    io.save(out_dir / f"{NAME}_solutions.npz",
-            {"initial": initial.solution, "final": final_re.solution,
-             "initial_design": initial.design, "final_design": final.design,
-             "initial_T": initial.T, "final_T": final.T, "design_names": list(DESIGN_NAMES)},
-            metadata={"experiment": NAME, "quick": quick})
 
-    plots.plot_history(out_dir / f"{NAME}_history.png", history, DESIGN_NAMES, thesis_design(),
-                       title=f"MACCEPA co-design, swing 0.42 -> 0.46 m: J* {initial.cost:.3f} -> "
-                             f"{final_re.cost:.3f} (re-solved)")
-    plots.plot_profiles(
-        out_dir / f"{NAME}_profiles.png",
-        {f"thesis design (T = {initial.T:.3f} s, J* = {initial.cost:.3f})":
-             {"T": initial.T, **initial.profiles},
-         f"co-designed (T = {final.T:.3f} s, J* = {final_re.cost:.3f})":
-             {"T": final.T, **final_re.profiles}},
-        title="Swing 0.42 -> 0.46 m: optimal swings of both designs")
-    plots.plot_range(out_dir / f"{NAME}_range.png", range_rows, reach_range.TOLERANCE,
-                     title="Thesis vs co-designed MACCEPA across bar distances (from d_L = 0.42 m)")
 
-    rows = [("J* (re-solved)", initial.cost, final_re.cost), ("J* (end of path)", initial.cost, final.cost),
-            ("T (s)", initial.T, final.T), ("miss (m)", initial.miss, final_re.miss)]
-    terms = (cost_terms(initial), cost_terms(final_re))
-    rows += [(f"  J* {k} term", terms[0][k], terms[1][k]) for k in ("tension", "terminal", "control")]
-    rows += [(f"{n} ({u})", a, b) for n, u, a, b in zip(DESIGN_NAMES, DESIGN_UNITS,
-                                                       initial.design, final.design)]
-    rows += [("reach min d_R (m)", reach["initial"]["min_m"], reach["final"]["min_m"]),
-             ("reach max d_R (m)", reach["initial"]["max_m"], reach["final"]["max_m"])]
-    print(comparison_table(rows, header=("quantity", "thesis design", "co-designed")))
-    print(comparison_table([(f"{r['d_R']:.2f}", r["cost_initial"], r["cost_final"], r["T_initial"],
-                             r["T_final"], r["miss_initial_m"], r["miss_final_m"]) for r in range_rows],
-                           header=("d_R (m)", "J* thesis", "J* co-designed", "T thesis (s)",
-                                   "T co-designed (s)", "miss thesis (m)", "miss co-designed (m)")))
-    print(comparison_table([(f"dJ*/d{c['variable']} ({c['unit']})", c["ad"], c["fd"], c["rel_err"])
-                            for c in checks], header=("gradient", "implicit AD", "central FD",
-                                                      "rel. error")))
-    return result
+def comparison(summary: dict) -> tuple[Quantity, ...]:
+    """Our thesis-design swing against the thesis' R3 optimum, then what co-design changes
+    (the thesis has no co-design: its column holds the thesis' design)."""
+    ini, fin, reach = summary["initial"], summary["final"], summary["range_summary"]["reach"]
+    rows = [Quantity("J* of the thesis' design at its optimal T", ini["cost"], THESIS["swing"]["cost"]),
+            Quantity("T of the thesis' design", ini["T"], THESIS["swing"]["T"], "s"),
+            Quantity("J* co-designed (re-solved)", fin["cost_resolved"]),
+            Quantity("J* co-designed (end of the path)", fin["cost"]),
+            Quantity("T co-designed", fin["T"], None, "s"),
+            Quantity("miss, thesis' design", ini["miss_m"], None, "m"),
+            Quantity("miss, co-designed", fin["miss_m"], None, "m")]
+    rows += [Quantity(f"J* {term} term, {label}", summary[key]["cost_terms"][term])
+             for term in ("tension", "terminal", "control")
+             for key, label in (("initial", "thesis' design"), ("final", "co-designed"))]
+    rows += [Quantity(f"co-designed {name}", value, THESIS["design"][name], unit)
+             for name, unit, value in zip(DESIGN_NAMES, DESIGN_UNITS, fin["design"])]
+    bars = [r["d_R"] for r in summary["range"]]
+    rows += [Quantity(f"reach {end} d_R, {label} (bars {min(bars):.2f}-{max(bars):.2f} m)", reach[key][f"{end}_m"],
+                      None, "m")
+             for key, label in (("initial", "thesis' design"), ("final", "co-designed")) for end in ("min", "max")]
+    return tuple(rows)
+
+
+def saved_solution(p: Point, target, x0, params: dict, num_steps: int) -> SavedSolution:
+    """A point's swing with exactly the robot, target and T it was solved with."""
+    robot = robot_with(jnp.asarray(thesis_design()) * jnp.exp(jnp.asarray(p.z)), params["robot"][0])
+    prm = dict(params, robot=(robot,), target=jnp.asarray(target))
+    return SavedSolution(TASK, {"num_steps": num_steps}, x0, p.solution.u, prm, np.array([p.T]), p.cost,
+                         p.solution.x)
+
+
+def figures(history, initial: Point, final_re: Point, range_rows) -> dict:
+    def history_png(path):
+        plots.plot_history(path, history, DESIGN_NAMES, thesis_design(),
+                           title=f"MACCEPA co-design, swing 0.42 -> 0.46 m: J* {initial.cost:.3f} -> "
+                                 f"{final_re.cost:.3f} (re-solved)")
+
+    def profiles_png(path):
+        plots.plot_profiles(path, {
+            f"thesis design (T = {initial.T:.3f} s, J* = {initial.cost:.3f})": {"T": initial.T, **initial.profiles},
+            f"co-designed (T = {final_re.T:.3f} s, J* = {final_re.cost:.3f})": {"T": final_re.T,
+                                                                                **final_re.profiles}},
+            title="Swing 0.42 -> 0.46 m: optimal swings of both designs")
+
+    def range_png(path):
+        plots.plot_range(path, range_rows, TOLERANCE,
+                         title="Thesis vs co-designed MACCEPA across bar distances (from d_L = 0.42 m)")
+
+    return {f"{NAME}_history.png": history_png, f"{NAME}_profiles.png": profiles_png, f"{NAME}_range.png": range_png}
+
+
+def tables(range_rows, checks) -> str:
+    """The range and the gradient check, printed after the run's progress lines."""
+    rng = comparison_table([(f"{r['d_R']:.2f}", r["cost_initial"], r["cost_final"], r["T_initial"], r["T_final"],
+                             r["miss_initial_m"], r["miss_final_m"]) for r in range_rows],
+                           header=("d_R (m)", "J* thesis", "J* co-designed", "T thesis (s)", "T co-designed (s)",
+                                   "miss thesis (m)", "miss co-designed (m)"))
+    grad = comparison_table([(f"dJ*/d{c['variable']} ({c['unit']})", c["ad"], c["fd"], c["rel_err"]) for c in checks],
+                            header=("gradient", "implicit AD", "central FD", "rel. error"))
+    return rng + "\n" + grad
+
+
+def compute(s: dict, progress) -> framework.ExperimentResult:
+    """The schedule of the module docstring. The run's solve count and the time to the
+    thesis' design point go into the settings (``solves``, ``first_point_s``)."""
+    t_start = time.perf_counter()
+    program = cost_and_gradient(s["num_steps"], s["max_iter"], s["tol"])
+    _, x0, params, _ = bt.swing_task(s["num_steps"])
+    ev = _Evaluator(program, params["target"])
+    starts = swing_starts(s["num_steps"], s["num_random_starts"], s["seed"])
+    guesses = [u for _, u in starts]
+    with progress.stage("thesis' design at its optimal T"):
+        initial, searched = thesis_design_point(ev, s, guesses)
+    s["first_point_s"] = time.perf_counter() - t_start
+    with progress.stage("gradient check"):
+        checks = gradient_check(ev, initial, s["fd_rel_step"])
+    with progress.stage("co-design"):
+        final, final_re, history, reason = optimise_design(ev, initial, s, guesses, progress)
+    with progress.stage("reach range"):
+        rng = {key: range_sweep(program, p.z, p.log_T, s["range_d_R"], starts, s, progress, label, ev.counter)
+               for key, p, label in (("initial", initial, "thesis design"), ("final", final_re, "co-designed"))}
+    s["solves"] = ev.counter["solves"]
+    range_rows, range_summary = range_table(rng, s["range_d_R"])
+    summary = {"design_names": list(DESIGN_NAMES), "design_units": list(DESIGN_UNITS),
+               "design_bounds": [[BOUND_FACTORS[0] * v, BOUND_FACTORS[1] * v] for v in thesis_design()],
+               **design_summaries(initial, searched, final, final_re), "history": history, "stop_reason": reason,
+               "range": range_rows, "range_summary": range_summary,
+               "gradient_check": next(c for c in checks if c["variable"] == CHECK_VARIABLE),
+               "gradient_check_all": checks}
+    progress.write(tables(range_rows, checks))
+    solutions = {"initial": saved_solution(initial, params["target"], x0, params, s["num_steps"]),
+                 "final": saved_solution(final_re, params["target"], x0, params, s["num_steps"])}
+    solutions.update({f"range_{key}_d{d:.2f}": saved_solution(p, br.target(d)[None], x0, params, s["num_steps"])
+                      for key, points in rng.items() for d, p in points.items()})
+    arrays = {"initial_design": initial.design, "final_design": final.design, "initial_T": initial.T,
+              "final_T": final.T}
+    return framework.ExperimentResult(summary=summary, comparison=comparison(summary), solutions=solutions,
+                                      arrays=arrays, figures=figures(history, initial, final_re, range_rows))
+
+
+EXPERIMENT = framework.Experiment(
+    name=NAME, description="MACCEPA co-design: spring and geometry optimised with the swing time (implicit gradients)",
+    settings=settings, compute=compute, thesis=THESIS, run_time="about 40 s (--quick: 15 s)")
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)

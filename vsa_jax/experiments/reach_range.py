@@ -8,70 +8,195 @@ is the contiguous reached interval around 0.46 m).
 Method and assumptions
 ----------------------
 - Each target: temporal optimisation (Algorithm 2) of the swing time, N = 400 steps,
-  the start state and multi-start guesses of ``swing.py`` at the first target (0.46 m).
-  Neighbouring targets warm start from each other's solution (commands and T; targets
-  are traced, nothing recompiles). A target missed from the warm start is retried from
-  the standard guesses (zeros, u1 ramp) before it is declared out of reach.
+  the start state and initial command sequences of the single swing (R3) at the first
+  target (0.46 m). Neighbouring targets warm start from each other's solution (commands
+  and T; targets are traced, nothing recompiles). A target missed from the warm start is
+  retried from the standard guesses (zeros, u1 ramp) before it is declared out of reach.
 - Variable stiffness: both servo commands optimised.
 - Constant stiffness: the pre-tension held constant (``hold_u2=True``) with the constant
   c re-optimised *per target* (envelope-gradient Newton steps in c, see
-  ``swing.optimise_pretension``, starting from the neighbour's c; the first target
-  brackets c with a coarse grid on [0, pi/2]). This is the most favourable constant
-  stiffness for each bar, so its range is an upper bound on the range of any single
-  constant (such as the R4 optimum).
+  ``tasks.brachiation.optimise_pretension``, starting from the neighbour's c; the first
+  target brackets c with a coarse grid on [0, pi/2]). This is the most favourable
+  constant stiffness for each bar, so its range is an upper bound on the range of any
+  single constant (such as the R4 optimum).
+
+Several processes
+-----------------
+The sweep is four independent chains, (variable, constant) x (outwards, inwards), each
+starting from its mode's swing to 0.46 m. Under ``jax.distributed`` (``vsa-bench
+reach-range --processes N``, or the processes of a SLURM job step) the chains, in that
+order, are cut into N consecutive shares and process i solves share i, with the first
+target of each of its modes (two processes: one mode each, so each compiles only its own
+mode's solver; beyond four processes the others wait). The processes then exchange their
+chains, so every process ends with the whole sweep: the same solves in the same order as
+on one process, hence the same numbers. Process 0 writes the files.
 """
 
 from __future__ import annotations
 
-import time
-from pathlib import Path
+import contextlib
+import io as stdio
+import pickle
+import tempfile
+from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import io
 from ..ilqr import ILQROptions
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
+from ..tasks import brachiation as bt
 from ..timing import TimingOptions
-from . import brachiation_tasks as bt
-from .common import comparison_table, progress, write_json
-from .swing import best_of, optimise_at, optimise_pretension, swing_problem, swing_starts
+from . import framework
+from .framework import Quantity, SavedSolution
 
 NAME = "reach_range"
 TOLERANCE = 0.01
 THESIS = {"variable": {"min_m": 0.39, "max_m": 0.59}, "fixed_stiffness": {"min_m": 0.42, "max_m": 0.52}}
+MODES = ("variable", "fixed_stiffness")
+#: The independent chains of the sweep: (mode, direction from the nominal bar).
+CHAINS = tuple((mode, sign) for mode in MODES for sign in (+1, -1))
+TASK = "vsa_jax.tasks.brachiation:swing_task"
 
 
-def _settings(quick: bool, seed: int) -> dict:
+def settings(quick: bool, seed: int) -> dict:
     if quick:
-        return {"num_steps": 100, "max_iter": 100, "max_outer": 3, "step_m": 0.02,
-                "max_steps_each_side": 1, "c_grid": [0.0], "newton_steps": 0,
-                "num_random_starts": 0, "T_init": 0.8, "seed": seed}
-    return {"num_steps": 400, "max_iter": 500, "max_outer": 15, "step_m": 0.01,
-            "max_steps_each_side": 25, "c_grid": [0.0, np.pi / 4, np.pi / 2], "newton_steps": 2,
-            "num_random_starts": 0, "T_init": 0.8, "seed": seed}
+        s = {"num_steps": 100, "max_iter": 100, "max_outer": 3, "step_m": 0.02,
+             "max_steps_each_side": 1, "c_grid": [0.0], "newton_steps": 0,
+             "num_random_starts": 0, "T_init": bt.SWING_T, "seed": seed}
+    else:
+        s = {"num_steps": 400, "max_iter": 500, "max_outer": 15, "step_m": 0.01,
+             "max_steps_each_side": 25, "c_grid": [0.0, np.pi / 4, np.pi / 2], "newton_steps": 2,
+             "num_random_starts": 0, "T_init": bt.SWING_T, "seed": seed}
+    names = [n for n, _ in bt.swing_starts(s["num_steps"], s["num_random_starts"], seed)]
+    return {**s, "d_L": bt.SWING_D_L, "d_start": bt.SWING_D_R, "tolerance_m": TOLERANCE,
+            "starts": len(names), "start_names": names,
+            "fixed_stiffness_mode": "constant u2 re-optimised per target",
+            "processes": jax.process_count()}
 
 
-def _target_params(params, d_R):
-    return dict(params, target=jnp.stack([br.target(d_R)]))
+class Swing(NamedTuple):
+    """What the swing to every target shares."""
+
+    settings: dict
+    x0: Any
+    params: dict
+    options: ILQROptions
+    timing: TimingOptions
+    starts: list
 
 
-def _march(solve_target, d0: float, step: float, max_steps: int, desc: str):
-    """Solve d0, then outwards in both directions until a target is missed."""
-    rows = {}
-    first = solve_target(d0, None)
-    rows[round(d0, 4)] = first
-    for sign in (+1, -1):
-        prev = first
-        for i in progress(range(1, max_steps + 1), f"{desc} {'+' if sign > 0 else '-'}"):
-            d = round(d0 + sign * i * step, 4)
-            row = solve_target(d, prev)
-            rows[d] = row
-            if row["miss_m"] >= TOLERANCE:
-                break
-            prev = row
-    return [rows[d] for d in sorted(rows)]
+def swing_setup(s: dict) -> Swing:
+    task = bt.swing_task(s["num_steps"])
+    options = ILQROptions(max_iter=s["max_iter"])
+    starts = bt.swing_starts(s["num_steps"], s["num_random_starts"], s["seed"])
+    return Swing(s, task.x0, task.params, options, TimingOptions(ilqr=options, max_outer=s["max_outer"]), starts)
+
+
+def target_params(params: dict, d_R: float, **changes) -> dict:
+    """The swing's parameters with the bar at d_R (and ``changes``)."""
+    return dict(params, target=br.target(d_R)[None], **changes)
+
+
+def _row(d_R: float, result, params: dict, miss: float, hold_u2: bool, **extra) -> dict:
+    """One target: the JSON row, and (under ``"solution"``) what was applied."""
+    u = np.asarray(result.solution.u)
+    applied = u.copy()
+    if hold_u2:  # the problem applies params["u2"] as the pre-tension command
+        applied[:, 1] = float(params["u2"])
+    solution = {"u": u, "applied_u": applied, "x": np.asarray(result.solution.x), "params": params,
+                "durations": np.asarray(result.durations)}
+    return {"d_R": d_R, "T": float(result.durations[0]), "cost": float(result.cost), **extra,
+            "miss_m": miss, "solution": solution}
+
+
+def variable_target(sw: Swing, d_R: float, prev: dict | None) -> dict:
+    """Both commands and T optimised; from the neighbour's solution, else the standard guesses."""
+    problem = bt.swing_problem(sw.settings["num_steps"])
+    p = target_params(sw.params, d_R)
+    tries = [sw.starts] if prev is None else [[("neighbour", prev["solution"]["u"])], sw.starts]
+    T = sw.settings["T_init"] if prev is None else prev["T"]
+    best, miss = None, np.inf
+    for guesses in tries:
+        sol0, _ = bt.best_of(problem, sw.x0, guesses, p, jnp.array([T]), sw.options)
+        res = bt.optimise_at(problem, sw.x0, sol0.u, p, T, sw.timing)
+        res_miss = float(bt.miss_distance(problem, res.solution, p)[-1])
+        if res_miss < miss:
+            best, miss = res, res_miss
+        if miss < TOLERANCE:
+            break
+    return _row(d_R, best, p, miss, hold_u2=False)
+
+
+def constant_target(sw: Swing, d_R: float, prev: dict | None) -> dict:
+    """The pre-tension c held constant, c, u1 and T optimised (from the neighbour's c)."""
+    s = sw.settings
+    problem = bt.swing_problem(s["num_steps"], hold_u2=True)
+    grid = s["c_grid"] if prev is None else [prev["u2"]]
+    inits = [u for _, u in sw.starts[:2]] if prev is None else [prev["solution"]["u"]]
+    T = s["T_init"] if prev is None else prev["T"]
+    best, _ = bt.optimise_pretension(problem, sw.x0, target_params(sw.params, d_R), inits, T, sw.timing, grid,
+                                     s["newton_steps"])
+    p = target_params(sw.params, d_R, u2=jnp.asarray(best["c"]))
+    miss = float(bt.miss_distance(problem, best["result"].solution, p)[-1])
+    return _row(d_R, best["result"], p, miss, hold_u2=True, u2=best["c"])
+
+
+SOLVERS = {"variable": variable_target, "fixed_stiffness": constant_target}
+
+
+def march(solve_target, sw: Swing, first: dict, sign: int, progress, desc: str) -> list[dict]:
+    """The targets d_start + sign i step_m, i = 1, 2, ..., each warm started from its
+    neighbour, up to and including the first one that is missed."""
+    s, rows, prev = sw.settings, [], first
+    for i in progress.bar(range(1, s["max_steps_each_side"] + 1), desc):
+        row = solve_target(sw, round(s["d_start"] + sign * i * s["step_m"], 4), prev)
+        rows.append(row)
+        if row["miss_m"] >= TOLERANCE:
+            break
+        prev = row
+    return rows
+
+
+def solve_chains(sw: Swing, chains, progress) -> tuple[dict, dict]:
+    """(mode -> the first target's row, (mode, sign) -> the rows of each chain in ``chains``)."""
+    first, rows = {}, {}
+    for mode, sign in chains:
+        if mode not in first:
+            with progress.stage(f"{mode}: d_R = {sw.settings['d_start']:.2f} m"):
+                first[mode] = SOLVERS[mode](sw, sw.settings["d_start"], None)
+        rows[mode, sign] = march(SOLVERS[mode], sw, first[mode], sign, progress, f"{mode} {'+-'[sign < 0]}")
+    return first, rows
+
+
+def allgather_objects(obj) -> list:
+    """``obj`` of every process (pickled, through JAX's collectives), in process order."""
+    if jax.process_count() == 1:
+        return [obj]
+    from jax.experimental import multihost_utils
+
+    obj = jax.tree.map(lambda a: np.asarray(a) if isinstance(a, jax.Array) else a, obj)
+    data = np.frombuffer(pickle.dumps(obj), np.uint8)
+    size = int(np.max(multihost_utils.process_allgather(np.array([data.size], np.int64))))
+    padded = np.zeros(size, np.uint8)
+    padded[:data.size] = data
+    return [pickle.loads(bytes(b)) for b in np.asarray(multihost_utils.process_allgather(padded))]
+
+
+def sweep(sw: Swing, progress) -> dict:
+    """mode -> every target's row, sorted by d_R; the chains shared over the processes."""
+    i, n = jax.process_index(), jax.process_count()
+    mine = CHAINS[i * len(CHAINS) // n:(i + 1) * len(CHAINS) // n]  # one mode per process where it can
+    # The first collective sets up the processes' connections and must be reached by all
+    # within 30 s: make it now, while they are in step, not when one waits for another's chains.
+    allgather_objects(None)
+    first, rows = {}, {}
+    for part_first, part_rows in allgather_objects(solve_chains(sw, mine, progress)):
+        first.update(part_first)
+        rows.update(part_rows)
+    return {mode: sorted([first[mode]] + rows[mode, +1] + rows[mode, -1], key=lambda r: r["d_R"]) for mode in MODES}
 
 
 def reach_interval(rows, d0: float):
@@ -89,81 +214,47 @@ def reach_interval(rows, d0: float):
     return ds[lo], ds[hi]
 
 
+def saved_solution(sw: Swing, mode: str, row: dict) -> SavedSolution:
+    sol = row["solution"]
+    return SavedSolution(TASK, {"num_steps": sw.settings["num_steps"], "hold_u2": mode == "fixed_stiffness"},
+                         sw.x0, sol["applied_u"], sol["params"], sol["durations"], row["cost"], sol["x"])
+
+
+def comparison(summary: dict) -> tuple[Quantity, ...]:
+    label = {"variable": "variable stiffness", "fixed_stiffness": "constant stiffness"}
+    return tuple(Quantity(f"R5 {label[mode]}: {end} reachable d_R", summary[mode][f"{end}_m"],
+                          THESIS[mode][f"{end}_m"], "m")
+                 for mode in MODES for end in ("min", "max"))
+
+
+def compute(s: dict, progress) -> framework.ExperimentResult:
+    sw = swing_setup(s)
+    rows = sweep(sw, progress)
+    tables = {mode: [{k: v for k, v in r.items() if k != "solution"} for r in rows[mode]] for mode in MODES}
+    summary = {}
+    for mode in MODES:
+        lo, hi = reach_interval(tables[mode], s["d_start"])
+        summary[mode] = {"min_m": lo, "max_m": hi, "targets": tables[mode]}
+    solutions = {f"{mode}_d{r['d_R']:.2f}": saved_solution(sw, mode, r) for mode in MODES for r in rows[mode]}
+
+    def draw(path):
+        plots.plot_reach(path, {"variable stiffness": tables["variable"],
+                                "constant stiffness": tables["fixed_stiffness"]}, TOLERANCE)
+
+    return framework.ExperimentResult(summary=summary, comparison=comparison(summary), solutions=solutions,
+                                      arrays={"x0": np.asarray(sw.x0)}, figures={f"{NAME}.png": draw})
+
+
+EXPERIMENT = framework.Experiment(
+    name=NAME, description="R5: reachable bar distances, variable vs constant stiffness",
+    settings=settings, compute=compute, thesis=THESIS,
+    run_time="about 1 min (--quick: 25 s); --processes N splits the sweep")
+
+
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    s = _settings(quick, seed)
-    N = s["num_steps"]
-    t_start = time.perf_counter()
-    opts = ILQROptions(max_iter=s["max_iter"])
-    timing = TimingOptions(ilqr=opts, max_outer=s["max_outer"])
-    starts = swing_starts(N, s["num_random_starts"], seed)
-    d0 = bt.SWING_D_R
-    saved = {}
-
-    problem = swing_problem(N)
-    _, x0, params = bt.single_swing(N)
-
-    def variable_target(d, prev):
-        p = _target_params(params, d)
-        guesses = starts if prev is None else [("neighbour", prev["u"])] + starts
-        tries = [guesses] if prev is None else [guesses[:1], guesses[1:]]
-        T = s["T_init"] if prev is None else prev["T"]
-        res, miss = None, np.inf
-        for tr in tries:
-            sol0, _ = best_of(problem, x0, tr, p, jnp.array([T]), opts)
-            cand = optimise_at(problem, x0, sol0.u, p, T, timing)
-            cand_miss = float(bt.miss_distance(problem, cand.solution, p)[-1])
-            if cand_miss < miss:
-                res, miss = cand, cand_miss
-            if miss < TOLERANCE:
-                break
-        saved[f"variable_d{d:.2f}"] = (res.solution, res.durations)
-        return {"d_R": d, "T": float(res.durations[0]), "cost": res.cost, "miss_m": miss,
-                "u": np.asarray(res.solution.u)}
-
-    problem_c, params_c = swing_problem(N, hold_u2=True), params
-
-    def constant_target(d, prev):
-        p = _target_params(params_c, d)
-        grid = s["c_grid"] if prev is None else [prev["u2"]]
-        inits = [u for _, u in starts[:2]] if prev is None else [prev["u"]]
-        T = s["T_init"] if prev is None else prev["T"]
-        best, _ = optimise_pretension(problem_c, x0, p, inits, T, timing, grid, s["newton_steps"])
-        p = dict(p, u2=jnp.asarray(best["c"]))
-        sol = best["result"].solution
-        miss = float(bt.miss_distance(problem_c, sol, p)[-1])
-        saved[f"fixed_stiffness_d{d:.2f}"] = (sol, best["result"].durations)
-        return {"d_R": d, "T": best["T"], "cost": best["cost"], "u2": best["c"], "miss_m": miss,
-                "u": np.asarray(sol.u)}
-
-    tables = {
-        "variable": _march(variable_target, d0, s["step_m"], s["max_steps_each_side"], "variable"),
-        "fixed_stiffness": _march(constant_target, d0, s["step_m"], s["max_steps_each_side"],
-                                  "constant"),
-    }
-    tables = {k: [{c: v for c, v in r.items() if c != "u"} for r in rows] for k, rows in tables.items()}
-    result = {}
-    for k, rows in tables.items():
-        lo, hi = reach_interval(rows, d0)
-        result[k] = {"min_m": lo, "max_m": hi, "targets": rows}
-    result["settings"] = {**s, "d_L": bt.SWING_D_L, "d_start": d0, "tolerance_m": TOLERANCE,
-                          "starts": len(starts), "start_names": [n for n, _ in starts],
-                          "fixed_stiffness_mode": "constant u2 re-optimised per target",
-                          "wall_time_s": time.perf_counter() - t_start}
-    result["thesis"] = THESIS
-    write_json(out_dir, NAME, result)
-    arrays = {"x0": np.asarray(x0)}
-    for k, (sol, dur) in saved.items():
-        arrays.update({f"{k}_u": np.asarray(sol.u), f"{k}_x": np.asarray(sol.x),
-                       f"{k}_durations": np.asarray(dur)})
-    io.save_arrays(out_dir / f"{NAME}_solutions.npz", **arrays)
-    plots.plot_reach(out_dir / f"{NAME}.png", {"variable stiffness": tables["variable"],
-                                               "constant stiffness": tables["fixed_stiffness"]},
-                     TOLERANCE)
-    print(comparison_table([
-        ("variable min d_R (m)", result["variable"]["min_m"], 0.39),
-        ("variable max d_R (m)", result["variable"]["max_m"], 0.59),
-        ("constant min d_R (m)", result["fixed_stiffness"]["min_m"], 0.42),
-        ("constant max d_R (m)", result["fixed_stiffness"]["max_m"], 0.52)]))
-    return result
+    """Run R5 and write its files to ``out_dir``. Under ``jax.distributed`` every process
+    calls this; process 0 writes the files, the others work in a scratch folder, silently."""
+    if jax.process_index() == 0:
+        return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
+    with tempfile.TemporaryDirectory() as scratch, contextlib.redirect_stdout(stdio.StringIO()):
+        return framework.run(EXPERIMENT, scratch, quick=quick, seed=seed, show_progress=False)
