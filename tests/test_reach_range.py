@@ -9,8 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from vsa_jax import cli
+from vsa_jax import cli, distributed
 from vsa_jax.experiments import framework, reach_range
+from vsa_jax.tasks import brachiation as bt
 
 MODES = ("variable", "fixed_stiffness")
 QUICK_TARGETS = (0.44, 0.46, 0.48)  # 0.46 m and one 2 cm step each way
@@ -65,8 +66,8 @@ def test_saved_solutions_replay_to_the_reported_costs(quick):
 def test_reach_interval_is_contiguous():
     rows = [{"d_R": d, "miss_m": m} for d, m in
             [(0.40, 0.002), (0.41, 0.02), (0.42, 0.001), (0.43, 0.001), (0.44, 0.003), (0.45, 0.05)]]
-    assert reach_range.reach_interval(rows, 0.43) == (0.42, 0.44)
-    assert reach_range.reach_interval(rows, 0.45) == (None, None)
+    assert bt.reach_interval(rows, 0.43) == (0.42, 0.44)
+    assert bt.reach_interval(rows, 0.45) == (None, None)
 
 
 @pytest.mark.slow
@@ -103,7 +104,7 @@ def test_chains_split_into_one_mode_per_process_for_two(monkeypatch):
     """With two processes each solves one mode (so each compiles only its own programs)."""
     calls = []
     monkeypatch.setattr(reach_range, "solve_chains", lambda sw, chains, progress: calls.append(chains) or ({}, {}))
-    monkeypatch.setattr(reach_range, "allgather_objects", lambda obj: [obj])
+    monkeypatch.setattr(distributed, "allgather_objects", lambda obj: [obj])
     monkeypatch.setattr(reach_range.jax, "process_count", lambda: 2)
     for index in (0, 1):
         monkeypatch.setattr(reach_range.jax, "process_index", lambda: index)

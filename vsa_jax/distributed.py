@@ -33,6 +33,7 @@ import traceback
 from pathlib import Path
 
 import jax
+import numpy as np
 
 _SLURM_VARS = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
 
@@ -245,3 +246,19 @@ def _worker() -> None:
     tmp.write_bytes(pickle.dumps(result))
     os.replace(tmp, path)
     jax.distributed.shutdown()
+
+
+def allgather_objects(obj) -> list:
+    """``obj`` of every process, in process order (a list of one outside a multi-process
+    run). Any picklable object travels, pickled, through JAX's collectives, so this is
+    for results a trusted set of processes exchanges (e.g. their shares of a sweep)."""
+    if jax.process_count() == 1:
+        return [obj]
+    from jax.experimental import multihost_utils
+
+    obj = jax.tree.map(lambda a: np.asarray(a) if isinstance(a, jax.Array) else a, obj)
+    data = np.frombuffer(pickle.dumps(obj), np.uint8)
+    size = int(np.max(multihost_utils.process_allgather(np.array([data.size], np.int64))))
+    padded = np.zeros(size, np.uint8)
+    padded[:data.size] = data
+    return [pickle.loads(bytes(b)) for b in np.asarray(multihost_utils.process_allgather(padded))]

@@ -122,7 +122,6 @@ from ..tasks.brachiation import T_BOUNDS, swing_starts
 from . import framework
 from .common import comparison_table
 from .framework import Quantity, SavedSolution
-from .reach_range import TOLERANCE, reach_interval
 
 NAME = "codesign"
 DESIGN_NAMES = ("kappa_s", "B", "C", "r_d")
@@ -430,10 +429,10 @@ def range_table(rng: dict, d_values) -> tuple[list[dict], dict]:
     better = [r["cost_final"] < r["cost_initial"] for r in rows]
     reach = {}
     for key in ("initial", "final"):
-        lo, hi = reach_interval([{"d_R": r["d_R"], "miss_m": r[f"miss_{key}_m"]} for r in rows], bt.SWING_D_R)
+        lo, hi = bt.reach_interval([{"d_R": r["d_R"], "miss_m": r[f"miss_{key}_m"]} for r in rows], bt.SWING_D_R)
         reach[key] = {"min_m": lo, "max_m": hi}
     return rows, {"final_better_at": int(sum(better)), "targets": len(better),
-                  "final_better_everywhere": bool(all(better)), "reach": reach, "tolerance_m": TOLERANCE,
+                  "final_better_everywhere": bool(all(better)), "reach": reach, "tolerance_m": bt.REACH_TOLERANCE,
                   "T_mode": "per-target optimal T (secant on dJ*/dlog T)"}
 
 
@@ -499,7 +498,7 @@ def figures(history, initial: Point, final_re: Point, range_rows) -> dict:
             title="Swing 0.42 -> 0.46 m: optimal swings of both designs")
 
     def range_png(path):
-        plots.plot_range(path, range_rows, TOLERANCE,
+        plots.plot_range(path, range_rows, bt.REACH_TOLERANCE,
                          title="Thesis vs co-designed MACCEPA across bar distances (from d_L = 0.42 m)")
 
     return {f"{NAME}_history.png": history_png, f"{NAME}_profiles.png": profiles_png, f"{NAME}_range.png": range_png}

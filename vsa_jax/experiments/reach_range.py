@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import contextlib
 import io as stdio
-import pickle
 import tempfile
 from typing import Any, NamedTuple
 
@@ -44,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import distributed
 from ..ilqr import ILQROptions
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
@@ -53,7 +53,7 @@ from . import framework
 from .framework import Quantity, SavedSolution
 
 NAME = "reach_range"
-TOLERANCE = 0.01
+TOLERANCE = bt.REACH_TOLERANCE
 THESIS = {"variable": {"min_m": 0.39, "max_m": 0.59}, "fixed_stiffness": {"min_m": 0.42, "max_m": 0.52}}
 MODES = ("variable", "fixed_stiffness")
 #: The independent chains of the sweep: (mode, direction from the nominal bar).
@@ -171,47 +171,18 @@ def solve_chains(sw: Swing, chains, progress) -> tuple[dict, dict]:
     return first, rows
 
 
-def allgather_objects(obj) -> list:
-    """``obj`` of every process (pickled, through JAX's collectives), in process order."""
-    if jax.process_count() == 1:
-        return [obj]
-    from jax.experimental import multihost_utils
-
-    obj = jax.tree.map(lambda a: np.asarray(a) if isinstance(a, jax.Array) else a, obj)
-    data = np.frombuffer(pickle.dumps(obj), np.uint8)
-    size = int(np.max(multihost_utils.process_allgather(np.array([data.size], np.int64))))
-    padded = np.zeros(size, np.uint8)
-    padded[:data.size] = data
-    return [pickle.loads(bytes(b)) for b in np.asarray(multihost_utils.process_allgather(padded))]
-
-
 def sweep(sw: Swing, progress) -> dict:
     """mode -> every target's row, sorted by d_R; the chains shared over the processes."""
     i, n = jax.process_index(), jax.process_count()
     mine = CHAINS[i * len(CHAINS) // n:(i + 1) * len(CHAINS) // n]  # one mode per process where it can
     # The first collective sets up the processes' connections and must be reached by all
     # within 30 s: make it now, while they are in step, not when one waits for another's chains.
-    allgather_objects(None)
+    distributed.allgather_objects(None)
     first, rows = {}, {}
-    for part_first, part_rows in allgather_objects(solve_chains(sw, mine, progress)):
+    for part_first, part_rows in distributed.allgather_objects(solve_chains(sw, mine, progress)):
         first.update(part_first)
         rows.update(part_rows)
     return {mode: sorted([first[mode]] + rows[mode, +1] + rows[mode, -1], key=lambda r: r["d_R"]) for mode in MODES}
-
-
-def reach_interval(rows, d0: float):
-    """(min, max) of the contiguous reached targets around d0 (None if d0 is missed)."""
-    ok = {round(r["d_R"], 4): r["miss_m"] < TOLERANCE for r in rows}
-    ds = sorted(ok)
-    i = ds.index(round(d0, 4))
-    if not ok[ds[i]]:
-        return None, None
-    lo = hi = i
-    while lo > 0 and ok[ds[lo - 1]]:
-        lo -= 1
-    while hi + 1 < len(ds) and ok[ds[hi + 1]]:
-        hi += 1
-    return ds[lo], ds[hi]
 
 
 def saved_solution(sw: Swing, mode: str, row: dict) -> SavedSolution:
@@ -233,7 +204,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
     tables = {mode: [{k: v for k, v in r.items() if k != "solution"} for r in rows[mode]] for mode in MODES}
     summary = {}
     for mode in MODES:
-        lo, hi = reach_interval(tables[mode], s["d_start"])
+        lo, hi = bt.reach_interval(tables[mode], s["d_start"])
         summary[mode] = {"min_m": lo, "max_m": hi, "targets": tables[mode]}
     solutions = {f"{mode}_d{r['d_R']:.2f}": saved_solution(sw, mode, r) for mode in MODES for r in rows[mode]}
 

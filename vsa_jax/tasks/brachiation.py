@@ -51,6 +51,8 @@ SWING_D_L, SWING_D_R = 0.42, 0.46
 SWING_T = 0.8
 #: Bounds (s) of the single swing's duration in temporal optimisation.
 T_BOUNDS = (0.3, 2.0)
+#: A swing reaches its bar when the final gripper miss is below this (m).
+REACH_TOLERANCE = 0.01
 MULTI_BARS = (0.40, 0.42, 0.46)
 #: The multi-phase task's nominal durations (s): the thesis' fixed switching times
 #: T1 = 5.2, T2 = 5.9, T_f = 6.7 s (R8), and the bounds of its temporal optimisation (R7).
@@ -363,3 +365,20 @@ def _newton_in_pretension(problem, x0, params, best: dict, bracket, timing: Timi
             break
         best = _grid_point(c_new, cand)
     return best
+
+
+def reach_interval(rows, d0: float, tolerance: float = REACH_TOLERANCE):
+    """(min, max) of the contiguous reached bar distances around d0 (None, None if d0 is
+    missed); rows: dicts with "d_R" (m) and "miss_m", reached when the miss is below
+    ``tolerance``."""
+    ok = {round(r["d_R"], 4): r["miss_m"] < tolerance for r in rows}
+    ds = sorted(ok)
+    i = ds.index(round(d0, 4))
+    if not ok[ds[i]]:
+        return None, None
+    lo = hi = i
+    while lo > 0 and ok[ds[lo - 1]]:
+        lo -= 1
+    while hi + 1 < len(ds) and ok[ds[hi + 1]]:
+        hi += 1
+    return ds[lo], ds[hi]
