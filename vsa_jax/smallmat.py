@@ -18,7 +18,8 @@ def inverse_spd(H):
 
     Unrolled Gauss-Jordan elimination without pivoting for m <= UNROLL_MAX (pivoting is
     unnecessary for SPD matrices: every pivot is a Schur complement, hence positive).
-    A singular or indefinite input gives non-finite entries, which the caller detects.
+    The input is not checked: a zero pivot gives non-finite entries; an indefinite input
+    with non-zero pivots gives its ordinary inverse. Callers check definiteness themselves.
     """
     m = H.shape[-1]
     if m == 1:
@@ -51,7 +52,7 @@ def clamp_eigenvalues(H):
     if m == 2:
         a, b, c = H[0, 0], 0.5 * (H[0, 1] + H[1, 0]), H[1, 1]
         mean = 0.5 * (a + c)
-        radius = jnp.sqrt((0.5 * (a - c)) ** 2 + b**2)
+        radius = jnp.hypot(0.5 * (a - c), b)  # no under- or overflow of the squares
         lam1, lam2 = mean + radius, mean - radius
         eye = jnp.eye(2, dtype=H.dtype)
         sym = jnp.array([[a, b], [b, c]])
