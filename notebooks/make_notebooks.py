@@ -1,14 +1,26 @@
 """Generate the tutorial notebooks from the Python source below (run from anywhere):
 
-    python notebooks/make_notebooks.py
+    python notebooks/make_notebooks.py            # write the cells
+    python notebooks/make_notebooks.py --execute  # write them and store their quick-mode outputs
 
-Each notebook is a list of ("md" | "code", source) cells; the generated .ipynb files are
-committed without outputs. Edit the notebooks here, not in Jupyter, so that they stay
-reviewable; ``tests/test_notebooks.py`` executes every generated notebook in quick mode.
+Each notebook is a list of ("md" | "code", source) cells. Edit the notebooks here, not in
+Jupyter, so that they stay reviewable. The committed .ipynb files carry the outputs of a
+quick-mode run (``VSA_QUICK=1``), figures included, so that they read without running:
+``--execute`` runs every notebook (or the ones named, e.g. ``--execute 02_brachiation``) in a
+fresh ``python3`` kernel and stores it with its outputs, without timestamps or kernel details.
+Without ``--execute`` a notebook whose code cells are unchanged keeps its stored outputs and any
+other is written without outputs (then run ``--execute`` on it). ``tests/test_notebooks.py``
+checks the stored notebooks against this file and executes each one in quick mode.
 """
 
 from __future__ import annotations
 
+import argparse
+import copy
+import os
+import re
+import sys
+import tempfile
 import textwrap
 from pathlib import Path
 
@@ -262,7 +274,7 @@ tasks as `HybridProblem`s.
 2. **Multi-phase task**: swing up from hanging still to a bar at 0.40 m, then swing on to bars at
    0.42 m and 0.46 m, all three phases in one hybrid problem with handhold-change transitions.""") + [
     ("code", r'''
-from vsa_jax.experiments import brachiation_tasks as bt
+from vsa_jax.tasks import brachiation as bt
 from vsa_jax.experiments import multiphase as mp
 from vsa_jax.plotting import brachiation as bplot
 
@@ -531,7 +543,7 @@ model, executes the feedback law on the true plant, trains the learner on the vi
 Durations stay fixed at the thesis' optimal swing time during learning. In quick mode the swing
 is short (N = 100), there is no pre-training and only two episodes."""),
     ("code", r'''
-from vsa_jax.experiments import brachiation_tasks as bt
+from vsa_jax.tasks import brachiation as bt
 from vsa_jax.experiments.learning import gripper_errors, jitter_targets, true_robot_kappa
 from vsa_jax.learning import ilqg_ld as ld
 
@@ -740,7 +752,7 @@ from a weight ten times smaller, gradient descent through `solve` on the traject
     ("code", r'''
 import optax
 
-from vsa_jax.experiments import reaching
+from vsa_jax.tasks import one_link as reaching
 
 N, T = 100, 2.0
 problem = reaching.reaching_problem(N, False)
@@ -794,7 +806,7 @@ swing time, with the gradient of the optimal cost `J*(design, T)` from one `jax.
 controls). Below: the gradient at the thesis' design, checked against a central finite
 difference of re-solved problems."""),
     ("code", r'''
-from vsa_jax.experiments import brachiation_tasks as bt
+from vsa_jax.tasks import brachiation as bt
 
 swing, xs0, sparams = bt.single_swing(num_steps=100 if QUICK else 400)
 soptions = vj.ILQROptions(max_iter=500, tol=1e-12)
@@ -841,11 +853,131 @@ def build(cells) -> nbformat.NotebookNode:
     return nb
 
 
-def main():
+# --------------------------------------------------------------------------------------
+# Executing the notebooks
+# --------------------------------------------------------------------------------------
+
+FIGURE_DPI = 72  # stored figures: readable, and a few tens of kB each
+CELL_TIMEOUT_S = 600
+_PLOTS = re.compile(r"\bplt\.|\bbplot\.draw_")
+
+
+def plots(source: str) -> bool:
+    """Whether a code cell draws a figure (so that its stored outputs must hold an image)."""
+    return bool(_PLOTS.search(source))
+
+
+def kernel_env(*, fast_compile: bool = False, base=None) -> dict:
+    """The environment of a quick-mode kernel: ``base`` (default: this process') with VSA_QUICK=1.
+
+    ``fast_compile`` selects XLA's cheaper optimisation level (quick mode is dominated by
+    compiles; the test uses it, stored outputs are made without it).
+    """
+    env = dict(os.environ if base is None else base)
+    env["VSA_QUICK"] = "1"
+    env["MPLBACKEND"] = "module://matplotlib_inline.backend_inline"
+    # See the set-up cell; the kernel inherits it before JAX starts.
+    env.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+    if fast_compile:
+        env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+    else:
+        env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)
+    return env
+
+
+def execute(nb: nbformat.NotebookNode, env: dict, timeout: int = CELL_TIMEOUT_S) -> nbformat.NotebookNode:
+    """Run ``nb`` in place, top to bottom, in a fresh ``python3`` kernel started with ``env``
+    and ``notebooks/`` as its working directory; raises ``nbclient.exceptions.CellExecutionError``
+    (with the traceback) on the first failing cell. Returns ``nb`` without volatile metadata."""
+    import nbclient  # the dev extra; only needed to execute
+
+    with tempfile.TemporaryDirectory() as rc_dir:
+        # A matplotlibrc of its own: figures do not depend on the user's matplotlib settings.
+        Path(rc_dir, "matplotlibrc").write_text(f"figure.dpi: {FIGURE_DPI}\nsavefig.dpi: figure\n")
+        client = nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
+                                         resources={"metadata": {"path": str(HERE)}})
+        client.execute(env={**env, "MATPLOTLIBRC": rc_dir})
+    return strip_volatile(nb)
+
+
+def strip_volatile(nb: nbformat.NotebookNode) -> nbformat.NotebookNode:
+    """Drop what changes from run to run or machine to machine besides the outputs themselves
+    (the kernel's language details, per-cell execution metadata) and merge consecutive prints
+    to one stream into one output, as Jupyter shows them."""
+    nb.metadata["language_info"] = {"name": "python"}
+    for cell in nb.cells:
+        cell.metadata.pop("execution", None)
+        if cell.cell_type != "code":
+            continue
+        merged = []
+        for output in cell.outputs:
+            previous = merged[-1] if merged else None
+            if (output.output_type == "stream" and previous is not None and previous.output_type == "stream"
+                    and previous.name == output.name):
+                previous.text += output.text
+            else:
+                merged.append(output)
+        cell.outputs = merged
+    return nb
+
+
+def keep_outputs(new: nbformat.NotebookNode, old: nbformat.NotebookNode) -> bool:
+    """Copy the outputs of ``old`` into ``new`` if their code cells are the same; says whether it did."""
+    code = lambda nb: [c.source for c in nb.cells if c.cell_type == "code"]  # noqa: E731
+    if code(new) != code(old):
+        return False
+    old_code = iter(c for c in old.cells if c.cell_type == "code")
+    for cell in new.cells:
+        if cell.cell_type == "code":
+            stored = next(old_code)
+            cell.outputs, cell.execution_count = copy.deepcopy(stored.outputs), stored.execution_count
+    return True
+
+
+def _selected(names) -> list[str]:
+    if not names:
+        return list(NOTEBOOKS)
+    chosen = []
+    for name in names:
+        stem = Path(name).name.removesuffix(".ipynb")
+        match = [nb for nb in NOTEBOOKS if nb.removesuffix(".ipynb") == stem or nb.split("_")[0] == stem]
+        if len(match) != 1:
+            raise SystemExit(f"unknown notebook {name!r}; the notebooks are {', '.join(NOTEBOOKS)}")
+        chosen += match
+    return chosen
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Generate the tutorial notebooks in notebooks/.")
+    parser.add_argument("--execute", nargs="*", metavar="NOTEBOOK",
+                        help="also run these notebooks (all when none is named; e.g. 02 or 02_brachiation) "
+                             "in quick mode and store their outputs")
+    args = parser.parse_args(argv)
+    to_run = set(_selected(args.execute)) if args.execute is not None else set()
+    env = kernel_env()
+    failed = []
     for name, cells in NOTEBOOKS.items():
-        nbformat.write(build(cells), HERE / name)
-        print(f"wrote {HERE / name}")
+        path = HERE / name
+        nb = build(cells)
+        if name in to_run:
+            print(f"executing {name} in quick mode ...", flush=True)
+            try:
+                execute(nb, env)
+            except Exception as error:  # nbclient's CellExecutionError, a timeout or a dead kernel
+                print(f"{name} failed, left as it was:\n{error}", file=sys.stderr)
+                failed.append(name)
+                continue
+            note = "with outputs"
+        elif path.is_file() and keep_outputs(nb, nbformat.read(path, as_version=4)):
+            note = "stored outputs kept" if any(c.get("outputs") for c in nb.cells) else "without outputs"
+        else:
+            note = f"without outputs: run {Path(__file__).name} --execute {name.split('_')[0]}"
+        nbformat.write(nb, path)
+        print(f"wrote {path} ({note})")
+    if failed:
+        print(f"not executed: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
