@@ -9,6 +9,7 @@ from finite_differences import central_jacobian
 
 from vsa_jax.integrators import rk4
 from vsa_jax.models import hopper as hp
+from vsa_jax.tasks.hopper import R11_PUSHES
 
 P = hp.HopperParams()
 PASSIVE_U = jnp.array([0.0, 0.0, 10.0, 17000.0])
@@ -134,7 +135,7 @@ def passive_policy(x, mode, tau, policy_params):
 
 # one compiled simulator (2 s, dt = 1e-3, no push) shared by most tests below
 T_RUN = 2.0
-NO_PUSH = ((1.0, 0.05, 0.0), (2.0, 0.05, 0.0))  # same shape as SPEC_PUSHES, zero force
+NO_PUSH = ((1.0, 0.05, 0.0), (2.0, 0.05, 0.0))  # same shape as R11_PUSHES, zero force
 
 
 def _run(push=NO_PUSH, **kwargs):
@@ -188,7 +189,7 @@ def test_events_are_located_inside_the_step():
 
 
 def test_push_changes_velocity_by_its_impulse():
-    base, pushed = _run(), _run(push=hp.SPEC_PUSHES)
+    base, pushed = _run(), _run(push=R11_PUSHES)
     before = base.t < 1.0
     np.testing.assert_array_equal(base.x[before], pushed.x[before])
     window = (base.t >= 0.99) & (base.t <= 1.06)
@@ -196,8 +197,8 @@ def test_push_changes_velocity_by_its_impulse():
     assert np.all(np.asarray(pushed.mode)[window] == hp.FLIGHT)
     k = int(round(1.06 / 1e-3))
     np.testing.assert_allclose(pushed.x[k, 5] - base.x[k, 5], 150.0 * 0.05 / P.M, rtol=1e-9)
-    np.testing.assert_allclose(hp.push_force(2.01, jnp.asarray(hp.SPEC_PUSHES)), -250.0)
-    np.testing.assert_allclose(hp.push_force(2.05, jnp.asarray(hp.SPEC_PUSHES)), 0.0)
+    np.testing.assert_allclose(hp.push_force(2.01, jnp.asarray(R11_PUSHES)), -250.0)
+    np.testing.assert_allclose(hp.push_force(2.05, jnp.asarray(R11_PUSHES)), 0.0)
 
 
 def test_simulate_rejects_bad_input():

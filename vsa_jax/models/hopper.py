@@ -45,6 +45,7 @@ Assumptions
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -242,9 +243,6 @@ def push_force(t, push):
 
 PUSH_ROWS = 4  # ``simulate`` pads the push table to a multiple of this many rows
 
-SPEC_PUSHES = ((1.0, 0.05, 150.0), (2.0, 0.05, -250.0))
-"""The pushes of R11 (thesis ch. 5): +150 N at 1.0 s and -250 N at 2.0 s, 0.05 s each."""
-
 
 class FallLimits(NamedTuple):
     """Fall conditions of ``simulate``; any one violated means a fall.
@@ -362,78 +360,92 @@ class _Carry(NamedTuple):
     fall_time: jnp.ndarray
 
 
-def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, push,
-              policy_params, limits):
-    def control(x, mode, tau):
-        return jnp.clip(policy(x, mode, tau, policy_params), U_MIN, U_MAX)
+class _Run(NamedTuple):
+    """What every step of a run reads: the clipped policy and the run's constants."""
 
-    def step(carry: _Carry, k):
-        t = k * dt
-        x, mode = carry.x, carry.mode
-        f_ext = push_force(t + 0.5 * dt, push)
-        u = control(x, mode, t - carry.t_event)
+    control: Callable
+    p: HopperParams
+    dt: jnp.ndarray
+    push: jnp.ndarray
+    limits: FallLimits
+    max_events: int
+    newton_iterations: int
 
-        def f(xx, uu, pp):
-            return _mode_dynamics(xx, uu, mode, pp, f_ext)
 
-        x_full = rk4(f, x, u, dt, p)
-        e0 = _event_function(x, mode, p)
-        e1 = _event_function(x_full, mode, p)
-        event = (e0 > 0.0) & (e1 <= 0.0) & ~carry.fallen
+def _event_inside_step(run: _Run, x, u, mode, t, f_ext, e0, e1):
+    """A step in which the mode's guard crosses zero: Newton iterations on the sub-step
+    length locate the event, the map applies there (touch-down; lift-off, or both at once
+    for a bounce) and the rest of the step is integrated in the new mode.
 
-        def with_event(_):
-            def newton(_, s):
-                xs = rk4(f, x, u, s * dt, p)
-                es, de = jax.jvp(lambda z: _event_function(z, mode, p), (xs,), (f(xs, u, p),))
-                return jnp.clip(s - es / (dt * jnp.where(de == 0.0, -1.0, de)), 0.0, 1.0)
+    Returns (x at the step end, new mode, bounce, event time, foot x, post-event state)."""
+    p, dt = run.p, run.dt
 
-            s = lax.fori_loop(0, newton_iterations, newton, e0 / (e0 - e1))
-            x_ev = rk4(f, x, u, s * dt, p)
-            x_td = touchdown(x_ev, p)
-            # the leg already extending after the impact cannot load: immediate lift-off
-            bounce = (mode == FLIGHT) & (x_td[9] > 0.0)
-            x_plus = jnp.where(mode == FLIGHT, x_td, x_ev)
-            x_plus = jnp.where((mode == STANCE) | bounce, liftoff(x_plus, p), x_plus)
-            new_mode = jnp.where(bounce, FLIGHT, 1 - mode)
-            u_plus = control(x_plus, new_mode, 0.0)
-            x_next = rk4(
-                lambda xx, uu, pp: _mode_dynamics(xx, uu, new_mode, pp, f_ext),
-                x_plus, u_plus, (1.0 - s) * dt, p,
-            )
-            return x_next, new_mode, bounce, t + s * dt, foot_position(x_plus)[0], x_plus
+    def f(xx, uu, pp):
+        return _mode_dynamics(xx, uu, mode, pp, f_ext)
 
-        def without_event(_):
-            return x_full, mode, jnp.asarray(False), carry.t_event, carry.x_f, x_full
+    def newton(_, s):
+        xs = rk4(f, x, u, s * dt, p)
+        es, de = jax.jvp(lambda z: _event_function(z, mode, p), (xs,), (f(xs, u, p),))
+        return jnp.clip(s - es / (dt * jnp.where(de == 0.0, -1.0, de)), 0.0, 1.0)
 
-        x_next, mode_next, bounce, t_event, x_f, x_event = lax.cond(
-            event, with_event, without_event, None
-        )
-        is_td = event & (mode == FLIGHT)
-        is_lo = (event & (mode == STANCE)) | bounce
-        td_idx = jnp.where(is_td, carry.n_td, max_events)
-        lo_idx = jnp.where(is_lo, carry.n_lo, max_events)
+    s = lax.fori_loop(0, run.newton_iterations, newton, e0 / (e0 - e1))
+    x_ev = rk4(f, x, u, s * dt, p)
+    x_td = touchdown(x_ev, p)
+    # the leg already extending after the impact cannot load: immediate lift-off
+    bounce = (mode == FLIGHT) & (x_td[9] > 0.0)
+    x_plus = jnp.where(mode == FLIGHT, x_td, x_ev)
+    x_plus = jnp.where((mode == STANCE) | bounce, liftoff(x_plus, p), x_plus)
+    new_mode = jnp.where(bounce, FLIGHT, 1 - mode)
+    u_plus = run.control(x_plus, new_mode, 0.0)
+    x_next = rk4(lambda xx, uu, pp: _mode_dynamics(xx, uu, new_mode, pp, f_ext), x_plus, u_plus, (1.0 - s) * dt, p)
+    return x_next, new_mode, bounce, t + s * dt, foot_position(x_plus)[0], x_plus
 
-        fell_now = ~carry.fallen & _fell(x_next, u, mode_next, p, f_ext, limits)
-        fallen = carry.fallen | fell_now
-        keep = carry.fallen
-        new = _Carry(
-            x=jnp.where(keep, x, x_next),
-            mode=jnp.where(keep, mode, mode_next),
-            t_event=t_event,
-            x_f=x_f,
-            n_td=carry.n_td + is_td,
-            n_lo=carry.n_lo + is_lo,
-            td_times=carry.td_times.at[td_idx].set(t_event, mode="drop"),
-            lo_times=carry.lo_times.at[lo_idx].set(t_event, mode="drop"),
-            lo_states=carry.lo_states.at[lo_idx].set(x_event, mode="drop"),
-            foot_x=carry.foot_x.at[td_idx].set(x_f, mode="drop"),
-            fallen=fallen,
-            fall_time=jnp.where(fell_now, t + dt, carry.fall_time),
-        )
-        return new, (new.x, new.mode, u)
 
+def _step(run: _Run, carry: _Carry, k):
+    """One fixed step of the run (an event inside it located and applied), the events
+    recorded, a fall detected (the state is frozen from then on)."""
+    p, dt, max_events = run.p, run.dt, run.max_events
+    t = k * dt
+    x, mode = carry.x, carry.mode
+    f_ext = push_force(t + 0.5 * dt, run.push)
+    u = run.control(x, mode, t - carry.t_event)
+    x_full = rk4(lambda xx, uu, pp: _mode_dynamics(xx, uu, mode, pp, f_ext), x, u, dt, p)
+    e0 = _event_function(x, mode, p)
+    e1 = _event_function(x_full, mode, p)
+    event = (e0 > 0.0) & (e1 <= 0.0) & ~carry.fallen
+
+    def without_event(_):
+        return x_full, mode, jnp.asarray(False), carry.t_event, carry.x_f, x_full
+
+    x_next, mode_next, bounce, t_event, x_f, x_event = lax.cond(
+        event, lambda _: _event_inside_step(run, x, u, mode, t, f_ext, e0, e1), without_event, None)
+    is_td = event & (mode == FLIGHT)
+    is_lo = (event & (mode == STANCE)) | bounce
+    td_idx = jnp.where(is_td, carry.n_td, max_events)
+    lo_idx = jnp.where(is_lo, carry.n_lo, max_events)
+
+    fell_now = ~carry.fallen & _fell(x_next, u, mode_next, p, f_ext, run.limits)
+    keep = carry.fallen
+    new = _Carry(
+        x=jnp.where(keep, x, x_next),
+        mode=jnp.where(keep, mode, mode_next),
+        t_event=t_event,
+        x_f=x_f,
+        n_td=carry.n_td + is_td,
+        n_lo=carry.n_lo + is_lo,
+        td_times=carry.td_times.at[td_idx].set(t_event, mode="drop"),
+        lo_times=carry.lo_times.at[lo_idx].set(t_event, mode="drop"),
+        lo_states=carry.lo_states.at[lo_idx].set(x_event, mode="drop"),
+        foot_x=carry.foot_x.at[td_idx].set(x_f, mode="drop"),
+        fallen=carry.fallen | fell_now,
+        fall_time=jnp.where(fell_now, t + dt, carry.fall_time),
+    )
+    return new, (new.x, new.mode, u)
+
+
+def _initial_carry(x0, mode0, max_events: int) -> _Carry:
     nan_events = jnp.full((max_events,), jnp.nan)
-    init = _Carry(
+    return _Carry(
         x=x0,
         mode=mode0,
         t_event=jnp.asarray(0.0, x0.dtype),
@@ -447,7 +459,16 @@ def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, 
         fallen=jnp.asarray(False),
         fall_time=jnp.asarray(jnp.nan, x0.dtype),
     )
-    final, (xs, modes, us) = lax.scan(step, init, jnp.arange(n_steps))
+
+
+def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, push,
+              policy_params, limits):
+    def control(x, mode, tau):
+        return jnp.clip(policy(x, mode, tau, policy_params), U_MIN, U_MAX)
+
+    run = _Run(control, p, dt, push, limits, max_events, newton_iterations)
+    final, (xs, modes, us) = lax.scan(functools.partial(_step, run), _initial_carry(x0, mode0, max_events),
+                                      jnp.arange(n_steps))
     return HopperSimulation(
         t=jnp.arange(n_steps + 1) * dt,
         x=jnp.concatenate([x0[None], xs]),
@@ -501,7 +522,7 @@ def simulate(
         t_final: duration (s); the run has round(t_final / dt) steps.
         dt: step (s).
         push: horizontal pushes on the body as (t_start, duration, force) triples
-            (s, s, N), e.g. ``SPEC_PUSHES``; None for none.
+            (s, s, N), e.g. ``tasks.hopper.R11_PUSHES``; None for none.
         policy_params: any pytree handed to the policy (traced: new gains, no recompile).
         limits: FallLimits.
         max_events: capacity of the event-time arrays (static).
