@@ -111,3 +111,20 @@ def test_bad_duration_inputs():
     with pytest.raises(ValueError, match="duration_min > duration_max"):
         optimise_durations(problem, jnp.zeros(2), jnp.zeros((75, 1)), {"k": 1.0}, [0.5, 0.5, 0.5],
                            duration_min=[0.6, 0.1, 0.1], duration_max=[0.5, 1.0, 1.0])
+
+
+def test_difference_hessian_matches_autodiff():
+    """TimingOptions(hessian="differences") (no Hessian program) agrees with autodiff."""
+    problem = _three_phase_problem()
+    params, x0, durations = {"k": 4.0}, jnp.array([0.2, 0.0]), jnp.array([0.6, 0.4, 0.5])
+    sol = solve(problem, x0, jnp.zeros((75, 1)), params, durations, options=ILQROptions(max_iter=30))
+    _, g, H = duration_derivatives(problem, sol, x0, params, durations)
+    _, g_d, H_d = duration_derivatives(problem, sol, x0, params, durations, hessian="differences")
+    np.testing.assert_allclose(g_d, g, rtol=1e-12)
+    np.testing.assert_allclose(H_d, H, rtol=1e-6, atol=1e-9 * float(np.max(np.abs(H))))
+    res = optimise_durations(problem, x0, jnp.zeros((75, 1)), params, durations,
+                             options=TimingOptions(max_outer=5, ilqr=ILQROptions(max_iter=40),
+                                                   hessian="differences"))
+    assert np.all(np.isfinite(res.durations)) and res.cost <= float(sol.cost) + 1e-9
+    with pytest.raises(ValueError, match="TimingOptions.hessian"):
+        TimingOptions(hessian="exact")

@@ -18,6 +18,7 @@ import functools
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 
 from .ilqr import Solution, closed_loop_rollout
 from .problem import HybridProblem
@@ -40,14 +41,47 @@ def _derivatives(problem, vary, hessian, solution, x0, params, durations, theta)
     return value, grad, (jax.hessian(J)(theta) if hessian else None)
 
 
+#: Relative step of the central differences of the gradient (``hessian="differences"``):
+#: truncation ~ step^2 and rounding ~ 1e-16 / step, both below 1e-7 relative.
+DIFFERENCE_STEP = 1e-4
+
+
+def _difference_hessian(problem, vary, solution, x0, params, durations, theta):
+    """Central differences of the autodiff gradient: the gradient program only, run 2p
+    times, instead of a second program for the Hessian through the whole rollout."""
+    theta = jnp.asarray(theta)
+    flat = theta.reshape(-1)
+    h = DIFFERENCE_STEP * jnp.maximum(jnp.abs(flat), 1.0)
+
+    def grad(t):
+        return jnp.reshape(_derivatives(problem, vary, False, solution, x0, params, durations,
+                                        t.reshape(theta.shape))[1], -1)
+
+    cols = []
+    for i in range(flat.shape[0]):  # p columns; p is the number of parameters, not of steps
+        e = jnp.zeros_like(flat).at[i].set(h[i])
+        cols.append((grad(flat + e) - grad(flat - e)) / (2.0 * h[i]))
+    H = jnp.stack(cols, axis=1)
+    H = 0.5 * (H + H.T)
+    return H.reshape(theta.shape + theta.shape)
+
+
 def envelope_derivatives(problem: HybridProblem, solution: Solution, x0, params, durations, *,
-                         vary: Callable, theta, hessian: bool = True):
+                         vary: Callable, theta, hessian: bool | str = True):
     """(J, dJ/dtheta, d2J/dtheta2) of the policy cost of ``solution`` at ``theta``.
 
     ``vary(theta, params, durations) -> (params, durations)`` says where theta enters; it
     must be a function defined once (a module-level function, not a new lambda per call),
     because it is part of the compiled program's identity. theta may be a scalar or an
-    array; the Hessian (None with ``hessian=False``, the expensive part) has theta's shape
-    twice. Derivatives come from autodiff through the whole closed-loop rollout.
+    array; the Hessian has theta's shape twice. Derivatives come from autodiff through the
+    whole closed-loop rollout. ``hessian``: True (autodiff, a second compiled program, the
+    expensive part to compile), ``"differences"`` (central differences of the autodiff
+    gradient: no second program, agreeing with autodiff to about 1e-7 relative) or False
+    (the third entry is None).
     """
-    return _derivatives(problem, vary, bool(hessian), solution, x0, params, durations, theta)
+    if hessian == "differences":
+        J, g, _ = _derivatives(problem, vary, False, solution, x0, params, durations, theta)
+        return J, g, _difference_hessian(problem, vary, solution, x0, params, durations, theta)
+    if not isinstance(hessian, bool):
+        raise ValueError(f"hessian must be True, False or 'differences', got {hessian!r}")
+    return _derivatives(problem, vary, hessian, solution, x0, params, durations, theta)

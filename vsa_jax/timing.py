@@ -70,6 +70,11 @@ class TimingOptions:
         backtracks: halvings of a step whose re-optimised cost is higher, an int in
             [0, 60].
         ilqr: :class:`~vsa_jax.ilqr.ILQROptions` of the inner solves.
+        hessian: how ``NEWTON`` gets its first curvature d2J/dbeta2: ``"autodiff"``
+            (a Hessian program through the whole rollout) or ``"differences"`` (central
+            differences of the gradient program: no second program to compile, which
+            on a three-phase task saves most of the compile time; agrees with autodiff
+            to about 1e-7 relative).
     """
 
     max_outer: int = 30
@@ -80,6 +85,7 @@ class TimingOptions:
     tol: float = 1e-4
     backtracks: int = 4
     ilqr: ILQROptions = ILQROptions()
+    hessian: str = "autodiff"
 
     def __post_init__(self):
         def put(field, value):
@@ -95,6 +101,8 @@ class TimingOptions:
             raise ValueError(f"TimingOptions.max_step ({self.max_step:g}) must be larger than "
                              f"TimingOptions.tol ({self.tol:g}): otherwise every step counts as settled")
         put("backtracks", _option_int(name + "backtracks", self.backtracks, 0, 60))
+        if self.hessian not in ("autodiff", "differences"):
+            raise ValueError(f"TimingOptions.hessian must be 'autodiff' or 'differences', got {self.hessian!r}")
         if not isinstance(self.ilqr, ILQROptions):
             raise ArgumentTypeError(f"TimingOptions.ilqr must be an ILQROptions, got {type(self.ilqr).__name__}")
         if self.optimizer is not None and not (callable(getattr(self.optimizer, "init", None))
@@ -157,11 +165,13 @@ def policy_cost(problem: HybridProblem, time_scale, solution: Solution, x0, para
 
 
 def duration_derivatives(problem: HybridProblem, solution: Solution, x0, params, durations,
-                         hessian: bool = True):
+                         hessian: bool | str = True):
     """(J, dJ/dbeta, d2J/dbeta2) at beta = 1 for the policy of ``solution`` (4.27)-(4.30).
 
     With ``hessian=False`` the third entry is None (the Hessian through the whole rollout
-    is the expensive part to compile and run). Shapes and dtypes are checked (named
+    is the expensive part to compile and run); ``"differences"`` takes it from central
+    differences of the gradient (see :func:`vsa_jax.envelope.envelope_derivatives`).
+    Shapes and dtypes are checked (named
     ``ValueError``): x0 (n,), durations (K+1,), the solution's arrays those of ``problem``.
     """
     _check_problem(problem)
@@ -317,7 +327,8 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations, *,
             break
         # The policy Hessian is only needed where there is no curvature model yet.
         need_hessian = options.method is TimingMethod.NEWTON and curvature is None
-        J, g, H = duration_derivatives(problem, sol, x0_arr, params, durations, hessian=need_hessian)
+        hessian = need_hessian and (True if options.hessian == "autodiff" else "differences")
+        J, g, H = duration_derivatives(problem, sol, x0_arr, params, durations, hessian=hessian)
         g = np.where(free, np.asarray(g), 0.0)
         if H is not None:
             H = np.where(np.outer(free, free), np.asarray(H), 0.0) + np.diag(~free)
