@@ -118,7 +118,7 @@ class PhaseSequence(NamedTuple):
 def timing_options(s: dict) -> TimingOptions:
     """Algorithm 2's options of every plan (one options object: one compiled solver)."""
     t = s["timing"]
-    return TimingOptions(max_outer=t["max_outer"], max_step=t["max_step"], tol=t["tol"],
+    return TimingOptions(max_outer=t["max_outer"], max_step=t["max_step"], tol=t["tol"], hessian=t["hessian"],
                          ilqr=ILQROptions(max_iter=t["ilqr_max_iter"], tol=t["ilqr_tol"]))
 
 
@@ -363,8 +363,11 @@ def figures(r: dict, task, quick: bool) -> dict:
 def settings(quick: bool, seed: int) -> dict:
     """Discretisation, solver and run settings (deterministic: ``seed`` is unused)."""
     del seed
-    timing = ({"max_outer": 8, "tol": 1e-3, "ilqr_max_iter": 60, "ilqr_tol": 1e-6} if quick else
-              {"max_outer": 30, "tol": 1e-4, "ilqr_max_iter": 200, "ilqr_tol": 1e-8})
+    # Quick runs take the first Newton curvature from differences of the gradient: the
+    # Hessian program through the cycle would be the largest compile of the run.
+    timing = ({"max_outer": 8, "tol": 1e-3, "ilqr_max_iter": 60, "ilqr_tol": 1e-6, "hessian": "differences"}
+              if quick else
+              {"max_outer": 30, "tol": 1e-4, "ilqr_max_iter": 200, "ilqr_tol": 1e-8, "hessian": "autodiff"})
     return {"quick": quick, "steps": [164, 32] if quick else [410, 80], "integrator": "rk4", "sim_dt": SIM_DT,
             "max_hops": QUICK_MAX_HOPS if quick else MAX_HOPS, "return_map_iterations": 10 if quick else 40,
             "timing": {**timing, "max_step": 0.1},
