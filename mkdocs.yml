@@ -16,6 +16,7 @@ nav:
   - Concepts: concepts.md
   - Models: models.md
   - Experiments: experiments.md
+  - Receding-horizon control: mpc.md
   - Adding a robot: adding_a_robot.md
   - Differentiating through the solver: differentiating.md
   - API reference:
@@ -24,6 +25,7 @@ nav:
       - Temporal optimisation: api/timing.md
       - Batch multi-start: api/multistart.md
       - Periodic gains: api/orbit.md
+      - Receding-horizon control: api/mpc.md
       - Actuators: api/actuators.md
       - Models: api/models.md
       - Learning: api/learning.md

@@ -28,6 +28,8 @@ EXPERIMENTS = {
     "codesign": ("vsa_jax.experiments.codesign",
                  "MACCEPA co-design: spring and geometry optimised with the swing time (implicit gradients)"),
     "speed": ("vsa_jax.experiments.speed", "solver speed: acrobot, swing, multi-phase, batched multi-start"),
+    "mpc": ("vsa_jax.experiments.mpc",
+            "receding-horizon iLQR: hopper, 400 N pushes; swing, 20 % mass error (about 5 min; --quick: 30-60 s)"),
 }
 DEFAULT = "swing"
 #: Experiments whose sweep is split over processes: ``--processes N`` local ones, or the

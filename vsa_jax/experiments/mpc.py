@@ -1,0 +1,613 @@
+"""Receding-horizon control (``vsa_jax.mpc``) on the hopper under large pushes and on the
+brachiation swing with a wrong model.
+
+Hopper
+------
+The monopod of R9-R11 hops on the event-based simulator (``models.hopper.simulate``,
+1 ms RK4 steps) and is pushed harder than in R11: 400 N instead of +150 N / -250 N, with
+R11's timing convention (pushes of 0.05 s at given times from the first lift-off).
+Quick runs: one push, -400 N at 1.0 s, 3 s simulated. Full runs, 8 s each: no push;
+R11's pair made larger (+400 N at 1.0 s, -400 N at 2.0 s); and single pushes of +400 N
+and -400 N at 1.0 s (the start of a flight), 1.2 s (its apex), 1.42 s (early in the
+stance that follows) and 1.46 s (mid-stance), each on an otherwise undisturbed run.
+Three controllers:
+
+- ``periodic_gains``: R11's controller, the plan with the gains of the event-switched
+  cycle repeated for ever (``tasks.hopper.cycle_gains``), executed by R11's rule
+  (``tasks.hopper.run_controller``);
+- ``ilqr_gains``: the same plan with its one-cycle iLQR gains, same execution;
+- ``mpc``: re-plans every ``hopper_replan_every`` control periods (10 ms) from the
+  measured state, with at most ``max_iter`` = 10 iterations per re-plan.
+
+The MPC's window is the cycle problem of R9 (flight, touch-down map, stance) with its
+costs (5.9)-(5.11); as a periodic task (period 2: flight, stance) the window starts in
+the phase the robot is in: in flight it plans the rest of the flight and the stance, in
+stance the rest of the stance (the done flight drops out), each up to the next lift-off.
+A window that ends at the next lift-off is myopic: it would buy a low periodicity cost
+at that lift-off with a state that ruins the next cycle (after a 400 N push the body
+angle then drifts further every hop until the robot falls; the full run shows it as
+``mpc_without_cost_to_go``). Its terminal cost therefore adds
+the value of the cycles after it, the quadratic cost-to-go 1/2 dx' Xi' S0 Xi dx of the
+periodic Riccati solution (``PeriodicGains.S0``, Xi the saltation matrix of the lift-off,
+dx the deviation from the nominal end of the cycle): the MPC's window is one cycle, its
+tail the LQR of the repeated cycle. The simulator's events re-index the plan at once (an
+early touch-down switches the controller to the plan's stance part), and the next
+re-plan starts in the new phase.
+
+All three start from one nominal plan: the cycle at R9's optimal durations (T1 = 0.409 s,
+T_f - T1 = 0.090 s, the temporal optimum of ``vsa-bench hopper``) on the MPC's grid of
+41 flight steps (10 ms) and 18 stance steps (5 ms), solved by repeating the MPC's own
+solve from the lift-off state until it converges (no further solver program is
+compiled). R11 runs its controllers on a grid of about 1 ms; on a 2.5 ms grid
+(164 + 32 steps) the periodic-gain controller survived fewer of these pushes than on
+this one, not more. Hops = lift-offs before a fall (``models.hopper.FallLimits``) or the
+end of the run (a robot about to fall may bounce several short hops first); success = no
+fall during the run; recovered = success and the mean forward speed of the last three
+cycles within 10 % of the nominal cycle's.
+
+Swing
+-----
+The single swing of R3 (d_L = 0.42 m to d_R = 0.46 m, cost (4.42)) at the fixed swing
+time T = 0.806 s (the temporal optimum of R3), planned on the nominal model and executed
+on a plant whose link-1 mass is 20 % off (+20 %; the full run adds -20 %), integrated
+like the planner (explicit Euler at T / N, N = 100 quick, 400 full). Controllers: ``open_loop`` (the nominal
+commands), ``ilqr_gains`` (the nominal plan's time-indexed feedback law) and ``mpc``
+(shrinking horizon: each re-plan covers the time left to T with the same N steps, one
+re-plan every 4 control periods, at most 10 iterations each).
+Success: the gripper ends within 4 cm of the bar, the tolerance eps_T of the thesis'
+experiments with model error (R12-R15); the miss (m) is reported for every run, and
+``within_1cm`` the stricter reach criterion of R5.
+
+Rows
+----
+``mpc.json`` holds ``rows``: one per controller and case with ``controller``, ``case``,
+``success``, ``hops`` (hopper) or ``miss_m`` (swing), ``compute_ms_per_step``,
+``real_time_factor`` and ``cost``: for the swing the executed cost (4.42) on the plant,
+for the hopper the effort integral of u' R u (R9's running cost) up to the end of the
+run or the fall. MPC rows add the re-plan count, their mean and largest wall time, the
+mean iterations and the share of re-plans that converged within the budget.
+
+Compute time
+------------
+``compute_ms_per_step`` is the controller's computation per control period on this CPU:
+for the MPC the wall time of its re-plans (each timed on its own, after compilation,
+dispatch included) divided by the control periods, plus the cost of one evaluation of
+the feedback law; for the other controllers the feedback law alone (timed in a compiled
+loop over the run's states). ``real_time_factor`` = simulated time / that compute time
+(above 1: faster than real time). Both depend on the machine and its load.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import functools
+import os
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import io, mpc
+from ..ilqr import ILQROptions, Status
+from ..integrators import rk4
+from ..models import brachiation as br
+from ..models import hopper as hp
+from ..problem import HybridProblem
+from ..tasks import brachiation as tb
+from ..tasks import hopper as ht
+from .common import comparison_table, write_json
+
+NAME = "mpc"
+SWING_T = 0.806
+SWING_CASES = {"link1_mass+20%": 1.2, "link1_mass-20%": 0.8}
+SWING_TOLERANCE = 0.04
+REACH_TOLERANCE = 0.01
+HOPPER_DURATIONS = (0.409, 0.090)
+HOPPER_DT = 1e-3
+PUSH_DURATION = 0.05
+RECOVERY_SPEED_TOLERANCE = 0.1
+
+
+def _push_cases(forces, times) -> dict:
+    return {f"push {f:+.0f} N at {t:.2f} s": [[t, PUSH_DURATION, f]] for f in forces for t in times}
+
+
+def _settings(quick: bool, seed: int) -> dict:
+    common = {"seed": seed, "hopper_steps": [41, 18], "hopper_replan_every": 10, "swing_replan_every": 4,
+              "max_iter": 10, "tol": 1e-6, "mu_init": 1e-2, "min_remaining": 0.01,
+              "swing_T": SWING_T, "hopper_durations": list(HOPPER_DURATIONS), "hopper_dt": HOPPER_DT,
+              "hopper_figure_case": "push -400 N at 1.00 s"}
+    if quick:
+        return {**common, "swing_steps": 100, "swing_cases": ["link1_mass+20%"], "hopper_t_final": 3.0,
+                "hopper_mpc_without_cost_to_go": False,
+                "hopper_cases": _push_cases((-400.0,), (1.0,))}
+    pair = {"push +400 N at 1.00 s, -400 N at 2.00 s": [[1.0, PUSH_DURATION, 400.0], [2.0, PUSH_DURATION, -400.0]]}
+    return {**common, "swing_steps": 400, "swing_cases": list(SWING_CASES), "hopper_t_final": 8.0,
+            "hopper_mpc_without_cost_to_go": True,
+            "hopper_cases": {"no push": [], **pair, **_push_cases((400.0, -400.0), (1.0, 1.2, 1.42, 1.46))}}
+
+
+def _mpc_options(s: dict, **kw) -> mpc.MPCOptions:
+    ilqr = ILQROptions(max_iter=s["max_iter"], tol=s["tol"], mu_init=s["mu_init"])
+    return mpc.MPCOptions(ilqr=ilqr, min_remaining=s["min_remaining"], **kw)
+
+
+def _converge(problem, reference, measurement, params, options, max_calls: int = 60) -> mpc.Plan:
+    """The offline plan: the MPC's own solve repeated from one state (each call warm
+    starts from the last) until it reports convergence."""
+    plan = mpc.start_plan(problem, reference, measurement.phase, measurement.elapsed, options=options)
+    for _ in range(max_calls):
+        plan = mpc.replan(problem, plan, reference, measurement, params, options=options)
+        if int(plan.status) == Status.CONVERGED:
+            break
+    return plan
+
+
+def _seconds_per_call(fn, batch, repeats: int = 3) -> float:
+    """Time of one call of ``fn`` on a row of ``batch`` (a pytree with a leading axis), in
+    a compiled sequential loop over the rows (best of ``repeats``)."""
+    f = jax.jit(lambda b: jax.lax.map(fn, b))
+    jax.block_until_ready(f(batch))
+    rows = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(batch))
+        best = min(best, time.perf_counter() - t0)
+    return best / rows
+
+
+def _timing(replan_seconds, periods: int, feedback_s: float, dt: float) -> dict:
+    """compute_ms_per_step and real_time_factor (module docstring)."""
+    per_step = float(np.sum(replan_seconds)) / max(periods, 1) + feedback_s
+    out = {"compute_ms_per_step": 1e3 * per_step, "real_time_factor": dt / per_step if per_step > 0 else None}
+    if len(replan_seconds):
+        out.update({"replans": int(len(replan_seconds)), "replan_ms_mean": 1e3 * float(np.mean(replan_seconds)),
+                    "replan_ms_max": 1e3 * float(np.max(replan_seconds))})
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Swing
+# --------------------------------------------------------------------------------------
+
+
+@functools.cache
+def swing_problem(num_steps: int) -> HybridProblem:
+    """The single swing with the cost (4.42), built once per step count."""
+    return tb.swing_problem(num_steps)
+
+
+def _with_link1_mass(robot: br.BrachiationParams, scale: float) -> br.BrachiationParams:
+    m = np.array(robot.links.m, dtype=np.float64)
+    m[0] *= scale
+    return robot._replace(links=robot.links._replace(m=m))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _swing_end(problem, x_end, params):
+    """(gripper-to-bar distance, terminal cost) of the swing's final state."""
+    gap = br.gripper_position(x_end, params["robot"][0]) - params["target"][0][:2]
+    return jnp.sqrt(gap @ gap), problem.terminal_cost(x_end, params)
+
+
+def _swing_outcome(problem, x_end, cost_rates, params, dt) -> dict:
+    """Miss (m) and executed cost (4.42) of a swing ending in x_end on the plant params."""
+    miss, terminal = (float(v) for v in _swing_end(problem, x_end, params))
+    cost = float(np.sum(cost_rates) * dt) + terminal
+    return {"miss_m": miss, "success": miss < SWING_TOLERANCE, "within_1cm": miss < REACH_TOLERANCE, "cost": cost}
+
+
+class SwingSetup(NamedTuple):
+    """Everything the swing runs share: the problem, the nominal plan, the plant."""
+
+    problem: HybridProblem
+    params: dict
+    x0: jax.Array
+    options: mpc.MPCOptions
+    nominal: mpc.Plan
+    reference: mpc.Reference
+    plant: object
+    start: mpc.TimedPlantState
+    dt: float
+
+
+def prepare_swing(s: dict) -> SwingSetup:
+    """The nominal swing plan (the MPC's solve repeated at t = 0 from zeros) and one plant
+    segment run, so that both programs are compiled before anything is timed."""
+    N, r, T = s["swing_steps"], s["swing_replan_every"], s["swing_T"]
+    problem = swing_problem(N)
+    params = tb.task_params((tb.SWING_D_R,))
+    x0 = br.start_state(tb.SWING_D_L, params["robot"][0])
+    options = _mpc_options(s)
+    reference = mpc.Reference(np.zeros((N, 2)), np.array([T]))
+    nominal = _converge(problem, reference, mpc.Measurement(x0, 0, 0.0), params, options)
+    plant = mpc.time_based_plant(problem, r, T / N)
+    start = mpc.TimedPlantState(jnp.asarray(x0, jnp.float64), jnp.asarray(0, jnp.int32), jnp.asarray(0.0, jnp.float64))
+    mpc.execute(plant, nominal, start, {"params": params, "durations": np.array([T])}, 1)
+    return SwingSetup(problem, params, x0, options, nominal, mpc.Reference(nominal.u, reference.durations), plant,
+                      start, T / N)
+
+
+def run_swing(s: dict, setup: SwingSetup, verbose: bool = True) -> tuple[list, dict]:
+    """The swing cases on the plants with the wrong link-1 mass: (rows, data for the
+    figures)."""
+    N, r, T, dt = s["swing_steps"], s["swing_replan_every"], s["swing_T"], setup.dt
+    problem, x0, nominal = setup.problem, setup.x0, setup.nominal
+    robot = setup.params["robot"][0]
+    meas0 = mpc.Measurement(x0, 0, 0.0)
+    open_loop = nominal._replace(gains=jnp.asarray(np.zeros(nominal.gains.shape)))
+
+    def feedback_seconds(plan, xs):
+        return _seconds_per_call(lambda row: mpc.feedback(problem, plan, row[0], 0, row[1]),
+                                 (xs, np.arange(xs.shape[0]) * dt))
+
+    rows, paths = [], {}
+    for case in s["swing_cases"]:
+        true = tb.task_params((tb.SWING_D_R,), _with_link1_mass(robot, SWING_CASES[case]))
+        pp = {"params": true, "durations": np.array([T])}
+        paths[case] = {}
+        for name, plan in (("open_loop", open_loop), ("ilqr_gains", nominal)):
+            state, _, logs = mpc.execute(setup.plant, plan, setup.start, pp, N // r)
+            xs = logs["x"].reshape(-1, 8)
+            rows.append({"controller": name, "case": case,
+                         **_swing_outcome(problem, state.x, logs["cost_rate"], true, dt),
+                         **_timing([], N, feedback_seconds(plan, xs), dt)})
+            paths[case][name] = np.concatenate([np.asarray(x0)[None], xs])
+        res = mpc.run(problem, setup.reference, meas0, setup.params, plant=setup.plant, plant_state=setup.start,
+                      plant_params=pp, num_replans=N // r, options=setup.options, plan=nominal)
+        xs = res.logs["x"].reshape(-1, 8)
+        rows.append({"controller": "mpc", "case": case,
+                     **_swing_outcome(problem, res.state.x, res.logs["cost_rate"], true, dt),
+                     **_timing(res.replan_seconds, N, feedback_seconds(res.plan, xs), dt),
+                     "replan_iterations_mean": float(np.mean(res.iterations)),
+                     "replans_converged": float(np.mean(res.status == Status.CONVERGED))})
+        paths[case]["mpc"] = np.concatenate([np.asarray(x0)[None], xs])
+        paths[case]["replan_ms"] = 1e3 * res.replan_seconds
+        if verbose:
+            print("  swing " + case + ": " + ", ".join(f"{r_['controller']} miss {100 * r_['miss_m']:.1f} cm"
+                                                       for r_ in rows if r_["case"] == case), flush=True)
+    data = {"paths": paths, "robot": robot, "nominal_cost": float(nominal.cost), "dt": dt, "replan_every": r}
+    return rows, data
+
+
+# --------------------------------------------------------------------------------------
+# Hopper
+# --------------------------------------------------------------------------------------
+
+
+def hopper_terminal_cost(x, prm):
+    """The periodicity cost (5.10) plus the cost-to-go of the following cycles,
+    1/2 (x - x_end)' P (x - x_end) with P = Xi' S0 Xi (module docstring; P = 0: R9's
+    cycle problem)."""
+    e = x - prm["x_end"]
+    return ht.periodicity_cost(x, prm) + 0.5 * e @ prm["P"] @ e
+
+
+@functools.cache
+def hopper_problem(steps: tuple[int, int]) -> HybridProblem:
+    """The MPC's cycle problem: R9's flight and stance phases, the terminal cost
+    :func:`hopper_terminal_cost`; RK4 as in R9."""
+    return HybridProblem((ht.flight_phase(steps[0]), ht.stance_phase(steps[1])), hopper_terminal_cost,
+                         hp.STATE_DIM, hp.CONTROL_DIM, integrator=rk4)
+
+
+def hopper_params(P=None, x_end=None) -> dict:
+    """R9's parameters with the cost-to-go (P (10, 10), x_end (10,); zeros: none)."""
+    return dict(ht.cycle_params(), P=np.zeros((10, 10)) if P is None else np.asarray(P, np.float64),
+                x_end=np.zeros(10) if x_end is None else np.asarray(x_end, np.float64))
+
+
+class HopperPlantState(NamedTuple):
+    """The hopper plant between MPC segments: state, contact mode, absolute phase
+    (0 = the first flight, odd = stance), time in it, absolute time, lift-offs so far,
+    fall flag and fall time (s, NaN while standing)."""
+
+    x: jax.Array
+    mode: jax.Array
+    phase: jax.Array
+    elapsed: jax.Array
+    t: jax.Array
+    hops: jax.Array
+    fallen: jax.Array
+    fall_time: jax.Array
+
+
+def hopper_state(x, mode=hp.FLIGHT, phase=0, elapsed=0.0, t=0.0, hops=0, fallen=False, fall_time=np.nan):
+    """A :class:`HopperPlantState` with fixed dtypes (the start state and every segment's
+    result then share one compiled segment)."""
+    f64, i32 = jnp.float64, jnp.int32
+    return HopperPlantState(jnp.asarray(x, f64), jnp.asarray(mode, i32), jnp.asarray(phase, i32),
+                            jnp.asarray(elapsed, f64), jnp.asarray(t, f64), jnp.asarray(hops, i32),
+                            jnp.asarray(fallen, bool), jnp.asarray(fall_time, f64))
+
+
+@functools.cache
+def _segment_policy(problem: HybridProblem):
+    """The simulator's policy during a segment: ``mpc.feedback`` of the plan, with the
+    phase and the time in it from the simulator's events (an event inside the segment
+    moves the controller to the next phase, its clock restarted at the event). A bounce
+    (touch-down and lift-off at the same instant) leaves the mode unchanged and is not
+    seen until the segment ends; the segment's bookkeeping counts both events."""
+
+    def policy(x, mode, tau, pp):
+        same = mode == pp["mode0"]
+        phase = jnp.where(same, pp["phase0"], pp["phase0"] + 1)
+        elapsed = jnp.where(same, pp["elapsed0"] + tau, tau)
+        return mpc.feedback(problem, pp["plan"], x, phase, elapsed)
+
+    return policy
+
+
+def _hopper_segment(problem, replan_every, dt, state: HopperPlantState, plan, plant_params):
+    pp = {"plan": plan, "mode0": state.mode, "phase0": state.phase, "elapsed0": state.elapsed}
+    push = plant_params["push"].at[:, 0].add(-state.t)  # the simulator's clock starts at the segment
+    length = replan_every * dt
+    sim = hp.simulate(_segment_policy(problem), state.x, plant_params["robot"], length, dt, push,
+                      mode0=state.mode, policy_params=pp, max_events=8)
+    events = (sim.n_touchdowns + sim.n_hops).astype(jnp.int32)
+    times = jnp.concatenate([sim.touchdown_times, sim.liftoff_times])
+    last = jnp.max(jnp.where(jnp.isfinite(times), times, -jnp.inf))
+    elapsed = jnp.where(events > 0, length - last, state.elapsed + length)
+    fall_time = jnp.where(state.fallen, state.fall_time, state.t + sim.fall_time)
+    new = hopper_state(sim.x[-1], sim.mode[-1], state.phase + events, elapsed, state.t + length,
+                       state.hops + sim.n_hops, state.fallen | sim.fallen, fall_time)
+    return new, mpc.Measurement(new.x, new.phase, new.elapsed), {"x": sim.x[1:], "mode": sim.mode[1:], "u": sim.u}
+
+
+@functools.cache
+def hopper_plant(problem: HybridProblem, replan_every: int, dt: float):
+    """The hopper as a plant of ``mpc.run``: ``replan_every`` steps of the event-based
+    simulator per segment (``plant_params`` = {"robot", "push" (P, 3) absolute times})."""
+    return functools.partial(_hopper_segment, problem, int(replan_every), float(dt))
+
+
+MAX_PUSHES = 4
+
+
+def _push_array(push) -> jnp.ndarray:
+    """(MAX_PUSHES, 3) pushes, padded with zero-force rows (one compiled segment for all)."""
+    rows = np.zeros((MAX_PUSHES, 3))
+    rows[:len(push)] = np.asarray(push, float).reshape(-1, 3)
+    return jnp.asarray(rows)
+
+
+def _cycle_speeds(t, x, mode) -> np.ndarray:
+    """Mean forward speed (m/s) of each cycle between consecutive lift-offs on the grid."""
+    lo = np.flatnonzero((mode[:-1] == hp.STANCE) & (mode[1:] == hp.FLIGHT)) + 1
+    lo = np.concatenate([[0], lo])
+    return np.asarray([(x[b, 0] - x[a, 0]) / (t[b] - t[a]) for a, b in zip(lo[:-1], lo[1:]) if b > a])
+
+
+def _hopper_outcome(t, x, u, mode, hops, fallen, fall_time, nominal_speed) -> dict:
+    v = _cycle_speeds(t, x, mode)
+    v_end = float(np.mean(v[-3:])) if v.size >= 3 else float("nan")
+    R = np.asarray(ht.R_DIAG)
+    alive = t[:-1] < (fall_time if fallen else np.inf)
+    effort = float(np.sum((u[alive] ** 2) @ R) * (t[1] - t[0]))
+    recovered = (not fallen) and np.isfinite(v_end) and abs(v_end - nominal_speed) <= (
+        RECOVERY_SPEED_TOLERANCE * abs(nominal_speed))
+    return {"hops": int(hops), "success": not fallen, "fallen": bool(fallen),
+            "fall_time": float(fall_time) if fallen else None, "recovered": bool(recovered),
+            "speed_end": v_end, "cost": effort}
+
+
+class HopperSetup(NamedTuple):
+    """Everything the hopper runs share: the problems, the nominal cycle, its gains, the
+    controllers and the plant."""
+
+    problem: HybridProblem
+    params: dict
+    x0: jax.Array
+    options: mpc.MPCOptions
+    nominal: mpc.Plan
+    reference: mpc.Reference
+    gains: object
+    controllers: dict
+    plant: object
+    nominal_speed: float
+
+
+def _hopper_options(s: dict) -> mpc.MPCOptions:
+    return _mpc_options(s, period=2, phase_offset=hp.FLIGHT)
+
+
+def prepare_hopper(s: dict, before_gains=None) -> HopperSetup:
+    """The nominal cycle (the MPC's solve repeated at the lift-off from ``U_GUESS``), its
+    periodic gains and cost-to-go, and the controllers of R11 built from it.
+    ``before_gains``: called (if given) before the gains are computed (to wait for
+    another thread compiling them)."""
+    steps = tuple(s["hopper_steps"])
+    problem = hopper_problem(steps)
+    cycle = ht.cycle(*steps)
+    params = hopper_params()
+    x0 = params["x0"]
+    options = _hopper_options(s)
+    reference = mpc.Reference(np.tile(np.asarray(ht.U_GUESS, np.float64), (sum(steps), 1)),
+                              np.asarray(HOPPER_DURATIONS))
+    nominal = _converge(problem, reference, mpc.Measurement(x0, 0, 0.0), params, options)
+    if before_gains is not None:
+        before_gains()
+    gains = ht.cycle_gains(cycle.problem, nominal, cycle.params)
+    xi, nominal_x = np.asarray(gains.saltations[-1]), np.asarray(nominal.x)
+    params = hopper_params(xi.T @ np.asarray(gains.S0) @ xi, nominal_x[-1])
+    ctrls = {"periodic_gains": ht.controller(cycle.problem, nominal, gains.gains),
+             "ilqr_gains": ht.controller(cycle.problem, nominal)}
+    speed = float((nominal_x[-1, 0] - nominal_x[0, 0]) / np.sum(HOPPER_DURATIONS))
+    return HopperSetup(problem, params, x0, options, nominal, mpc.Reference(nominal.u, reference.durations), gains,
+                       ctrls, hopper_plant(problem, s["hopper_replan_every"], s["hopper_dt"]), speed)
+
+
+def _zero_plan(problem: HybridProblem) -> mpc.Plan:
+    """A plan of zeros with the shapes and dtypes of ``problem``'s plans (for compiling)."""
+    n, m, N, K1 = problem.state_dim, problem.control_dim, problem.num_steps, problem.num_phases
+    return mpc.Plan(u=np.zeros((N, m)), x=np.zeros((N + 1, n)), x_pre=np.zeros((K1 - 1, n)),
+                    gains=np.zeros((N, m, n)), durations=np.asarray(HOPPER_DURATIONS), active=np.ones(K1),
+                    current=np.int32(0), elapsed=0.0, origin=np.int32(0), cost=0.0, status=np.int32(0),
+                    iterations=np.int32(0))
+
+
+def warm_up_hopper(s: dict) -> None:
+    """Compile the hopper's programs other than the re-plan (the periodic gains, R11's
+    controllers' simulator and the MPC's segments) on plans of zeros with the shapes of
+    the real ones (their results are discarded)."""
+    steps = tuple(s["hopper_steps"])
+    problem = hopper_problem(steps)
+    cycle = ht.cycle(*steps)
+    zeros = _zero_plan(problem)
+    ht.cycle_gains(cycle.problem, zeros, cycle.params)
+    x0, robot = cycle.params["x0"], cycle.params["robot"]
+    ht.run_controller(ht.controller(cycle.problem, zeros), x0, robot, s["hopper_t_final"], s["hopper_dt"], None)
+    plant = hopper_plant(problem, s["hopper_replan_every"], s["hopper_dt"])
+    mpc.segment(plant, hopper_state(x0), zeros, {"robot": robot, "push": _push_array([])})
+
+
+def run_hopper(s: dict, setup: HopperSetup, verbose: bool = True) -> tuple[list, dict]:
+    """The hopper cases: (rows, data for the figures)."""
+    r, dt, t_final = s["hopper_replan_every"], s["hopper_dt"], s["hopper_t_final"]
+    problem, x0, robot = setup.problem, setup.x0, setup.params["robot"]
+    start = hopper_state(x0)
+    meas0 = mpc.Measurement(x0, 0, 0.0)
+    periods = int(round(t_final / dt))
+    cycle_time = float(np.sum(HOPPER_DURATIONS))
+    rows, runs, feedback_s = [], {}, {}
+    for case, push in s["hopper_cases"].items():
+        runs[case] = {}
+        for name, ctrl in setup.controllers.items():
+            sim = ht.run_controller(ctrl, x0, robot, t_final, dt, push if push else None)
+            t, x, u, mode = (np.asarray(a) for a in (sim.t, sim.x, sim.u, sim.mode))
+            if name not in feedback_s:
+                feedback_s[name] = _seconds_per_call(
+                    lambda row, ctrl=ctrl: ht.phase_indexed_policy(row[0], row[1], row[2], ctrl),
+                    (x[:-1], mode[:-1], np.mod(t[:-1], cycle_time)))
+            out = _hopper_outcome(t, x, u, mode, int(sim.n_hops), bool(sim.fallen), float(sim.fall_time),
+                                  setup.nominal_speed)
+            rows.append({"controller": name, "case": case, **out, **_timing([], periods, feedback_s[name], dt)})
+            runs[case][name] = {"t": t, "x": x, "mode": mode, "fallen": out["fallen"], "fall_time": out["fall_time"]}
+        variants = {"mpc": setup.params}
+        if s["hopper_mpc_without_cost_to_go"]:
+            variants["mpc_without_cost_to_go"] = hopper_params(None, None)
+        for name, params in variants.items():
+            res = mpc.run(problem, setup.reference, meas0, params, plant=setup.plant, plant_state=start,
+                          plant_params={"robot": robot, "push": _push_array(push)}, num_replans=periods // r,
+                          options=setup.options, plan=setup.nominal, stop=lambda st: bool(st.fallen))
+            x = np.concatenate([np.asarray(x0)[None], res.logs["x"].reshape(-1, 10)])
+            mode = np.concatenate([[hp.FLIGHT], res.logs["mode"].reshape(-1)])
+            u = res.logs["u"].reshape(-1, 4)
+            t = np.arange(x.shape[0]) * dt
+            if "mpc" not in feedback_s:
+                policy = _segment_policy(problem)
+                pp = {"plan": res.plan, "mode0": res.state.mode, "phase0": res.state.phase, "elapsed0": 0.0}
+                feedback_s["mpc"] = _seconds_per_call(lambda row: policy(row[0], row[1], row[2], pp),
+                                                      (x[:-1], mode[:-1], np.mod(t[:-1], cycle_time)))
+            out = _hopper_outcome(t, x, u, mode, int(res.state.hops), bool(res.state.fallen),
+                                  float(res.state.fall_time), setup.nominal_speed)
+            rows.append({"controller": name, "case": case, **out,
+                         **_timing(res.replan_seconds, len(res.replan_seconds) * r, feedback_s["mpc"], dt),
+                         "replan_iterations_mean": float(np.mean(res.iterations)),
+                         "replans_converged": float(np.mean(res.status == Status.CONVERGED))})
+            runs[case][name] = {"t": t, "x": x, "mode": mode, "fallen": out["fallen"], "fall_time": out["fall_time"],
+                                "replan_ms": 1e3 * res.replan_seconds}
+        if verbose:
+            print(f"  hopper {case}: " + ", ".join(
+                f"{r_['controller']} {r_['hops']} hops"
+                + (f" (fell at {r_['fall_time']:.2f} s)" if r_["fallen"] else "")
+                for r_ in rows if r_["case"] == case), flush=True)
+    data = {"runs": runs, "nominal_speed": setup.nominal_speed, "nominal_cost": float(setup.nominal.cost),
+            "periodic_gains_converged": bool(setup.gains.converged), "replan_every": r, "dt": dt}
+    return rows, data
+
+
+# --------------------------------------------------------------------------------------
+# The experiment
+# --------------------------------------------------------------------------------------
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    """Run both cases; print the table, write mpc.json, mpc_runs.npz and the figures."""
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = _settings(quick, seed)  # deterministic: the seed is recorded, nothing is drawn
+    # Compile on two threads (XLA compiles outside the GIL): the hopper's solver (and its
+    # nominal plan) on one, the hopper's other programs and the swing on the other.
+    # Nothing is timed until both are done. The problems are built first, here, so that
+    # both threads use the same objects.
+    print("compiling the hopper's and the swing's programs, nominal plans", flush=True)
+    t0 = time.perf_counter()
+    hopper_problem(tuple(s["hopper_steps"]))
+    ht.cycle(*s["hopper_steps"])
+    swing_problem(s["swing_steps"])
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        warm = pool.submit(warm_up_hopper, s)
+        swing_job = pool.submit(lambda: (warm.result(), prepare_swing(s))[1])
+        hop_setup = prepare_hopper(s, before_gains=warm.result)
+        swing_setup = swing_job.result()
+    t_prepare = time.perf_counter() - t0
+    print(f"  hopper nominal cycle J = {float(hop_setup.nominal.cost):.4f}, periodic gains converged: "
+          f"{bool(hop_setup.gains.converged)}; swing nominal J = {float(swing_setup.nominal.cost):.4f} "
+          f"({t_prepare:.1f} s)", flush=True)
+    print("hopper under 400 N pushes: periodic gains, one-cycle iLQR gains, MPC", flush=True)
+    t0 = time.perf_counter()
+    hop_rows, hop = run_hopper(s, hop_setup)
+    t_hop = time.perf_counter() - t0
+    print("brachiation swing with a wrong link-1 mass: open loop, iLQR gains, MPC", flush=True)
+    t0 = time.perf_counter()
+    swing_rows, swing = run_swing(s, swing_setup)
+    t_swing = time.perf_counter() - t0
+
+    from ..plotting import mpc as plots
+
+    figures = []
+    main_case = s["hopper_figure_case"]
+    figures.append(plots.plot_hopper_runs(out_dir / "mpc_hopper_push.png", hop["runs"][main_case],
+                                          s["hopper_cases"][main_case], title=f"hopper, {main_case}"))
+    for case in s["swing_cases"]:
+        runs = {k: v for k, v in swing["paths"][case].items() if k != "replan_ms"}
+        misses = {r_["controller"]: r_["miss_m"] for r_ in swing_rows if r_["case"] == case}
+        figures.append(plots.plot_swing_paths(out_dir / f"mpc_swing_{_slug(case)}.png", runs, swing["robot"],
+                                              tb.SWING_D_L, tb.SWING_D_R, misses, SWING_TOLERANCE,
+                                              title=f"swing 0.42 -> 0.46 m on a plant with {case}"))
+    figures.append(plots.plot_replan_times(
+        out_dir / "mpc_replan_times.png",
+        {"hopper": (hop["runs"][main_case]["mpc"]["replan_ms"], hop["replan_every"] * hop["dt"]),
+         "swing": (swing["paths"][s["swing_cases"][0]]["replan_ms"], swing["replan_every"] * swing["dt"])}))
+
+    rows = hop_rows + swing_rows
+    settings = {**s, "hopper_cost_to_go": "1/2 dx' Xi' S0 Xi dx (periodic Riccati solution, lift-off saltation)",
+                "swing_tolerance_m": SWING_TOLERANCE, "swing_tolerance_source": "eps_T of the thesis' R12-R15",
+                "reach_tolerance_m": REACH_TOLERANCE, "push_duration_s": PUSH_DURATION,
+                "recovery_speed_tolerance": RECOVERY_SPEED_TOLERANCE,
+                "hopper_nominal_speed": hop["nominal_speed"], "hopper_nominal_cost": hop["nominal_cost"],
+                "hopper_periodic_gains_converged": hop["periodic_gains_converged"],
+                "swing_nominal_cost": swing["nominal_cost"], "swing_dt": swing["dt"],
+                "outer_loop": "Python loop over re-plans; each re-plan and each plant segment one jitted call",
+                "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+                "seconds": {"compile_and_nominal_plans": t_prepare, "hopper": t_hop, "swing": t_swing,
+                            "total": time.perf_counter() - t_start}}
+    result = {"rows": rows, "settings": settings, "figures": [p.name for p in figures]}
+    write_json(out_dir, NAME, result)
+    io.save_arrays(out_dir / f"{NAME}_runs.npz",
+                   **{f"hopper_{_slug(c)}_{k}_x": v["x"] for c, d in hop["runs"].items() for k, v in d.items()},
+                   **{f"swing_{_slug(c)}_{k}_x": v for c, d in swing["paths"].items() for k, v in d.items()
+                      if k != "replan_ms"})
+
+    table = []
+    for r_ in rows:
+        if "hops" in r_:
+            outcome = f"{r_['hops']} hops" + (f", fell at {r_['fall_time']:.2f} s" if r_.get("fallen") else "")
+        else:
+            outcome = f"miss {100 * r_['miss_m']:.2f} cm"
+        table.append((f"{r_['case']}: {r_['controller']}", r_["success"], outcome, r_["compute_ms_per_step"],
+                      r_["real_time_factor"]))
+    print(comparison_table(table, header=("case: controller", "success", "outcome", "ms/step", "real-time x")),
+          flush=True)
+    return result
+
+
+def _slug(text: str) -> str:
+    keep = "".join(c if c.isalnum() else "_" for c in text.replace("+", "plus").replace("-", "minus"))
+    return "_".join(p for p in keep.split("_") if p)
