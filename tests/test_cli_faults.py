@@ -25,10 +25,10 @@ def fake_runs(monkeypatch):
             behaviour.get(name, lambda out_dir: None)(out_dir)
         return types.SimpleNamespace(run=run)
 
-    for name, (_, desc) in list(cli.EXPERIMENTS.items()):
+    for name, entry in list(cli.EXPERIMENTS.items()):
         module = f"_fake_vsa_bench_{name.replace('-', '_')}"
         monkeypatch.setitem(sys.modules, module, make(name))
-        monkeypatch.setitem(cli.EXPERIMENTS, name, (module, desc))
+        monkeypatch.setitem(cli.EXPERIMENTS, name, entry._replace(module=module))
     monkeypatch.setattr(cli, "_one_device_per_core", lambda: None)
     monkeypatch.setattr(cli, "_enable_compilation_cache", lambda: None)
     return calls, behaviour
@@ -124,7 +124,7 @@ def run(out_dir, quick=False, seed=0):
     time.sleep(60)
 
 sys.modules["_fake_slow"] = types.SimpleNamespace(run=run)
-cli.EXPERIMENTS["swing"] = ("_fake_slow", "sleeps")
+cli.EXPERIMENTS["swing"] = cli.Entry("_fake_slow", "sleeps", "forever")
 sys.exit(cli.main(["swing", "--out", sys.argv[1]]))
 """
 
@@ -144,3 +144,11 @@ def test_a_real_sigint_exits_130_with_one_line(tmp_path):
     assert child.returncode == 130
     assert one_line(err) == "vsa-bench: interrupted"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_help_lists_every_experiment_with_its_run_time(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    text = capsys.readouterr().out
+    for name, entry in cli.EXPERIMENTS.items():
+        assert f"{name} " in text and f"({entry.run_time})" in text

@@ -1,10 +1,12 @@
 """`vsa-bench`: reproduce the thesis' results and time the solver.
 
-    vsa-bench [EXPERIMENT] [--quick] [--out DIR] [--seed N]
+    vsa-bench [EXPERIMENT | all] [--quick] [--out DIR] [--seed N] [--processes N]
 
-Each experiment prints our numbers next to the thesis', writes DIR/EXPERIMENT.json and
-PNG figures (and the solutions behind the numbers as .npz). Without an experiment name
-the single brachiation swing (R3, R4, R6) runs: a few minutes on two CPU cores.
+Each experiment prints our numbers next to the thesis', writes DIR/EXPERIMENT.json,
+DIR/EXPERIMENT_solutions.npz (the solutions behind the numbers, each replayable) and PNG
+figures. Without an experiment name the single brachiation swing (R3, R4, R6) runs.
+Run times are for two CPU cores, the first run (later runs reuse compiled programs from
+~/.cache/vsa_jax, or $VSA_JAX_CACHE; set it empty to disable).
 """
 
 from __future__ import annotations
@@ -16,20 +18,35 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
-# name -> (module, one-line description); each module has run(out_dir, quick, seed) -> dict
+
+class Entry(NamedTuple):
+    module: str  # has run(out_dir, quick=False, seed=0) -> dict
+    description: str
+    run_time: str  # full run, then --quick, on two CPU cores
+
+
 EXPERIMENTS = {
-    "swing": ("vsa_jax.experiments.swing", "R3, R4, R6: single brachiation swing, temporal optimisation"),
-    "reach-range": ("vsa_jax.experiments.reach_range", "R5: reachable bar distances, variable vs constant stiffness"),
-    "multiphase": ("vsa_jax.experiments.multiphase", "R7, R8: swing-up and two swings, joint vs sequential"),
-    "reaching": ("vsa_jax.experiments.reaching", "R1, R2: one-link MACCEPA-VD rapid reaching, variable damping"),
-    "hopper": ("vsa_jax.experiments.hopper", "R9-R11: monopod hopping, joint vs individual phases, pushes"),
-    "learning": ("vsa_jax.experiments.learning", "R12-R15: iLQG with learned dynamics"),
-    "codesign": ("vsa_jax.experiments.codesign",
-                 "MACCEPA co-design: spring and geometry optimised with the swing time (implicit gradients)"),
-    "speed": ("vsa_jax.experiments.speed", "solver speed: acrobot, swing, multi-phase, batched multi-start"),
-    "mpc": ("vsa_jax.experiments.mpc",
-            "receding-horizon iLQR: hopper, 400 N pushes; swing, 20 % mass error (about 5 min; --quick: 30-60 s)"),
+    "swing": Entry("vsa_jax.experiments.swing", "R3, R4, R6: single brachiation swing, temporal optimisation",
+                   "1 min; --quick 25 s"),
+    "reach-range": Entry("vsa_jax.experiments.reach_range",
+                         "R5: reachable bar distances, variable vs constant stiffness", "1.5 min; --quick 25 s"),
+    "multiphase": Entry("vsa_jax.experiments.multiphase", "R7, R8: swing-up and two swings, joint vs sequential",
+                        "2 min; --quick 30 s"),
+    "reaching": Entry("vsa_jax.experiments.reaching", "R1, R2: one-link MACCEPA-VD rapid reaching, variable damping",
+                      "2-4 min; --quick 20 s"),
+    "hopper": Entry("vsa_jax.experiments.hopper", "R9-R11: monopod hopping, joint vs individual phases, pushes",
+                    "3 min; --quick 30 s"),
+    "learning": Entry("vsa_jax.experiments.learning", "R12-R15: iLQG with learned dynamics", "40 min; --quick 30 s"),
+    "codesign": Entry("vsa_jax.experiments.codesign",
+                      "MACCEPA co-design: spring and geometry optimised with the swing time (implicit gradients)",
+                      "1 min; --quick 15 s"),
+    "speed": Entry("vsa_jax.experiments.speed", "solver speed: acrobot, swing, multi-phase, batched multi-start",
+                   "10 min; --quick 1 min"),
+    "mpc": Entry("vsa_jax.experiments.mpc",
+                 "receding-horizon iLQR: hopper under 400 N pushes, swing with a 20 % link-1 mass error",
+                 "5 min; --quick 30 s"),
 }
 DEFAULT = "swing"
 #: Experiments whose sweep is split over processes: ``--processes N`` local ones, or the
@@ -124,12 +141,15 @@ def main(argv=None) -> int:
     """Run ``vsa-bench``; returns the exit status: 0 done, 2 bad usage or an unwritable
     --out (one line on stderr), 130 interrupted (Ctrl-C). Files are written atomically, so
     an interruption leaves no partial result file behind."""
-    parser = argparse.ArgumentParser(prog="vsa-bench", description=__doc__,
+    epilog = "experiments (run time):\n" + "\n".join(
+        f"  {name:12s} {e.description} ({e.run_time})" for name, e in EXPERIMENTS.items())
+    parser = argparse.ArgumentParser(prog="vsa-bench", description=__doc__, epilog=epilog,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("experiment", nargs="?", default=DEFAULT,
                         choices=sorted(EXPERIMENTS) + ["all"],
                         help=f"what to run (default: {DEFAULT}); 'all' runs every experiment")
-    parser.add_argument("--quick", action="store_true", help="small settings (seconds to a minute)")
+    parser.add_argument("--quick", action="store_true",
+                        help="small settings: a check that everything runs, not the thesis' numbers (about 30 s each)")
     parser.add_argument("--out", default="results", help="output directory (default: results/)")
     parser.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
     parser.add_argument("--list", action="store_true", help="list the experiments and exit")
@@ -142,8 +162,8 @@ def main(argv=None) -> int:
     if args.processes > 1 and not split:
         parser.error(f"--processes applies to {', '.join(SPLIT_OVER_PROCESSES)} only")
     if args.list:
-        for name, (_, desc) in EXPERIMENTS.items():
-            print(f"{name:12s} {desc}")
+        for name, e in EXPERIMENTS.items():
+            print(f"{name:12s} {e.description} ({e.run_time})")
         return 0
     out = Path(args.out)
     try:
@@ -160,7 +180,7 @@ def main(argv=None) -> int:
 
             initialize()  # an srun job step: join its processes (nothing to do otherwise)
         for name in names:
-            module, desc = EXPERIMENTS[name]
+            module, desc, _ = EXPERIMENTS[name]
             print(f"== {name}: {desc}{' (quick)' if args.quick else ''}", flush=True)
             t0 = time.perf_counter()
             if args.processes > 1:
