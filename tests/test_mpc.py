@@ -217,7 +217,7 @@ def test_hopper_plant_counts_events_and_restarts_the_phase_clock():
 def test_the_quick_swing_rows():
     s = mx._settings(True, 0)  # N = 100 steps of 8 ms, a re-plan every 4
     setup = mx.prepare_swing(s)
-    rows, data = mx.run_swing(s, setup, verbose=False)
+    rows, data = mx.run_swing(s, setup)
     assert [r["controller"] for r in rows] == ["open_loop", "ilqr_gains", "mpc"]
     by = {r["controller"]: r for r in rows}
     assert by["mpc"]["miss_m"] < by["open_loop"]["miss_m"]
@@ -264,8 +264,8 @@ def test_run_writes_the_result_file_and_figures(tmp_path, monkeypatch):
     monkeypatch.setattr(mx, "prepare_hopper", lambda s, before_gains=None: SimpleNamespace(
         nominal=SimpleNamespace(cost=1.69), gains=SimpleNamespace(converged=True)))
     monkeypatch.setattr(mx, "prepare_swing", lambda s: SimpleNamespace(nominal=SimpleNamespace(cost=2.96)))
-    monkeypatch.setattr(mx, "run_hopper", lambda s, setup: (hop_rows, hop))
-    monkeypatch.setattr(mx, "run_swing", lambda s, setup: (swing_rows, swing))
+    monkeypatch.setattr(mx, "run_hopper", lambda s, setup, say=None: (hop_rows, hop))
+    monkeypatch.setattr(mx, "run_swing", lambda s, setup, say=None: (swing_rows, swing))
     res = mx.run(tmp_path, quick=True)
     data = json.loads((tmp_path / "mpc.json").read_text())
     assert set(data) >= {"rows", "settings", "figures"}
@@ -277,4 +277,4 @@ def test_run_writes_the_result_file_and_figures(tmp_path, monkeypatch):
     assert data["settings"]["swing_tolerance_m"] == mx.SWING_TOLERANCE
     for name in data["figures"]:
         assert (tmp_path / name).stat().st_size > 10_000
-    assert (tmp_path / "mpc_runs.npz").exists()
+    assert (tmp_path / "mpc_solutions.npz").exists()

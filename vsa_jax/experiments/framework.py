@@ -94,6 +94,8 @@ class ExperimentResult:
     solutions: name -> :class:`SavedSolution`, saved in ``NAME_solutions.npz``.
     arrays: further named arrays (or pytrees) for the same file.
     figures: file name (``"swing_variable.png"``) -> a function drawing it to a path.
+    tables: further plain-text tables, printed after the comparison (for results the
+    thesis has no counterpart of, e.g. one row per controller and case).
     """
 
     summary: Mapping[str, Any]
@@ -101,6 +103,7 @@ class ExperimentResult:
     solutions: Mapping[str, SavedSolution] = dataclasses.field(default_factory=dict)
     arrays: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     figures: Mapping[str, Callable[[Path], Any]] = dataclasses.field(default_factory=dict)
+    tables: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -405,7 +408,9 @@ def run(experiment: Experiment, out_dir, *, quick: bool = False, seed: int = 0,
     Files: ``NAME.json`` (the summary, ``"settings"`` with the wall and compile time,
     ``"thesis"``, ``"comparison"`` rows and ``"solutions"``: key -> {"cost", "task"}),
     ``NAME_solutions.npz`` (:func:`save_result`, read with :func:`load_result`) and the
-    figures (PNG). The comparison table is printed.
+    figures (PNG). The comparison table is printed. ``compute`` receives the settings
+    dict that is written: what it adds to it (run-time records such as counts or
+    seconds) is written too.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -433,4 +438,6 @@ def run(experiment: Experiment, out_dir, *, quick: bool = False, seed: int = 0,
     rows = [(f"{q.label} ({q.unit})" if q.unit else q.label, q.ours, q.thesis) for q in result.comparison]
     if rows:
         print(comparison_table(rows))
+    for table in result.tables:
+        print(table)
     return data

@@ -83,14 +83,13 @@ import concurrent.futures
 import functools
 import os
 import time
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import io, mpc
+from .. import mpc
 from ..ilqr import ILQROptions, Status
 from ..integrators import rk4
 from ..models import brachiation as br
@@ -98,7 +97,8 @@ from ..models import hopper as hp
 from ..problem import HybridProblem
 from ..tasks import brachiation as tb
 from ..tasks import hopper as ht
-from .common import comparison_table, write_json
+from . import framework
+from .common import comparison_table
 
 NAME = "mpc"
 SWING_T = 0.806
@@ -232,7 +232,7 @@ def prepare_swing(s: dict) -> SwingSetup:
                       start, T / N)
 
 
-def run_swing(s: dict, setup: SwingSetup, verbose: bool = True) -> tuple[list, dict]:
+def run_swing(s: dict, setup: SwingSetup, say=None) -> tuple[list, dict]:
     """The swing cases on the plants with the wrong link-1 mass: (rows, data for the
     figures)."""
     N, r, T, dt = s["swing_steps"], s["swing_replan_every"], s["swing_T"], setup.dt
@@ -267,9 +267,9 @@ def run_swing(s: dict, setup: SwingSetup, verbose: bool = True) -> tuple[list, d
                      "replans_converged": float(np.mean(res.status == Status.CONVERGED))})
         paths[case]["mpc"] = np.concatenate([np.asarray(x0)[None], xs])
         paths[case]["replan_ms"] = 1e3 * res.replan_seconds
-        if verbose:
-            print("  swing " + case + ": " + ", ".join(f"{r_['controller']} miss {100 * r_['miss_m']:.1f} cm"
-                                                       for r_ in rows if r_["case"] == case), flush=True)
+        if say is not None:
+            say("  swing " + case + ": " + ", ".join(f"{r_['controller']} miss {100 * r_['miss_m']:.1f} cm"
+                                                     for r_ in rows if r_["case"] == case))
     data = {"paths": paths, "robot": robot, "nominal_cost": float(nominal.cost), "dt": dt, "replan_every": r}
     return rows, data
 
@@ -465,7 +465,7 @@ def warm_up_hopper(s: dict) -> None:
     mpc.segment(plant, hopper_state(x0), zeros, {"robot": robot, "push": _push_array([])})
 
 
-def run_hopper(s: dict, setup: HopperSetup, verbose: bool = True) -> tuple[list, dict]:
+def run_hopper(s: dict, setup: HopperSetup, say=None) -> tuple[list, dict]:
     """The hopper cases: (rows, data for the figures)."""
     r, dt, t_final = s["hopper_replan_every"], s["hopper_dt"], s["hopper_t_final"]
     problem, x0, robot = setup.problem, setup.x0, setup.params["robot"]
@@ -511,11 +511,11 @@ def run_hopper(s: dict, setup: HopperSetup, verbose: bool = True) -> tuple[list,
                          "replans_converged": float(np.mean(res.status == Status.CONVERGED))})
             runs[case][name] = {"t": t, "x": x, "mode": mode, "fallen": out["fallen"], "fall_time": out["fall_time"],
                                 "replan_ms": 1e3 * res.replan_seconds}
-        if verbose:
-            print(f"  hopper {case}: " + ", ".join(
+        if say is not None:
+            say(f"  hopper {case}: " + ", ".join(
                 f"{r_['controller']} {r_['hops']} hops"
                 + (f" (fell at {r_['fall_time']:.2f} s)" if r_["fallen"] else "")
-                for r_ in rows if r_["case"] == case), flush=True)
+                for r_ in rows if r_["case"] == case))
     data = {"runs": runs, "nominal_speed": setup.nominal_speed, "nominal_cost": float(setup.nominal.cost),
             "periodic_gains_converged": bool(setup.gains.converged), "replan_every": r, "dt": dt}
     return rows, data
@@ -526,18 +526,11 @@ def run_hopper(s: dict, setup: HopperSetup, verbose: bool = True) -> tuple[list,
 # --------------------------------------------------------------------------------------
 
 
-def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
-    """Run both cases; print the table, write mpc.json, mpc_runs.npz and the figures."""
-    t_start = time.perf_counter()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    s = _settings(quick, seed)  # deterministic: the seed is recorded, nothing is drawn
-    # Compile on two threads (XLA compiles outside the GIL): the hopper's solver (and its
-    # nominal plan) on one, the hopper's other programs and the swing on the other.
-    # Nothing is timed until both are done. The problems are built first, here, so that
-    # both threads use the same objects.
-    print("compiling the hopper's and the swing's programs, nominal plans", flush=True)
-    t0 = time.perf_counter()
+def _prepare(s: dict) -> tuple[HopperSetup, SwingSetup]:
+    """The nominal plans, compiled on two threads (XLA compiles outside the GIL): the
+    hopper's solver (and its nominal plan) on one, the hopper's other programs and the
+    swing on the other. The problems are built first, here, so that both threads use the
+    same objects; nothing is timed until both are done."""
     hopper_problem(tuple(s["hopper_steps"]))
     ht.cycle(*s["hopper_steps"])
     swing_problem(s["swing_steps"])
@@ -545,56 +538,33 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         warm = pool.submit(warm_up_hopper, s)
         swing_job = pool.submit(lambda: (warm.result(), prepare_swing(s))[1])
         hop_setup = prepare_hopper(s, before_gains=warm.result)
-        swing_setup = swing_job.result()
-    t_prepare = time.perf_counter() - t0
-    print(f"  hopper nominal cycle J = {float(hop_setup.nominal.cost):.4f}, periodic gains converged: "
-          f"{bool(hop_setup.gains.converged)}; swing nominal J = {float(swing_setup.nominal.cost):.4f} "
-          f"({t_prepare:.1f} s)", flush=True)
-    print("hopper under 400 N pushes: periodic gains, one-cycle iLQR gains, MPC", flush=True)
-    t0 = time.perf_counter()
-    hop_rows, hop = run_hopper(s, hop_setup)
-    t_hop = time.perf_counter() - t0
-    print("brachiation swing with a wrong link-1 mass: open loop, iLQR gains, MPC", flush=True)
-    t0 = time.perf_counter()
-    swing_rows, swing = run_swing(s, swing_setup)
-    t_swing = time.perf_counter() - t0
+        return hop_setup, swing_job.result()
 
+
+def _figures(s: dict, hop: dict, swing: dict, swing_rows: list) -> dict:
     from ..plotting import mpc as plots
 
-    figures = []
-    main_case = s["hopper_figure_case"]
-    figures.append(plots.plot_hopper_runs(out_dir / "mpc_hopper_push.png", hop["runs"][main_case],
-                                          s["hopper_cases"][main_case], title=f"hopper, {main_case}"))
-    for case in s["swing_cases"]:
-        runs = {k: v for k, v in swing["paths"][case].items() if k != "replan_ms"}
-        misses = {r_["controller"]: r_["miss_m"] for r_ in swing_rows if r_["case"] == case}
-        figures.append(plots.plot_swing_paths(out_dir / f"mpc_swing_{_slug(case)}.png", runs, swing["robot"],
-                                              tb.SWING_D_L, tb.SWING_D_R, misses, SWING_TOLERANCE,
-                                              title=f"swing 0.42 -> 0.46 m on a plant with {case}"))
-    figures.append(plots.plot_replan_times(
-        out_dir / "mpc_replan_times.png",
-        {"hopper": (hop["runs"][main_case]["mpc"]["replan_ms"], hop["replan_every"] * hop["dt"]),
-         "swing": (swing["paths"][s["swing_cases"][0]]["replan_ms"], swing["replan_every"] * swing["dt"])}))
+    case = s["hopper_figure_case"]
+    figures = {"mpc_hopper_push.png": _drawing(plots.plot_hopper_runs, hop["runs"][case], s["hopper_cases"][case],
+                                               title=f"hopper, {case}")}
+    for c in s["swing_cases"]:
+        runs = {k: v for k, v in swing["paths"][c].items() if k != "replan_ms"}
+        misses = {r_["controller"]: r_["miss_m"] for r_ in swing_rows if r_["case"] == c}
+        figures[f"mpc_swing_{_slug(c)}.png"] = _drawing(
+            plots.plot_swing_paths, runs, swing["robot"], tb.SWING_D_L, tb.SWING_D_R, misses, SWING_TOLERANCE,
+            title=f"swing 0.42 -> 0.46 m on a plant with {c}")
+    figures["mpc_replan_times.png"] = _drawing(plots.plot_replan_times, {
+        "hopper": (hop["runs"][case]["mpc"]["replan_ms"], hop["replan_every"] * hop["dt"]),
+        "swing": (swing["paths"][s["swing_cases"][0]]["replan_ms"], swing["replan_every"] * swing["dt"])})
+    return figures
 
-    rows = hop_rows + swing_rows
-    settings = {**s, "hopper_cost_to_go": "1/2 dx' Xi' S0 Xi dx (periodic Riccati solution, lift-off saltation)",
-                "swing_tolerance_m": SWING_TOLERANCE, "swing_tolerance_source": "eps_T of the thesis' R12-R15",
-                "reach_tolerance_m": REACH_TOLERANCE, "push_duration_s": PUSH_DURATION,
-                "recovery_speed_tolerance": RECOVERY_SPEED_TOLERANCE,
-                "hopper_nominal_speed": hop["nominal_speed"], "hopper_nominal_cost": hop["nominal_cost"],
-                "hopper_periodic_gains_converged": hop["periodic_gains_converged"],
-                "swing_nominal_cost": swing["nominal_cost"], "swing_dt": swing["dt"],
-                "outer_loop": "Python loop over re-plans; each re-plan and each plant segment one jitted call",
-                "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-                "seconds": {"compile_and_nominal_plans": t_prepare, "hopper": t_hop, "swing": t_swing,
-                            "total": time.perf_counter() - t_start}}
-    result = {"rows": rows, "settings": settings, "figures": [p.name for p in figures]}
-    write_json(out_dir, NAME, result)
-    io.save_arrays(out_dir / f"{NAME}_runs.npz",
-                   **{f"hopper_{_slug(c)}_{k}_x": v["x"] for c, d in hop["runs"].items() for k, v in d.items()},
-                   **{f"swing_{_slug(c)}_{k}_x": v for c, d in swing["paths"].items() for k, v in d.items()
-                      if k != "replan_ms"})
 
+def _drawing(plot, *args, **kwargs):
+    """A figure the framework draws: ``plot(path, *args, **kwargs)``."""
+    return lambda path: plot(path, *args, **kwargs)
+
+
+def _table(rows: list) -> str:
     table = []
     for r_ in rows:
         if "hops" in r_:
@@ -603,9 +573,51 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
             outcome = f"miss {100 * r_['miss_m']:.2f} cm"
         table.append((f"{r_['case']}: {r_['controller']}", r_["success"], outcome, r_["compute_ms_per_step"],
                       r_["real_time_factor"]))
-    print(comparison_table(table, header=("case: controller", "success", "outcome", "ms/step", "real-time x")),
-          flush=True)
-    return result
+    return comparison_table(table, header=("case: controller", "success", "outcome", "compute (ms/step)",
+                                           "real-time factor"))
+
+
+def compute(s: dict, progress) -> framework.ExperimentResult:
+    """Both cases: one row per controller and case, the closed-loop trajectories, figures."""
+    t_start = time.perf_counter()
+    with progress.stage("nominal plans (compiles the hopper's and the swing's programs)"):
+        hop_setup, swing_setup = _prepare(s)
+    t_prepare = time.perf_counter() - t_start
+    progress.write(f"hopper nominal cycle J = {float(hop_setup.nominal.cost):.4f}, periodic gains converged: "
+                   f"{bool(hop_setup.gains.converged)}; swing nominal J = {float(swing_setup.nominal.cost):.4f}")
+    t0 = time.perf_counter()
+    with progress.stage("hopper under 400 N pushes: periodic gains, one-cycle iLQR gains, MPC"):
+        hop_rows, hop = run_hopper(s, hop_setup, say=progress.write)
+    t_hop = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with progress.stage("brachiation swing with a wrong link-1 mass: open loop, iLQR gains, MPC"):
+        swing_rows, swing = run_swing(s, swing_setup, say=progress.write)
+    rows = hop_rows + swing_rows
+    s.update({"hopper_cost_to_go": "1/2 dx' Xi' S0 Xi dx (periodic Riccati solution, lift-off saltation)",
+              "swing_tolerance_m": SWING_TOLERANCE, "swing_tolerance_source": "eps_T of the thesis' R12-R15",
+              "reach_tolerance_m": REACH_TOLERANCE, "push_duration_s": PUSH_DURATION,
+              "recovery_speed_tolerance": RECOVERY_SPEED_TOLERANCE,
+              "hopper_nominal_speed": hop["nominal_speed"], "hopper_nominal_cost": hop["nominal_cost"],
+              "hopper_periodic_gains_converged": hop["periodic_gains_converged"],
+              "swing_nominal_cost": swing["nominal_cost"], "swing_dt": swing["dt"],
+              "outer_loop": "Python loop over re-plans; each re-plan and each plant segment one jitted call",
+              "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+              "seconds": {"compile_and_nominal_plans": t_prepare, "hopper": t_hop,
+                          "swing": time.perf_counter() - t0}})
+    arrays = {**{f"hopper_{_slug(c)}_{k}_x": v["x"] for c, d in hop["runs"].items() for k, v in d.items()},
+              **{f"swing_{_slug(c)}_{k}_x": v for c, d in swing["paths"].items() for k, v in d.items()
+                 if k != "replan_ms"}}
+    return framework.ExperimentResult(summary={"rows": rows}, arrays=arrays,
+                                      figures=_figures(s, hop, swing, swing_rows), tables=(_table(rows),))
+
+
+EXPERIMENT = framework.Experiment(name=NAME, description="receding-horizon iLQR", settings=_settings,
+                                  compute=compute)
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    """Run both cases; print the table, write mpc.json, mpc_solutions.npz and the figures."""
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
 
 
 def _slug(text: str) -> str:
