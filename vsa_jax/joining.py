@@ -1,13 +1,14 @@
-"""Joining solutions of consecutive phases into one multi-phase plan, and its time grid."""
+"""Joining solutions of consecutive phases into one multi-phase plan (and, re-exported
+from :mod:`vsa_jax.problem`, the time grid of a plan)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import jax.numpy as jnp
-import numpy as np
 
 from .ilqr import Solution, Status
+from .problem import time_grid  # noqa: F401  (re-exported)
 
 
 def join_solutions(parts: Sequence[Solution]) -> Solution:
@@ -41,17 +42,3 @@ def join_solutions(parts: Sequence[Solution]) -> Solution:
         cost=sum(jnp.asarray(p.cost) for p in parts),
         status=status.astype(jnp.asarray(parts[-1].status).dtype),
         iterations=sum(jnp.asarray(p.iterations) for p in parts))
-
-
-def time_grid(steps: Sequence[int], durations) -> np.ndarray:
-    """Times (s) of the N+1 state nodes of a plan whose phases have ``steps`` steps and
-    ``durations`` seconds: within phase j the nodes are T_0 + ... + T_{j-1} + k T_j / N_j;
-    the last node is at the total duration. (At a switch the node holds the
-    post-transition state, at the switching time.)"""
-    durations = np.atleast_1d(np.asarray(durations, np.float64))
-    steps = [int(n) for n in steps]
-    if len(steps) != durations.shape[0]:
-        raise ValueError(f"time_grid: {len(steps)} phases in steps but {durations.shape[0]} durations")
-    starts = np.concatenate([[0.0], np.cumsum(durations)])
-    t = [starts[j] + np.arange(n) * durations[j] / n for j, n in enumerate(steps)]
-    return np.concatenate(t + [starts[-1:]])

@@ -24,7 +24,7 @@ The pre-transition states x^-_j (j < K) are kept separately as ``x_pre`` (K, n).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -260,10 +260,9 @@ class HybridProblem:
         return np.cumsum(np.asarray(durations, dtype=np.float64))
 
     def time_grid(self, durations) -> np.ndarray:
-        """Time at the start of every step and at the end, shape (N + 1,)."""
-        d = np.asarray(durations, dtype=np.float64)
-        dts = np.repeat(d / np.asarray(self.steps), self.steps)
-        return np.concatenate([[0.0], np.cumsum(dts)])
+        """Time (s) at the start of every step and at the end, shape (N + 1,): :func:`time_grid`
+        of this problem's steps."""
+        return time_grid(self.steps, durations)
 
 
 def single_phase_problem(
@@ -280,3 +279,17 @@ def single_phase_problem(
     """Shorthand for the common one-phase case."""
     phase = Phase(dynamics, num_steps, running_cost, u_min, u_max)
     return HybridProblem((phase,), terminal_cost, state_dim, control_dim, integrator=integrator)
+
+
+def time_grid(steps: Sequence[int], durations) -> np.ndarray:
+    """Times (s) of the N+1 state nodes of a plan whose phases have ``steps`` steps and
+    ``durations`` seconds: within phase j the nodes are T_0 + ... + T_{j-1} + k T_j / N_j;
+    the last node is at the total duration. (At a switch the node holds the
+    post-transition state, at the switching time.)"""
+    durations = np.atleast_1d(np.asarray(durations, np.float64))
+    steps = [int(n) for n in steps]
+    if len(steps) != durations.shape[0]:
+        raise ValueError(f"time_grid: {len(steps)} phases in steps but {durations.shape[0]} durations")
+    starts = np.concatenate([[0.0], np.cumsum(durations)])
+    t = [starts[j] + np.arange(n) * durations[j] / n for j, n in enumerate(steps)]
+    return np.concatenate(t + [starts[-1:]])
