@@ -266,7 +266,7 @@ BRACHIATION = header(
     "02 — Brachiation: a swing with temporal optimisation, then the multi-phase task",
     """The two-link brachiating robot with a MACCEPA variable-stiffness elbow (thesis ch. 4):
 state `x = [q1, q2, q1', q2', qm1, qm2, qm1', qm2']`, commands `u = [u1, u2]` to the two servos
-(equilibrium angle and spring pre-tension). `vsa_jax.experiments.brachiation_tasks` builds the
+(equilibrium angle and spring pre-tension). `vsa_jax.tasks.brachiation` builds the
 tasks as `HybridProblem`s.
 
 1. **Single swing** from a bar at 0.42 m behind to a bar 0.46 m ahead: iLQR over the commands and
@@ -275,7 +275,6 @@ tasks as `HybridProblem`s.
    0.42 m and 0.46 m, all three phases in one hybrid problem with handhold-change transitions.""") + [
     ("code", r'''
 from vsa_jax.tasks import brachiation as bt
-from vsa_jax.experiments import multiphase as mp
 from vsa_jax.plotting import brachiation as bplot
 
 N = 100 if QUICK else 400
@@ -300,7 +299,7 @@ print(f"T = {res.durations[0]:.3f} s (thesis 0.806), J = {res.cost:.3f} (thesis 
 assert np.isfinite(res.cost)
 '''),
     ("code", r'''
-t = bplot.phase_times([N], res.durations)
+t = vj.time_grid([N], res.durations)
 prof = bplot.actuator_profiles(swing.x, robot)
 fig = plt.figure(figsize=(12, 7))
 gs = fig.add_gridspec(2, 3, height_ratios=[1.3, 1])
@@ -335,19 +334,19 @@ optimises all three durations as well (thesis: J = 37.8 at T = 5.259, 6.033, 6.8
     ("code", r'''
 steps = (200, 30, 30) if QUICK else (2000, 300, 300)
 mproblem, mx0, mparams = bt.multiphase_task(steps)
-fixed = jnp.asarray(mp.FIXED_DURATIONS)
-omega = mp.natural_frequency(mparams["robot"][0])
-u_pump = mp.pumping_starts(steps[0], mp.FIXED_DURATIONS[0], omega, [1.0], [0.0])[0][1]
+fixed = jnp.asarray(bt.MULTI_DURATIONS)
+omega = bt.natural_frequency(mparams["robot"][0])
+u_pump = bt.pumping_starts(steps[0], bt.MULTI_DURATIONS[0], omega, [1.0], [0.0])[0][1]
 u_init = np.concatenate([u_pump, np.zeros((steps[1] + steps[2], 2))])
 moptions = vj.ILQROptions(max_iter=40 if QUICK else 500)
 joint = vj.solve(mproblem, mx0, u_init, mparams, fixed, options=moptions)
-print(f"fixed switching times {np.cumsum(mp.FIXED_DURATIONS)} s: J = {float(joint.cost):.3f} "
+print(f"fixed switching times {np.cumsum(bt.MULTI_DURATIONS)} s: J = {float(joint.cost):.3f} "
       f"({vj.status_name(joint.status)}, {int(joint.iterations)} iterations), "
       f"misses {np.round(bt.miss_distance(mproblem, joint, mparams) * 100, 2)} cm")
-multi, mdur = joint, np.asarray(mp.FIXED_DURATIONS)
+multi, mdur = joint, np.asarray(bt.MULTI_DURATIONS)
 if not QUICK:
-    r7 = vj.optimise_durations(mproblem, mx0, joint.u, mparams, mp.FIXED_DURATIONS,
-                               duration_min=mp.DURATION_MIN, duration_max=mp.DURATION_MAX,
+    r7 = vj.optimise_durations(mproblem, mx0, joint.u, mparams, bt.MULTI_DURATIONS,
+                               duration_min=bt.MULTI_DURATION_MIN, duration_max=bt.MULTI_DURATION_MAX,
                                options=vj.TimingOptions(max_outer=12, ilqr=moptions))
     multi, mdur = r7.solution, r7.durations
     print(f"optimised: T = {np.round(r7.switching_times, 3)} s, J = {r7.cost:.3f} (thesis 37.815)")
@@ -357,7 +356,7 @@ assert np.isfinite(float(multi.cost))
 fig, ax = plt.subplots(figsize=(12, 4))
 bplot.draw_sticks(ax, np.asarray(multi.x), steps, mparams["robot"], bt.MULTI_BARS, frames=10)
 ax.set_title(f"swing-up and two swings: T = {np.round(np.cumsum(mdur), 3)} s, J = {float(multi.cost):.2f}")
-t = bplot.phase_times(steps, mdur)
+t = vj.time_grid(steps, mdur)
 fig, ax = plt.subplots(figsize=(12, 3))
 ax.plot(t, multi.x[:, 0], label="q1")
 ax.plot(t, multi.x[:, 1], label="q2")
@@ -391,14 +390,15 @@ State `x = [x, y, theta, phi, r, x', y', theta', phi', r']`; commands
     ("code", r'''
 from vsa_jax.experiments import hopper as hx
 from vsa_jax.models import hopper as hp
+from vsa_jax.tasks import hopper as ht
 
 steps = (82, 16) if QUICK else (410, 80)
-problems = hx.CycleProblems(steps)
-params = hx.default_params()
+task = ht.cycle(*steps)  # the cycle problem, its lift-off state, parameters and guessed durations
+params = task.params
 x0, robot = params["x0"], params["robot"]
-u_guess = jnp.broadcast_to(jnp.asarray(hx.U_GUESS), (sum(steps), 4))
+u_guess = jnp.broadcast_to(jnp.asarray(ht.U_GUESS), (sum(steps), 4))
 print("lift-off state x0 =", np.round(np.asarray(x0), 3))
-print("initial guess: durations", hx.DURATIONS_GUESS, "s, u =", hx.U_GUESS)
+print("initial guess: durations", ht.DURATIONS_GUESS, "s, u =", ht.U_GUESS)
 '''),
     ("md", """In the full run Algorithm 2 optimises both phase durations (flight T1 and stance
 T_f - T1; thesis: T1 = 0.410 s, T_f = 0.490 s, J = 1.624; ours with the documented weights:
@@ -407,9 +407,9 @@ iterations."""),
     ("code", r'''
 if QUICK:
     options = vj.ILQROptions(max_iter=25, tol=1e-6)
-    plan = vj.solve(problems.joint, x0, u_guess, params, jnp.asarray(hx.DURATIONS_GUESS), options=options)
+    plan = vj.solve(task.problem, x0, u_guess, params, jnp.asarray(ht.DURATIONS_GUESS), options=options)
 else:
-    result = hx.optimise_joint(problems, params, quick=False)
+    result = hx.optimise_joint(task, hx.timing_options(hx.settings(False, 0)))
     plan = result.solution
 d = np.asarray(plan.durations)
 print(f"T1 = {d[0]:.3f} s, T_f = {d.sum():.3f} s, J = {float(plan.cost):.4f}, "
@@ -420,7 +420,7 @@ print(f"at touch-down: foot height {float(hp.foot_position(xpre)[1]) * 1e3:.2f} 
 assert np.isfinite(float(plan.cost))
 '''),
     ("code", r'''
-t = problems.joint.time_grid(d)
+t = vj.time_grid(task.problem.steps, d)
 x, u = np.asarray(plan.x), np.asarray(plan.u)
 fig, axes = plt.subplots(2, 3, figsize=(14, 6), sharex=True)
 axes[0, 0].plot(t, x[:, 1]); axes[0, 0].set_ylabel("hip height y (m)")
@@ -438,20 +438,20 @@ fig.tight_layout()
     ("md", """## The plan as a controller on the event-based simulator
 
 The plan's own iLQR gains are those of one cycle with *time-based* switching. The robot repeats
-the cycle and switches on *events*, so `hx.cycle_gains` recomputes the gains as the fixed point of
+the cycle and switches on *events*, so `ht.cycle_gains` recomputes the gains as the fixed point of
 the backward pass around the repeated cycle, with the saltation matrices of touch-down and
-lift-off (`vsa_jax.orbit.periodic_gains`). `hx.controller` packs the plan's flight and stance
+lift-off (`vsa_jax.orbit.periodic_gains`). `ht.controller` packs the plan's flight and stance
 parts with these gains; the policy picks the part of the simulator's current contact mode and
 the step from the time since the last event. The second run
 gets the two pushes of the thesis' robustness test (150 N forward at 1 s, 250 N backward at 2 s,
 50 ms each). Both runs share one compiled simulator (same length; the simulator pads the push table)."""),
     ("code", r'''
-gains = hx.cycle_gains(problems, plan, params)
+gains = ht.cycle_gains(task.problem, plan, params)
 print(f"periodic gains: {int(gains.cycles)} backward passes, converged: {bool(gains.converged)}")
-ctrl = hx.controller(problems.joint, plan, gains.gains)
-t_run = 2.5 if QUICK else hx.simulation_time(20, d.sum())
-sims = {"undisturbed": hx.run_controller(ctrl, x0, robot, t_run),
-        "pushed": hx.run_controller(ctrl, x0, robot, t_run, push=hp.SPEC_PUSHES)}
+ctrl = ht.controller(task.problem, plan, gains.gains)
+t_run = 2.5 if QUICK else ht.simulation_time(20, d.sum())
+sims = {"undisturbed": ht.run_controller(ctrl, x0, robot, t_run),
+        "pushed": ht.run_controller(ctrl, x0, robot, t_run, push=ht.R11_PUSHES)}
 for name, sim in sims.items():
     print(f"{name:12s}: {int(sim.n_hops)} hops in {t_run:.1f} s, fallen: {bool(sim.fallen)}")
 '''),
@@ -462,7 +462,7 @@ for name, sim in sims.items():
     axes[0].plot(ts, xs[:, 5], label=name)
     axes[1].plot(ts, xs[:, 1])
     axes[2].plot(ts, np.asarray(sim.mode), lw=0.8)
-for t0, dur, f in hp.SPEC_PUSHES:
+for t0, dur, f in ht.R11_PUSHES:
     for ax in axes:
         ax.axvspan(t0, t0 + dur, color="tab:red", alpha=0.3, lw=0)
 axes[0].set_ylabel("forward speed (m/s)"); axes[0].legend(fontsize=8)

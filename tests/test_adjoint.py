@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vsa_jax import HybridProblem, ILQROptions, Phase, Status, rollout, solve
-from vsa_jax.experiments import brachiation_tasks as bt
+from vsa_jax.tasks import brachiation as bt
 
 TIGHT = ILQROptions(max_iter=1000, tol=1e-14)
 # Unregularised steps are exact Newton steps on an LQ problem: a few iterations (to settle

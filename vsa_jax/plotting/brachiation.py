@@ -21,12 +21,9 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ..joining import time_grid
 from ..models import brachiation as br
+from ..problem import time_grid
 from . import save_figure
-
-#: Times (s) of the N+1 state nodes of a plan: :func:`vsa_jax.joining.time_grid`.
-phase_times = time_grid
 
 
 @jax.jit

@@ -19,8 +19,8 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ..problem import time_grid
 from . import save_figure
-from .brachiation import phase_times
 
 
 def plot_history(path: Path, history: Sequence[dict], design_names: Sequence[str],
@@ -71,7 +71,7 @@ def plot_profiles(path: Path, runs: dict, title: str = "") -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     for (label, r), color in zip(runs.items(), ("C0", "C3", "C2", "C1")):
         k, f = np.asarray(r["stiffness"]), np.asarray(r["tension"])
-        t = phase_times([k.shape[0] - 1], [r["T"]])
+        t = time_grid([k.shape[0] - 1], [r["T"]])
         axes[0].plot(t, k, color=color, label=label)
         axes[1].plot(t, f, color=color, label=label)
     axes[0].set_ylabel("elbow stiffness (N m/rad)")
