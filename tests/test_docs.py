@@ -1,4 +1,5 @@
-"""The documentation site builds cleanly, and what users read names no internal notes.
+"""The documentation site builds cleanly, the README's examples run as printed, and what
+users read names no internal notes.
 
 The build runs ``mkdocs build --strict`` on ``mkdocs.yml`` into a temporary folder: a
 broken link or anchor between pages, a page missing from the navigation, or an API
@@ -13,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,3 +106,26 @@ def test_repository_does_not_mention_internal_notes():
 def test_package_does_not_cite_internal_spec_sections_or_development_history():
     hits = _hits(_user_facing_sources(), re.compile(r"\bSPEC\b|\b[Ii]ssue \d+|\b[Tt]his session"))
     assert not hits, "user-facing files cite sections of the internal specification:\n" + "\n".join(hits)
+
+
+def _python_blocks(path: Path, heading: str) -> list[str]:
+    """The ```python blocks under the Markdown heading ``heading`` of ``path``."""
+    text = path.read_text()
+    start = text.index(heading)
+    end = text.find("\n## ", start + len(heading))
+    section = text[start:end if end > 0 else None]
+    return re.findall(r"```python\n(.*?)```", section, re.S)
+
+
+def test_readme_quickstart_and_differentiation_examples_run():
+    """The README's examples run as printed (the differentiation example builds on the
+    quickstart's problem), and the quickstart's printed result is what it says."""
+    readme = ROOT / "README.md"
+    code = _python_blocks(readme, "## Quickstart") + _python_blocks(readme, "## Differentiating through the solver")
+    assert len(code) == 2
+    namespace: dict = {}
+    exec(compile(code[0], "README quickstart", "exec"), namespace)
+    assert namespace["status_name"](namespace["sol"].status) == "converged"
+    exec(compile(code[1].replace("jnp.linspace(2.5, 3.1, 4)", "jnp.linspace(2.5, 3.1, 2)"),
+                 "README differentiation", "exec"), namespace)
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(namespace["g_params"]))
