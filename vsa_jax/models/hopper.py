@@ -51,6 +51,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from vsa_jax.integrators import rk4
@@ -58,8 +59,8 @@ from vsa_jax.integrators import rk4
 FLIGHT = 0
 STANCE = 1
 
-U_MIN = jnp.array([-100.0, -100.0, 10.0, 2000.0])
-U_MAX = jnp.array([100.0, 100.0, 150.0, 25000.0])
+U_MIN = np.array([-100.0, -100.0, 10.0, 2000.0])
+U_MAX = np.array([100.0, 100.0, 150.0, 25000.0])
 
 STATE_DIM = 10
 CONTROL_DIM = 4

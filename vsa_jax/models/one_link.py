@@ -32,6 +32,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from vsa_jax.actuators import (
     DampingParams,
@@ -44,8 +45,8 @@ from vsa_jax.actuators import (
     servo_acceleration,
 )
 
-U_MIN = jnp.array([-jnp.pi / 2, 0.0, 0.0])
-U_MAX = jnp.array([jnp.pi / 2, jnp.pi / 2, 1.0])
+U_MIN = np.array([-np.pi / 2, 0.0, 0.0])
+U_MAX = np.array([np.pi / 2, np.pi / 2, 1.0])
 
 
 class OneLinkParams(NamedTuple):

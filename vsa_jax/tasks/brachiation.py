@@ -41,8 +41,8 @@ from ..problem import HybridProblem, Phase
 from ..timing import TimingOptions, optimise_durations
 from . import Task
 
-Q_T = jnp.diag(jnp.array([1e4, 1e4, 10.0, 10.0]))
-R1 = jnp.diag(jnp.array([1e-4, 1e-4]))
+Q_T = np.diag([1e4, 1e4, 10.0, 10.0])
+R1 = np.diag([1e-4, 1e-4])
 R2 = 0.01
 Q2_LIMIT = np.deg2rad(100.0)
 
