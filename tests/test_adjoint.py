@@ -182,7 +182,7 @@ def test_brachiation_swing_matches_finite_differences():
 
     def with_design(mass, kappa):
         robot = params["robot"][0]
-        robot = robot._replace(links=robot.links._replace(m=robot.links.m.at[0].set(mass)),
+        robot = robot._replace(links=robot.links._replace(m=jnp.asarray(robot.links.m).at[0].set(mass)),
                                maccepa=robot.maccepa._replace(kappa_s=kappa))
         return {**params, "robot": (robot,)}
 

@@ -38,3 +38,18 @@ def test_time_problem_reports_the_solve_and_the_time_to_a_reference_cost():
                                      reference={"iterations": 1, "cost": 0.0})
     assert "iterations" not in unreachable["to_reference"]
     assert speed._reference_cell(unreachable["to_reference"]).startswith("not reached")
+
+
+def test_rows_say_their_shooting_and_time_a_multiple_shooting_solve_from_a_state_guess():
+    options = ILQROptions(max_iter=80, shooting="multiple")
+    guess = jnp.linspace(0.0, 1.0, 61)[:, None] * jnp.array([np.pi, 0.0])
+    row = speed.time_problem("pendulum", PROBLEM, jnp.zeros(2), jnp.zeros((60, 1)), PARAMS, 2.0, options,
+                             bounded=True, repeats=1, batch_sizes=(1,), x_init=guess, start="a line")
+    sol = solve(PROBLEM, jnp.zeros(2), jnp.zeros((60, 1)), PARAMS, 2.0, options=options, x_init=guess)
+    assert row["shooting"] == "multiple" and row["start"] == "a line"
+    assert row["iterations"] == int(sol.iterations) and row["cost"] == float(sol.cost)
+    assert row["status"] == "converged" and row["max_gap"] == 0.0 and row["feasible_at"] >= 1
+    assert row["vjp_finite"] and row["backward_ms"] > 0
+    single = speed.time_problem("pendulum", PROBLEM, jnp.zeros(2), jnp.zeros((60, 1)), PARAMS, 2.0,
+                                ILQROptions(max_iter=80), bounded=True, repeats=1, batch_sizes=(1,))
+    assert single["shooting"] == "single" and single["max_gap"] == 0.0 and single["feasible_at"] == 0

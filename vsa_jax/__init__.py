@@ -25,8 +25,10 @@ from . import (  # noqa: E402
 )
 from .envelope import envelope_derivatives  # noqa: E402
 from .ilqr import (  # noqa: E402
+    GAP_TOL,
     BoundsMode,
     ILQROptions,
+    Shooting,
     Solution,
     Status,
     StepIndexError,
@@ -34,6 +36,7 @@ from .ilqr import (  # noqa: E402
     check_problem_functions,
     closed_loop_rollout,
     compile_count,
+    defects,
     line_search,
     linearize,
     lower_solve,
@@ -59,11 +62,11 @@ from .timing import (  # noqa: E402
 )
 
 __all__ = [
-    "ArgumentTypeError", "BatchResult", "BoundsMode", "Euler", "HybridProblem", "ILQROptions",
+    "ArgumentTypeError", "BatchResult", "BoundsMode", "Euler", "GAP_TOL", "HybridProblem", "ILQROptions",
     "PeriodicGains", "Phase", "ProblemFunctionError", "RK4", "STOP_REASONS", "SemiImplicitEuler",
-    "Solution", "Status", "StepIndexError", "TimingMethod", "TimingOptions", "TimingResult",
+    "Shooting", "Solution", "Status", "StepIndexError", "TimingMethod", "TimingOptions", "TimingResult",
     "__version__", "backward_pass", "check_problem_functions", "closed_loop_rollout", "compile_count",
-    "duration_derivatives", "envelope_derivatives", "euler", "integrators", "io", "join_solutions",
+    "defects", "duration_derivatives", "envelope_derivatives", "euler", "integrators", "io", "join_solutions",
     "line_search", "linearize", "lower_solve", "optimise_durations", "periodic_gains", "policy",
     "policy_cost", "random_initial_controls", "rk4", "rollout", "saltation_matrix", "single_phase_problem",
     "solve", "solve_batch", "status_name", "time_grid", "trajectory_cost", "xla_tuning",

@@ -31,9 +31,16 @@ rollout); memory does not depend on how many iterations the solve took.
 Honest answers: the product is NaN — never a silently wrong number — when the solve did
 not converge (``Solution.status`` is not ``CONVERGED``), when the Hessian on the free
 controls is not positive definite (not a strict local minimum), or when the loss depends
-on ``gains``, ``feedforward``, ``mu`` or ``history``, which are not differentiated.
-The initial guess u_init gets a zero cotangent: a converged solution does not depend on
-it locally.
+on ``gains``, ``feedforward``, ``mu``, ``max_gap`` or ``history``, which are not
+differentiated. The initial guesses u_init, x_init and x_pre_init get zero cotangents: a
+converged solution does not depend on them locally.
+
+Multiple shooting needs nothing else: a converged multiple-shooting solve is dynamically
+feasible (its defects are below ``ilqr.GAP_TOL``, after the last full step exactly
+zero), so its states are the rollout of its controls and it satisfies the same
+optimality conditions as a single-shooting solution; the adjoint about it is the one
+above. (The rollout inside Psi starts from x0 and reproduces the states the solve
+returned.)
 """
 
 from __future__ import annotations
@@ -182,9 +189,9 @@ def solution_vjp(problem: HybridProblem, solution: ilqr.Solution, x0, params, du
 
     # Only a converged, strict local minimum has these gradients; a loss that looks at
     # the parts of the result that are not differentiated gets no number either.
-    untracked = [cotangent.gains, cotangent.feedforward, cotangent.mu, *cotangent.history]
+    untracked = [cotangent.gains, cotangent.feedforward, cotangent.mu, cotangent.max_gap, *cotangent.history]
     clean = jnp.all(jnp.array([jnp.all(t == 0) for t in untracked
-                               if jnp.issubdtype(jnp.result_type(t), jnp.inexact)]))
+                               if t is not None and jnp.issubdtype(jnp.result_type(t), jnp.inexact)]))
     valid = (solution.status == ilqr.Status.CONVERGED) & bw.ok & jnp.all(jnp.isfinite(w)) & clean
     nan_unless = lambda a: jnp.where(valid, a, jnp.nan)  # noqa: E731
     return (nan_unless(g_x0), rebuild([nan_unless(g) for g in g_params]), nan_unless(g_dur))

@@ -12,11 +12,17 @@ Building blocks, each usable and tested on its own:
   regularisation with the eigenvalue clamp (2.30) and either box-constrained QP steps
   (default) or the thesis' clamp-and-zero-gains;
 - :func:`line_search` — the forward pass for a batch of step sizes alpha;
-(``rollout``, ``closed_loop_rollout``, ``trajectory_cost`` and ``linearize`` are jitted
-with the problem static, so they are fast to call directly.)
+- :func:`defects` — the gaps F(x_k, u_k) - x_{k+1} and Delta_j(x^-_j) - x^+_{j+1} of a
+  trajectory whose states are not the rollout of its controls;
+(``rollout``, ``closed_loop_rollout``, ``trajectory_cost``, ``linearize`` and ``defects``
+are jitted with the problem static, so they are fast to call directly.)
 
 - :func:`solve` — the whole algorithm (Algorithm 1 of the thesis with the adaptive
   regularisation schedule of Tassa et al.), one ``lax.while_loop`` under ``jax.jit``.
+  ``ILQROptions(shooting="multiple")`` makes the node states decision variables too
+  (feasibility-driven DDP, Mastalli et al. 2020): the backward pass and the line search
+  carry the defects, which a full step closes, and a solve can start from a state guess
+  (``x_init``).
 """
 
 from __future__ import annotations
@@ -63,6 +69,24 @@ class BoundsMode(enum.Enum):
 
     BOX_QP = "box_qp"  # projected-Newton box QP per step, gains on the free subspace
     CLAMP = "clamp"  # the thesis: unconstrained step, clamp u, zero gains of clamped u
+
+
+class Shooting(enum.Enum):
+    """What the decision variables are.
+
+    ``SINGLE``: the controls; the states are always the rollout of the controls from x0.
+    ``MULTIPLE``: the controls and the states of every node (feasibility-driven DDP, as
+    Crocoddyl's FDDP): the states may start as any guess, with defects between a node's
+    step and the next node (and across every transition map) that the iterations close.
+    """
+
+    SINGLE = "single"
+    MULTIPLE = "multiple"
+
+
+# Largest defect (absolute, any component) at which a multiple-shooting trajectory counts
+# as dynamically feasible; after a full step (alpha = 1) the defects are exactly zero.
+GAP_TOL = 1e-10
 
 
 # --------------------------------------------------------------------------------------
@@ -179,6 +203,15 @@ class ILQROptions:
         qp_iterations: projected-Newton iterations of the box QP, an int in [1, 1000].
         final_gains: after convergence recompute the gains at the final trajectory, so
             that the feedback law u_opt + L (x - x_opt) is expanded about x_opt itself.
+        shooting: :class:`Shooting`, or its value ``"single"`` (default) / ``"multiple"``.
+            Multiple shooting takes the node states as decision variables too, so that
+            :func:`solve` can start from a state guess ``x_init`` (docs/concepts.md,
+            "Multiple shooting"); it converges only to a dynamically feasible trajectory.
+        gap_accept_ratio: multiple shooting, while the defects are not closed: a step
+            whose model predicts a cost *increase* (closing defects can cost) is accepted
+            when the actual increase is at most ``gap_accept_ratio`` times the predicted
+            one (Crocoddyl's ``th_acceptNegStep``); finite, >= 1. Unused in single
+            shooting and once the trajectory is feasible.
     """
 
     max_iter: int = 100
@@ -195,6 +228,8 @@ class ILQROptions:
     alpha_increase: float = 0.01
     qp_iterations: int = 8
     final_gains: bool = True
+    shooting: Shooting = Shooting.SINGLE
+    gap_accept_ratio: float = 2.0
 
     def __post_init__(self):
         def put(field, value):
@@ -225,6 +260,8 @@ class ILQROptions:
                              f"ILQROptions.alpha_decrease ({self.alpha_decrease:g})")
         put("qp_iterations", _option_int(name + "qp_iterations", self.qp_iterations, 1, _MAX_QP_ITERATIONS))
         put("final_gains", _option_bool(name + "final_gains", self.final_gains))
+        put("shooting", _option_enum(name + "shooting", self.shooting, Shooting))
+        put("gap_accept_ratio", _option_float(name + "gap_accept_ratio", self.gap_accept_ratio, 1.0))
         put("alphas", self._checked_alphas(self.alphas))
 
     def _checked_alphas(self, alphas) -> tuple:
@@ -253,6 +290,7 @@ class History(NamedTuple):
     expected: jax.Array  # expected reduction of the accepted (or best) step
     actual: jax.Array  # actual reduction
     accepted: jax.Array  # bool
+    max_gap: jax.Array = 0.0  # largest defect after the iteration (0 in single shooting)
 
 
 class Solution(NamedTuple):
@@ -260,9 +298,12 @@ class Solution(NamedTuple):
 
     u: (N, m) optimal controls. x: (N+1, n) states (post-transition at phase starts).
     x_pre: (K, n) pre-transition states. gains: (N, m, n) feedback gains L. feedforward:
-    (N, m) last feedforward step l. cost: J (4.9). status: :class:`Status` code.
-    iterations: iterations run. mu: final regularisation. durations: (K+1,) phase
-    durations used. history: :class:`History`.
+    (N, m) last feedforward step l. cost: J (4.9) of (x, x_pre, u). status:
+    :class:`Status` code. iterations: iterations run. mu: final regularisation.
+    durations: (K+1,) phase durations used. history: :class:`History`. max_gap: the
+    largest defect |F(x_k, u_k) - x_{k+1}| or |Delta_j(x^-_j) - x^+_{j+1}| of the
+    returned trajectory (any component; 0 in single shooting, where x is the rollout
+    of u, and below :data:`GAP_TOL` whenever a multiple-shooting solve converged).
     """
 
     u: jax.Array
@@ -276,6 +317,7 @@ class Solution(NamedTuple):
     mu: jax.Array
     durations: jax.Array
     history: History
+    max_gap: jax.Array = 0.0
 
 
 class Derivatives(NamedTuple):
@@ -457,8 +499,12 @@ def _step_fn(problem, phase):
     return step
 
 
-def _run(problem: HybridProblem, x0, params, durations, control_law):
+def _run(problem: HybridProblem, x0, params, durations, control_law, defects=None):
     """Shared forward simulation; ``control_law(k, x) -> u`` for the global step k.
+
+    With ``defects`` = (d (N, n), d_t (K, n), c) every step lands at F(x_k, u_k) - c d_k
+    and every switch at Delta_j(x^-_j) - c d_t[j] (the multiple-shooting forward pass,
+    which leaves these defects open, c a scalar); None is the plain rollout.
 
     Returns (x (N+1, n), x_pre (K, n), u (N, m), cost).
     """
@@ -471,13 +517,25 @@ def _run(problem: HybridProblem, x0, params, durations, control_law):
         dt = dts[j]
         ks = problem.offsets[j] + jnp.arange(phase.num_steps)
 
-        def body(carry, k, step=step, dt=dt, phase=phase):
-            x, c = carry
-            u = control_law(k, x)
-            x_next = step(x, u, dt, params)
-            return (x_next, c + phase.running_cost(x, u, params) * dt), (x, u)
+        if defects is None:
+            def body(carry, k, step=step, dt=dt, phase=phase):
+                x, c = carry
+                u = control_law(k, x)
+                x_next = step(x, u, dt, params)
+                return (x_next, c + phase.running_cost(x, u, params) * dt), (x, u)
 
-        (x_end, cost), (x_phase, u_phase) = jax.lax.scan(body, (x_start, cost), ks)
+            xs_in = ks
+        else:
+            def body(carry, k_d, step=step, dt=dt, phase=phase):
+                k, d = k_d
+                x, c = carry
+                u = control_law(k, x)
+                x_next = step(x, u, dt, params) - defects[2] * d
+                return (x_next, c + phase.running_cost(x, u, params) * dt), (x, u)
+
+            xs_in = (ks, defects[0][problem.phase_slice(j)])
+
+        (x_end, cost), (x_phase, u_phase) = jax.lax.scan(body, (x_start, cost), xs_in)
         xs.append(x_phase)
         us.append(u_phase)
         if j < problem.num_phases - 1:
@@ -485,6 +543,8 @@ def _run(problem: HybridProblem, x0, params, durations, control_law):
                 cost = cost + phase.via_cost(x_end, params)
             x_pres.append(x_end)
             x_start = x_end if phase.transition is None else phase.transition(x_end, params)
+            if defects is not None:
+                x_start = x_start - defects[2] * defects[1][j]
         else:
             if phase.via_cost is not None:
                 cost = cost + phase.via_cost(x_end, params)
@@ -549,6 +609,63 @@ def trajectory_cost(problem: HybridProblem, x, x_pre, u, params, durations):
     if problem.duration_cost is not None:
         cost = cost + problem.duration_cost(durations, params)
     return cost
+
+
+# --------------------------------------------------------------------------------------
+# Defects of a multiple-shooting trajectory
+# --------------------------------------------------------------------------------------
+
+
+def _next_nodes(problem: HybridProblem, x, x_pre):
+    """(N, n): the node each step leads to — x[k + 1] inside a phase, the pre-transition
+    state x_pre[j] after the last step of phase j < K, x[N] after the last step."""
+    parts = []
+    for j in range(problem.num_phases):
+        sl = problem.phase_slice(j)
+        end = x_pre[j] if j < problem.num_phases - 1 else x[-1]
+        parts += [x[sl.start + 1:sl.stop], end[None]]
+    return jnp.concatenate(parts)
+
+
+def _post_nodes(problem: HybridProblem, x):
+    """(K, n): the post-transition states x^+ that start phases 1..K."""
+    idx = np.asarray(problem.offsets[1:], dtype=np.int64)
+    return x[idx]
+
+
+def _defects(problem: HybridProblem, x, x_pre, u, params, durations):
+    dts = phase_dts(problem, durations)
+    images = []
+    for j, phase in enumerate(problem.phases):
+        sl = problem.phase_slice(j)
+        step = _step_fn(problem, phase)
+        images.append(jax.vmap(step, in_axes=(0, 0, None, None))(x[sl], u[sl], dts[j], params))
+    gaps = jnp.concatenate(images) - _next_nodes(problem, x, x_pre)
+    t_gaps = []
+    for j, phase in enumerate(problem.phases[:-1]):
+        t_gaps.append(x_pre[j] if phase.transition is None else phase.transition(x_pre[j], params))
+    n = problem.state_dim
+    transition_gaps = (jnp.stack(t_gaps) - _post_nodes(problem, x) if t_gaps
+                       else jnp.zeros((0, n), x.dtype))
+    return gaps, transition_gaps
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def defects(problem: HybridProblem, x, x_pre, u, params, durations):
+    """The defects (gaps) of a trajectory whose states are not the rollout of its controls.
+
+    Returns (gaps (N, n), transition_gaps (K, n)): gaps[k] = F_j(x_k, u_k) - x_next(k),
+    where x_next(k) is x[k + 1], or x_pre[j] after the last step of phase j < K;
+    transition_gaps[j] = Delta_j(x_pre[j]) - x^+_{j+1} (identity where a phase has no
+    transition), x^+_{j+1} = x[offset of phase j + 1]. Both are zero for a rollout.
+    Shapes are checked while tracing, as for :func:`rollout`.
+    """
+    _check_trajectory_args(problem, params, x=x, x_pre=x_pre, u=u, durations=durations)
+    return _defects(problem, x, x_pre, u, params, durations)
+
+
+def _max_gap(gaps, transition_gaps):
+    return jnp.maximum(jnp.max(jnp.abs(gaps), initial=0.0), jnp.max(jnp.abs(transition_gaps), initial=0.0))
 
 
 # --------------------------------------------------------------------------------------
@@ -617,6 +734,15 @@ def linearize(problem: HybridProblem, x, x_pre, u, params, durations) -> Derivat
 
 
 class BackwardResult(NamedTuple):
+    """What the line search needs of a backward pass. The gap terms are None in single
+    shooting; with gaps the expected change of a step alpha is
+
+        alpha (dV1 + gap1) + alpha^2 dV2 + (2 alpha - alpha^2) gap2
+            - (1 - alpha) (sum_k dx_next(k)' Sf_k + sum_j dx^+_j' St_j)
+
+    (dx the deviation of the new trajectory's nodes from the current ones), the change
+    of the quadratic model along the step, exact on linear-quadratic problems."""
+
     feedforward: jax.Array  # l (N, m)
     gains: jax.Array  # L (N, m, n)
     dV1: jax.Array  # sum_k l' g            (expected change is alpha dV1 + alpha^2 dV2)
@@ -624,6 +750,10 @@ class BackwardResult(NamedTuple):
     ok: jax.Array  # all gains finite
     S0: jax.Array  # (n, n) value Hessian at step 0 (after the recursion)
     s0: jax.Array  # (n,)   value gradient at step 0
+    gap1: jax.Array | None = None  # sum_k s_{k+1}' f_k + sum_j s^+_j' t_j
+    gap2: jax.Array | None = None  # sum_k 1/2 f_k' S_{k+1} f_k + sum_j 1/2 t_j' S^+_j t_j
+    Sf: jax.Array | None = None  # (N, n) S_{k+1} f_k, the value Hessian at the next node times the gap
+    St: jax.Array | None = None  # (K, n) S^+_j t_j at every switch
 
 
 def _control_step(H, g, G, lo, hi, l_warm, mu, bounds: BoundsMode, qp_iterations: int):
@@ -673,7 +803,7 @@ def _exact_step(H, g, G, lo, hi):
 
 
 def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, mu,
-                  options: ILQROptions, *, exact: bool = False, box=None) -> BackwardResult:
+                  options: ILQROptions, *, exact: bool = False, box=None, gaps=None) -> BackwardResult:
     """Riccati recursion with box-constrained steps; the value function is
     v_k(dx) = 1/2 dx' S_k dx + dx' s_k, S_N = phi_xx, s_N = phi_x.
 
@@ -684,6 +814,14 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, mu,
     problem.upper - u. With ``exact`` the steps are neither regularised nor projected:
     each solves the stage QP exactly on the controls with lower < upper and keeps the
     others at zero (:func:`_exact_step`), as the adjoint problem needs.
+
+    ``gaps`` = (f (N, n), t (K, n)), the defects of a multiple-shooting trajectory
+    (:func:`defects`), makes the linear model dx_{k+1} = A dx_k + B du_k + f_k and
+    dx^+ = Gamma dx^- + t: a full step closes them. The value at the next node is then
+    taken where the step lands, so s_{k+1} becomes s_{k+1} + S_{k+1} f_k in
+    g, s_k (and s^+ becomes s^+ + S^+ t at a switch), and the result carries the gap
+    terms of the expected change (:class:`BackwardResult`). None (default): single
+    shooting.
     """
     if box is None:
         lower = jnp.asarray(problem.lower) - u
@@ -697,6 +835,9 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, mu,
     # kernel per step, which on CPU costs more than the arithmetic of small matrices.
     pieces = [(d.A, (n, n)), (d.B, (n, m)), (d.lx, (n,)), (d.lu, (m,)), (d.lxx, (n, n)),
               (d.luu, (m, m)), (d.lux, (m, n)), (lower, (m,)), (upper, (m,)), (l_warm, (m,))]
+    if gaps is not None:
+        f, t = gaps
+        pieces.append((f, (n,)))
     packed = jnp.concatenate([a.reshape(N, -1) for a, _ in pieces], axis=1)
     offsets = np.cumsum([0] + [int(np.prod(shape)) for _, shape in pieces])
 
@@ -705,28 +846,39 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, mu,
 
     def body(carry, row):
         S, s = carry
-        A, B, lx, lu, lxx, luu, lux, lo, hi, lw = unpack(row)
+        if gaps is None:
+            A, B, lx, lu, lxx, luu, lux, lo, hi, lw = unpack(row)
+            s_next = s
+        else:
+            A, B, lx, lu, lxx, luu, lux, lo, hi, lw, fk = unpack(row)
+            Sf = S @ fk
+            s_next = s + Sf  # the value gradient where the step lands, f_k from x_{k+1}
         SA = S @ A
         SB = S @ B
         H = luu + B.T @ SB
         G = lux + B.T @ SA
-        g = lu + B.T @ s
+        g = lu + B.T @ s_next
         if exact:
             l, L, H_reg = _exact_step(H, g, G, lo, hi)
         else:
             l, L, H_reg = _control_step(H, g, G, lo, hi, lw, mu, options.bounds, options.qp_iterations)
         LH = L.T @ H
         S_new = lxx + A.T @ SA + LH @ L + L.T @ G + G.T @ L
-        s_new = lx + A.T @ s + LH @ l + L.T @ g + G.T @ l
+        s_new = lx + A.T @ s_next + LH @ l + L.T @ g + G.T @ l
         S_new = 0.5 * (S_new + S_new.T)
-        out = jnp.concatenate([l, L.reshape(-1), (l @ g)[None], (0.5 * l @ (H_reg @ l))[None]])
+        gap_out = [] if gaps is None else [Sf, (s @ fk)[None], (0.5 * fk @ Sf)[None]]
+        out = jnp.concatenate([l, L.reshape(-1), *gap_out, (l @ g)[None], (0.5 * l @ (H_reg @ l))[None]])
         return (S_new, s_new), out
 
     S, s = d.phi_xx, d.phi_x
-    outs = []
+    outs, switch = [], []
     for j in reversed(range(problem.num_phases)):
         if j < problem.num_phases - 1:
             Gm = d.Gamma[j]
+            if gaps is not None:
+                St = S @ t[j]
+                switch.insert(0, (St, s @ t[j], 0.5 * t[j] @ St))
+                s = s + St
             S = d.psi_xx[j] + Gm.T @ S @ Gm
             s = d.psi_x[j] + Gm.T @ s
         (S, s), out = jax.lax.scan(body, (S, s), packed[problem.phase_slice(j)], reverse=True)
@@ -736,7 +888,14 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, mu,
     L = out[:, m:m + m * n].reshape(N, m, n)
     dV1, dV2 = jnp.sum(out[:, -2]), jnp.sum(out[:, -1])
     ok = jnp.all(jnp.isfinite(l)) & jnp.all(jnp.isfinite(L))
-    return BackwardResult(l, L, dV1, dV2, ok, S, s)
+    if gaps is None:
+        return BackwardResult(l, L, dV1, dV2, ok, S, s)
+    o = m + m * n
+    zero = jnp.zeros((), out.dtype)
+    St = jnp.stack([a for a, _, _ in switch]) if switch else jnp.zeros((0, n), out.dtype)
+    gap1 = jnp.sum(out[:, o + n]) + sum((b for _, b, _ in switch), zero)
+    gap2 = jnp.sum(out[:, o + n + 1]) + sum((c for _, _, c in switch), zero)
+    return BackwardResult(l, L, dV1, dV2, ok, S, s, gap1=gap1, gap2=gap2, Sf=out[:, o:o + n], St=St)
 
 
 # --------------------------------------------------------------------------------------
@@ -759,12 +918,19 @@ def _sanitise(cost):
 
 
 def line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardResult, cost, params, durations,
-                options: ILQROptions) -> LineSearchResult:
+                options: ILQROptions, *, gaps=None, max_gap=None) -> LineSearchResult:
     """Forward passes u = u_bar + alpha l + L (x - x_bar) for the alphas of ``options``.
 
     A step is acceptable when its rollout is finite and the actual reduction is at least
     ``accept_ratio`` times the expected one, -(alpha dV1 + alpha^2 dV2).
+
+    With ``gaps`` (the defects (f, t) the backward pass ``bw`` was computed with) this is
+    the multiple-shooting forward pass of :func:`_gapped_line_search` (``max_gap``, the
+    largest of them, may be given to save computing it).
     """
+    if gaps is not None:
+        return _gapped_line_search(problem, x0, x, x_pre, u, bw, cost, params, durations, options, gaps,
+                                   max_gap)
     alphas = jnp.asarray(options.alphas, dtype=x.dtype)
 
     def attempt(alpha):
@@ -804,6 +970,81 @@ def line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardResult, cos
     return res
 
 
+def _gapped_line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardResult, cost, params,
+                        durations, options: ILQROptions, gaps, max_gap=None) -> LineSearchResult:
+    """The forward pass of multiple shooting (FDDP): for each alpha
+
+        u_k = clip(u_bar_k + alpha l_k + L_k (x_k - x_bar_k)),
+        x_{k+1} = F(x_k, u_k) - (1 - alpha) f_k,   x^+ = Delta(x^-) - (1 - alpha) t,
+
+    so the defects shrink by the factor 1 - alpha (a full step closes them exactly). The
+    expected reduction is minus the model change of :class:`BackwardResult`. While the
+    trajectory is infeasible (a defect of at least :data:`GAP_TOL`) a step is also
+    acceptable when the model predicts a cost increase and the actual increase is at most
+    ``gap_accept_ratio`` times the predicted one; once feasible the rule is single
+    shooting's. Backtracking takes the first acceptable alpha; the parallel line search
+    the cheapest acceptable one when feasible, the longest while not (the one that closes
+    most of the defects). ``max_gap``: the largest defect, if known (else computed).
+    """
+    alphas = jnp.asarray(options.alphas, dtype=x.dtype)
+    f, t = gaps
+    feasible = (_max_gap(f, t) if max_gap is None else max_gap) < GAP_TOL
+    lower, upper = jnp.asarray(problem.lower), jnp.asarray(problem.upper)
+    ends = np.asarray([problem.phase_slice(j).stop - 1 for j in range(problem.num_phases - 1)], np.int64)
+
+    def node_term(xn, xpn):
+        # sum_k dx_next(k)' S_{k+1} f_k + sum_j dx^+_j' S^+_j t_j, with the weights laid out
+        # like x and x_pre: the node after step k carries S_{k+1} f_k, a post-transition
+        # node S^+ t. Zero (and skipped) once the trajectory is feasible.
+        w_x = jnp.concatenate([jnp.zeros((1, x.shape[1]), x.dtype), bw.Sf])
+        if ends.size:
+            w_x = w_x.at[ends + 1].set(bw.St)
+        return jnp.vdot(xn - x, w_x) + jnp.vdot(xpn - x_pre, bw.Sf[ends])
+
+    def law(k, xk, alpha):
+        return jnp.clip(u[k] + alpha * bw.feedforward[k] + bw.gains[k] @ (xk - x[k]), lower[k], upper[k])
+
+    def attempt(alpha):
+        xn, xpn, un, cn = _run(problem, x0, params, durations, lambda k, xk: law(k, xk, alpha),
+                               defects=(f, t, 1.0 - alpha))
+        finite = jnp.all(jnp.isfinite(xn)) & jnp.all(jnp.isfinite(xpn))
+        return xn, xpn, un, jnp.where(finite, _sanitise(cn), jnp.inf)
+
+    def acceptable(alpha, c_new, xn, xpn):
+        nodes = jax.lax.cond(feasible, lambda: jnp.zeros((), x.dtype), lambda: node_term(xn, xpn))
+        change = (alpha * (bw.dV1 + bw.gap1) + alpha**2 * bw.dV2 + (2.0 * alpha - alpha**2) * bw.gap2
+                  - (1.0 - alpha) * nodes)
+        expected = -change
+        actual = cost - c_new
+        ratio = actual / jnp.where(expected > 0, expected, 1.0)
+        decrease = ratio > options.accept_ratio
+        ok = jnp.where(expected > 0, decrease,
+                       jnp.where(feasible, c_new < cost, actual > options.gap_accept_ratio * expected))
+        return ok & jnp.isfinite(c_new), expected
+
+    if options.parallel_line_search:
+        xs, xps, us, cs = jax.vmap(attempt)(alphas)
+        ok, expected = jax.vmap(acceptable)(alphas, cs, xs, xps)
+        best = jnp.where(feasible, jnp.argmin(jnp.where(ok, cs, jnp.inf)), jnp.argmax(ok))
+        return LineSearchResult(xs[best], xps[best], us[best], cs[best], alphas[best],
+                                expected[best], ok[best])
+
+    def cond(state):
+        i, found = state[0], state[1]
+        return (~found) & (i < alphas.shape[0])
+
+    def body(state):
+        i = state[0]
+        xn, xpn, un, cn = attempt(alphas[i])
+        ok, expected = acceptable(alphas[i], cn, xn, xpn)
+        return (i + 1, ok, LineSearchResult(xn, xpn, un, cn, alphas[i], expected, ok))
+
+    zero = jnp.zeros((), x.dtype)
+    init = LineSearchResult(x, x_pre, u, cost, zero, zero, jnp.asarray(False))
+    _, _, res = jax.lax.while_loop(cond, body, (0, jnp.asarray(False), init))
+    return res
+
+
 # --------------------------------------------------------------------------------------
 # The solver
 # --------------------------------------------------------------------------------------
@@ -822,29 +1063,79 @@ class _Carry(NamedTuple):
     status: jax.Array
     pending: jax.Array  # the stop status waiting for the gains at the final trajectory
     history: History
+    gaps: jax.Array | None = None  # multiple shooting: (N, n) step defects f_k
+    t_gaps: jax.Array | None = None  # multiple shooting: (K, n) transition defects t_j
+    max_gap: jax.Array | None = None  # multiple shooting: their largest entry (absolute)
 
 
-def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, durations):
+@functools.partial(jax.jit, static_argnums=0)
+def _end_states(problem: HybridProblem, x, u, params, durations):
+    """(K, n): F_j(x_last, u_last), the state the last step of each phase j < K leads to
+    (the derived pre-transition states of a state guess)."""
+    dts = phase_dts(problem, durations)
+    ends = []
+    for j, phase in enumerate(problem.phases[:-1]):
+        k = problem.phase_slice(j).stop - 1
+        ends.append(_step_fn(problem, phase)(x[k], u[k], dts[j], params))
+    return jnp.stack(ends) if ends else jnp.zeros((0, problem.state_dim), x.dtype)
+
+
+def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, durations,
+           x_init=None, x_pre_init=None):
     dtype = x0.dtype
-    x, x_pre, cost = rollout(problem, x0, u_init, params, durations)
-    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
-    status0 = jnp.where(_inputs_valid(x0, u_init, params, durations),
-                        jnp.where(finite, Status.RUNNING, Status.NON_FINITE), Status.INVALID_INPUT)
-    nan = jnp.full((options.max_iter,), jnp.nan, dtype)
+    multiple = options.shooting is Shooting.MULTIPLE
     n, m, N = problem.state_dim, problem.control_dim, problem.num_steps
+    valid = _inputs_valid(x0, u_init, params, durations)
+    if multiple and x_init is not None:
+        # The start is not a decision variable: node 0 is x0 whatever the guess says.
+        x = jnp.concatenate([x0[None], x_init[1:]])
+        x_pre = _end_states(problem, x, u_init, params, durations) if x_pre_init is None else x_pre_init
+        valid = valid & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(x_pre))
+        cost = trajectory_cost(problem, x, x_pre, u_init, params, durations)
+        gaps, t_gaps = _defects(problem, x, x_pre, u_init, params, durations)
+        finite = (jnp.isfinite(cost) & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(x_pre))
+                  & jnp.all(jnp.isfinite(gaps)) & jnp.all(jnp.isfinite(t_gaps)))
+    else:
+        x, x_pre, cost = rollout(problem, x0, u_init, params, durations)
+        finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
+        gaps = t_gaps = None
+        if multiple:  # the rollout of the controls: no defects
+            gaps, t_gaps = jnp.zeros((N, n), dtype), jnp.zeros_like(x_pre)
+    status0 = jnp.where(valid, jnp.where(finite, Status.RUNNING, Status.NON_FINITE), Status.INVALID_INPUT)
+    nan = jnp.full((options.max_iter,), jnp.nan, dtype)
     carry = _Carry(
         u=u_init, x=x, x_pre=x_pre, cost=cost,
         l=jnp.zeros((N, m), dtype), L=jnp.zeros((N, m, n), dtype),
         mu=jnp.asarray(options.mu_init, dtype), dmu=jnp.asarray(1.0, dtype),
         it=jnp.asarray(0), status=status0,
-        pending=jnp.asarray(Status.RUNNING), history=History(nan, nan, nan, nan, nan,
-                                                             jnp.zeros((options.max_iter,), bool)),
+        pending=jnp.asarray(Status.RUNNING),
+        history=History(nan, nan, nan, nan, nan, jnp.zeros((options.max_iter,), bool),
+                        max_gap=nan if multiple else None),
+        gaps=gaps, t_gaps=t_gaps, max_gap=None if gaps is None else _max_gap(gaps, t_gaps),
     )
     f = options.mu_factor
 
+    def raise_mu(mu, dmu):
+        dmu_bad = jnp.maximum(dmu * f, f)
+        return jnp.maximum(mu * dmu_bad, options.mu_min), dmu_bad
+
     def iteration(c: _Carry) -> _Carry:
         d = linearize(problem, c.x, c.x_pre, c.u, params, durations)
-        bw = backward_pass(problem, d, c.u, c.l, c.mu, options)
+        gaps = (c.gaps, c.t_gaps) if multiple else None
+        bw = backward_pass(problem, d, c.u, c.l, c.mu, options, gaps=gaps)
+        if multiple:
+            # As in Crocoddyl's FDDP: a backward pass that is not finite (an indefinite
+            # model about a state guess far from any trajectory) is repeated at once with
+            # mu raised, on the same linearisation and within the same iteration.
+            def retry(state):
+                mu, dmu, _ = state
+                mu, dmu = raise_mu(mu, dmu)
+                return mu, dmu, backward_pass(problem, d, c.u, c.l, mu, options, gaps=gaps)
+
+            mu_it, dmu_it, bw = jax.lax.while_loop(
+                lambda state: ~state[2].ok & (state[0] <= options.mu_max), retry, (c.mu, c.dmu, bw))
+            c = c._replace(mu=jnp.where(c.pending != Status.RUNNING, c.mu, mu_it),
+                           dmu=jnp.where(c.pending != Status.RUNNING, c.dmu, dmu_it))
         l_new = jnp.where(bw.ok, bw.feedforward, c.l)
         L_new = jnp.where(bw.ok, bw.gains, c.L)
         finishing = c.pending != Status.RUNNING
@@ -855,6 +1146,14 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         full_expected = -(safe.dV1 + safe.dV2)
         # Nothing left to gain: the full step promises less than tol relative.
         stationary = bw.ok & (full_expected < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12))
+        if multiple:
+            safe = safe._replace(gap1=jnp.where(bw.ok, bw.gap1, 0.0), gap2=jnp.where(bw.ok, bw.gap2, 0.0),
+                                 Sf=jnp.where(bw.ok, bw.Sf, 0.0), St=jnp.where(bw.ok, bw.St, 0.0))
+            full_expected = full_expected - (safe.gap1 + safe.gap2)
+            # Only a dynamically feasible trajectory can be a solution; before, every
+            # iteration steps (closing defects may have to raise the cost).
+            feasible = c.max_gap < GAP_TOL
+            stationary = feasible & bw.ok & (full_expected < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12))
         # A finishing iteration only needs the gains at the final trajectory: skip the
         # forward passes (a real branch, except under vmap where both sides run).
         skip = finishing | stationary | ~bw.ok
@@ -863,15 +1162,14 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         ls = jax.lax.cond(
             skip, lambda: no_step,
             lambda: line_search(problem, x0, c.x, c.x_pre, c.u, safe, c.cost, params, durations,
-                                options))
+                                options, gaps=gaps, max_gap=c.max_gap))
         accepted = ls.accepted & ~skip
         reduction = c.cost - ls.cost
         # Tassa's schedule: shrink mu geometrically faster on repeated success.
         dmu_ok = jnp.minimum(c.dmu / f, 1.0 / f)
         mu_ok = c.mu * dmu_ok
         mu_ok = jnp.where(mu_ok < options.mu_min, 0.0, mu_ok)
-        dmu_bad = jnp.maximum(c.dmu * f, f)
-        mu_bad = jnp.maximum(c.mu * dmu_bad, options.mu_min)
+        mu_bad, dmu_bad = raise_mu(c.mu, c.dmu)
         # Step-length rules (as in Crocoddyl): only a long accepted step shows the local
         # model is trusted enough to regularise less; a short one asks for more.
         good = stationary | (accepted & (ls.alpha >= options.alpha_decrease))
@@ -880,9 +1178,14 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         new_dmu = jnp.where(good, dmu_ok, jnp.where(bad, dmu_bad, c.dmu))
         new_cost = jnp.where(accepted, ls.cost, c.cost)
         small = reduction < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12)
+        converged = stationary | (accepted & small)
+        if multiple:
+            # A small change counts only for a step from a feasible trajectory: closing
+            # the last defects may change the cost by little, or raise it.
+            converged = stationary | (accepted & small & feasible)
         it = c.it + 1
         stop = jnp.where(
-            stationary | (accepted & small), Status.CONVERGED,
+            converged, Status.CONVERGED,
             jnp.where(~accepted & (new_mu > options.mu_max), Status.REGULARISATION_LIMIT,
                       jnp.where(it >= options.max_iter, Status.MAX_ITER, Status.RUNNING)))
         # After an accepted step the gains of this iteration belong to the previous
@@ -890,6 +1193,12 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         defer = options.final_gains & accepted & (stop != Status.RUNNING)
         status = jnp.where(finishing, c.pending, jnp.where(defer, Status.RUNNING, stop))
         pending = jnp.where(defer, stop, c.pending)
+        new_gaps = new_t_gaps = new_max_gap = None
+        if multiple:
+            # The forward pass leaves (1 - alpha) of every defect; a full step none. (Scaling
+            # by a positive number is monotonic in floating point: the largest entry scales.)
+            shrink = jnp.where(accepted, 1.0 - ls.alpha, 1.0)
+            new_gaps, new_t_gaps, new_max_gap = shrink * c.gaps, shrink * c.t_gaps, shrink * c.max_gap
         h = c.history
         i = c.it
         record = lambda arr, value: jnp.where(finishing, arr, arr.at[i].set(value))  # noqa: E731
@@ -900,18 +1209,25 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
             expected=record(h.expected, jnp.where(stationary, full_expected, ls.expected)),
             actual=record(h.actual, jnp.where(stationary, 0.0, reduction)),
             accepted=record(h.accepted, accepted),
+            max_gap=record(h.max_gap, new_max_gap) if multiple else None,
         )
         pick = lambda new, old: jnp.where(accepted, new, old)  # noqa: E731
         return _Carry(
             u=pick(ls.u, c.u), x=pick(ls.x, c.x), x_pre=pick(ls.x_pre, c.x_pre), cost=new_cost,
             l=l_new, L=L_new, mu=jnp.where(finishing, c.mu, new_mu),
             dmu=jnp.where(finishing, c.dmu, new_dmu), it=jnp.where(finishing, c.it, it),
-            status=status, pending=pending, history=history)
+            status=status, pending=pending, history=history, gaps=new_gaps, t_gaps=new_t_gaps,
+            max_gap=new_max_gap)
 
     c = jax.lax.while_loop(lambda c: c.status == Status.RUNNING, iteration, carry)
+    if multiple:
+        max_gap, history = c.max_gap, c.history
+    else:
+        max_gap = jnp.zeros((), dtype)
+        history = c.history._replace(max_gap=jnp.where(jnp.arange(options.max_iter) < c.it, 0.0, jnp.nan))
     return Solution(u=c.u, x=c.x, x_pre=c.x_pre, gains=c.L, feedforward=c.l, cost=c.cost,
                     status=c.status, iterations=c.it, mu=c.mu, durations=durations,
-                    history=c.history)
+                    history=history, max_gap=max_gap)
 
 
 def _inputs_valid(x0, u_init, params, durations):
@@ -931,23 +1247,27 @@ _solve_jit = jax.jit(_solve, static_argnums=(0, 1), **xla_tuning.jit_kwargs())
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _solve_implicit(problem, options, x0, u_init, params, durations):
+def _solve_implicit(problem, options, x0, u_init, params, durations, x_init, x_pre_init):
     """:func:`_solve` whose reverse-mode derivative is the implicit one of
-    :mod:`vsa_jax.adjoint` (no differentiation through the iterations)."""
-    return _solve(problem, options, x0, u_init, params, durations)
+    :mod:`vsa_jax.adjoint` (no differentiation through the iterations). A converged
+    multiple-shooting solution is dynamically feasible, a point of the same kind as a
+    single-shooting one, so the same adjoint applies to it."""
+    return _solve(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
 
 
-def _solve_implicit_fwd(problem, options, x0, u_init, params, durations):
-    sol = _solve(problem, options, x0, u_init, params, durations)
-    return sol, (sol, x0, params, durations)
+def _solve_implicit_fwd(problem, options, x0, u_init, params, durations, x_init, x_pre_init):
+    sol = _solve(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
+    return sol, (sol, x0, params, durations, x_init, x_pre_init)
 
 
 def _solve_implicit_bwd(problem, options, residuals, cotangent):
     from .adjoint import solution_vjp  # the adjoint builds on this module
 
-    sol, x0, params, durations = residuals
+    sol, x0, params, durations, x_init, x_pre_init = residuals
     x0_bar, params_bar, durations_bar = solution_vjp(problem, sol, x0, params, durations, cotangent)
-    return x0_bar, jnp.zeros_like(sol.u), params_bar, durations_bar
+    # The initial guesses get zero cotangents: a converged solution does not depend on them locally.
+    guess_bar = jax.tree_util.tree_map(jnp.zeros_like, (x_init, x_pre_init))
+    return (x0_bar, jnp.zeros_like(sol.u), params_bar, durations_bar, *guess_bar)
 
 
 _solve_implicit.defvjp(_solve_implicit_fwd, _solve_implicit_bwd)
@@ -1062,31 +1382,100 @@ def validate_inputs(problem: HybridProblem, x0, u_init, params, durations, *, u_
     return x0, clipped, durations
 
 
+def _validate_state_guess(problem: HybridProblem, options: ILQROptions, x_init, x_pre_init, *,
+                          x_name: str = "x_init", x_pre_name: str = "x_pre_init"):
+    """Check a multiple-shooting state guess; returns (x_init, x_pre_init) as float64
+    arrays (x_pre_init may stay None). Shapes and dtypes are checked always, finiteness on
+    concrete values (traced ones at run time, ``Status.INVALID_INPUT``); errors name the
+    argument."""
+    if x_init is None:
+        if x_pre_init is not None:
+            raise ValueError(f"{x_pre_name} needs {x_name}: a guess of the pre-transition states alone "
+                             "is not used")
+        return None, None
+    if options.shooting is not Shooting.MULTIPLE:
+        raise ValueError(f"{x_name} (a state guess) needs ILQROptions(shooting='multiple'); in single "
+                         "shooting the states are always the rollout of the controls")
+    n, N, K = problem.state_dim, problem.num_steps, problem.num_phases - 1
+    out = []
+    for name, value, shape in ((x_name, x_init, (N + 1, n)), (x_pre_name, x_pre_init, (K, n))):
+        if value is None:
+            out.append(None)
+            continue
+        arr, arr_np = _real_array(value, name)
+        if arr.shape != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+        if arr_np is not None and not np.all(np.isfinite(arr_np)):
+            bad = np.argwhere(~np.isfinite(arr_np))[0].tolist()
+            raise ValueError(f"{name} contains non-finite values (first at index {tuple(bad)})")
+        out.append(arr)
+    return tuple(out)
+
+
+def _prepare(problem, x0, u_init, params, durations, options, warm_start, x_init, x_pre_init, *,
+             derive: bool = True):
+    """The checks shared by :func:`solve` and :func:`lower_solve`; returns the cleaned
+    (x0, u_init, params, durations, x_init, x_pre_init). With ``derive`` a missing
+    x_pre_init is derived from the guess (as the program would do)."""
+    _check_problem(problem)
+    if not isinstance(options, ILQROptions):
+        raise ArgumentTypeError(f"options must be an ILQROptions, got {type(options).__name__}")
+    u_name, x_name, x_pre_name = "u_init", "x_init", "x_pre_init"
+    if warm_start is not None:
+        if not isinstance(warm_start, Solution):
+            raise ArgumentTypeError(f"warm_start must be a Solution (or None), got {type(warm_start).__name__}")
+        if x_init is not None or x_pre_init is not None:
+            raise ValueError("give either warm_start or x_init / x_pre_init, not both")
+        u_init, u_name = warm_start.u, "warm_start.u"
+        if options.shooting is Shooting.MULTIPLE:
+            x_init, x_pre_init = warm_start.x, warm_start.x_pre
+            x_name, x_pre_name = "warm_start.x", "warm_start.x_pre"
+    x_init, x_pre_init = _validate_state_guess(problem, options, x_init, x_pre_init, x_name=x_name,
+                                               x_pre_name=x_pre_name)
+    if u_init is None and x_init is not None:
+        u_init = jnp.zeros((problem.num_steps, problem.control_dim))  # clipped into the bounds below
+    x0, u_init, durations = validate_inputs(problem, x0, u_init, params, durations, u_name=u_name)
+    if derive and x_init is not None and x_pre_init is None:
+        # Derived here, so that a solve from a state guess always runs the same program.
+        x_pre_init = _end_states(problem, x_init, u_init, params, durations)
+    return x0, u_init, params, durations, x_init, x_pre_init
+
+
 def solve(problem: HybridProblem, x0, u_init, params, durations, *, options: ILQROptions = ILQROptions(),
-          warm_start: Solution | None = None) -> Solution:
+          warm_start: Solution | None = None, x_init=None, x_pre_init=None) -> Solution:
     """Solve the hybrid optimal-control problem with iLQR.
 
     Args:
         problem: the static task structure (:class:`~vsa_jax.problem.HybridProblem`).
         x0: (n,) initial state.
         u_init: (N, m) initial controls (or (m,) held constant); ignored if ``warm_start``.
+            May be None when ``x_init`` is given: zeros, clipped into the bounds.
         params: the model/cost parameter pytree handed to every problem function (leaves:
             arrays of bools, ints or real floats).
         durations: (K+1,) phase durations T_j in seconds (a scalar for one phase).
         options: :class:`ILQROptions`.
         warm_start: a previous :class:`Solution` of this problem whose controls start
-            this solve.
+            this solve (in multiple shooting its states x and x_pre too).
+        x_init: multiple shooting only (``ILQROptions(shooting="multiple")``; refused in
+            single shooting): an (N+1, n) guess of the states x_k, with the layout of
+            ``Solution.x`` (post-transition states at phase starts). ``x_init[0]`` is
+            replaced by x0. Without it the states start as the rollout of ``u_init``.
+        x_pre_init: with ``x_init``, a (K, n) guess of the pre-transition states; if None
+            they are F_j(x_last, u_last), the last step of each phase taken from the guess.
 
     Returns:
         :class:`Solution`. ``status`` says why it stopped; the returned iterate is always
         the last one with a finite cost (unless the initial rollout itself was not finite,
-        then ``status == Status.NON_FINITE`` and the initial rollout is returned).
+        then ``status == Status.NON_FINITE`` and the initial rollout is returned). In
+        multiple shooting ``CONVERGED`` also means dynamically feasible (``max_gap`` below
+        :data:`GAP_TOL`); an unconverged iterate may still have defects (``max_gap``).
 
     Raises:
         ValueError: naming the argument, before anything is compiled: for wrong shapes or
-            dtypes (bools, complex numbers, strings), non-finite x0 / u_init / durations /
-            params leaves, non-positive durations, a wrong ``options`` or ``warm_start``,
-            and for problem functions that return the wrong shape or dtype or raise while
+            dtypes (bools, complex numbers, strings), non-finite x0 / u_init / x_init /
+            x_pre_init / durations / params leaves, non-positive durations, a wrong
+            ``options`` or ``warm_start``, a state guess in single shooting, and for
+            problem functions that return the wrong shape or dtype or raise while
             traced (:func:`check_problem_functions`, e.g. ``phases[1].dynamics returned
             shape (1,), expected (2,)``).
 
@@ -1095,6 +1484,7 @@ def solve(problem: HybridProblem, x0, u_init, params, durations, *, options: ILQ
     value checks cannot, so an input that fails them gives ``Status.INVALID_INPUT``
     (see :class:`Status`) instead of an exception, never ``CONVERGED``. Derivatives are
     reverse-mode (``jax.grad``/``vjp``/``jacrev``); forward mode raises a named error.
+    The state guess gets a zero derivative, like ``u_init``.
 
     Examples:
         >>> import jax.numpy as jnp
@@ -1107,18 +1497,10 @@ def solve(problem: HybridProblem, x0, u_init, params, durations, *, options: ILQ
         >>> int(sol.status)
         1
     """
-    _check_problem(problem)
-    if not isinstance(options, ILQROptions):
-        raise ArgumentTypeError(f"options must be an ILQROptions, got {type(options).__name__}")
-    u_name = "u_init"
-    if warm_start is not None:
-        if not isinstance(warm_start, Solution):
-            raise ArgumentTypeError(f"warm_start must be a Solution (or None), got {type(warm_start).__name__}")
-        u_init, u_name = warm_start.u, "warm_start.u"
-    x0, u_init, durations = validate_inputs(problem, x0, u_init, params, durations, u_name=u_name)
-    if _under_transformation((x0, u_init, params, durations)):
+    args = _prepare(problem, x0, u_init, params, durations, options, warm_start, x_init, x_pre_init)
+    if _under_transformation(args):
         try:
-            return _solve_traced(problem, options, x0, u_init, params, durations)
+            return _solve_traced(problem, options, *args)
         except TypeError as err:
             if "forward-mode" not in str(err):
                 raise
@@ -1126,23 +1508,24 @@ def solve(problem: HybridProblem, x0, u_init, params, durations, *, options: ILQ
                 "solve is differentiable in reverse mode only (jax.grad, jax.vjp, jax.jacrev), with "
                 "the implicit gradient at the solution; forward mode (jax.jvp, jax.jacfwd) is not "
                 "supported") from err
-    return _solve_jit(problem, options, x0, u_init, params, durations)
+    if args[4] is None:
+        return _solve_jit(problem, options, *args[:4])
+    return _solve_jit(problem, options, *args)
 
 
 def lower_solve(problem: HybridProblem, x0, u_init, params, durations, *,
-                options: ILQROptions = ILQROptions()) -> jax.stages.Lowered:
+                options: ILQROptions = ILQROptions(), x_init=None, x_pre_init=None) -> jax.stages.Lowered:
     """The program :func:`solve` runs for these arguments, lowered but not run.
 
     ``.compile()`` gives the executable (call it with ``(x0, u_init, params, durations)``
-    to time a solve without any Python-side checks), ``.as_text()`` its HLO and
-    ``.compile().cost_analysis()`` XLA's estimates. The arguments are validated as by
-    :func:`solve`.
+    to time a solve without any Python-side checks; with a state guess with
+    ``(x0, u_init, params, durations, x_init)``, or ``(..., x_init, x_pre_init)`` when
+    x_pre_init was given), ``.as_text()`` its HLO and ``.compile().cost_analysis()``
+    XLA's estimates. The arguments are validated as by :func:`solve`.
     """
-    _check_problem(problem)
-    if not isinstance(options, ILQROptions):
-        raise ArgumentTypeError(f"options must be an ILQROptions, got {type(options).__name__}")
-    x0, u_init, durations = validate_inputs(problem, x0, u_init, params, durations)
-    return _solve_jit.lower(problem, options, x0, u_init, params, durations)
+    args = _prepare(problem, x0, u_init, params, durations, options, None, x_init, x_pre_init, derive=False)
+    used = 4 if args[4] is None else (5 if args[5] is None else 6)
+    return _solve_jit.lower(problem, options, *args[:used])
 
 
 def compile_count() -> int:

@@ -9,6 +9,14 @@ one linearisation / backward pass / forward pass with line search, batched multi
 throughput for B = 1, 8, 32, 128, and whether a new target or mass recompiled anything;
 for the acrobots also the iterations and time our solver needs to reach the cost at which
 Crocoddyl stops on the same problem (``CROCODDYL``).
+
+Every row says its ``shooting`` ("single" or "multiple", ``ILQROptions.shooting``) and
+``start``. The acrobots and the multi-phase task have a row for each kind from the same
+start (controls, states their rollout); multiple shooting also from state guesses: the
+acrobot from x_k = x0 at every node, and the multi-phase task from its phases solved one
+by one from nominal starts and stitched (states and controls; the defects at the
+switches are what the joint solve closes), next to single shooting from the stitched
+controls. Batches always start from controls.
 """
 
 from __future__ import annotations
@@ -23,11 +31,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import adjoint, ilqr, xla_tuning
-from ..ilqr import ILQROptions, compile_count, lower_solve, solve
+from ..ilqr import GAP_TOL, ILQROptions, Shooting, compile_count, lower_solve, solve
 from ..models import acrobot
+from ..models import brachiation as br
 from ..multistart import random_initial_controls, resolve_strategy, solve_batch
-from . import brachiation_tasks as bt
-from . import multiphase
+from ..tasks import brachiation as bt
 from .common import comparison_table, progress, write_json
 
 
@@ -65,23 +73,32 @@ CROCODDYL = {
 
 
 def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, repeats=5,
-                 batch_sizes=(1, 8, 32, 128), batch_amplitude=0.1, seed=0, reference=None) -> dict:
+                 batch_sizes=(1, 8, 32, 128), batch_amplitude=0.1, seed=0, reference=None,
+                 x_init=None, x_pre_init=None, start="controls") -> dict:
     """Time one problem; returns its row of the speed report (``speed.json``).
 
     With ``reference`` ({"iterations", "cost"} of another solver, e.g. ``CROCODDYL[name]``)
     the row's ``to_reference`` also holds the iterations our solver needs to be at least as
     good and the wall time of a solve stopped there (``max_iter`` set to that count, timed
-    like the full solve).
+    like the full solve). ``x_init`` / ``x_pre_init``: a state guess (multiple shooting,
+    ``options.shooting``); ``start`` says in words where the solve starts. In multiple
+    shooting the parts are timed on the gap-carrying code path (with the defects of the
+    solution, zero once it is feasible) and ``feasible_at`` is the first iteration after
+    which every defect was below ``ilqr.GAP_TOL``.
     """
     durations = jnp.atleast_1d(jnp.asarray(durations, jnp.float64))
     x0 = jnp.asarray(x0, jnp.float64)
     u0 = jnp.asarray(u0, jnp.float64)
+    guess = {} if x_init is None else {"x_init": jnp.asarray(x_init, jnp.float64)}
+    if x_init is not None and x_pre_init is not None:
+        guess["x_pre_init"] = jnp.asarray(x_pre_init, jnp.float64)
+    args = (x0, u0, params, durations, *guess.values())
     t0 = time.perf_counter()
-    compiled = lower_solve(problem, x0, u0, params, durations, options=options).compile()
+    compiled = lower_solve(problem, x0, u0, params, durations, options=options, **guess).compile()
     compile_s = time.perf_counter() - t0
-    sol = compiled(x0, u0, params, durations)
+    sol = compiled(*args)
     jax.block_until_ready(sol)
-    solve_s = _median_time(lambda: compiled(x0, u0, params, durations), repeats)
+    solve_s = _median_time(lambda: compiled(*args), repeats)
     iterations = int(sol.iterations)
     to_reference = None
     if reference is not None:
@@ -90,20 +107,24 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
         if reached.size:
             k = int(reached[0]) + 1
             short = lower_solve(problem, x0, u0, params, durations,
-                                options=dataclasses.replace(options, max_iter=k)).compile()
-            cut = short(x0, u0, params, durations)
+                                options=dataclasses.replace(options, max_iter=k), **guess).compile()
+            cut = short(*args)
             to_reference.update(iterations=k, cost=float(cut.cost),
-                                solve_s=_median_time(lambda: short(x0, u0, params, durations), repeats))
+                                solve_s=_median_time(lambda: short(*args), repeats))
+    multiple = options.shooting is Shooting.MULTIPLE
+    gaps = ilqr.defects(problem, sol.x, sol.x_pre, sol.u, params, durations) if multiple else None
+    feasible = np.flatnonzero(np.asarray(sol.history.max_gap)[:iterations] < GAP_TOL)
 
     d = _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations)
-    bw = _backward(problem, d, sol.u, sol.feedforward, sol.mu, options)
-    ls = _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost, params, durations, options)
+    bw = _backward(problem, d, sol.u, sol.feedforward, sol.mu, options, gaps=gaps)
+    ls = _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost, params, durations, options, gaps=gaps)
     jax.block_until_ready((d, bw, ls))
     reps = 20
     lin_ms = 1e3 * _median_time(lambda: _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations), reps)
-    bw_ms = 1e3 * _median_time(lambda: _backward(problem, d, sol.u, sol.feedforward, sol.mu, options), reps)
+    bw_ms = 1e3 * _median_time(lambda: _backward(problem, d, sol.u, sol.feedforward, sol.mu, options, gaps=gaps),
+                               reps)
     fw_ms = 1e3 * _median_time(lambda: _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost,
-                                                    params, durations, options), reps)
+                                                    params, durations, options, gaps=gaps), reps)
     # One reverse-mode gradient of a trajectory loss after the solve (the implicit VJP of
     # vsa_jax.adjoint: one adjoint LQR, independent of the iteration count).
     cot = trajectory_loss_cotangent(sol, jnp.zeros_like(x0))
@@ -135,6 +156,8 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
                       "converged": int(np.sum(np.asarray(res.solutions.status) == 1))})
     return {
         "name": name, "N": problem.num_steps, "bounded": bounded, "cost": float(sol.cost),
+        "shooting": options.shooting.value, "start": start, "max_gap": float(sol.max_gap),
+        "feasible_at": int(feasible[0]) + 1 if multiple and feasible.size else (0 if not multiple else None),
         "status": ilqr.status_name(sol.status), "compile_s": compile_s, "solve_s": solve_s,
         "iterations": iterations, "per_iteration_ms": 1e3 * solve_s / max(iterations, 1),
         "linearize_ms": lin_ms, "backward_ms": bw_ms, "forward_ms": fw_ms, "batch": batch,
@@ -153,12 +176,38 @@ def _reference_cell(ref) -> str:
             f"(J {ref['reference_cost']:.4g} in {ref['reference_iterations']})")
 
 
-def _no_recompile_check(problem, x0, u0, params, new_params, durations, options) -> bool:
+def _no_recompile_check(problem, x0, u0, params, new_params, durations, options, guess=None) -> bool:
     """True if solving with new (traced) targets/parameters compiled anything new."""
-    solve(problem, x0, u0, params, durations, options=options)
+    guess = guess or {}
+    solve(problem, x0, u0, params, durations, options=options, **guess)
     before = compile_count()
-    solve(problem, x0, u0, new_params, durations, options=options)
+    solve(problem, x0, u0, new_params, durations, options=options, **guess)
     return compile_count() != before
+
+
+def stitched_multiphase_start(steps, durations, options: ILQROptions):
+    """A state guess for the multi-phase task from its phases solved one by one.
+
+    The swing-up is solved alone from hanging still (from one pumping sequence, as the
+    task's own start), each swing alone from hanging at rest from its bar with the other
+    hand at the previous bar (``models.brachiation.start_state``), each with its own cost,
+    at its duration. Their states and controls, put one after another, are a plan of the
+    multi-phase problem without defects inside the phases; at the switches the handhold
+    change of one phase's end state does not meet the next phase's nominal start. Returns
+    (u (N, 2), x (N+1, 8), x_pre (2, 8), iterations of the three solves).
+    """
+    problem, x0, params = bt.multiphase_task(tuple(steps))
+    omega = bt.natural_frequency(params["robot"][0])
+    _, pump = bt.pumping_starts(steps[0], float(durations[0]), omega, [1.0], [0.0])[0]
+    up = bt.task_problem((steps[0],), swing_up_first=True, time_cost=True)
+    parts = [solve(up, x0, jnp.asarray(pump), bt.phase_params(params, 0), durations[:1], options=options)]
+    for j in range(1, len(steps)):
+        start = br.start_state(bt.MULTI_BARS[j - 1], params["robot"][j])
+        parts.append(solve(bt.task_problem((steps[j],)), start, jnp.zeros((steps[j], 2)), bt.phase_params(params, j),
+                           durations[j:j + 1], options=options))
+    x = jnp.concatenate([p.x[:-1] for p in parts[:-1]] + [parts[-1].x])
+    x_pre = jnp.stack([p.x[-1] for p in parts[:-1]])
+    return jnp.concatenate([p.u for p in parts]), x, x_pre, [int(p.iterations) for p in parts]
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
@@ -168,43 +217,63 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
     rows = []
     cases = []
     n_acro = acrobot.NUM_STEPS
+    single, multiple = Shooting.SINGLE.value, Shooting.MULTIPLE.value
     for bounded in ((True,) if quick else (False, True)):
         prob = acrobot.problem(bounded, n_acro)
         prm = acrobot.default_params()
-        heavier = dict(prm, target=jnp.array([-0.40, 0.1]))
+        # A new target (-0.40, 0.1) of the same array type as the default one (a NumPy and a
+        # JAX array are different jit signatures) and 10 % heavier links.
+        heavier = dict(prm, target=prm["target"] + np.array([0.06, 0.1]))
         heavier["robot"] = prm["robot"]._replace(links=prm["robot"].links._replace(
             m=prm["robot"].links.m * 1.1))
-        cases.append((f"acrobot{'-box' if bounded else ''}", prob, acrobot.X0, jnp.zeros((n_acro, 1)), prm,
-                      heavier, n_acro * acrobot.DT, ILQROptions(max_iter=100 if quick else 1000), bounded))
+        name = f"acrobot{'-box' if bounded else ''}"
+        for shooting in ((single,) if quick else (single, multiple)):
+            cases.append((name, prob, acrobot.X0, jnp.zeros((n_acro, 1)), prm, heavier, n_acro * acrobot.DT,
+                          ILQROptions(max_iter=100 if quick else 1000, shooting=shooting), bounded, {},
+                          "controls u = 0"))
+        if not bounded or quick:
+            # Multiple shooting from the start state at every node (controls zero).
+            cases.append((f"{name}-x0", prob, acrobot.X0, jnp.zeros((n_acro, 1)), prm, heavier,
+                          n_acro * acrobot.DT, ILQROptions(max_iter=100 if quick else 1000, shooting=multiple),
+                          bounded, {"x_init": jnp.tile(acrobot.X0, (n_acro + 1, 1))}, "states x_k = x0, u = 0"))
     for n in ((100,) if quick else (400, 800)):
         prob, x0, prm = bt.single_swing(n)
         new = dict(prm, target=prm["target"].at[0, 0].set(0.47))
         cases.append((f"swing-{n}", prob, x0, jnp.zeros((n, 2)), prm, new, 0.806,
-                      ILQROptions(max_iter=500), True))
+                      ILQROptions(max_iter=500), True, {}, "controls u = 0"))
     if not quick:
         steps = (2000, 300, 300)
+        T = jnp.array([5.259, 0.774, 0.802])
         prob, x0, prm = bt.multiphase_task(steps)
         new = dict(prm, target=prm["target"].at[2, 0].set(0.45))
         # Hanging still with u = 0 is a stationary point (no pre-tension: the elbow transmits
         # no torque to first order), so start the swing-up from one pumping sequence.
-        omega = multiphase.natural_frequency(prm["robot"][0])
-        _, pump = multiphase.pumping_starts(steps[0], 5.259, omega, [1.0], [0.0])[0]
+        omega = bt.natural_frequency(prm["robot"][0])
+        _, pump = bt.pumping_starts(steps[0], 5.259, omega, [1.0], [0.0])[0]
         u0 = jnp.concatenate([jnp.asarray(pump), jnp.zeros((steps[1] + steps[2], 2))])
-        cases.append(("multiphase", prob, x0, u0, prm, new, jnp.array([5.259, 0.774, 0.802]),
-                      ILQROptions(max_iter=300), True))
+        for shooting in (single, multiple):
+            cases.append(("multiphase", prob, x0, u0, prm, new, T, ILQROptions(max_iter=300, shooting=shooting),
+                          True, {}, "controls: pumping swing-up, then zeros"))
+        u_st, x_st, x_pre_st, part_its = stitched_multiphase_start(steps, T, ILQROptions(max_iter=300))
+        what = f"phases solved alone ({'+'.join(map(str, part_its))} iterations) and stitched"
+        cases.append(("multiphase-stitched", prob, x0, u_st, prm, new, T, ILQROptions(max_iter=300), True, {},
+                      f"controls of the {what}"))
+        cases.append(("multiphase-stitched", prob, x0, u_st, prm, new, T,
+                      ILQROptions(max_iter=300, shooting=multiple), True, {"x_init": x_st, "x_pre_init": x_pre_st},
+                      f"states and controls of the {what}"))
     results = []
-    for name, prob, x0, u0, prm, new, T, opts, bounded in progress(cases, "speed", enabled=True):
-        bs = batches if name != "multiphase" else tuple(b for b in batches if b <= 8)
+    for name, prob, x0, u0, prm, new, T, opts, bounded, guess, start in progress(cases, "speed", enabled=True):
+        bs = batches if not name.startswith("multiphase") else tuple(b for b in batches if b <= 8)
         row = time_problem(name, prob, x0, u0, prm, T, opts, bounded=bounded, repeats=repeats,
-                           batch_sizes=bs, seed=seed, reference=CROCODDYL.get(name))
+                           batch_sizes=bs, seed=seed, reference=CROCODDYL.get(name), start=start, **guess)
         row["recompiled_on_new_target"] = _no_recompile_check(prob, x0, u0, prm, new, jnp.atleast_1d(
-            jnp.asarray(T, jnp.float64)), opts)
+            jnp.asarray(T, jnp.float64)), opts, guess)
         results.append(row)
         b1 = row["batch"][0]["solves_per_s"]
         bl = row["batch"][-1]
-        rows.append((name, row["N"], row["iterations"], row["cost"], row["compile_s"], row["solve_s"],
-                     row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"], row["forward_ms"],
-                     row["vjp_ms"],
+        rows.append((name, row["shooting"], row["N"], row["iterations"], row["cost"], row["compile_s"],
+                     row["solve_s"], row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"],
+                     row["forward_ms"], row["vjp_ms"],
                      f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"],
                      _reference_cell(row["to_reference"])))
     data = {
@@ -217,10 +286,13 @@ def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
         "reference": {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
                       "swing800_target_ms_per_iteration": 3.0, "swing800_target_solve_s": 0.5,
                       "batch128_target_speedup": 10.0, "vjp_target_per_iteration": 1.5,
-                      "crocoddyl": CROCODDYL},
+                      "crocoddyl": CROCODDYL,
+                      # goals for multiple shooting
+                      "acrobot_box_goal": {"cost": 1.01 * 0.0017643, "iterations": 150, "solve_s": 0.12},
+                      "acrobot_x0_goal_iterations": 25, "multiphase_goal_iterations": 100},
     }
-    print(comparison_table(rows, header=("problem", "N", "iters", "cost", "compile s", "solve s", "ms/iter",
-                                         "lin ms", "bw ms", "fw ms", "vjp ms", "batch", "recompiled",
+    print(comparison_table(rows, header=("problem", "shooting", "N", "iters", "cost", "compile s", "solve s",
+                                         "ms/iter", "lin ms", "bw ms", "fw ms", "vjp ms", "batch", "recompiled",
                                          "to Crocoddyl's J: its / s")))
     write_json(out_dir, "speed", data)
     return data
