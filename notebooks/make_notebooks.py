@@ -338,7 +338,8 @@ fixed = jnp.asarray(bt.MULTI_DURATIONS)
 omega = bt.natural_frequency(mparams["robot"][0])
 u_pump = bt.pumping_starts(steps[0], bt.MULTI_DURATIONS[0], omega, [1.0], [0.0])[0][1]
 u_init = np.concatenate([u_pump, np.zeros((steps[1] + steps[2], 2))])
-moptions = vj.ILQROptions(max_iter=40 if QUICK else 500)
+# Quick mode: the short horizon's coarse steps need a small starting regularisation.
+moptions = vj.ILQROptions(max_iter=100, mu_init=1e-3) if QUICK else vj.ILQROptions(max_iter=500)
 joint = vj.solve(mproblem, mx0, u_init, mparams, fixed, options=moptions)
 print(f"fixed switching times {np.cumsum(bt.MULTI_DURATIONS)} s: J = {float(joint.cost):.3f} "
       f"({vj.status_name(joint.status)}, {int(joint.iterations)} iterations), "
