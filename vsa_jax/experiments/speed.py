@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import platform
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +35,8 @@ from ..models import acrobot
 from ..models import brachiation as br
 from ..multistart import random_initial_controls, resolve_strategy, solve_batch
 from ..tasks import brachiation as bt
-from .common import comparison_table, progress, write_json
+from . import framework
+from .common import comparison_table
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -72,6 +72,75 @@ CROCODDYL = {
 }
 
 
+def _timed_solve(problem, x0, u0, params, durations, options, guess, repeats, reference):
+    """(solution, compile s, median solve s, to_reference) of one compiled solve."""
+    args = (x0, u0, params, durations, *guess.values())
+    t0 = time.perf_counter()
+    compiled = lower_solve(problem, x0, u0, params, durations, options=options, **guess).compile()
+    compile_s = time.perf_counter() - t0
+    sol = compiled(*args)
+    jax.block_until_ready(sol)
+    solve_s = _median_time(lambda: compiled(*args), repeats)
+    to_reference = None
+    if reference is not None:
+        to_reference = {"reference_iterations": reference["iterations"], "reference_cost": reference["cost"]}
+        reached = np.flatnonzero(np.asarray(sol.history.cost)[:int(sol.iterations)] <= reference["cost"])
+        if reached.size:
+            k = int(reached[0]) + 1
+            short = lower_solve(problem, x0, u0, params, durations,
+                                options=dataclasses.replace(options, max_iter=k), **guess).compile()
+            cut = short(*args)
+            to_reference.update(iterations=k, cost=float(cut.cost),
+                                solve_s=_median_time(lambda: short(*args), repeats))
+    return sol, compile_s, solve_s, to_reference
+
+
+def _timed_parts(problem, sol, x0, params, durations, options, gaps, reps: int = 20) -> dict:
+    """ms of one linearisation, backward pass, line search and implicit gradient at ``sol``."""
+    d = _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations)
+    bw = _backward(problem, d, sol.u, sol.feedforward, sol.mu, options, gaps=gaps)
+    jax.block_until_ready((d, bw, _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost, params,
+                                               durations, options, gaps=gaps)))
+    ms = {"linearize_ms": lambda: _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations),
+          "backward_ms": lambda: _backward(problem, d, sol.u, sol.feedforward, sol.mu, options, gaps=gaps),
+          "forward_ms": lambda: _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost, params,
+                                             durations, options, gaps=gaps)}
+    out = {k: 1e3 * _median_time(f, reps) for k, f in ms.items()}
+    # One reverse-mode gradient of a trajectory loss after the solve (the implicit VJP of
+    # vsa_jax.adjoint: one adjoint LQR, independent of the iteration count).
+    cot = trajectory_loss_cotangent(sol, jnp.zeros_like(x0))
+    vjp = lambda: _solution_vjp(problem, sol, x0, params, durations, cot)  # noqa: E731
+    out["vjp_finite"] = all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(vjp()))
+    out["vjp_ms"] = 1e3 * _median_time(vjp, reps)
+    return out
+
+
+def _timed_batches(problem, x0, u0, params, durations, options, iterations, batch_sizes, amplitude, seed,
+                   repeats) -> list:
+    """Batched multi-start with solve_batch's default strategy for the local devices ("map"
+    on CPU: members one after another, each with its own iteration count; "vmap" on
+    accelerators, where a vmapped while loop runs to its slowest member). Iteration
+    budget: twice what the single solve needed, capped at 200 so that slow problems (the
+    bounded acrobot needs ~550) finish; throughput is also reported per member iteration."""
+    strategy = resolve_strategy("auto", jax.local_devices())
+    batch_options = dataclasses.replace(options, max_iter=min(max(2 * iterations, 20), 200))
+    batch = []
+    for B in batch_sizes:
+        us = random_initial_controls(seed, B, problem, centre=np.asarray(u0), amplitude=amplitude)
+        res = solve_batch(problem, x0, us, params, durations, options=batch_options)  # compile, warm up
+        before_b = compile_count()
+        t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, options=batch_options).solutions,
+                         1 if B >= 32 else max(1, min(3, repeats)))
+        assert compile_count() == before_b
+        its = np.asarray(res.solutions.iterations)
+        batch.append({"B": B, "strategy": strategy, "devices": jax.local_device_count(),
+                      "solves_per_s": B / t, "seconds": t, "max_iter": batch_options.max_iter,
+                      "member_iterations_per_s": int(np.sum(its)) / t, "iterations_max": int(np.max(its)),
+                      "best_cost": float(res.best.cost) if res.best is not None else None,
+                      "converged": int(np.sum(np.asarray(res.solutions.status) == 1))})
+    return batch
+
+
 def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, repeats=5,
                  batch_sizes=(1, 8, 32, 128), batch_amplitude=0.1, seed=0, reference=None,
                  x_init=None, x_pre_init=None, start="controls") -> dict:
@@ -87,82 +156,27 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     which every defect was below ``ilqr.GAP_TOL``.
     """
     durations = jnp.atleast_1d(jnp.asarray(durations, jnp.float64))
-    x0 = jnp.asarray(x0, jnp.float64)
-    u0 = jnp.asarray(u0, jnp.float64)
+    x0, u0 = jnp.asarray(x0, jnp.float64), jnp.asarray(u0, jnp.float64)
     guess = {} if x_init is None else {"x_init": jnp.asarray(x_init, jnp.float64)}
     if x_init is not None and x_pre_init is not None:
         guess["x_pre_init"] = jnp.asarray(x_pre_init, jnp.float64)
-    args = (x0, u0, params, durations, *guess.values())
-    t0 = time.perf_counter()
-    compiled = lower_solve(problem, x0, u0, params, durations, options=options, **guess).compile()
-    compile_s = time.perf_counter() - t0
-    sol = compiled(*args)
-    jax.block_until_ready(sol)
-    solve_s = _median_time(lambda: compiled(*args), repeats)
+    sol, compile_s, solve_s, to_reference = _timed_solve(problem, x0, u0, params, durations, options, guess,
+                                                         repeats, reference)
     iterations = int(sol.iterations)
-    to_reference = None
-    if reference is not None:
-        to_reference = {"reference_iterations": reference["iterations"], "reference_cost": reference["cost"]}
-        reached = np.flatnonzero(np.asarray(sol.history.cost)[:iterations] <= reference["cost"])
-        if reached.size:
-            k = int(reached[0]) + 1
-            short = lower_solve(problem, x0, u0, params, durations,
-                                options=dataclasses.replace(options, max_iter=k), **guess).compile()
-            cut = short(*args)
-            to_reference.update(iterations=k, cost=float(cut.cost),
-                                solve_s=_median_time(lambda: short(*args), repeats))
     multiple = options.shooting is Shooting.MULTIPLE
     gaps = ilqr.defects(problem, sol.x, sol.x_pre, sol.u, params, durations) if multiple else None
     feasible = np.flatnonzero(np.asarray(sol.history.max_gap)[:iterations] < GAP_TOL)
-
-    d = _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations)
-    bw = _backward(problem, d, sol.u, sol.feedforward, sol.mu, options, gaps=gaps)
-    ls = _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost, params, durations, options, gaps=gaps)
-    jax.block_until_ready((d, bw, ls))
-    reps = 20
-    lin_ms = 1e3 * _median_time(lambda: _linearize(problem, sol.x, sol.x_pre, sol.u, params, durations), reps)
-    bw_ms = 1e3 * _median_time(lambda: _backward(problem, d, sol.u, sol.feedforward, sol.mu, options, gaps=gaps),
-                               reps)
-    fw_ms = 1e3 * _median_time(lambda: _line_search(problem, x0, sol.x, sol.x_pre, sol.u, bw, sol.cost,
-                                                    params, durations, options, gaps=gaps), reps)
-    # One reverse-mode gradient of a trajectory loss after the solve (the implicit VJP of
-    # vsa_jax.adjoint: one adjoint LQR, independent of the iteration count).
-    cot = trajectory_loss_cotangent(sol, jnp.zeros_like(x0))
-    vjp = lambda: _solution_vjp(problem, sol, x0, params, durations, cot)  # noqa: E731
-    vjp_finite = all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(vjp()))
-    vjp_ms = 1e3 * _median_time(vjp, reps)
-
-    # Batched multi-start with solve_batch's default strategy for the local devices ("map" on CPU:
-    # members one after another, each with its own iteration count; "vmap" on accelerators,
-    # where a vmapped while loop runs to its slowest member). Iteration budget: twice what
-    # the single solve needed, capped at 200 so that slow problems (the bounded acrobot
-    # needs ~550) finish; throughput is also reported per member iteration actually run.
-    strategy = resolve_strategy("auto", jax.local_devices())
-    batch_options = dataclasses.replace(options, max_iter=min(max(2 * iterations, 20), 200))
-    batch = []
-    for B in batch_sizes:
-        us = random_initial_controls(seed, B, problem, centre=np.asarray(u0), amplitude=batch_amplitude)
-        res = solve_batch(problem, x0, us, params, durations, options=batch_options)  # compile, warm up
-        before_b = compile_count()
-        t = _median_time(lambda: solve_batch(problem, x0, us, params, durations, options=batch_options).solutions,
-                         1 if B >= 32 else max(1, min(3, repeats)))
-        assert compile_count() == before_b
-        member_iterations = int(np.sum(np.asarray(res.solutions.iterations)))
-        batch.append({"B": B, "strategy": strategy, "devices": jax.local_device_count(),
-                      "solves_per_s": B / t, "seconds": t, "max_iter": batch_options.max_iter,
-                      "member_iterations_per_s": member_iterations / t,
-                      "iterations_max": int(np.max(np.asarray(res.solutions.iterations))),
-                      "best_cost": float(res.best.cost) if res.best is not None else None,
-                      "converged": int(np.sum(np.asarray(res.solutions.status) == 1))})
+    parts = _timed_parts(problem, sol, x0, params, durations, options, gaps)
+    per_iteration_ms = 1e3 * solve_s / max(iterations, 1)
     return {
         "name": name, "N": problem.num_steps, "bounded": bounded, "cost": float(sol.cost),
         "shooting": options.shooting.value, "start": start, "max_gap": float(sol.max_gap),
         "feasible_at": int(feasible[0]) + 1 if multiple and feasible.size else (0 if not multiple else None),
         "status": ilqr.status_name(sol.status), "compile_s": compile_s, "solve_s": solve_s,
-        "iterations": iterations, "per_iteration_ms": 1e3 * solve_s / max(iterations, 1),
-        "linearize_ms": lin_ms, "backward_ms": bw_ms, "forward_ms": fw_ms, "batch": batch,
-        "vjp_ms": vjp_ms, "vjp_per_iteration": vjp_ms / (1e3 * solve_s / max(iterations, 1)),
-        "vjp_finite": vjp_finite,
+        "iterations": iterations, "per_iteration_ms": per_iteration_ms, **parts,
+        "vjp_per_iteration": parts["vjp_ms"] / per_iteration_ms,
+        "batch": _timed_batches(problem, x0, u0, params, durations, options, iterations, batch_sizes,
+                                batch_amplitude, seed, repeats),
         "to_reference": to_reference,
     }
 
@@ -210,89 +224,103 @@ def stitched_multiphase_start(steps, durations, options: ILQROptions):
     return jnp.concatenate([p.u for p in parts]), x, x_pre, [int(p.iterations) for p in parts]
 
 
-def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
-    out_dir = Path(out_dir)
-    repeats = 2 if quick else 5
-    batches = (1, 8) if quick else (1, 8, 32, 128)
-    rows = []
-    cases = []
-    n_acro = acrobot.NUM_STEPS
+def _acrobot_cases(quick: bool) -> list:
+    cases, n = [], acrobot.NUM_STEPS
     single, multiple = Shooting.SINGLE.value, Shooting.MULTIPLE.value
     for bounded in ((True,) if quick else (False, True)):
-        prob = acrobot.problem(bounded, n_acro)
-        prm = acrobot.default_params()
+        prob, prm = acrobot.problem(bounded, n), acrobot.default_params()
         # A new target (-0.40, 0.1) of the same array type as the default one (a NumPy and a
         # JAX array are different jit signatures) and 10 % heavier links.
         heavier = dict(prm, target=prm["target"] + np.array([0.06, 0.1]))
-        heavier["robot"] = prm["robot"]._replace(links=prm["robot"].links._replace(
-            m=prm["robot"].links.m * 1.1))
+        heavier["robot"] = prm["robot"]._replace(links=prm["robot"].links._replace(m=prm["robot"].links.m * 1.1))
         name = f"acrobot{'-box' if bounded else ''}"
         for shooting in ((single,) if quick else (single, multiple)):
-            cases.append((name, prob, acrobot.X0, jnp.zeros((n_acro, 1)), prm, heavier, n_acro * acrobot.DT,
+            cases.append((name, prob, acrobot.X0, jnp.zeros((n, 1)), prm, heavier, n * acrobot.DT,
                           ILQROptions(max_iter=100 if quick else 1000, shooting=shooting), bounded, {},
                           "controls u = 0"))
-        if not bounded or quick:
-            # Multiple shooting from the start state at every node (controls zero).
-            cases.append((f"{name}-x0", prob, acrobot.X0, jnp.zeros((n_acro, 1)), prm, heavier,
-                          n_acro * acrobot.DT, ILQROptions(max_iter=100 if quick else 1000, shooting=multiple),
-                          bounded, {"x_init": jnp.tile(acrobot.X0, (n_acro + 1, 1))}, "states x_k = x0, u = 0"))
+        if not bounded:  # multiple shooting from the start state at every node (controls zero)
+            cases.append((f"{name}-x0", prob, acrobot.X0, jnp.zeros((n, 1)), prm, heavier, n * acrobot.DT,
+                          ILQROptions(max_iter=100 if quick else 1000, shooting=multiple), bounded,
+                          {"x_init": jnp.tile(acrobot.X0, (n + 1, 1))}, "states x_k = x0, u = 0"))
+    return cases
+
+
+def _swing_cases(quick: bool) -> list:
+    cases = []
     for n in ((100,) if quick else (400, 800)):
         prob, x0, prm = bt.single_swing(n)
         new = dict(prm, target=prm["target"].at[0, 0].set(0.47))
         cases.append((f"swing-{n}", prob, x0, jnp.zeros((n, 2)), prm, new, 0.806,
                       ILQROptions(max_iter=500), True, {}, "controls u = 0"))
-    if not quick:
-        steps = (2000, 300, 300)
-        T = jnp.array([5.259, 0.774, 0.802])
-        prob, x0, prm = bt.multiphase_task(steps)
-        new = dict(prm, target=prm["target"].at[2, 0].set(0.45))
-        # Hanging still with u = 0 is a stationary point (no pre-tension: the elbow transmits
-        # no torque to first order), so start the swing-up from one pumping sequence.
-        omega = bt.natural_frequency(prm["robot"][0])
-        _, pump = bt.pumping_starts(steps[0], 5.259, omega, [1.0], [0.0])[0]
-        u0 = jnp.concatenate([jnp.asarray(pump), jnp.zeros((steps[1] + steps[2], 2))])
-        for shooting in (single, multiple):
-            cases.append(("multiphase", prob, x0, u0, prm, new, T, ILQROptions(max_iter=300, shooting=shooting),
-                          True, {}, "controls: pumping swing-up, then zeros"))
-        u_st, x_st, x_pre_st, part_its = stitched_multiphase_start(steps, T, ILQROptions(max_iter=300))
-        what = f"phases solved alone ({'+'.join(map(str, part_its))} iterations) and stitched"
-        cases.append(("multiphase-stitched", prob, x0, u_st, prm, new, T, ILQROptions(max_iter=300), True, {},
-                      f"controls of the {what}"))
-        cases.append(("multiphase-stitched", prob, x0, u_st, prm, new, T,
-                      ILQROptions(max_iter=300, shooting=multiple), True, {"x_init": x_st, "x_pre_init": x_pre_st},
-                      f"states and controls of the {what}"))
+    return cases
+
+
+def _multiphase_cases() -> list:
+    steps, T = (2000, 300, 300), jnp.array([5.259, 0.774, 0.802])
+    prob, x0, prm = bt.multiphase_task(steps)
+    new = dict(prm, target=prm["target"].at[2, 0].set(0.45))
+    # Hanging still with u = 0 is a stationary point (no pre-tension: the elbow transmits
+    # no torque to first order), so start the swing-up from one pumping sequence.
+    omega = bt.natural_frequency(prm["robot"][0])
+    _, pump = bt.pumping_starts(steps[0], 5.259, omega, [1.0], [0.0])[0]
+    u0 = jnp.concatenate([jnp.asarray(pump), jnp.zeros((steps[1] + steps[2], 2))])
+    cases = [("multiphase", prob, x0, u0, prm, new, T, ILQROptions(max_iter=300, shooting=shooting), True, {},
+              "controls: pumping swing-up, then zeros") for shooting in (Shooting.SINGLE, Shooting.MULTIPLE)]
+    u_st, x_st, x_pre_st, part_its = stitched_multiphase_start(steps, T, ILQROptions(max_iter=300))
+    what = f"phases solved alone ({'+'.join(map(str, part_its))} iterations) and stitched"
+    cases.append(("multiphase-stitched", prob, x0, u_st, prm, new, T, ILQROptions(max_iter=300), True, {},
+                  f"controls of the {what}"))
+    cases.append(("multiphase-stitched", prob, x0, u_st, prm, new, T, ILQROptions(max_iter=300, shooting="multiple"),
+                  True, {"x_init": x_st, "x_pre_init": x_pre_st}, f"states and controls of the {what}"))
+    return cases
+
+
+def _table_row(row: dict) -> tuple:
+    b1, bl = row["batch"][0]["solves_per_s"], row["batch"][-1]
+    return (row["name"], row["shooting"], row["N"], row["iterations"], row["cost"], row["compile_s"], row["solve_s"],
+            row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"], row["forward_ms"], row["vjp_ms"],
+            f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"],
+            _reference_cell(row["to_reference"]))
+
+
+HEADER = ("problem", "shooting", "N", "iterations", "cost", "compile (s)", "solve (s)", "per iteration (ms)",
+          "linearise (ms)", "backward (ms)", "forward (ms)", "gradient (ms)", "batch speed-up", "recompiled",
+          "to Crocoddyl's J: iterations / s")
+REFERENCE = {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
+             "swing800_target_ms_per_iteration": 3.0, "swing800_target_solve_s": 0.5,
+             "batch128_target_speedup": 10.0, "vjp_target_per_iteration": 1.5, "crocoddyl": CROCODDYL,
+             # goals for multiple shooting
+             "acrobot_box_goal": {"cost": 1.01 * 0.0017643, "iterations": 150, "solve_s": 0.12},
+             "acrobot_x0_goal_iterations": 25, "multiphase_goal_iterations": 100}
+
+
+def settings(quick: bool, seed: int) -> dict:
+    return {"quick": quick, "seed": seed, "repeats": 2 if quick else 5,
+            "batch_sizes": [8] if quick else [1, 8, 32, 128],  # quick: one batch program per problem
+            # whether importing vsa_jax could still set XLA's single-kernel loop option
+            "loop_kernels": bool(xla_tuning.LOOP_KERNELS), "xla_tuning": xla_tuning.status()}
+
+
+def compute(s: dict, progress) -> framework.ExperimentResult:
+    cases = _acrobot_cases(s["quick"]) + _swing_cases(s["quick"]) + ([] if s["quick"] else _multiphase_cases())
     results = []
-    for name, prob, x0, u0, prm, new, T, opts, bounded, guess, start in progress(cases, "speed", enabled=True):
-        bs = batches if not name.startswith("multiphase") else tuple(b for b in batches if b <= 8)
-        row = time_problem(name, prob, x0, u0, prm, T, opts, bounded=bounded, repeats=repeats,
-                           batch_sizes=bs, seed=seed, reference=CROCODDYL.get(name), start=start, **guess)
+    for name, prob, x0, u0, prm, new, T, opts, bounded, guess, start in progress.bar(cases, "speed"):
+        bs = tuple(b for b in s["batch_sizes"] if b <= 8 or not name.startswith("multiphase"))
+        row = time_problem(name, prob, x0, u0, prm, T, opts, bounded=bounded, repeats=s["repeats"],
+                           batch_sizes=bs, seed=s["seed"], reference=CROCODDYL.get(name), start=start, **guess)
         row["recompiled_on_new_target"] = _no_recompile_check(prob, x0, u0, prm, new, jnp.atleast_1d(
             jnp.asarray(T, jnp.float64)), opts, guess)
         results.append(row)
-        b1 = row["batch"][0]["solves_per_s"]
-        bl = row["batch"][-1]
-        rows.append((name, row["shooting"], row["N"], row["iterations"], row["cost"], row["compile_s"],
-                     row["solve_s"], row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"],
-                     row["forward_ms"], row["vjp_ms"],
-                     f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"],
-                     _reference_cell(row["to_reference"])))
-    data = {
-        "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
-        "num_devices": jax.device_count(), "jax": jax.__version__, "dtype": str(jnp.zeros(()).dtype),
-        "platform": platform.processor() or platform.machine(), "problems": results,
-        "settings": {"quick": quick, "repeats": repeats, "batch_sizes": list(batches),
-                     # whether importing vsa_jax could still set XLA's single-kernel loop option
-                     "loop_kernels": bool(xla_tuning.LOOP_KERNELS), "xla_tuning": xla_tuning.status()},
-        "reference": {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
-                      "swing800_target_ms_per_iteration": 3.0, "swing800_target_solve_s": 0.5,
-                      "batch128_target_speedup": 10.0, "vjp_target_per_iteration": 1.5,
-                      "crocoddyl": CROCODDYL,
-                      # goals for multiple shooting
-                      "acrobot_box_goal": {"cost": 1.01 * 0.0017643, "iterations": 150, "solve_s": 0.12},
-                      "acrobot_x0_goal_iterations": 25, "multiphase_goal_iterations": 100},
-    }
-    print(comparison_table(rows, header=("problem", "shooting", "N", "iters", "cost", "compile s", "solve s",
-                                         "ms/iter", "lin ms", "bw ms", "fw ms", "vjp ms", "batch", "recompiled",
-                                         "to Crocoddyl's J: its / s")))
-    write_json(out_dir, "speed", data)
-    return data
+    device = jax.devices()[0]
+    summary = {"device": str(device), "device_kind": device.device_kind, "num_devices": jax.device_count(),
+               "jax": jax.__version__, "dtype": str(jnp.zeros(()).dtype),
+               "platform": platform.processor() or platform.machine(), "problems": results, "reference": REFERENCE}
+    return framework.ExperimentResult(summary=summary,
+                                      tables=(comparison_table([_table_row(r) for r in results], header=HEADER),))
+
+
+EXPERIMENT = framework.Experiment(name="speed", description="solver speed", settings=settings, compute=compute)
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
