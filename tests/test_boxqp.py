@@ -234,7 +234,7 @@ def test_property_optimal_and_kkt(data, m):
     entries = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False)
     A = data.draw(hnp.arrays(np.float64, (m, m), elements=entries), label="A")
     g = data.draw(hnp.arrays(np.float64, (m,), elements=st.floats(-5.0, 5.0)), label="g")
-    width = st.floats(0.0, 2.0)
+    width = st.floats(0.0, 2.0, allow_subnormal=False)  # XLA on CPU flushes subnormals to zero
     lo = -data.draw(hnp.arrays(np.float64, (m,), elements=width), label="lo")
     hi = data.draw(hnp.arrays(np.float64, (m,), elements=width), label="hi")
     x0 = data.draw(hnp.arrays(np.float64, (m,), elements=st.floats(-3.0, 3.0)), label="x0")
