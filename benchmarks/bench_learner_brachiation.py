@@ -6,7 +6,7 @@ at most, from a u1 ramp) is executed
 closed loop, u_bar + noise + L (x - x_bar), on the "true" plant (link 1 of Table 6.1:
 m1 = 1.240 kg, I1 = 0.0278 kg m^2, lc1 = 0.350 m) with smooth command noise (10 knots,
 std 0.15 / 0.1 rad); inputs z = [q, q', qm, qm', u], targets the exact acceleration error
-q''_true - q''_model (``ilqg_ld.acceleration_error``). 20 noisy trajectories per bar are the
+q''_true - q''_model (``ilqg_ld.training_samples`` with the experiment's ``BRACHIATION`` residual). 20 noisy trajectories per bar are the
 training stream (100 x 500 = 50,000 samples = the last checkpoint, trajectories shuffled with a
 fixed seed), 2 more per bar the test set (5,000 samples). Throughputs are the best of
 ``--repeats`` (default 2) passes; the whole benchmark takes a few minutes on 2 cores. The learner streams one trajectory (500 samples) per update;
@@ -37,11 +37,12 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from bench_learner import timed_streams  # noqa: E402
 
 import vsa_jax  # noqa: E402, F401
-from vsa_jax.experiments import brachiation_tasks as bt  # noqa: E402
 from vsa_jax.experiments import learning  # noqa: E402
 from vsa_jax.ilqr import ILQROptions, solve  # noqa: E402
 from vsa_jax.io import write_text  # noqa: E402
 from vsa_jax.learning import ilqg_ld as ld  # noqa: E402
+from vsa_jax.multistart import smooth_noise  # noqa: E402
+from vsa_jax.tasks import brachiation as bt  # noqa: E402
 
 N = 500
 BARS = (0.40, 0.43, 0.46, 0.49, 0.52)
@@ -64,12 +65,11 @@ def collect(seed=0, train_per_bar=TRAIN_PER_BAR):
         params = bt.task_params((d,))
         true_params = dict(params, robot=bt.robots_for_phases(1, true_robot))
         sol = solve(problem, x0, u_init, params, T, options=opts)
-        noise = np.stack([ld.smooth_noise(rng, N, 10, (0.15, 0.1)) for _ in range(train_per_bar + TEST_PER_BAR)])
-        xs, _, us, _ = ld._execute_noisy(problem, x0, sol.u, sol.x, sol.gains, jnp.asarray(noise), true_params, T)
+        noise = np.stack([smooth_noise(rng, N, 10, (0.15, 0.1)) for _ in range(train_per_bar + TEST_PER_BAR)])
+        xs, _, us, _ = ld.execute_noisy(problem, x0, sol.u, sol.x, sol.gains, jnp.asarray(noise), true_params, T)
         for i, (x, u) in enumerate(zip(xs, us)):
-            y = np.asarray(ld.acceleration_error(problem, x, u, params, true_params))
-            z = np.asarray(ld.residual_input(x[:-1], u))
-            (train if i < train_per_bar else test).append((z, y))
+            z, y, _ = ld.training_samples(problem, learning.BRACHIATION, x, u, params, true_params)
+            (train if i < train_per_bar else test).append((np.asarray(z), np.asarray(y)))
     order = rng.permutation(len(train))
     train = [train[i] for i in order]
     z_test = np.concatenate([z for z, _ in test])
@@ -89,7 +89,7 @@ def main(argv=None):
     train, z_test, y_test = collect(train_per_bar=5 if args.quick else TRAIN_PER_BAR)
     collect_s = time.perf_counter() - t0
     batches = [tuple(jax.device_put(a) for a in b) for b in train][: checkpoints[-1] // N]
-    config = ld.default_config()
+    config = learning.learner_config()
     state, rows, compile_s = timed_streams(config, [z for z, _ in batches], [y for _, y in batches], z_test,
                                            y_test, checkpoints, repeats)
     head = f"{'samples':>7} | {'fields':>6} | {'nMSE':>9} | {'q1 nMSE':>9} {'q2 nMSE':>9} | {'update/s':>10} | {'pred+jac/s':>10}"

@@ -18,6 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from vsa_jax import io
 from vsa_jax.learning import local_regression as lr
 
 # Powers of two in norm_in make z / norm_in exact however XLA evaluates it, so the reference
@@ -247,23 +248,19 @@ def test_wrong_shapes_name_the_argument_and_the_expected_shape(trained):
 # --- save / load ----------------------------------------------------------------------------
 
 
-def _rewrite(path, out, *, config=None, drop=(), replace=None):
-    """Copy a learner file, changing its stored config or arrays."""
-    with np.load(path) as data:
-        arrays = {name: data[name] for name in data.files if name not in drop}
-    if config is not None:
-        metadata = json.loads(str(arrays["__metadata__"]))
-        metadata["config"].update(config)
-        arrays["__metadata__"] = np.array(json.dumps(metadata))
+def _rewrite(path, out, *, config=None, metadata=None, drop=(), replace=None):
+    """Copy a learner file, changing its stored config, its metadata or its arrays."""
+    obj, meta = io.load(path)
+    arrays = {name: a for name, a in obj["learner_state"].items() if name not in drop}
     arrays.update(replace or {})
-    with open(out, "wb") as f:
-        np.savez(f, **arrays)
+    meta = dict(meta, config=dict(meta["config"], **(config or {})), **(metadata or {}))
+    io.save(out, {"learner_state": arrays}, metadata=meta)
     return out
 
 
 def test_save_is_atomic_and_keeps_the_path(trained, tmp_path, monkeypatch):
     path = tmp_path / "learner.state"  # no .npz suffix: kept as given
-    lr.save(trained, path, CONFIG)
+    lr.save(path, trained, CONFIG)
     assert os.listdir(tmp_path) == ["learner.state"]
     before = path.read_bytes()
 
@@ -272,7 +269,7 @@ def test_save_is_atomic_and_keeps_the_path(trained, tmp_path, monkeypatch):
 
     monkeypatch.setattr(lr.np, "savez", fail)
     with pytest.raises(RuntimeError, match="disk full"):
-        lr.save(lr.init_state(CONFIG), path, CONFIG)
+        lr.save(path, lr.init_state(CONFIG), CONFIG)
     assert path.read_bytes() == before  # the old file intact, no temporary left behind
     assert os.listdir(tmp_path) == ["learner.state"]
     monkeypatch.undo()
@@ -284,7 +281,7 @@ def test_save_is_atomic_and_keeps_the_path(trained, tmp_path, monkeypatch):
 def test_save_refuses_a_state_that_contradicts_the_config(trained, tmp_path):
     other = lr.LocalRegressionConfig(n_in=3, n_out=2, max_fields=16, n_random_features=4, norm_in=NORM_IN)
     with pytest.raises(ValueError, match=r"^state: 'centres' has shape \(8, 3\)"):
-        lr.save(trained, tmp_path / "x.npz", other)
+        lr.save(tmp_path / "x.npz", trained, other)
     assert not (tmp_path / "x.npz").exists()
 
 
@@ -292,7 +289,7 @@ def test_save_refuses_a_state_that_contradicts_the_config(trained, tmp_path):
                                     {"n_random_features": 5}, {"n_out": 1}])
 def test_load_refuses_a_config_that_contradicts_the_arrays(trained, tmp_path, change):
     good = tmp_path / "good.npz"
-    lr.save(trained, good, CONFIG)
+    lr.save(good, trained, CONFIG)
     bad = _rewrite(good, tmp_path / "bad.npz", config=change)
     with pytest.raises(ValueError, match=f"^{re.escape(str(bad))}: '(centres|D|info|rhs)' has shape"):
         lr.load(bad)
@@ -301,7 +298,7 @@ def test_load_refuses_a_config_that_contradicts_the_arrays(trained, tmp_path, ch
 @pytest.mark.parametrize("name", lr.LocalRegressionState._fields)
 def test_load_checks_every_array_shape_and_dtype(trained, tmp_path, name):
     good = tmp_path / "good.npz"
-    lr.save(trained, good, CONFIG)
+    lr.save(good, trained, CONFIG)
     array = np.asarray(getattr(trained, name))
     wrong_dtype = array.astype(np.float32 if array.dtype != np.float32 else np.float64)
     for replacement in (np.stack([array, array]), wrong_dtype):
@@ -312,7 +309,7 @@ def test_load_checks_every_array_shape_and_dtype(trained, tmp_path, name):
 
 def test_load_refuses_files_that_are_not_learner_files(trained, tmp_path):
     good = tmp_path / "good.npz"
-    lr.save(trained, good, CONFIG)
+    lr.save(good, trained, CONFIG)
     data = good.read_bytes()
     cases = {
         "text.npz": b"centres = [1, 2, 3]\n",
@@ -323,12 +320,25 @@ def test_load_refuses_files_that_are_not_learner_files(trained, tmp_path):
     for name, content in cases.items():
         (tmp_path / name).write_bytes(content)
     np.save(tmp_path / "array.npy", np.zeros(3))
-    _rewrite(good, tmp_path / "no_metadata.npz", drop=("__metadata__",))
-    np.savez(tmp_path / "bad_metadata.npz", __metadata__=np.array("{not json"))
-    files = list(cases) + ["array.npy", "no_metadata.npz", "bad_metadata.npz"]
+    np.savez(tmp_path / "plain.npz", centres=np.zeros(3))  # an .npz, but no vsa_jax file
+    io.save(tmp_path / "other_result.npz", {"x": np.zeros(3)})  # a vsa_jax file, but no learner
+    _rewrite(good, tmp_path / "no_learner_metadata.npz", metadata={"learner_format_version": None})
+    _rewrite(good, tmp_path / "bad_config.npz", config={"n_in": -1})
+    files = list(cases) + ["array.npy", "plain.npz", "other_result.npz", "no_learner_metadata.npz", "bad_config.npz"]
     for name in files:
         with pytest.raises(ValueError, match=f"^{re.escape(str(tmp_path / name))}: not a learner file"):
             lr.load(tmp_path / name)
     missing = _rewrite(good, tmp_path / "missing.npz", drop=("theta",))
     with pytest.raises(ValueError, match=f"^{re.escape(str(missing))}: no array 'theta'"):
         lr.load(missing)
+    with pytest.raises(FileNotFoundError):
+        lr.load(tmp_path / "absent.npz")
+
+
+def test_a_saved_learner_is_a_vsa_jax_io_file(trained, tmp_path):
+    """save(path, state, config) has io.save's argument order and writes an io file."""
+    path = lr.save(tmp_path / "learner.npz", trained, CONFIG)
+    obj, meta = io.load(path)
+    assert meta["config"] == json.loads(CONFIG.to_json())
+    for name, value in trained._asdict().items():
+        assert np.asarray(value).tobytes() == obj["learner_state"][name].tobytes(), name

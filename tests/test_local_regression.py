@@ -213,7 +213,7 @@ def test_non_finite_samples_are_ignored(trained):
 def test_save_load_round_trip_is_bit_identical(trained, tmp_path):
     state = trained[0]
     path = tmp_path / "learner.npz"
-    lr.save(state, path, CONFIG)
+    lr.save(path, state, CONFIG)
     loaded, config = lr.load(path)
     assert config == CONFIG
     for name, a, b in zip(lr.LocalRegressionState._fields, state, loaded):
@@ -260,3 +260,18 @@ def test_bad_input_raises_naming_the_argument():
         lr.LocalRegressionConfig(forgetting=1.5)
     with pytest.raises(ValueError, match="norm_in"):
         lr.LocalRegressionConfig(norm_in=(1.0, 2.0))
+
+
+def test_without_field_buckets_updates_and_predictions_are_the_same(trained):
+    """field_buckets=False (two branches: no field or all slots) changes what is compiled,
+    not what is learned: the same fields, coefficients and predictions as with the buckets."""
+    _, z, z_test = trained
+    flat = dataclasses.replace(CONFIG, field_buckets=False)
+    y = target(z[:500])
+    a = lr.update(lr.update(lr.init_state(CONFIG), z[:250], y[:250], CONFIG), z[250:500], y[250:], CONFIG)
+    b = lr.update(lr.update(lr.init_state(flat), z[:250], y[:250], flat), z[250:500], y[250:], flat)
+    assert a.n_fields == b.n_fields > 1
+    np.testing.assert_array_equal(np.asarray(a.centres), np.asarray(b.centres))
+    np.testing.assert_allclose(np.asarray(b.theta), np.asarray(a.theta), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(lr.predict(b, z_test[:50], flat)),
+                               np.asarray(lr.predict(a, z_test[:50], CONFIG)), rtol=1e-9, atol=1e-12)

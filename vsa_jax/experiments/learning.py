@@ -20,17 +20,24 @@
 
 Method and assumptions
 ----------------------
+- The learned residual (``BRACHIATION``, a :class:`vsa_jax.learning.ilqg_ld.Residual`): the
+  joint accelerations q'' (rows 2, 3 of x'), predicted from z = [q, q', qm, qm', u] (all
+  of x and u) with the thesis' LWPR input normalisation; the plant is ``params["robot"]``.
 - Durations are fixed during learning at the thesis' temporally optimised values (single
   swing T = 0.806 s, R3; multi-phase 5.259, 0.774, 0.802 s, R7), as the thesis fixes the
   temporal parameters in its learning experiments; no temporal optimisation here.
 - Discretisation: explicit Euler; single swing N = 400 (dt ~ 2 ms); the multi-phase
-  phases use N = (1000, 400, 400) (swing-up dt ~ 5.3 ms, cheaper than R7's 2000 steps;
-  the swings share the single swing's compiled problem).
-- Analytic plans: the single swing from zeros / a u1 ramp (``swing.swing_starts``, best
-  kept); the R12 phases each on its own: the swing-up from u1 pumping at the hanging
-  robot's natural frequency (``multiphase.pumping_starts``, best kept), each swing from
-  zeros / a u1 ramp from its start posture on the bars (above). All plans (analytic ones
-  included: empty learners make the composite model the analytic one exactly) are
+  phases use N = (1000, 400, 400) (swing-up dt ~ 5.3 ms, cheaper than R7's 2000 steps).
+- One phase structure for every one-phase run: the swing-up's (``multiphase_swing_task``
+  with one phase), whose elbow-limit penalty and time cost are weighted by params (w_q2, w_T);
+  for a swing both weights are 0, which leaves exactly the swing cost (4.42). So every
+  one-phase run of one step count shares one compiled solver (in quick mode, where all
+  have the same N, there is one).
+- Analytic plans: the single swing from zeros / a u1 ramp (``tasks.brachiation.swing_starts``,
+  best kept); the R12 phases each on its own: the swing-up from u1 pumping at the hanging
+  robot's natural frequency (``tasks.brachiation.pumping_starts``, best kept), each swing
+  from zeros / a u1 ramp from its start posture on the bars (above). All plans (analytic
+  ones included: empty learners make the composite model the analytic one exactly) are
   composite-problem solves with the sequential line search and tol 1e-5
   (``ilqg_ld.ILQGLDOptions``): one compiled solver per problem, much faster than the
   parallel line search, which evaluates the learner once per step size at every step.
@@ -40,10 +47,11 @@ Method and assumptions
 - R13 joint re-optimisation = iLQG-LD episodes (Algorithm 3 without pre-training) on the
   whole multi-phase problem with the composite model, warm started from the concatenated
   individually learned plans, the per-phase learners (or the unified one, trained on all
-  phases' data) continuing to learn from the executed multi-phase trajectories; at most
-  ``multi_episodes`` episodes, the same stop rule. The reported costs are those of the
-  last episode's feedback law executed on the true plant (before the joint episodes:
-  ``*_before_joint_episodes``). The true plant's multi-phase optimum is ``oracle_cost``.
+  phases' data in chunks of ``unified_chunk`` samples) continuing to learn from the
+  executed multi-phase trajectories; at most ``multi_episodes`` episodes, the same stop
+  rule. The reported costs are those of the last episode's feedback law executed on the
+  true plant (before the joint episodes: ``*_before_joint_episodes``). The true plant's
+  multi-phase optimum is ``oracle_cost``.
 - "Sum of the individual phase solutions" (R13, ``sum_individual_cost``) = the individually
   learned phase solutions executed one after the other on the true plant, as the robot
   would run them (R8's sequential baseline with the learned models): the swing-up's learned
@@ -56,7 +64,7 @@ Method and assumptions
   rest on the bars (a different, cheaper problem: a swing from rest is easier than one from
   the posture and motor state the previous phase leaves), is kept as
   ``sum_individual_from_rest_cost``; the from-rest plans chained unchanged (no re-plan) as
-  ``sequential_chained_cost``. The true plant's multi-phase optimum is ``oracle_cost``.
+  ``sequential_chained_cost``.
 - R13 gap to the thesis: the ordering learned < unified < individual phases in sequence
   is the thesis' (35.13 < 37.25 < 44.45), but the sequential baseline costs far more than
   the thesis' 1.27x. The swing-up ends with the motors moving (the handhold change zeroes
@@ -68,27 +76,39 @@ Method and assumptions
   experiment) still misses by more than 0.1 m, as does the analytic model's plan executed
   on the true plant. The joint re-optimisation avoids both: it plans the swing-up's end
   for the swings and keeps learning along the executed task.
-- Learner: ``ilqg_ld.default_config`` (LocalRegressionConfig defaults, thesis norm_in),
-  static across all runs, one (empty) state per learning run.
+- Learner: ``BRACHIATION.config`` (LocalRegressionConfig defaults, thesis norm_in), static
+  across all runs, one (empty) state per learning run.
+- Saved solutions (``learning_solutions.npz``): every executed feedback law, as executed
+  on the true plant: the commands it applied and the true plant's params, so that each
+  replays open loop on the analytic problem with those params to the true-plant cost the
+  JSON reports (``saved_solutions`` in the JSON says so).
+- Every program of the runs (solvers, executions, learner updates) is compiled ahead in
+  worker threads (``ilqg_ld.compile_ahead``), the multi-phase ones while the one-phase
+  runs go on; the results do not depend on it.
+- Quick mode is a smoke test: every phase has 120 steps (one compiled one-phase solver),
+  16 receptive fields evaluated without the field-count buckets, fewer iterations and
+  episodes; its numbers show the mechanics, not the thesis' results.
 """
 
 from __future__ import annotations
 
+import functools
+import os
 import time
-from pathlib import Path
+from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from .. import io
 from ..ilqr import ILQROptions
+from ..joining import join_solutions
 from ..learning import ilqg_ld as ld
 from ..learning import local_regression as lr
 from ..models import brachiation as br
-from . import brachiation_tasks as bt
-from .common import comparison_table, progress, write_json
-from .multiphase import natural_frequency, phase_params, pumping_starts
-from .swing import best_of, swing_problem, swing_starts
+from ..problem import HybridProblem
+from ..tasks import brachiation as bt
+from . import framework
 
 NAME = "learning"
 THESIS = {
@@ -103,102 +123,241 @@ SWING_T = 0.806
 MULTI_DURATIONS = (5.259, 0.774, 0.802)
 TABLE_6_1 = {"m1": 1.240, "I1": 0.0278, "lc1": 0.350}
 KAPPA_TRUE = 650.0
+TARGET_JITTER_M = 0.02
+PHASE_NAMES = ("swing-up", "swing 1", "swing 2")
+#: The task builder of every saved solution's problem (kwargs {"steps": [...]}).
+TASK = "vsa_jax.tasks.brachiation:multiphase_swing_task"
+
+#: The brachiator's learned residual: q'' (rows 2, 3 of x') from z = [q, q', qm, qm', u],
+#: with the thesis' LWPR input normalisation (ch. 6); the plant is params["robot"].
+BRACHIATION = ld.Residual(state_rows=(2, 3), state_inputs=tuple(range(8)), control_inputs=(0, 1),
+                          norm_in=(1.0, 1.0, 5.0, 5.0, 1.0, 1.0, 10.0, 10.0, 1.0, 1.0), plant_keys=("robot",))
+
+
+def learner_config(max_fields: int = 64, seed: int = 0, field_buckets: bool = True) -> lr.LocalRegressionConfig:
+    """The learner of every run: 10 inputs, 2 outputs, thesis norm_in, otherwise the defaults."""
+    return BRACHIATION.config(max_fields=max_fields, seed=seed, field_buckets=field_buckets)
+
+
+def task_problem(steps) -> HybridProblem:
+    """The problem of ``TASK`` with these steps (one object per structure, so one compiled
+    solver): one step count = the one-phase structure of every single-phase run, three =
+    the multi-phase task (4.46)."""
+    return bt.task_problem(steps, swing_up_first=True, time_cost=True)
 
 
 def true_robot_mass(dm: float | None = None) -> br.BrachiationParams:
     """Table 6.1's link 1 (dm None), or link-1 mass shifted by dm kg (I1, lc1 nominal)."""
     p = br.BrachiationParams()
-    lk = p.links
+    m, inertia, lc = (np.array(a, dtype=float) for a in (p.links.m, p.links.I, p.links.lc))
     if dm is None:
-        links = lk._replace(m=lk.m.at[0].set(TABLE_6_1["m1"]), I=lk.I.at[0].set(TABLE_6_1["I1"]),
-                            lc=lk.lc.at[0].set(TABLE_6_1["lc1"]))
+        m[0], inertia[0], lc[0] = TABLE_6_1["m1"], TABLE_6_1["I1"], TABLE_6_1["lc1"]
     else:
-        links = lk._replace(m=lk.m.at[0].add(dm))
-    return p._replace(links=links)
+        m[0] += dm
+    return p._replace(links=p.links._replace(m=m, I=inertia, lc=lc))
 
 
 def true_robot_kappa(kappa: float = KAPPA_TRUE) -> br.BrachiationParams:
+    """The robot with the MACCEPA spring constant kappa_s = kappa (N/m) (R14: 650 instead of 771)."""
     p = br.BrachiationParams()
     return p._replace(maccepa=p.maccepa._replace(kappa_s=kappa))
 
 
-def gripper_errors(problem):
-    """task_error for ilqg_ld: gripper-to-bar distance at each phase end (m)."""
-    def err(x, x_pre, params):
-        ends = [x_pre[j] for j in range(problem.num_phases - 1)] + [x[-1]]
-        return jnp.stack([jnp.linalg.norm(br.gripper_position(e, params["robot"][j]) - params["target"][j][:2])
-                          for j, e in enumerate(ends)])
-    return err
-
-
 def jitter_targets(spread: float):
+    """perturb for ilqg_ld: every bar distance moved by N(0, spread^2) m."""
     def perturb(params, rng):
         d = rng.normal(0.0, spread, params["target"].shape[0])
         return dict(params, target=params["target"].at[:, 0].add(jnp.asarray(d)))
     return perturb
 
 
+def phase_params(params: dict, j: int) -> dict:
+    """Phase j of the multi-phase task's params as a one-phase task; a swing (j > 0) has no
+    elbow-limit penalty (4.46), so its w_q2 is 0 on the one-phase structure."""
+    p = bt.phase_params(params, j)
+    return p if j == 0 else dict(p, w_q2=jnp.zeros_like(p["w_q2"]))
+
+
 def _settings(quick: bool, seed: int) -> dict:
     if quick:
-        return {"swing_steps": 100, "multi_steps": [200, 100, 100], "max_iter": 60, "max_episodes": 3,
-                "pretrain_targets": 2, "pretrain_sequences": 3, "pump_amplitudes": [1.0],
-                "pump_phases": [0.0], "max_fields": 64, "multi_max_iter": 30, "multi_episodes": 2, "seed": seed}
-    return {"swing_steps": 400, "multi_steps": [1000, 400, 400], "max_iter": 150, "max_episodes": 10,
-            "pretrain_targets": 7, "pretrain_sequences": 10, "pump_amplitudes": [0.5, 1.0],
-            "pump_phases": [0.0, np.pi], "max_fields": 64, "multi_max_iter": 100, "multi_episodes": 6, "seed": seed}
+        # One step count for every phase: every one-phase run shares one compiled solver, and
+        # the training batches have two sizes (a phase, the whole multi-phase task).
+        s = {"swing_steps": 120, "multi_steps": [120, 120, 120], "max_iter": 40, "max_episodes": 3,
+             "pretrain_targets": 2, "pretrain_sequences": 2, "pump_amplitudes": [1.0], "pump_phases": [0.0],
+             "max_fields": 16, "field_buckets": False, "multi_max_iter": 20, "multi_episodes": 2,
+             "unified_chunk": 120, "seed": seed}
+    else:
+        s = {"swing_steps": 400, "multi_steps": [1000, 400, 400], "max_iter": 150, "max_episodes": 10,
+             "pretrain_targets": 7, "pretrain_sequences": 10, "pump_amplitudes": [0.5, 1.0],
+             "pump_phases": [0.0, np.pi], "max_fields": 64, "field_buckets": True, "multi_max_iter": 100,
+             "multi_episodes": 6, "unified_chunk": 2000, "seed": seed}
+    opts = ld.ILQGLDOptions()
+    return {**s, "eps_T": opts.eps_T, "settle_rtol": opts.settle_rtol, "noise_scale": opts.noise_scale,
+            "stride": opts.stride, "target_jitter_m": TARGET_JITTER_M, "swing_T": SWING_T,
+            "multi_durations": MULTI_DURATIONS, "durations": "fixed during learning", "table_6_1": TABLE_6_1,
+            "kappa_true": KAPPA_TRUE, "learner": learner_config(s["max_fields"], seed, s["field_buckets"]).to_json(),
+            "integrator": "euler"}
 
 
-def _summary(res: ld.LearningResult, name: str) -> dict:
-    final = res.episodes[-1] if res.episodes else res.before
-    return {"name": name, "miss_before_m": res.before["error_max"], "miss_after_m": final["error_max"],
-            "episodes": len(res.episodes), "episodes_to_target": res.episodes_to_target,
-            "nmse_final": final["nmse_mean"], "nmse_final_per_output": final["nmse"],
-            "fields": final["fields"], "true_cost_before": res.before["true_cost"],
-            "true_cost_after": final["true_cost"], "oracle_cost": float(res.oracle.cost),
-            "converged": res.converged, "pretrain": res.pretrain, "before": res.before,
-            "history": res.episodes}
+class _Setup(NamedTuple):
+    """What every learning run of one experiment run shares."""
+
+    config: lr.LocalRegressionConfig
+    ilqr: ILQROptions
+    learning: ld.ILQGLDOptions
+    multi_learning: ld.ILQGLDOptions
+    seed: int
+
+    @classmethod
+    def of(cls, s: dict) -> _Setup:
+        # Sequential line search (the parallel one evaluates the learner 8x per step) and a
+        # looser tolerance: every plan is a composite-model solve.
+        opts = ILQROptions(max_iter=s["max_iter"], parallel_line_search=False, tol=1e-5)
+        multi_opts = ILQROptions(max_iter=s["multi_max_iter"], parallel_line_search=False, tol=1e-5)
+        learning = ld.ILQGLDOptions(max_episodes=s["max_episodes"], pretrain_targets=s["pretrain_targets"],
+                                    pretrain_sequences=s["pretrain_sequences"], ilqr=opts, seed=s["seed"])
+        # R13's joint re-optimisation: episodes without pre-training, the same stop rule.
+        multi = ld.ILQGLDOptions(max_episodes=s["multi_episodes"], pretrain_targets=0, ilqr=multi_opts,
+                                 eps_T=learning.eps_T, settle_rtol=learning.settle_rtol, seed=s["seed"])
+        return cls(learner_config(s["max_fields"], s["seed"], s["field_buckets"]), opts, learning, multi, s["seed"])
+
+    def composite(self, problem):
+        return ld.composite_problem(problem, BRACHIATION, self.config)
+
+    def analytic(self, params: dict, problem) -> dict:
+        """params for a composite-problem solve that is the analytic model (empty learners)."""
+        return ld.with_learners(params, ld.empty_learners(problem, self.config))
 
 
-def _analytic(params, problem, config):
-    """params for a composite-problem solve that is the analytic model (empty learners)."""
-    return ld.with_learners(params, ld.empty_learners(problem, config))
+def _learning_task(problem, x0, params, true_params, durations, u_init) -> ld.LearningTask:
+    """A one-phase task; its task error is the gripper miss (m), its pre-training variants
+    move the bar by N(0, TARGET_JITTER_M^2)."""
+    return ld.LearningTask(problem, BRACHIATION, x0, params, true_params, durations, u_init, bt.miss_distance,
+                           jitter_targets(TARGET_JITTER_M))
 
 
-def _swing_task(N, x0, params, true_robot, u_nominal, T, perturb):
-    problem = swing_problem(N)
-    true_params = dict(params, robot=bt.robots_for_phases(1, true_robot))
-    return ld.LearningTask(problem, x0, params, true_params, jnp.array([T]), u_nominal,
-                           gripper_errors(problem), perturb)
+class Learned(NamedTuple):
+    """One learning run: its task and what Algorithm 3 made of it."""
+
+    task: ld.LearningTask
+    result: ld.LearningResult
 
 
-def sequential_learned(phase_problems, phase_runs, x0, params, true_params, durations, config, opts,
-                       seed: int = 0) -> dict:
+def _learn(key: str, task: ld.LearningTask, setup: _Setup, write, timings: dict) -> Learned:
+    t0 = time.perf_counter()
+    res = ld.learn(task, setup.config, setup.learning)
+    timings[key] = time.perf_counter() - t0
+    write(f"  {key}: miss {res.before['error_max']:.4f} -> {res.final['error_max']:.4f} m ({timings[key]:.0f} s)")
+    return Learned(task, res)
+
+
+def single_swing_runs(s: dict, setup: _Setup, compiled, write, timings: dict) -> dict:
+    """R14, R15: the single swing learned with a wrong spring constant and wrong masses
+    (once ``compiled``, the Futures of its programs, are done)."""
+    N = s["swing_steps"]
+    swing = bt.swing_task(N)
+    x0, params = swing.x0, swing.params
+    problem = task_problem((N,))
+    T = jnp.array([SWING_T])
+    _wait(compiled)
+    nominal, _ = bt.best_of(setup.composite(problem), x0, bt.swing_starts(N, 0, setup.seed),
+                            setup.analytic(params, problem), T, setup.ilqr)
+    runs = {}
+    for key, robot in (("kappa", true_robot_kappa()), ("minus_0.2kg", true_robot_mass(-0.2)),
+                       ("plus_0.3kg", true_robot_mass(0.3))):
+        true_params = dict(params, robot=bt.robots_for_phases(1, robot))
+        runs[key] = _learn(key, _learning_task(problem, x0, params, true_params, T, nominal.u), setup,
+                           write, timings)
+    return runs
+
+
+class MultiTask(NamedTuple):
+    """The multi-phase task (4.46) with its true plant (Table 6.1's link 1)."""
+
+    steps: tuple
+    x0: object
+    params: dict
+    true_params: dict
+    durations: object
+
+    @classmethod
+    def of(cls, steps) -> MultiTask:
+        task = bt.multiphase_swing_task(tuple(steps))
+        true_params = dict(task.params, robot=bt.robots_for_phases(3, true_robot_mass()))
+        return cls(tuple(steps), task.x0, task.params, true_params, jnp.asarray(MULTI_DURATIONS))
+
+    @property
+    def problem(self):
+        return task_problem(self.steps)
+
+    def learning_task(self, u_init) -> ld.LearningTask:
+        """The task of R13's joint re-optimisation (no pre-training variants)."""
+        return ld.LearningTask(self.problem, BRACHIATION, self.x0, self.params, self.true_params, self.durations,
+                               u_init, bt.miss_distance, None)
+
+
+def _phase_start(s: dict, multi: MultiTask, j: int, seed: int):
+    """Phase j's start state and initial command sequences (module docstring, R12)."""
+    steps, pj = multi.steps, phase_params(multi.params, j)
+    if j == 0:
+        # The swing-up starts hanging still (x = 0), as in the multi-phase task.
+        omega = bt.natural_frequency(multi.params["robot"][0])
+        return jnp.asarray(multi.x0), bt.pumping_starts(steps[0], MULTI_DURATIONS[0], omega,
+                                                         s["pump_amplitudes"], s["pump_phases"])
+    # Swing j starts from the start posture on the previous two bars, at rest: phase j's
+    # robot (links swapped after every handhold change, so phase 1 uses the swapped-link robot).
+    return br.start_state(bt.MULTI_BARS[j - 1], pj["robot"][0]), bt.swing_starts(steps[j], 0, seed)
+
+
+def phase_runs(s: dict, multi: MultiTask, setup: _Setup, compiled, write, timings: dict):
+    """R12: each phase of the multi-phase task learned on its own (once ``compiled`` are
+    done). Returns (runs, per-phase {"analytic_model_miss_m", "start_state"})."""
+    runs, info = {}, []
+    _wait(compiled)
+    for j in range(3):
+        problem, pj = task_problem((multi.steps[j],)), phase_params(multi.params, j)
+        Tj = jnp.array([MULTI_DURATIONS[j]])
+        x_start, starts = _phase_start(s, multi, j, setup.seed)
+        sol, _ = bt.best_of(setup.composite(problem), x_start, starts, setup.analytic(pj, problem), Tj, setup.ilqr)
+        info.append({"analytic_model_miss_m": float(bt.miss_distance(problem, sol, pj)[-1]),
+                     "start_state": np.asarray(x_start)})
+        task = _learning_task(problem, x_start, pj, phase_params(multi.true_params, j), Tj, sol.u)
+        runs[f"mass_{j}"] = _learn(f"mass_{j}", task, setup, write, timings)
+    return runs, info
+
+
+def _sequential_phase(j, problem, run, x_start, multi, setup):
+    """Phase j of the sequence: its plan from ``x_start`` with its learned model (the
+    individually learned plan for the swing-up, which starts where it was learned)."""
+    pj = phase_params(multi.params, j)
+    Tj = jnp.array([MULTI_DURATIONS[j]])
+    if j == 0:
+        return run.solution, [{"start": "individually learned plan (same start)"}]
+    starts = [("individually learned plan", run.solution.u)] + bt.swing_starts(problem.num_steps, 0, setup.seed)
+    return bt.best_of(setup.composite(problem), x_start, starts, ld.with_learners(pj, run.learner), Tj, setup.ilqr)
+
+
+def sequential_learned(multi: MultiTask, phase_results, setup: _Setup) -> dict:
     """R13's reference: the individually learned phase solutions executed in sequence on the
     true plant, each phase planned (with its own learned model, no further learning) from the
     state where the previous phase really ended, after the handhold change (R8's sequential
     scheme with the learned models).
 
-    Phase 0 starts at ``x0``, where its individual learning run started, so its learned plan
-    is used as it is; phase j >= 1 is re-planned from the true end state of phase j - 1 through
-    the transition map (best of the individually learned plan's commands, zeros and a u1 ramp
-    as warm starts). Returns the per-phase plans (true-plant-consistent: each x_bar starts at
+    Phase 0 starts at the task's start, where its individual learning run started, so its
+    learned plan is used as it is; phase j >= 1 is re-planned from the true end state of
+    phase j - 1 through the transition map. Returns the per-phase plans (each x_bar starts at
     the true state) and a table: per phase the start state, the phase cost on the true plant
     (the phase's own cost, as in the individual runs), the gripper miss and the solver
-    record; the multi-phase cost follows from executing the concatenated plans on the
-    multi-phase problem (same trajectories, since every x_bar starts where the true state is).
+    record; the multi-phase cost follows from executing the joined plans on the multi-phase
+    problem (same trajectories, since every x_bar starts where the true state is).
     """
-    sols, table, x_start = [], [], jnp.asarray(x0)
-    for j, (prob, r) in enumerate(zip(phase_problems, phase_runs)):
-        pj, tj = phase_params(params, j), phase_params(true_params, j)
-        Tj = jnp.array([durations[j]])
-        learned = ld.with_learners(pj, (r.learner,))
-        if j == 0:
-            sol, starts_table = r.solution, [{"start": "individually learned plan (same start)"}]
-        else:
-            starts = [("individually learned plan", r.solution.u)] + swing_starts(prob.num_steps, 0, seed)
-            sol, starts_table = best_of(ld.composite_problem(prob, config), x_start, starts, learned, Tj, opts)
-        x, x_pre, _, cost = ld.execute_on_plant(prob, sol, x_start, tj, Tj)
-        miss = float(np.asarray(gripper_errors(prob)(x, x_pre, pj))[-1])
+    sols, table, x_start = [], [], jnp.asarray(multi.x0)
+    for j, run in enumerate(phase_results):
+        problem = task_problem((multi.steps[j],))
+        sol, starts_table = _sequential_phase(j, problem, run, x_start, multi, setup)
+        x, x_pre, _, cost = ld.execute_on_plant(problem, sol, x_start, phase_params(multi.true_params, j),
+                                                jnp.array([MULTI_DURATIONS[j]]))
+        miss = float(bt.miss_distance(x, x_pre, phase_params(multi.params, j))[-1])
         table.append({"phase": j, "start_state": np.asarray(x_start), "true_cost": float(cost),
                       "plan_cost": float(sol.cost), "miss_m": miss, "iterations": int(sol.iterations),
                       "status": int(sol.status), "starts": starts_table})
@@ -207,211 +366,260 @@ def sequential_learned(phase_problems, phase_runs, x0, params, true_params, dura
     return {"solutions": sols, "phases": table}
 
 
-def chain_solutions(solutions):
-    """One multi-phase Solution-like plan (u, x_bar, gains) from consecutive phase plans."""
-    return solutions[0]._replace(
-        u=jnp.concatenate([s.u for s in solutions]),
-        x=jnp.concatenate([s.x[:-1] for s in solutions] + [solutions[-1].x[-1:]]),
-        gains=jnp.concatenate([s.gains for s in solutions]))
+def unified_learner(phase_results, setup: _Setup, chunk: int) -> lr.LocalRegressionState:
+    """One learner trained on every phase's data, in chunks of ``chunk`` samples."""
+    z_all = np.concatenate([r.data["z"] for r in phase_results])
+    y_all = np.concatenate([r.data["y"] for r in phase_results])
+    unified = lr.init_state(setup.config)
+    for i in range(0, len(z_all), chunk):
+        unified = lr.update(unified, z_all[i:i + chunk], y_all[i:i + chunk], setup.config)
+    return unified
 
 
-def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
-    from ..plotting import learning as plots
+class Executed(NamedTuple):
+    """A feedback law executed on the true plant: what it applied and what it cost."""
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    s = _settings(quick, seed)
-    t_start = time.perf_counter()
-    # Sequential line search (the parallel one evaluates the learner 8x per step) and a
-    # looser tolerance: every plan is a composite-model solve.
-    opts = ILQROptions(max_iter=s["max_iter"], parallel_line_search=False, tol=1e-5)
-    config = ld.default_config(s["max_fields"], seed)
-    ld_opts = ld.ILQGLDOptions(max_episodes=s["max_episodes"], pretrain_targets=s["pretrain_targets"],
-                               pretrain_sequences=s["pretrain_sequences"], ilqr=opts, seed=seed)
-    perturb = jitter_targets(0.02)
-    bar = lambda it, desc, total=None: progress(it, desc, total)  # noqa: E731
-    runs, timings = {}, {}
+    x: object
+    x_pre: object
+    u: object
+    cost: float
 
-    # --- R14 / R15: the single swing --------------------------------------------------
-    N = s["swing_steps"]
-    _, x0, params = bt.single_swing(N)
-    problem = swing_problem(N)
-    T = jnp.array([SWING_T])
-    nominal, _ = best_of(ld.composite_problem(problem, config), x0, swing_starts(N, 0, seed),
-                         _analytic(params, problem, config), T, opts, "nominal swing")
-    for key, robot in (("kappa", true_robot_kappa()), ("minus_0.2kg", true_robot_mass(-0.2)),
-                       ("plus_0.3kg", true_robot_mass(0.3))):
-        t0 = time.perf_counter()
-        task = _swing_task(N, x0, params, robot, nominal.u, SWING_T, perturb)
-        runs[key] = ld.learn(task, config, ld_opts, progress=bar)
-        timings[key] = time.perf_counter() - t0
-        print(f"  {key}: miss {runs[key].before['error_max']:.4f} -> "
-              f"{(runs[key].episodes[-1] if runs[key].episodes else runs[key].before)['error_max']:.4f} m "
-              f"({timings[key]:.0f} s)", flush=True)
 
-    # --- R12: each phase of the multi-phase task learned separately -------------------
-    steps = tuple(s["multi_steps"])
-    multi_problem, mx0, mparams = bt.multiphase_task(steps)
-    true_multi = dict(mparams, robot=bt.robots_for_phases(3, true_robot_mass()))
-    up_problem = bt.task_problem((steps[0],), swing_up_first=True, time_cost=True)
-    phase_problems = [up_problem, swing_problem(steps[1]), swing_problem(steps[2])]
-    analytic_miss = []
-    omega = natural_frequency(mparams["robot"][0])
-    phase_tasks, phase_starts = [], []
-    for j, prob in enumerate(phase_problems):
-        pj, tj = phase_params(mparams, j), phase_params(true_multi, j)
-        Tj = jnp.array([MULTI_DURATIONS[j]])
-        if j == 0:
-            # The swing-up starts hanging still (x = 0), as in the multi-phase task.
-            x_start = jnp.asarray(mx0)
-            starts = pumping_starts(steps[0], MULTI_DURATIONS[0], omega, s["pump_amplitudes"], s["pump_phases"])
-        else:
-            # Swing j starts from the well-defined start posture on the previous two bars,
-            # at rest: both grippers on bars MULTI_BARS[j - 1] apart, phase j's robot (links
-            # swapped after every handhold change, so phase 1 uses the swapped-link robot).
-            x_start = br.start_state(bt.MULTI_BARS[j - 1], pj["robot"][0])
-            starts = swing_starts(steps[j], 0, seed)
-        sol, _ = best_of(ld.composite_problem(prob, config), x_start, starts, _analytic(pj, prob, config), Tj,
-                         opts, f"nominal phase {j}")
-        phase_starts.append(np.asarray(x_start))
-        phase_tasks.append(ld.LearningTask(prob, x_start, pj, tj, Tj, sol.u, gripper_errors(prob), perturb))
-        analytic_miss.append(float(bt.miss_distance(prob, sol, pj)[-1]))
-    names = ["swing-up", "swing 1", "swing 2"]
-    for j, task in enumerate(phase_tasks):
-        t0 = time.perf_counter()
-        runs[f"mass_{j}"] = ld.learn(task, config, ld_opts, progress=bar)
-        timings[f"mass_{j}"] = time.perf_counter() - t0
-        r = runs[f"mass_{j}"]
-        print(f"  mass {names[j]}: miss {r.before['error_max']:.4f} -> "
-              f"{(r.episodes[-1] if r.episodes else r.before)['error_max']:.4f} m ({timings[f'mass_{j}']:.0f} s)",
-              flush=True)
+def _execute_multi(multi: MultiTask, plan) -> Executed:
+    x, x_pre, u, cost = ld.execute_on_plant(multi.problem, plan, multi.x0, multi.true_params, multi.durations)
+    return Executed(x, x_pre, u, float(cost))
 
-    # --- R13: joint re-optimisation with the learned models ---------------------------
+
+def joint_runs(s: dict, multi: MultiTask, phase_results, setup: _Setup, progress, compiled) -> dict:
+    """R13's joint re-optimisation: iLQG-LD episodes on the whole multi-phase task (no
+    pre-training), warm started from the joined individual plans, the learners continuing
+    from the per-phase ones (or the unified one) and training on the multi-phase task's own
+    data: the joint plan visits states the single-phase runs never saw (e.g. the swings
+    start moving, after the swing-up's end), so the models must follow it there. The
+    solves wait for ``compiled``, the multi-phase programs."""
+    options = setup.multi_learning
+    task = multi.learning_task(jnp.concatenate([r.solution.u for r in phase_results]))
+    unified = unified_learner(phase_results, setup, s["unified_chunk"])
+    with progress.stage("compiling the multi-phase programs"):
+        _wait(compiled)
+    with progress.stage("true plant's multi-phase optimum"):
+        oracle = ld.oracle_solution(task, options.ilqr, setup.config)
+    per_phase = tuple(r.learner[0] for r in phase_results)
+    with progress.stage("joint re-optimisation, learned models"):
+        joint = ld.learn(task, setup.config, options, learners=per_phase, oracle=oracle, progress=progress)
+    with progress.stage("joint re-optimisation, unified model"):
+        uni = ld.learn(task, setup.config, options, learners=(unified,) * 3, shared=True, oracle=oracle,
+                       progress=progress)
+    return {"oracle": oracle, "learned": joint, "unified": uni, "unified_fields": unified.n_fields}
+
+
+def multiphase_runs(s: dict, multi: MultiTask, phase_results, setup: _Setup, progress, timings: dict,
+                    compiled) -> dict:
+    """R13: the two references (sequence, chained plans), which need the one-phase programs
+    only, then the joint re-optimisations (once ``compiled``, the multi-phase programs)."""
     t0 = time.perf_counter()
-    mdur = jnp.asarray(MULTI_DURATIONS)
-    per_phase = tuple(runs[f"mass_{j}"].learner for j in range(3))
-    u_ind = jnp.concatenate([runs[f"mass_{j}"].solution.u for j in range(3)])
-    individual = [(runs[f"mass_{j}"].episodes[-1] if runs[f"mass_{j}"].episodes
-                   else runs[f"mass_{j}"].before)["true_cost"] for j in range(3)]
     # The individual plans chained on the true plant as they are (phase j's gains and x_bar
     # from its own from-rest plan, not re-planned): a diagnostic only.
-    chain_sol = chain_solutions([runs[f"mass_{j}"].solution for j in range(3)])
-    xc, xpc, _, chained_cost = ld.execute_on_plant(multi_problem, chain_sol, mx0, true_multi, mdur)
-    # R13's reference ("sum of the individual phase solutions"): the individually learned
-    # phases executed in sequence on the true plant, each re-planned with its learned model
-    # from where the previous phase really ended; cost (4.46) of the whole executed sequence.
-    seq = sequential_learned(phase_problems, [runs[f"mass_{j}"] for j in range(3)], mx0, mparams, true_multi,
-                             MULTI_DURATIONS, config, opts, seed)
-    xs_, xps_, _, seq_cost = ld.execute_on_plant(multi_problem, chain_solutions(seq["solutions"]), mx0,
-                                                 true_multi, mdur)
-    multi_opts = ILQROptions(max_iter=s["multi_max_iter"], parallel_line_search=False, tol=1e-5)
-    # Joint re-optimisation: iLQG-LD episodes on the whole multi-phase task (no pre-training),
-    # warm started from the concatenated individual plans, the learners continuing from the
-    # per-phase ones (or the unified one) and training on the multi-phase task's own data:
-    # the joint plan visits states the single-phase runs never saw (e.g. the swings start
-    # moving, after the swing-up's end), so the models must follow it there.
-    multi_task = ld.LearningTask(multi_problem, mx0, mparams, true_multi, mdur, u_ind,
-                                 gripper_errors(multi_problem), None)
-    multi_ld = ld.ILQGLDOptions(max_episodes=s["multi_episodes"], pretrain_targets=0, ilqr=multi_opts,
-                                eps_T=ld_opts.eps_T, settle_rtol=ld_opts.settle_rtol, seed=seed)
-    oracle_multi = ld.oracle_solution(multi_task, multi_opts, config)
-    joint_res = ld.learn(multi_task, config, multi_ld, learners=per_phase, oracle=oracle_multi, progress=bar)
-    data = [runs[f"mass_{j}"].data for j in range(3)]
-    z_all = np.concatenate([d["z"] for d in data])
-    y_all = np.concatenate([d["y"] for d in data])
-    unified = lr.init_state(config)
-    for i in range(0, len(z_all), 2000):
-        unified = lr.update(unified, z_all[i:i + 2000], y_all[i:i + 2000], config)
-    uni_res = ld.learn(multi_task, config, multi_ld, learners=(unified,) * 3, shared=True, oracle=oracle_multi,
-                       progress=bar)
-    joint, uni = joint_res.solution, uni_res.solution
-    xj, xu = (jnp.asarray(r.executed[-1][0]) for r in (joint_res, uni_res))
-    last = lambda r: r.episodes[-1] if r.episodes else r.before  # noqa: E731
-    joint_cost, uni_cost = last(joint_res)["true_cost"], last(uni_res)["true_cost"]
-    err = gripper_errors(multi_problem)
+    chained = _execute_multi(multi, join_solutions([r.solution for r in phase_results]))
+    with progress.stage("individually learned phases in sequence"):
+        seq = sequential_learned(multi, phase_results, setup)
+    sequence = _execute_multi(multi, join_solutions(seq["solutions"]))
+    joint = joint_runs(s, multi, phase_results, setup, progress, compiled)
     timings["multiphase"] = time.perf_counter() - t0
-    print(f"  R13: learned {float(joint_cost):.3f}, unified {float(uni_cost):.3f}, individual phases in "
-          f"sequence {float(seq_cost):.3f} (sum of from-rest phase costs {float(sum(individual)):.3f}) "
-          f"({timings['multiphase']:.0f} s)", flush=True)
-    multiphase = {"learned_cost": float(joint_cost), "sum_individual_cost": float(seq_cost),
-                  "unified_cost": float(uni_cost),
-                  "sum_individual_definition": "individually learned phase plans executed in sequence on the true "
-                                               "plant, phase j >= 1 re-planned with its learned model from the true "
-                                               "end state of phase j - 1 (after the handhold change); cost (4.46) "
-                                               "of the executed multi-phase trajectory",
-                  "sequential_phase_true_costs": [p["true_cost"] for p in seq["phases"]],
-                  "sequential_sum_of_phase_costs": float(sum(p["true_cost"] for p in seq["phases"])),
-                  "sequential_miss_m": np.asarray(err(xs_, xps_, mparams)),
-                  "sequential_phases": seq["phases"],
-                  "sum_individual_from_rest_cost": float(sum(individual)),
-                  "individual_costs_from_rest": individual, "individual_costs": individual,
-                  "sequential_chained_cost": float(chained_cost),
-                  "learned_miss_m": last(joint_res)["error"], "unified_miss_m": last(uni_res)["error"],
-                  "chained_miss_m": np.asarray(err(xc, xpc, mparams)),
-                  "learned_before_joint_episodes": {k: joint_res.before[k] for k in ("true_cost", "error")},
-                  "unified_before_joint_episodes": {k: uni_res.before[k] for k in ("true_cost", "error")},
-                  "learned_episodes": len(joint_res.episodes), "unified_episodes": len(uni_res.episodes),
-                  "learned_nmse_final": last(joint_res)["nmse_mean"], "unified_nmse_final": last(uni_res)["nmse_mean"],
-                  "oracle_cost": float(oracle_multi.cost),
-                  "learned_plan_cost": float(joint.cost), "unified_plan_cost": float(uni.cost),
-                  "unified_fields": unified.n_fields, "learned_iterations": int(joint.iterations),
-                  "unified_iterations": int(uni.iterations), "learned_status": int(joint.status),
-                  "unified_status": int(uni.status)}
+    individual = [r.final["true_cost"] for r in phase_results]
+    progress.write(f"  R13: learned {joint['learned'].final['true_cost']:.3f}, unified "
+                   f"{joint['unified'].final['true_cost']:.3f}, individual phases in sequence {sequence.cost:.3f} "
+                   f"(sum of from-rest phase costs {sum(individual):.3f}) ({timings['multiphase']:.0f} s)")
+    return {**joint, "chained": chained, "sequence": sequence, "sequential": seq, "individual": individual}
 
-    kappa = _summary(runs["kappa"], "first swing, kappa_s 650")
-    bounds = {k: _summary(runs[k], f"first swing, m1 {k}") for k in ("minus_0.2kg", "plus_0.3kg")}
-    for k in bounds:
-        et = runs[k].episodes_to_target
-        bounds[k]["episodes_to_target"] = 0 if runs[k].before["error_max"] < ld_opts.eps_T else et
-    result = {
-        "mass": {"phases": [dict(_summary(runs[f"mass_{j}"], names[j]), analytic_model_miss_m=analytic_miss[j],
-                                 start_state=phase_starts[j]) for j in range(3)],
-                 "multiphase": multiphase},
-        "kappa": kappa,
-        "bounds": bounds,
-        "settings": {**s, "eps_T": ld_opts.eps_T, "settle_rtol": ld_opts.settle_rtol,
-                     "noise_scale": ld_opts.noise_scale, "stride": ld_opts.stride,
-                     "target_jitter_m": 0.02, "swing_T": SWING_T, "multi_durations": MULTI_DURATIONS,
-                     "durations": "fixed during learning", "table_6_1": TABLE_6_1, "kappa_true": KAPPA_TRUE,
-                     "learner": config.to_json(), "integrator": "euler", "timings_s": timings,
-                     "wall_time_s": time.perf_counter() - t_start},
-        "thesis": THESIS,
-    }
-    write_json(out_dir, NAME, result)
 
+def _compile_ahead(s: dict, multi: MultiTask, setup: _Setup, pool) -> dict:
+    """Every program of the learning runs, compiled in ``pool``'s threads, in parallel with
+    each other and with the runs: steps -> Futures, per one-phase step count and for the
+    multi-phase task (both learner layouts: per-phase and unified)."""
+    ahead = {}
+    for n in dict.fromkeys([s["swing_steps"], *multi.steps]):
+        problem = task_problem((n,))
+        shapes = _learning_task(problem, multi.x0, phase_params(multi.params, 0),
+                                phase_params(multi.true_params, 0), jnp.array([SWING_T]),
+                                np.zeros((n, problem.control_dim)))
+        ahead[(n,)] = ld.compile_ahead(shapes, setup.config, setup.learning, executor=pool)
+    ahead[multi.steps] = ld.compile_ahead(multi.learning_task(np.zeros((multi.problem.num_steps, 2))), setup.config,
+                                          setup.multi_learning, shared=None, executor=pool)
+    return ahead
+
+
+def _wait(futures) -> None:
+    """Wait for compiles started by _compile_ahead (and raise their errors)."""
+    for f in futures:
+        f.result()
+
+
+def _compute(s: dict, progress) -> framework.ExperimentResult:
+    from ..plotting import learning as plots
+
+    setup, timings = _Setup.of(s), {}
+    multi = MultiTask.of(s["multi_steps"])
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="compile") as pool:
+        ahead = _compile_ahead(s, multi, setup, pool)
+        with progress.stage("R14, R15: the single swing"):
+            runs = single_swing_runs(s, setup, ahead[(s["swing_steps"],)], progress.write, timings)
+        with progress.stage("R12: each phase on its own"):
+            phases, phase_info = phase_runs(s, multi, setup, [f for n in multi.steps for f in ahead[(n,)]],
+                                            progress.write, timings)
+        runs.update(phases)
+        r13 = multiphase_runs(s, multi, [runs[f"mass_{j}"].result for j in range(3)], setup, progress, timings,
+                              ahead[multi.steps])
+    summary = _summary(runs, phase_info, r13, multi, setup)
+    summary["timings_s"] = timings
+    figures = {f"{NAME}_{key}.png": functools.partial(plots.plot_learning, result=runs[key].result, title=title,
+                                                      eps_T=setup.learning.eps_T)
+               for key, title in (("kappa", "R14: spring constant kappa_s 771 -> 650 N/m"),
+                                  ("minus_0.2kg", "R15: link-1 mass m1 - 0.2 kg"),
+                                  ("plus_0.3kg", "R15: link-1 mass m1 + 0.3 kg"),
+                                  ("mass_0", "R12: swing-up, link 1 of Table 6.1"),
+                                  ("mass_1", "R12: swing 1, link 1 of Table 6.1"),
+                                  ("mass_2", "R12: swing 2, link 1 of Table 6.1"))}
+    return framework.ExperimentResult(summary=summary, comparison=_comparison(summary),
+                                      solutions=_solutions(runs, r13, multi), arrays=_arrays(runs, r13),
+                                      figures=figures)
+
+
+# --------------------------------------------------------------------------------------
+# The JSON summary, the comparison rows, the saved solutions and arrays
+# --------------------------------------------------------------------------------------
+
+
+def _run_summary(res: ld.LearningResult, name: str) -> dict:
+    final = res.final
+    return {"name": name, "miss_before_m": res.before["error_max"], "miss_after_m": final["error_max"],
+            "episodes": len(res.episodes), "episodes_to_target": res.episodes_to_target,
+            "nmse_final": final["nmse_mean"], "nmse_final_per_output": final["nmse"],
+            "fields": final["fields"], "true_cost_before": res.before["true_cost"],
+            "true_cost_after": final["true_cost"], "oracle_cost": float(res.oracle.cost),
+            "converged": res.converged, "pretrain": res.pretrain, "before": res.before,
+            "history": list(res.episodes)}
+
+
+def _multiphase_summary(r13: dict, multi: MultiTask) -> dict:
+    joint, uni, seq = r13["learned"], r13["unified"], r13["sequential"]
+    err = bt.miss_distance
+    plans = {"learned": joint.solution, "unified": uni.solution}
+    return {"learned_cost": joint.final["true_cost"], "sum_individual_cost": r13["sequence"].cost,
+            "unified_cost": uni.final["true_cost"],
+            "sum_individual_definition": "individually learned phase plans executed in sequence on the true "
+                                         "plant, phase j >= 1 re-planned with its learned model from the true "
+                                         "end state of phase j - 1 (after the handhold change); cost (4.46) "
+                                         "of the executed multi-phase trajectory",
+            "sequential_phase_true_costs": [p["true_cost"] for p in seq["phases"]],
+            "sequential_sum_of_phase_costs": float(sum(p["true_cost"] for p in seq["phases"])),
+            "sequential_miss_m": np.asarray(err(r13["sequence"].x, r13["sequence"].x_pre, multi.params)),
+            "sequential_phases": seq["phases"],
+            "sum_individual_from_rest_cost": float(sum(r13["individual"])),
+            "individual_costs_from_rest": r13["individual"], "individual_costs": r13["individual"],
+            "sequential_chained_cost": r13["chained"].cost,
+            "learned_miss_m": joint.final["error"], "unified_miss_m": uni.final["error"],
+            "chained_miss_m": np.asarray(err(r13["chained"].x, r13["chained"].x_pre, multi.params)),
+            "learned_before_joint_episodes": {k: joint.before[k] for k in ("true_cost", "error")},
+            "unified_before_joint_episodes": {k: uni.before[k] for k in ("true_cost", "error")},
+            "learned_episodes": len(joint.episodes), "unified_episodes": len(uni.episodes),
+            "learned_nmse_final": joint.final["nmse_mean"], "unified_nmse_final": uni.final["nmse_mean"],
+            "oracle_cost": float(r13["oracle"].cost), "unified_fields": r13["unified_fields"],
+            **{f"{k}_plan_cost": float(p.cost) for k, p in plans.items()},
+            **{f"{k}_iterations": int(p.iterations) for k, p in plans.items()},
+            **{f"{k}_status": int(p.status) for k, p in plans.items()}}
+
+
+def _summary(runs: dict, phase_info: list, r13: dict, multi: MultiTask, setup: _Setup) -> dict:
+    res = {k: r.result for k, r in runs.items()}
+    bounds = {k: _run_summary(res[k], f"first swing, m1 {k}") for k in ("minus_0.2kg", "plus_0.3kg")}
+    for k, b in bounds.items():
+        # Already on target before learning: 0 episodes needed.
+        b["episodes_to_target"] = 0 if res[k].before["error_max"] < setup.learning.eps_T else res[k].episodes_to_target
+    phases = [dict(_run_summary(res[f"mass_{j}"], PHASE_NAMES[j]), **phase_info[j]) for j in range(3)]
+    return {"mass": {"phases": phases, "multiphase": _multiphase_summary(r13, multi)},
+            "kappa": _run_summary(res["kappa"], "first swing, kappa_s 650"), "bounds": bounds,
+            "saved_solutions": "each is a feedback law as executed on the true plant (the commands it applied, "
+                               "the true plant's params): it replays open loop on the analytic problem with "
+                               "those params to its true-plant cost, (4.42) for a swing, (4.46) for the "
+                               "multi-phase task"}
+
+
+def _comparison(summary: dict) -> tuple[framework.Quantity, ...]:
+    Q, kappa, bounds = framework.Quantity, summary["kappa"], summary["bounds"]
+    multi, th = summary["mass"]["multiphase"], THESIS
+    rows = [Q("R14 miss before", kappa["miss_before_m"], th["kappa"]["miss_before_m"], "m"),
+            Q("R14 miss after", kappa["miss_after_m"], th["kappa"]["miss_after_m"], "m"),
+            Q("R14 nMSE final", kappa["nmse_final"], th["kappa"]["nmse_final"]),
+            Q("R14 episodes", kappa["episodes"], None)]
+    for p in summary["mass"]["phases"]:
+        rows += [Q(f"R12 {p['name']} miss before", p["miss_before_m"], None, "m"),
+                 Q(f"R12 {p['name']} miss after", p["miss_after_m"], th["mass"]["phases_miss_after_m"][p["name"]],
+                   "m"),
+                 Q(f"R12 {p['name']} nMSE final", p["nmse_final"], th["mass"]["nmse_final"])]
+    rows += [Q("R13 learned multi-phase J (true plant)", multi["learned_cost"],
+               th["mass"]["multiphase"]["learned_cost"]),
+             Q("R13 individual phases in sequence J", multi["sum_individual_cost"],
+               th["mass"]["multiphase"]["sum_individual_cost"]),
+             Q("R13 unified model J", multi["unified_cost"], th["mass"]["multiphase"]["unified_cost"]),
+             Q("R13 sum of from-rest phase J", multi["sum_individual_from_rest_cost"], None)]
+    for k, b in bounds.items():
+        rows += [Q(f"R15 {k} episodes to target", b["episodes_to_target"], th["bounds"]["episodes_to_target"]),
+                 Q(f"R15 {k} miss before", b["miss_before_m"], None, "m"),
+                 Q(f"R15 {k} miss after", b["miss_after_m"], None, "m")]
+    return tuple(rows)
+
+
+def _saved(steps, x0, executed, params, durations, cost) -> framework.SavedSolution:
+    x, u = executed
+    return framework.SavedSolution(TASK, {"steps": [int(n) for n in steps]}, np.asarray(x0), np.asarray(u), params,
+                                   np.atleast_1d(np.asarray(durations, np.float64)), float(cost), np.asarray(x))
+
+
+def _solutions(runs: dict, r13: dict, multi: MultiTask) -> dict:
+    """Every executed feedback law, as executed on the true plant (module docstring): per
+    learning run before and after learning, and R13's four multi-phase executions."""
+    out = {}
+    for key, (task, res) in runs.items():
+        steps = (task.problem.num_steps,)
+        out[f"{key}_before"] = _saved(steps, task.x0, res.executed[0], task.true_params, task.durations,
+                                      res.before["true_cost"])
+        out[f"{key}_after"] = _saved(steps, task.x0, res.executed[-1], task.true_params, task.durations,
+                                     res.final["true_cost"])
+    for key in ("learned", "unified"):
+        res = r13[key]
+        out[f"multiphase_{key}"] = _saved(multi.steps, multi.x0, res.executed[-1], multi.true_params,
+                                          multi.durations, res.final["true_cost"])
+    for key in ("sequence", "chained"):
+        ex = r13[key]
+        out[f"multiphase_{key}"] = _saved(multi.steps, multi.x0, (ex.x, ex.u), multi.true_params, multi.durations,
+                                          ex.cost)
+    return out
+
+
+def _arrays(runs: dict, r13: dict) -> dict:
+    """The plans, the true plant's optima and every executed trajectory, for plotting."""
     arrays = {}
-    for key, r in runs.items():
+    for key, (_, r) in runs.items():
         arrays[f"{key}_u"] = np.asarray(r.solution.u)
         arrays[f"{key}_x_plan"] = np.asarray(r.solution.x)
         arrays[f"{key}_oracle_x"] = np.asarray(r.oracle.x)
         for i, (x, _u) in enumerate(r.executed):
             arrays[f"{key}_executed{i}_x"] = x
-    for key, sol in (("multiphase_learned", joint), ("multiphase_unified", uni)):
-        arrays[f"{key}_u"] = np.asarray(sol.u)
-        arrays[f"{key}_x_plan"] = np.asarray(sol.x)
-    arrays.update(multiphase_learned_x_true=np.asarray(xj), multiphase_unified_x_true=np.asarray(xu),
-                  multiphase_durations=np.asarray(MULTI_DURATIONS), swing_T=SWING_T)
-    io.save_arrays(out_dir / f"{NAME}_solutions.npz", **arrays)
+    for key in ("learned", "unified"):
+        res = r13[key]
+        arrays[f"multiphase_{key}_u"] = np.asarray(res.solution.u)
+        arrays[f"multiphase_{key}_x_plan"] = np.asarray(res.solution.x)
+        arrays[f"multiphase_{key}_x_true"] = np.asarray(res.executed[-1][0])
+    arrays.update(multiphase_durations=np.asarray(MULTI_DURATIONS), swing_T=SWING_T)
+    return arrays
 
-    for key, title in (("kappa", "R14 kappa_s 771 -> 650"), ("minus_0.2kg", "R15 m1 - 0.2 kg"),
-                       ("plus_0.3kg", "R15 m1 + 0.3 kg"), ("mass_0", "R12 swing-up"),
-                       ("mass_1", "R12 swing 1"), ("mass_2", "R12 swing 2")):
-        plots.plot_learning(out_dir / f"{NAME}_{key}.png", runs[key], title, ld_opts.eps_T)
 
-    ph = result["mass"]["phases"]
-    rows = [("R14 miss before (m)", kappa["miss_before_m"], 0.054),
-            ("R14 miss after (m)", kappa["miss_after_m"], 0.008),
-            ("R14 nMSE final", kappa["nmse_final"], "1e-3..1e-4"),
-            ("R14 episodes", kappa["episodes"], None)]
-    rows += [(f"R12 {p['name']} miss before/after (m)", f"{p['miss_before_m']:.4f} / {p['miss_after_m']:.4f}",
-              THESIS["mass"]["phases_miss_after_m"][p["name"]]) for p in ph]
-    rows += [(f"R12 {p['name']} nMSE final", p["nmse_final"], 1e-4) for p in ph]
-    rows += [("R13 learned multi-phase J (true plant)", multiphase["learned_cost"], 35.13),
-             ("R13 individual phases in sequence J", multiphase["sum_individual_cost"], 44.45),
-             ("R13 unified model J", multiphase["unified_cost"], 37.25),
-             ("R13 sum of from-rest phase J (old ref.)", multiphase["sum_individual_from_rest_cost"], None)]
-    rows += [(f"R15 {k} episodes to target", bounds[k]["episodes_to_target"], "< 10") for k in bounds]
-    rows += [(f"R15 {k} miss before/after (m)",
-              f"{bounds[k]['miss_before_m']:.4f} / {bounds[k]['miss_after_m']:.4f}", "< 0.04") for k in bounds]
-    print(comparison_table(rows))
-    return result
+EXPERIMENT = framework.Experiment(
+    name=NAME, description="R12-R15: iLQG with learned dynamics", settings=_settings, compute=_compute,
+    thesis=THESIS, run_time="30-60 min (--quick: under 30 s)")
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    """Run R12-R15 and write learning.json, learning_solutions.npz and the figures to out_dir."""
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)

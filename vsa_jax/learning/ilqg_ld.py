@@ -1,30 +1,33 @@
-"""iLQG with learned dynamics (iLQG-LD): the composite model (6.1) and Algorithm 3 (thesis ch. 6).
+"""iLQG with learned dynamics (iLQG-LD): the composite model (6.1) and Algorithm 3 (thesis ch. 6),
+for any :class:`~vsa_jax.problem.HybridProblem`.
 
-Composite model (6.1): f_c(x, u) = f(x, u) + f_tilde(x, u), where f is the analytic
-(wrong) model of a phase and f_tilde adds the learned residual to the joint accelerations
-(state entries 2, 3), predicted by a ``vsa_jax.learning.local_regression`` learner from
-z = [q, q', qm, qm', u] = [x, u] (10 inputs). The learner state is a pytree carried in the
-problem parameters, ``params["learner"]`` = one state per phase (the same state in every
-slot for a model shared by all phases), so re-planning after training is a traced change
-and never recompiles; the learner config is static and closed over. iLQR linearises f_c
-by autodiff through the learner's prediction. Transition maps stay analytic.
+Composite model (6.1): f_c(x, u) = f(x, u) + f_tilde(x, u), where f is the analytic (wrong)
+model of a phase and f_tilde a learned correction of some rows of x' (for a mechanical
+robot its accelerations), predicted by a :mod:`vsa_jax.learning.local_regression` learner
+from an input z made of chosen entries of x and u. A :class:`Residual` describes that
+correction for one robot: the rows it corrects, the entries that form z and their
+normalisation, and which parameters describe the plant. The learner state is a pytree
+carried in the problem parameters, ``params["learner"]`` = one state per phase (the same
+state in every slot for a model shared by all phases), so re-planning after training is a
+traced change and never recompiles; the learner config is static and closed over. iLQR
+linearises f_c by autodiff through the learner's prediction. Transition maps stay analytic.
 
 Training data: the states and commands visited by the feedback law u_bar + L (x - x_bar)
 executed on the "true" plant (another parameter set of the same model); the residual target
-at a visited (x, u) is the acceleration error y = q''_true(x, u) - q''_model(x, u), computed
+at a visited (x, u) is y = f_true(x, u) - f_model(x, u) in the corrected rows, computed
 exactly from the two dynamics functions (the thesis uses measured accelerations).
 
 Algorithm 3 (``learn``):
 
-1. before learning: the plan of the analytic model executed on the true plant (its data are
-   the first training batch);
+1. before learning: the plan of the current model (the analytic one for empty learners)
+   executed on the true plant (its data are the first training batch);
 2. pre-training: ``pretrain_targets`` random task variants near the task (``perturb``, e.g.
-   bar distances jittered), each planned with the composite model and executed closed loop
-   on the true plant with ``pretrain_sequences`` noise-perturbed command sequences;
+   targets jittered), each planned with the composite model and executed closed loop on
+   the true plant with ``pretrain_sequences`` noise-perturbed command sequences;
 3. iLQG-LD episodes: plan with f_c (warm started from the previous plan) -> execute
    u_bar + L (x - x_bar) on the true plant -> train on the visited data -> re-plan, until the
-   task error (gripper miss) of the executed trajectory is below ``eps_T`` and the nMSE has
-   settled, or ``max_episodes``.
+   task error of the executed trajectory is below ``eps_T`` and the nMSE has settled, or
+   ``max_episodes``.
 
 Per episode the record holds the nMSE of the residual per output on the true optimal
 trajectory (the optimum of the true plant, a fixed test set; nMSE = mean((y - y_hat)^2) /
@@ -40,47 +43,123 @@ import dataclasses
 import functools
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from concurrent.futures import Executor, Future
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..ilqr import ILQROptions, Solution, closed_loop_rollout, solve
+from ..ilqr import ILQROptions, Solution, closed_loop_rollout, lower_solve, solve
 from ..multistart import smooth_noise
 from ..problem import HybridProblem
 from . import local_regression as lr
 
-#: The thesis' LWPR input normalisation for z = [q, q', qm, qm', u] (ch. 6).
-NORM_IN = (1.0, 1.0, 5.0, 5.0, 1.0, 1.0, 10.0, 10.0, 1.0, 1.0)
-#: State rows that receive the learned residual: the joint accelerations q''.
-RESIDUAL_ROWS = (2, 3)
+
+def _indices(values, name: str) -> tuple[int, ...]:
+    out = tuple(int(v) for v in values)
+    if not out or min(out) < 0 or len(set(out)) != len(out):
+        raise ValueError(f"{name} must be distinct non-negative indices, got {values!r}")
+    return out
 
 
-def default_config(max_fields: int = 64, seed: int = 0) -> lr.LocalRegressionConfig:
-    """Learner settings for the brachiation residual: 10 inputs, 2 outputs, thesis norm_in,
-    otherwise LocalRegressionConfig's defaults."""
-    return lr.LocalRegressionConfig(n_in=10, n_out=2, max_fields=max_fields, norm_in=NORM_IN, seed=seed)
+def _take(a, idx: tuple[int, ...]):
+    """a[..., idx]: a slice where the indices are contiguous (no gather in the program)."""
+    if idx == tuple(range(idx[0], idx[0] + len(idx))):
+        return a[..., idx[0]:idx[0] + len(idx)]
+    return a[..., jnp.asarray(idx)]
 
 
-def residual_input(x, u):
-    """z = [x, u] = [q, q', qm, qm', u] (..., 10) from states (..., 8) and commands (..., 2)."""
-    return jnp.concatenate([x, u], axis=-1)
+@dataclasses.dataclass(frozen=True)
+class Residual:
+    """What the learner of the composite model (6.1) corrects, and from what.
+
+    Attributes:
+        state_rows: rows of x' = f(x, u) that receive the learned correction (the outputs;
+            for the brachiator its joint accelerations q'', rows 2 and 3).
+        state_inputs: entries of x that form the learner's input z.
+        control_inputs: entries of u that follow them in z.
+        norm_in: the learner's input normalisation z~ = z / norm_in (one per entry of z), or
+            None for none.
+        plant_keys: the entries of the params dict that describe the plant (masses,
+            springs): the true plant's params for model params p are p with these entries
+            taken from the true plant (how a pre-training variant, e.g. a moved target, is
+            executed on the true plant).
+    """
+
+    state_rows: tuple[int, ...]
+    state_inputs: tuple[int, ...]
+    control_inputs: tuple[int, ...]
+    norm_in: tuple[float, ...] | None = None
+    plant_keys: tuple[str, ...] = ("robot",)
+
+    def __post_init__(self):
+        for name in ("state_rows", "state_inputs"):
+            object.__setattr__(self, name, _indices(getattr(self, name), name))
+        controls = tuple(int(v) for v in self.control_inputs)
+        object.__setattr__(self, "control_inputs", _indices(controls, "control_inputs") if controls else ())
+        object.__setattr__(self, "plant_keys", tuple(str(k) for k in self.plant_keys))
+        if self.norm_in is not None:
+            norm = tuple(float(v) for v in self.norm_in)
+            if len(norm) != self.n_in:
+                raise ValueError(f"norm_in must hold {self.n_in} numbers (one per input), got {len(norm)}")
+            object.__setattr__(self, "norm_in", norm)
+
+    @property
+    def n_in(self) -> int:
+        return len(self.state_inputs) + len(self.control_inputs)
+
+    @property
+    def n_out(self) -> int:
+        return len(self.state_rows)
+
+    def inputs(self, x, u):
+        """z = [x[state_inputs], u[control_inputs]] (..., n_in) from x (..., n) and u (..., m)."""
+        parts = [_take(x, self.state_inputs)]
+        if self.control_inputs:
+            parts.append(_take(u, self.control_inputs))
+        return jnp.concatenate(parts, axis=-1)
+
+    def outputs(self, xdot):
+        """The corrected rows of x' (..., n_out)."""
+        return xdot[..., jnp.asarray(self.state_rows)]
+
+    def config(self, **settings) -> lr.LocalRegressionConfig:
+        """A learner config of this residual's dimensions and normalisation; ``settings`` are
+        the other :class:`~vsa_jax.learning.local_regression.LocalRegressionConfig` fields."""
+        return lr.LocalRegressionConfig(n_in=self.n_in, n_out=self.n_out, norm_in=self.norm_in, **settings)
+
+    def plant_params(self, params: dict, true_params: dict) -> dict:
+        """The true plant's params for the model params ``params`` (a task variant):
+        ``params`` with the ``plant_keys`` entries of ``true_params``."""
+        return dict(params, **{k: true_params[k] for k in self.plant_keys})
+
+    def check(self, problem: HybridProblem, config: lr.LocalRegressionConfig) -> None:
+        """ValueError unless the indices fit ``problem`` and ``config`` has n_in, n_out."""
+        n, m = problem.state_dim, problem.control_dim
+        if max(self.state_rows + self.state_inputs) >= n or max(self.control_inputs, default=-1) >= m:
+            raise ValueError(f"residual indices out of range for state_dim {n}, control_dim {m}: {self}")
+        if (config.n_in, config.n_out) != (self.n_in, self.n_out):
+            raise ValueError(f"the learner config has n_in={config.n_in}, n_out={config.n_out}; the residual "
+                             f"needs n_in={self.n_in}, n_out={self.n_out}")
 
 
 @functools.cache
-def composite_problem(problem: HybridProblem, config: lr.LocalRegressionConfig) -> HybridProblem:
+def composite_problem(problem: HybridProblem, residual: Residual,
+                      config: lr.LocalRegressionConfig) -> HybridProblem:
     """The problem with every phase's dynamics replaced by the composite model (6.1).
 
-    Phase j adds ``lr.predict(params["learner"][j], [x, u])`` to x'[2:4]. Built once per
-    (problem, config) (cached: the solver compiles per problem object).
+    Phase j adds ``lr.predict(params["learner"][j], residual.inputs(x, u))`` to the rows
+    ``residual.state_rows`` of x'. Built once per (problem, residual, config) (cached: the
+    solver compiles per problem object).
     """
-    rows = jnp.asarray(RESIDUAL_ROWS)
+    residual.check(problem, config)
+    rows = jnp.asarray(residual.state_rows)
 
     def make(j, dynamics):
         def composite(x, u, params):
-            residual = lr.predict(params["learner"][j], residual_input(x, u), config)
-            return dynamics(x, u, params).at[rows].add(residual)
+            correction = lr.predict(params["learner"][j], residual.inputs(x, u), config)
+            return dynamics(x, u, params).at[rows].add(correction)
 
         return composite
 
@@ -90,38 +169,50 @@ def composite_problem(problem: HybridProblem, config: lr.LocalRegressionConfig) 
 
 
 def with_learners(params: dict, learners) -> dict:
-    """params with ``"learner"`` set: a tuple of per-phase states (or one state for all)."""
+    """params with ``"learner"`` set: a tuple of per-phase states."""
     return dict(params, learner=tuple(learners))
 
 
-def _acceleration_error(problem: HybridProblem, x, u, model_params, true_params):
-    rows = jnp.asarray(RESIDUAL_ROWS)
+def _residual_targets(problem: HybridProblem, residual: Residual, x, u, model_params, true_params):
+    """y = f_true - f_model in the corrected rows at every step; phase j's steps use phase j's dynamics."""
     out = []
     for j, ph in enumerate(problem.phases):
         sl = problem.phase_slice(j)
 
         def err(xk, uk, f=ph.dynamics):
-            return f(xk, uk, true_params)[rows] - f(xk, uk, model_params)[rows]
+            return residual.outputs(f(xk, uk, true_params)) - residual.outputs(f(xk, uk, model_params))
 
         out.append(jax.vmap(err)(x[sl], u[sl]))
     return jnp.concatenate(out)
 
 
-acceleration_error = jax.jit(_acceleration_error, static_argnums=0)
-acceleration_error.__doc__ = """Residual targets y = q''_true - q''_model (N, 2) at the visited
-(x[:-1], u) of a trajectory (x (N+1, n), u (N, m)) of the analytic ``problem``; phase j's
-steps use phase j's dynamics."""
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def training_samples(problem: HybridProblem, residual: Residual, x, u, model_params, true_params):
+    """The learner's training samples along a trajectory (x (N+1, n), u (N, m)) of the
+    analytic ``problem``: inputs z = ``residual.inputs(x[:-1], u)`` (N, n_in), targets
+    y = f_true(x, u) - f_model(x, u) in the corrected rows (N, n_out) (the exact model error)
+    and each step's phase (N,)."""
+    y = _residual_targets(problem, residual, x, u, model_params, true_params)
+    return residual.inputs(x[:-1], u), y, jnp.asarray(problem.phase_of_step)
+
 
 _execute = jax.jit(closed_loop_rollout, static_argnums=0)
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _execute_noisy(problem, x0, u_bar, x_bar, gains, noise, params, durations):
-    """Closed-loop rollouts of u_bar + noise_i + L (x - x_bar) for a batch of noise (S, N, m)."""
+def execute_noisy(problem, x0, u_bar, x_bar, gains, noise, params, durations):
+    """Closed-loop rollouts of u_bar + noise_i + L (x - x_bar) for a batch of command noise
+    (S, N, m): (x (S, N+1, n), x_pre, u (S, N, m) applied, cost (S,))."""
     def one(du):
         return closed_loop_rollout(problem, x0, u_bar + du, x_bar, gains, params, durations)
 
     return jax.vmap(one)(noise)
+
+
+def execute_on_plant(problem: HybridProblem, solution: Solution, x0, true_params, durations):
+    """Run u_bar + L (x - x_bar) of ``solution`` on the true plant: (x, x_pre, u applied, cost)."""
+    return _execute(problem, jnp.asarray(x0), solution.u, solution.x, solution.gains, true_params,
+                    jnp.asarray(durations))
 
 
 def nmse(y, y_hat) -> np.ndarray:
@@ -136,13 +227,14 @@ class ILQGLDOptions:
 
     Attributes:
         max_episodes: iLQG-LD episodes after pre-training (a cap).
-        eps_T: task-error threshold (m): learning stops once the executed trajectory's
-            largest gripper miss is below it and the nMSE has settled.
+        eps_T: task-error threshold (in the task error's unit, e.g. m): learning stops once
+            the executed trajectory's largest task error is below it and the nMSE has settled.
         settle_rtol: the nMSE has settled when the mean over outputs changed by less than
             this (relative) since the previous episode.
         pretrain_targets: p, random task variants of the pre-training.
         pretrain_sequences: noise-perturbed command sequences per variant.
-        noise_scale: standard deviation of the command noise (rad), per command.
+        noise_scale: standard deviation of the command noise, one number per control, in
+            the control's unit (the default is the brachiator's: 0.15 and 0.1 rad).
         noise_knots: knots of the smooth (linearly interpolated) noise.
         stride: train on every stride-th visited sample of the pre-training rollouts
             (episode rollouts are used in full).
@@ -166,14 +258,16 @@ class ILQGLDOptions:
 
 
 class LearningTask(NamedTuple):
-    """A task to learn: the analytic problem, its start, parameters and the true plant.
+    """A task to learn: the analytic problem, what its learner corrects, its start,
+    parameters and the true plant.
 
     Attributes:
         problem: the analytic HybridProblem.
+        residual: the :class:`Residual` the learner predicts.
         x0: (n,) start.
-        params: the analytic model's parameters.
+        params: the analytic model's parameters (a dict).
         true_params: the true plant's parameters (same structure).
-        durations: (K+1,) phase durations, fixed.
+        durations: (K+1,) phase durations (s), fixed.
         u_init: (N, m) the analytic model's plan (warm start).
         task_error: ``(x, x_pre, params) -> (K+1,)`` errors at the phase ends (e.g.
             gripper misses, m).
@@ -182,16 +276,17 @@ class LearningTask(NamedTuple):
     """
 
     problem: HybridProblem
-    x0: jax.Array
+    residual: Residual
+    x0: Any
     params: dict
     true_params: dict
-    durations: jax.Array
-    u_init: jax.Array
+    durations: Any
+    u_init: Any
     task_error: Callable
     perturb: Callable | None = None
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class LearningResult:
     """Outcome of ``learn``.
 
@@ -199,52 +294,50 @@ class LearningResult:
         episodes: one dict per iLQG-LD episode (``episode``, ``error`` per phase,
             ``error_max``, ``nmse`` per output, ``nmse_mean``, ``fields``, ``true_cost``,
             ``plan_cost``, ``iterations``, ``status``, ``seconds``).
-        before: the same for the analytic plan executed on the true plant (``nmse`` of the
-            empty learner).
+        before: the same for the current model's plan executed on the true plant before
+            learning (``nmse`` of the initial learners).
         pretrain: counts and nMSE after pre-training.
         solution: the last plan (composite model).
-        learner: final learner state.
-        executed: (x, u) on the true plant per episode, index 0 = before learning.
-        data: all training samples (z (S, 10), y (S, 2), phase (S,)).
+        learner: the final learner states, one per phase (the same state in every slot for
+            a shared model).
+        executed: (x, u) on the true plant per episode, index 0 = before learning; u is
+            what the feedback law applied.
+        data: all training samples (z (S, n_in), y (S, n_out), phase (S,)).
         oracle: the true plant's optimal Solution (the nMSE test trajectory).
         converged: the stop rule fired (not the cap).
         episodes_to_target: the first episode whose largest task error is below ``eps_T``
             (None if none).
     """
 
-    episodes: list
+    episodes: tuple
     before: dict
     pretrain: dict
     solution: Solution
-    learner: lr.LocalRegressionState
-    executed: list
+    learner: tuple
+    executed: tuple
     data: dict
     oracle: Solution
     converged: bool
     episodes_to_target: int | None
 
-
-def _samples(problem, x, u, params, true_params, stride=1):
-    y = acceleration_error(problem, x, u, params, true_params)
-    z = residual_input(x[:-1], u)
-    phase = jnp.asarray(problem.phase_of_step)
-    return z[::stride], y[::stride], phase[::stride]
+    @property
+    def final(self) -> dict:
+        """The record of the last episode (``before`` if there was none)."""
+        return self.episodes[-1] if self.episodes else self.before
 
 
-class _Data:
-    """Growing training set; also trains the learner(s) on each new batch."""
+def _samples(task: LearningTask, x, u, stride: int = 1):
+    """(z, y, phase) of a trajectory of the task's analytic problem, every stride-th step
+    (numpy arrays: one compiled program for every stride)."""
+    samples = training_samples(task.problem, task.residual, x, u, task.params, task.true_params)
+    return tuple(np.asarray(a)[::stride] for a in samples)
 
-    def __init__(self):
-        self.z, self.y, self.phase = [], [], []
 
-    def add(self, z, y, phase):
-        self.z.append(np.asarray(z))
-        self.y.append(np.asarray(y))
-        self.phase.append(np.asarray(phase))
-
-    def arrays(self):
-        return {"z": np.concatenate(self.z), "y": np.concatenate(self.y),
-                "phase": np.concatenate(self.phase)}
+def _concatenate(batches) -> dict:
+    """One {"z", "y", "phase"} dict of numpy arrays from a list of (z, y, phase) batches."""
+    z, y, phase = zip(*batches)
+    return {"z": np.concatenate([np.asarray(a) for a in z]), "y": np.concatenate([np.asarray(a) for a in y]),
+            "phase": np.concatenate([np.asarray(a) for a in phase])}
 
 
 def train(learners: tuple, config, z, y, phase, shared: bool) -> tuple:
@@ -262,7 +355,18 @@ def train(learners: tuple, config, z, y, phase, shared: bool) -> tuple:
     return tuple(out)
 
 
-def _episode_record(task, x, x_pre, cost, test, learners, config):
+def _unique(learners):
+    seen, out = set(), []
+    for s in learners:
+        if id(s) not in seen:
+            seen.add(id(s))
+            out.append(s)
+    return out
+
+
+def _record(task, executed, test, learners, config) -> dict:
+    """Task errors, true-plant cost, nMSE on the test set and field counts of one episode."""
+    x, x_pre, _, cost = executed
     err = np.asarray(task.task_error(x, x_pre, task.params))
     z_t, y_t, ph_t = test
     y_hat = np.concatenate([np.asarray(lr.predict(learners[j], z_t[ph_t == j], config))
@@ -275,13 +379,9 @@ def _episode_record(task, x, x_pre, cost, test, learners, config):
             "true_cost": float(cost)}
 
 
-def _unique(learners):
-    seen, out = set(), []
-    for s in learners:
-        if id(s) not in seen:
-            seen.add(id(s))
-            out.append(s)
-    return out
+def _plan_record(plan: Solution, t0: float, episode: int) -> dict:
+    return {"plan_cost": float(plan.cost), "iterations": int(plan.iterations), "status": int(plan.status),
+            "seconds": time.perf_counter() - t0, "episode": episode}
 
 
 def empty_learners(problem: HybridProblem, config: lr.LocalRegressionConfig) -> tuple:
@@ -291,126 +391,222 @@ def empty_learners(problem: HybridProblem, config: lr.LocalRegressionConfig) -> 
     return tuple(empty for _ in range(problem.num_phases))
 
 
-def analytic_solve(problem: HybridProblem, config: lr.LocalRegressionConfig, x0, u_init, params, durations,
-                   options: ILQROptions) -> Solution:
+def analytic_solve(problem: HybridProblem, residual: Residual, config: lr.LocalRegressionConfig, x0, u_init,
+                   params, durations, options: ILQROptions) -> Solution:
     """iLQR on the analytic model of ``problem`` (with parameters ``params``), solved with the
     composite problem and empty learners: the same compiled program as the iLQG-LD plans, so
     the analytic problem's solver never needs compiling (saves one solver compile per problem)."""
-    return solve(composite_problem(problem, config), jnp.asarray(x0), u_init,
+    return solve(composite_problem(problem, residual, config), jnp.asarray(x0), u_init,
                  with_learners(params, empty_learners(problem, config)), durations, options=options)
 
 
-def oracle_solution(task: LearningTask, options: ILQROptions,
-                    config: lr.LocalRegressionConfig | None = None) -> Solution:
-    """The true plant's optimum (warm started from the analytic plan): the nMSE test set.
-    With ``config``, solved through ``analytic_solve`` (shares the composite program)."""
-    if config is not None:
-        return analytic_solve(task.problem, config, task.x0, task.u_init, task.true_params, task.durations,
-                              options)
-    return solve(task.problem, task.x0, task.u_init, task.true_params, task.durations, options=options)
+def _batch_sizes(task: LearningTask, options: ILQGLDOptions, shared: bool, pretraining: bool) -> set:
+    """The sample counts ``learn`` trains on: a trajectory (a shared learner) or each phase's
+    steps of it (per-phase learners), and a pre-training variant's noisy rollouts."""
+    phase = np.asarray(task.problem.phase_of_step)
+    if shared:
+        sizes = {len(phase)}
+        if pretraining:
+            sizes.add(options.pretrain_sequences * len(phase[::options.stride]))
+        return sizes
+    sizes = {int(np.sum(phase == j)) for j in range(task.problem.num_phases)}
+    if pretraining:
+        sizes |= {options.pretrain_sequences * int(np.sum(phase[::options.stride] == j))
+                  for j in range(task.problem.num_phases)}
+    return sizes
 
 
-def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDOptions = ILQGLDOptions(),
+def _lowerings(task: LearningTask, config, options: ILQGLDOptions, shared: bool | None) -> list:
+    """Functions that lower each program ``learn`` runs on ``task``: the composite solver, the
+    execution on the true plant and its training samples, the noisy pre-training rollouts,
+    the learner's update for every batch size and its prediction on the test set."""
+    problem, residual = task.problem, task.residual
+    N, n, m = problem.num_steps, problem.state_dim, problem.control_dim
+    x0, durations = jnp.asarray(task.x0), jnp.asarray(task.durations)
+    u, x, gains = jnp.zeros((N, m)), jnp.zeros((N + 1, n)), jnp.zeros((N, m, n))
+    pretraining = task.perturb is not None and options.pretrain_targets > 0
+    out = [lambda: lower_solve(composite_problem(problem, residual, config), x0, u,
+                               with_learners(task.params, empty_learners(problem, config)), durations,
+                               options=options.ilqr),
+           lambda: training_samples.lower(problem, residual, x, u, task.params, task.true_params),
+           lambda: _execute.lower(problem, x0, u, x, gains, task.true_params, durations)]
+    if pretraining:
+        noise = jnp.zeros((options.pretrain_sequences, N, m))
+        out.append(lambda: execute_noisy.lower(problem, x0, u, x, gains, noise, task.true_params, durations))
+    layouts = (False, True) if shared is None else (shared,)
+    sizes = set().union(*(_batch_sizes(task, options, s, pretraining) for s in layouts))
+    out += [functools.partial(lr.lower_update, config, b) for b in sorted(sizes)]
+    steps = {int(np.sum(np.asarray(problem.phase_of_step) == j)) for j in range(problem.num_phases)}
+    return out + [functools.partial(lr.lower_predict, config, b) for b in sorted(steps)]
+
+
+def compile_ahead(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDOptions = ILQGLDOptions(),
+                  *, shared: bool | None = False, executor: Executor) -> list[Future]:
+    """Compile the programs ``learn(task, config, options, shared=shared)`` runs (``shared``
+    None: for both learner layouts) in ``executor``'s worker threads.
+
+    JAX traces and XLA compiles there, so with free cores the compiles run in parallel with
+    each other and with the caller's work; a program is found compiled by its first use if
+    its Future is done by then (wait for them, ``concurrent.futures.wait``, else that use
+    compiles it once more). Only the shapes of ``task`` matter (u_init, the values of x0,
+    params and durations do not). Returns the Futures, one per program.
+    """
+    lowerings = _lowerings(task, config, options, shared)
+    return [executor.submit(lambda lower=lower: lower().compile()) for lower in lowerings]
+
+
+def oracle_solution(task: LearningTask, options: ILQROptions, config: lr.LocalRegressionConfig) -> Solution:
+    """The true plant's optimum (warm started from the analytic plan): the nMSE test set,
+    solved through ``analytic_solve`` (the composite program)."""
+    return analytic_solve(task.problem, task.residual, config, task.x0, task.u_init, task.true_params,
+                          task.durations, options)
+
+
+class _Learning(NamedTuple):
+    """What every step of one ``learn`` call shares."""
+
+    task: LearningTask
+    composite: HybridProblem
+    config: lr.LocalRegressionConfig
+    options: ILQGLDOptions
+    test: tuple
+    shared: bool
+    progress: Any
+
+    def plan(self, u_init, params, learners) -> Solution:
+        return solve(self.composite, jnp.asarray(self.task.x0), u_init, with_learners(params, learners),
+                     jnp.asarray(self.task.durations), options=self.options.ilqr)
+
+    def execute(self, plan: Solution):
+        return execute_on_plant(self.task.problem, plan, self.task.x0, self.task.true_params, self.task.durations)
+
+    def record(self, executed, learners) -> dict:
+        return _record(self.task, executed, self.test, learners, self.config)
+
+    def train(self, learners, z, y, phase) -> tuple:
+        return train(learners, self.config, z, y, phase, self.shared)
+
+    def counted(self, n: int, desc: str):
+        return range(n) if self.progress is None else self.progress.bar(range(n), desc)
+
+
+def _before_learning(run: _Learning, learners):
+    """Step 1: the current model's plan on the true plant; its data are the first batch."""
+    t0 = time.perf_counter()
+    plan = run.plan(run.task.u_init, run.task.params, learners)
+    executed = run.execute(plan)
+    before = {**run.record(executed, learners), **_plan_record(plan, t0, 0)}
+    batch = _samples(run.task, executed[0], executed[2])
+    return plan, executed, before, batch, run.train(learners, *_concatenate([batch]).values())
+
+
+def _pretrain(run: _Learning, plan: Solution, learners, rng):
+    """Step 2: task variants planned with the composite model, executed closed loop on the
+    true plant with noisy commands. Returns (learners, training batches)."""
+    task, opts = run.task, run.options
+    batches = []
+    if task.perturb is None or opts.pretrain_targets <= 0:
+        return learners, batches
+    problem = task.problem
+    for _ in run.counted(opts.pretrain_targets, "pre-training"):
+        variant = task.perturb(task.params, rng)
+        sol = run.plan(plan.u, variant, learners)  # the episodes' options: the same compiled program
+        noise = np.stack([smooth_noise(rng, problem.num_steps, opts.noise_knots, opts.noise_scale)
+                          for _ in range(opts.pretrain_sequences)])
+        xs, _, us, _ = execute_noisy(problem, jnp.asarray(task.x0), sol.u, sol.x, sol.gains, jnp.asarray(noise),
+                                     task.residual.plant_params(variant, task.true_params),
+                                     jnp.asarray(task.durations))
+        arr = _concatenate([_samples(task, xi, ui, opts.stride) for xi, ui in zip(xs, us)])
+        batches.append(tuple(arr.values()))
+        learners = run.train(learners, *arr.values())
+    return learners, batches
+
+
+class _Episodes(NamedTuple):
+    plan: Solution
+    learners: tuple
+    records: tuple
+    executed: tuple
+    batches: tuple
+    converged: bool
+    to_target: int | None
+
+
+def _episodes(run: _Learning, plan: Solution, learners, pretrain_nmse: float) -> _Episodes:
+    """Step 3: plan, execute on the true plant, train, until the stop rule or the cap."""
+    opts = run.options
+    records, executed, batches, converged, to_target = [], [], [], False, None
+    prev = pretrain_nmse
+    for ep in run.counted(opts.max_episodes, "iLQG-LD episodes"):
+        t0 = time.perf_counter()
+        plan = run.plan(plan.u, run.task.params, learners)
+        ex = run.execute(plan)
+        executed.append(ex)
+        batches.append(_samples(run.task, ex[0], ex[2]))
+        learners = run.train(learners, *batches[-1])
+        rec = {**run.record(ex, learners), **_plan_record(plan, t0, ep + 1)}
+        records.append(rec)
+        if rec["error_max"] < opts.eps_T and to_target is None:
+            to_target = ep + 1
+        settled = abs(rec["nmse_mean"] - prev) <= opts.settle_rtol * max(prev, 1e-12)
+        prev = rec["nmse_mean"]
+        if rec["error_max"] < opts.eps_T and settled:
+            converged = True
+            break
+    return _Episodes(plan, learners, tuple(records), tuple(executed), tuple(batches), converged, to_target)
+
+
+def _check(task: LearningTask, config, options: ILQGLDOptions) -> None:
+    task.residual.check(task.problem, config)
+    m = task.problem.control_dim
+    if task.perturb is not None and options.pretrain_targets > 0 and len(np.atleast_1d(options.noise_scale)) != m:
+        raise ValueError(f"ILQGLDOptions.noise_scale needs one standard deviation per control ({m}), "
+                         f"got {options.noise_scale!r}")
+
+
+def _initial_learners(task: LearningTask, config, learners) -> tuple:
+    if learners is None:
+        return empty_learners(task.problem, config)
+    learners = tuple(learners)
+    if len(learners) != task.problem.num_phases:
+        raise ValueError(f"learners must hold one state per phase ({task.problem.num_phases}), got {len(learners)}")
+    return learners
+
+
+def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDOptions = ILQGLDOptions(), *,
           learners: tuple | None = None, shared: bool = False, oracle: Solution | None = None,
-          progress: Callable | None = None) -> LearningResult:
+          progress=None) -> LearningResult:
     """Algorithm 3 on ``task`` (module docstring).
 
     Args:
         task: ``LearningTask``.
-        config: learner settings (static; the same for every episode).
+        config: learner settings (static; the same for every episode), of the dimensions of
+            ``task.residual`` (``Residual.config``).
         options: ``ILQGLDOptions``.
         learners: initial learner states, one per phase (default: empty ones).
         shared: one learner for all phases (trained on every phase's data).
         oracle: the true plant's optimum if already known (else solved here).
-        progress: ``progress(iterable, desc, total) -> iterable`` for a progress bar.
+        progress: a :class:`vsa_jax.experiments.framework.Progress` (its ``bar``) or None.
 
     Returns:
         ``LearningResult``.
     """
-    problem, x0, durations = task.problem, jnp.asarray(task.x0), jnp.asarray(task.durations)
-    K1 = problem.num_phases
-    comp = composite_problem(problem, config)
-    if learners is None:
-        empty = lr.init_state(config)
-        learners = tuple(empty for _ in range(K1))
-    learners = tuple(learners)
-    if len(learners) != K1:
-        raise ValueError(f"learners must hold one state per phase ({K1}), got {len(learners)}")
-    bar = progress or (lambda it, desc, total=None: it)
-    rng = np.random.default_rng(options.seed)
-    data = _Data()
-
+    _check(task, config, options)
+    learners = _initial_learners(task, config, learners)
     if oracle is None:
         oracle = oracle_solution(task, options.ilqr, config)
-    test = tuple(np.asarray(a) for a in _samples(problem, oracle.x, oracle.u, task.params, task.true_params))
-
-    # Before learning: the current model's plan (analytic if the learners are empty) on the true plant.
+    test = tuple(np.asarray(a) for a in _samples(task, oracle.x, oracle.u))
+    run = _Learning(task, composite_problem(task.problem, task.residual, config), config, options, test, shared,
+                    progress)
+    plan, executed, before, first, learners = _before_learning(run, learners)
     t0 = time.perf_counter()
-    plan = solve(comp, x0, task.u_init, with_learners(task.params, learners), durations, options=options.ilqr)
-    x, x_pre, u, cost = _execute(problem, x0, plan.u, plan.x, plan.gains, task.true_params, durations)
-    before = _episode_record(task, x, x_pre, cost, test, learners, config)
-    before.update(plan_cost=float(plan.cost), iterations=int(plan.iterations), status=int(plan.status),
-                  seconds=time.perf_counter() - t0, episode=0)
-    executed = [(np.asarray(x), np.asarray(u))]
-    data.add(*_samples(problem, x, u, task.params, task.true_params))
-    learners = train(learners, config, *data.arrays().values(), shared)
-
-    # Pre-training on random task variants, noise-perturbed, closed loop on the true plant.
-    t0 = time.perf_counter()
-    n_pre = 0
-    if task.perturb is not None and options.pretrain_targets > 0:
-        # The variants are planned with the episodes' solver options: the same compiled program.
-        for _ in bar(range(options.pretrain_targets), "pre-training", options.pretrain_targets):
-            p_model = task.perturb(task.params, rng)
-            p_true = dict(task.true_params, **{k: v for k, v in p_model.items() if k != "robot"})
-            sol = solve(comp, x0, plan.u, with_learners(p_model, learners), durations, options=options.ilqr)
-            noise = np.stack([smooth_noise(rng, problem.num_steps, options.noise_knots, options.noise_scale)
-                              for _ in range(options.pretrain_sequences)])
-            xs, _, us, _ = _execute_noisy(problem, x0, sol.u, sol.x, sol.gains, jnp.asarray(noise),
-                                          p_true, durations)
-            batch = _Data()
-            for xi, ui in zip(xs, us):
-                batch.add(*_samples(problem, xi, ui, task.params, task.true_params, options.stride))
-            arr = batch.arrays()
-            data.add(*arr.values())
-            n_pre += len(arr["z"])
-            learners = train(learners, config, arr["z"], arr["y"], arr["phase"], shared)
-    pre_rec = _episode_record(task, x, x_pre, cost, test, learners, config)
-    pretrain = {"samples": n_pre, "nmse": pre_rec["nmse"], "fields": pre_rec["fields"],
+    learners, pre_batches = _pretrain(run, plan, learners, np.random.default_rng(options.seed))
+    pre = run.record(executed, learners)
+    pretrain = {"samples": int(sum(len(b[0]) for b in pre_batches)), "nmse": pre["nmse"], "fields": pre["fields"],
                 "seconds": time.perf_counter() - t0}
-
-    # iLQG-LD episodes.
-    episodes, converged, to_target = [], False, None
-    for ep in bar(range(1, options.max_episodes + 1), "iLQG-LD episodes", options.max_episodes):
-        t0 = time.perf_counter()
-        plan = solve(comp, x0, plan.u, with_learners(task.params, learners), durations, options=options.ilqr)
-        x, x_pre, u, cost = _execute(problem, x0, plan.u, plan.x, plan.gains, task.true_params, durations)
-        executed.append((np.asarray(x), np.asarray(u)))
-        z, y, ph = _samples(problem, x, u, task.params, task.true_params)
-        data.add(z, y, ph)
-        learners = train(learners, config, z, y, ph, shared)
-        rec = _episode_record(task, x, x_pre, cost, test, learners, config)
-        rec.update(episode=ep, plan_cost=float(plan.cost), iterations=int(plan.iterations),
-                   status=int(plan.status), seconds=time.perf_counter() - t0)
-        episodes.append(rec)
-        if rec["error_max"] < options.eps_T and to_target is None:
-            to_target = ep
-        prev = episodes[-2]["nmse_mean"] if len(episodes) > 1 else pretrain_mean(pretrain)
-        settled = abs(rec["nmse_mean"] - prev) <= options.settle_rtol * max(prev, 1e-12)
-        if rec["error_max"] < options.eps_T and settled:
-            converged = True
-            break
-    return LearningResult(episodes=episodes, before=before, pretrain=pretrain, solution=plan,
-                          learner=learners if K1 > 1 else learners[0], executed=executed,
-                          data=data.arrays(), oracle=oracle, converged=converged,
-                          episodes_to_target=to_target)
-
-
-def pretrain_mean(pretrain: dict) -> float:
-    return float(np.mean(pretrain["nmse"]))
-
-
-def execute_on_plant(problem: HybridProblem, solution: Solution, x0, true_params, durations):
-    """Run u_bar + L (x - x_bar) of ``solution`` on the true plant: (x, x_pre, u, cost)."""
-    return _execute(problem, jnp.asarray(x0), solution.u, solution.x, solution.gains, true_params,
-                    jnp.asarray(durations))
+    eps = _episodes(run, plan, learners, float(np.mean(pretrain["nmse"])))
+    runs = (executed,) + eps.executed
+    return LearningResult(episodes=eps.records, before=before, pretrain=pretrain, solution=eps.plan,
+                          learner=eps.learners, executed=tuple((np.asarray(x), np.asarray(u)) for x, _, u, _ in runs),
+                          data=_concatenate([first, *pre_batches, *eps.batches]), oracle=oracle,
+                          converged=eps.converged, episodes_to_target=eps.to_target)

@@ -95,6 +95,7 @@ import json
 import math
 import zipfile
 import zlib
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -103,9 +104,9 @@ import numpy as np
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from ..io import save_arrays
+from .. import io
 
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 1  # of the learner metadata in a saved file
 
 MAX_INPUT = 1e50  # largest accepted |z~| entry (normalised input); see the module docstring
 MAX_TARGET = 1e50  # largest accepted |y| entry
@@ -156,6 +157,11 @@ class LocalRegressionConfig:
         eps: added to sum_k w_k in the prediction, so it falls back to 0 where no field is active.
         field_chunk: fields the RLS update processes together (vectorised) per loop step; a
             larger chunk amortises the loop's per-step overhead when many fields are in use.
+        field_buckets: allocation and prediction evaluate only the prefix of slots in use,
+            rounded up to a power of four (a ``lax.switch`` over those lengths, module
+            docstring). False: over none (an empty learner) or all ``max_fields`` slots, two
+            branches instead of log4(max_fields) + 2; for a small capacity as fast, and
+            quicker to compile (a composite model inside iLQR compiles about a third faster).
         seed: seed of the random features.
     """
 
@@ -174,6 +180,7 @@ class LocalRegressionConfig:
     norm_in: tuple[float, ...] | None = None
     eps: float = 1e-12
     field_chunk: int = 1
+    field_buckets: bool = True
     seed: int = 0
 
     def __post_init__(self):
@@ -359,15 +366,16 @@ def _bucket_sizes(max_fields):
     return tuple(sizes + [max_fields])
 
 
-def _over_fields_in_use(fn, active, *operands):
-    """fn(k, *operands) for the smallest compiled prefix length k covering every slot in use.
+def _over_fields_in_use(fn, config, active, *operands):
+    """fn(k, *operands) for the smallest compiled prefix length k covering every slot in use
+    (k = 0 or max_fields without ``config.field_buckets``).
 
     Allocation fills the lowest free slot, so the slots in use form (nearly) a prefix; a
     ``lax.switch`` over a few static lengths keeps the cost proportional to the fields in use
     rather than to the capacity, without loops (whose per-iteration overhead on XLA's CPU
     runtime, tens of microseconds, would dominate small updates).
     """
-    sizes = _bucket_sizes(active.shape[0])
+    sizes = _bucket_sizes(active.shape[0]) if config.field_buckets else (0, active.shape[0])
     n_used = jnp.max(jnp.where(active, jnp.arange(1, active.shape[0] + 1), 0))
     index = jnp.searchsorted(jnp.asarray(sizes), n_used)
     return lax.switch(index, [functools.partial(fn, k) for k in sizes], *operands)
@@ -391,7 +399,7 @@ def _coverage(fields, zt, config):
         w = _activation_batch(zt, fields.centres[:k], fields.D[:k], fields.active[:k])
         return jnp.max(w, axis=1, initial=0.0), jnp.sum(w > config.w_prune, axis=1, dtype=jnp.int64)
 
-    return _over_fields_in_use(in_use, fields.active, fields)
+    return _over_fields_in_use(in_use, config, fields.active, fields)
 
 
 def _allocate(fields, zt, valid, config):
@@ -663,7 +671,7 @@ def _predict_one(state, z, config):
         psi = jnp.where(on[:, None], jnp.einsum("ki,kio->ko", phi, state.theta[:k]), 0.0)
         return (w @ psi) / (jnp.sum(w) + config.eps)
 
-    return _over_fields_in_use(in_use, state.active, state)
+    return _over_fields_in_use(in_use, config, state.active, state)
 
 
 @functools.partial(jax.jit, static_argnames="config")
@@ -709,6 +717,20 @@ def predict_with_jacobian(state: LocalRegressionState, z, config: LocalRegressio
     return (y_hat[0], jac[0]) if single else (y_hat, jac)
 
 
+def lower_update(config: LocalRegressionConfig, batch: int) -> jax.stages.Lowered:
+    """The program :func:`update` runs for a batch of ``batch`` samples, lowered but not run:
+    ``.compile()`` it ahead of the first such update (e.g. in a worker thread); every later
+    update of that batch size, any state, finds it compiled."""
+    return _update_jit.lower(init_state(config), jnp.zeros((batch, config.n_in)),
+                             jnp.zeros((batch, config.n_out)), config)
+
+
+def lower_predict(config: LocalRegressionConfig, batch: int) -> jax.stages.Lowered:
+    """The program :func:`predict` runs for a batch of ``batch`` inputs, lowered (as
+    :func:`lower_update`)."""
+    return _predict_jit.lower(init_state(config), jnp.zeros((batch, config.n_in)), config)
+
+
 def _layout(config):
     """Shape and dtype of every state array that ``config`` implies."""
     K, n, d, m, o = config.max_fields, config.n_in, config.n_features, config.n_random_features, config.n_out
@@ -733,37 +755,40 @@ def _check_arrays(arrays, config, source):
                              f"n_random_features={config.n_random_features}) needs shape {shape} and dtype {dtype}")
 
 
-def save(state: LocalRegressionState, path, config: LocalRegressionConfig) -> None:
-    """Write the state's arrays and the config (JSON) to one .npz file at exactly ``path``;
-    lossless. Atomic (``vsa_jax.io.save_arrays``): a crash or a concurrent reader sees the
-    old file or the complete new one, never a partial one. The state must match ``config``."""
+def save(path, state: LocalRegressionState, config: LocalRegressionConfig) -> Path:
+    """Write the state's arrays and the config to one file at exactly ``path`` through
+    :func:`vsa_jax.io.save` (the argument order of ``io.save(path, obj, metadata)``): lossless
+    and atomic (a crash or a concurrent reader sees the old file or the complete new one, never
+    a partial one). The state must match ``config``. Returns the path."""
     arrays = {name: np.asarray(value) for name, value in state._asdict().items()}
     _check_arrays(arrays, config, "state")
-    metadata = {"format_version": _FORMAT_VERSION, "config": json.loads(config.to_json())}
-    save_arrays(path, __metadata__=np.array(json.dumps(metadata)), **arrays)
+    metadata = {"learner_format_version": _FORMAT_VERSION, "config": json.loads(config.to_json())}
+    return io.save(path, {"learner_state": arrays}, metadata=metadata)
+
+
+def _read(path) -> tuple[dict, LocalRegressionConfig]:
+    """The arrays and config of a learner file; ValueError naming the file otherwise."""
+    try:
+        obj, metadata = io.load(path)
+        if not (isinstance(obj, dict) and isinstance(obj.get("learner_state"), dict)):
+            raise ValueError("no learner state in it")
+        if metadata.get("learner_format_version") != _FORMAT_VERSION:
+            raise ValueError(f"unsupported learner_format_version {metadata.get('learner_format_version')!r}")
+        config = LocalRegressionConfig.from_json(json.dumps(metadata["config"]))
+    except (ValueError, TypeError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise ValueError(f"{path}: not a learner file ({type(e).__name__}: {e})") from e
+    return obj["learner_state"], config
 
 
 def load(path) -> tuple[LocalRegressionState, LocalRegressionConfig]:
     """Read a file written by :func:`save`: returns (state, config), bit-identical.
 
-    Raises ValueError naming the file if it is not a learner file (not an .npz archive,
-    truncated, no or bad metadata, missing arrays), or, naming the key too, if an array's
-    shape or dtype contradicts the stored config.
+    Raises ValueError naming the file if it is not a learner file (not a ``vsa_jax.io``
+    file, truncated, no or bad learner metadata), or, naming the key too, if an array is
+    missing or its shape or dtype contradicts the stored config; OSError (e.g.
+    FileNotFoundError) as usual if it cannot be opened.
     """
-    try:
-        data = np.load(path, allow_pickle=False)
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise ValueError("not an .npz archive")
-        with data:
-            arrays = {name: data[name] for name in data.files}
-        metadata = json.loads(str(arrays.pop("__metadata__")))
-        if not isinstance(metadata, dict):
-            raise ValueError("metadata is not a JSON object")
-        if metadata.get("format_version") != _FORMAT_VERSION:
-            raise ValueError(f"unsupported format_version {metadata.get('format_version')!r}")
-        config = LocalRegressionConfig.from_json(json.dumps(metadata["config"]))
-    except (ValueError, TypeError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-        raise ValueError(f"{path}: not a learner file ({type(e).__name__}: {e})") from e
+    arrays, config = _read(path)
     _check_arrays(arrays, config, str(path))
     state = LocalRegressionState(**{name: jnp.asarray(arrays[name]) for name in LocalRegressionState._fields})
     return state, config

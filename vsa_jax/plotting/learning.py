@@ -13,14 +13,12 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import MaxNLocator
 
 from . import save_figure
 
 
-def plot_learning(path: Path, result, title: str, eps_T: float = 0.04) -> Path:
-    """result: a ``vsa_jax.learning.ilqg_ld.LearningResult``."""
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
-    ax = axes[0]
+def _phase_portrait(ax, result) -> None:
     executed = result.executed
     for x, _ in executed[1:-1]:
         ax.plot(x[:, 0], x[:, 1], color="0.7", lw=0.8)
@@ -29,30 +27,39 @@ def plot_learning(path: Path, result, title: str, eps_T: float = 0.04) -> Path:
         ax.plot(executed[-1][0][:, 0], executed[-1][0][:, 1], color="tab:blue", lw=1.5, label="after learning")
     ox = np.asarray(result.oracle.x)
     ax.plot(ox[:, 0], ox[:, 1], "k--", lw=1.0, label="true-plant optimum")
-    ax.set_xlabel("q1 (rad)")
-    ax.set_ylabel("q2 (rad)")
+    ax.set(xlabel="q1 (rad)", ylabel="q2 (rad)", title="phase portrait on the true plant")
     ax.legend(fontsize=8)
-    ax.set_title("phase portrait on the true plant")
 
-    eps = [0] + [e["episode"] for e in result.episodes]
+
+def _prediction_error(ax, result) -> None:
+    episodes = [0] + [e["episode"] for e in result.episodes]
     nm = np.array([result.pretrain["nmse"]] + [e["nmse"] for e in result.episodes])
     fields = [result.pretrain["fields"]] + [e["fields"] for e in result.episodes]
-    ax = axes[1]
-    for i in range(nm.shape[1]):
-        ax.semilogy(eps, nm[:, i], "o-", label=f"q{i + 1}'' residual")
-    ax.set_xlabel("episode (0 = after pre-training)")
-    ax.set_ylabel("nMSE on the true optimal trajectory")
-    ax.legend(fontsize=8, loc="upper left")
+    lines = [ax.semilogy(episodes, nm[:, i], "o-", label=f"q{i + 1}'' residual")[0] for i in range(nm.shape[1])]
+    ax.set(xlabel="episode (0 = after pre-training)", ylabel="nMSE on the true optimal trajectory",
+           title="prediction error of the learned residual")
     twin = ax.twinx()
-    twin.plot(eps, fields, "s:", color="0.4")
+    lines += twin.plot(episodes, fields, "s:", color="0.4", label="receptive fields")
     twin.set_ylabel("receptive fields")
+    ax.legend(lines, [ln.get_label() for ln in lines], fontsize=8, loc="upper right")
 
-    ax = axes[2]
+
+def _task_error(ax, result, eps_T: float) -> None:
     miss = [result.before["error_max"]] + [e["error_max"] for e in result.episodes]
-    ax.semilogy(range(len(miss)), miss, "o-")
+    ax.semilogy(range(len(miss)), miss, "o-", label="largest gripper miss")
     ax.axhline(eps_T, color="tab:red", ls="--", lw=1, label=f"eps_T = {eps_T} m")
-    ax.set_xlabel("episode (0 = analytic plan)")
-    ax.set_ylabel("gripper miss on the true plant (m)")
+    ax.set(xlabel="episode (0 = analytic plan)", ylabel="gripper miss on the true plant (m)",
+           title="task error on the true plant")
     ax.legend(fontsize=8)
+
+
+def plot_learning(path: Path, result, title: str, eps_T: float = 0.04) -> Path:
+    """result: a ``vsa_jax.learning.ilqg_ld.LearningResult`` of the brachiator."""
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    _phase_portrait(axes[0], result)
+    _prediction_error(axes[1], result)
+    _task_error(axes[2], result, eps_T)
+    for ax in axes[1:]:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # episodes
     fig.suptitle(title)
     return save_figure(fig, path)
