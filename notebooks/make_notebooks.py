@@ -545,7 +545,7 @@ Durations stay fixed at the thesis' optimal swing time during learning. In quick
 is short (N = 100), there is no pre-training and only two episodes."""),
     ("code", r'''
 from vsa_jax.tasks import brachiation as bt
-from vsa_jax.experiments.learning import gripper_errors, jitter_targets, true_robot_kappa
+from vsa_jax.experiments.learning import BRACHIATION, jitter_targets, learner_config, true_robot_kappa
 from vsa_jax.learning import ilqg_ld as ld
 
 N = 100 if QUICK else 400
@@ -554,11 +554,13 @@ T = jnp.array([0.806])
 options = vj.ILQROptions(max_iter=40 if QUICK else 150)
 nominal = vj.solve(problem, x0, jnp.zeros((N, 2)), params, T, options=options)
 true_params = dict(params, robot=bt.robots_for_phases(1, true_robot_kappa(650.0)))
-task = ld.LearningTask(problem, x0, params, true_params, T, nominal.u, gripper_errors(problem),
+# BRACHIATION: the learner corrects q'' (state rows 2, 3) from z = [x, u], normalised as in the thesis.
+task = ld.LearningTask(problem, BRACHIATION, x0, params, true_params, T, nominal.u, bt.miss_distance,
                        perturb=None if QUICK else jitter_targets(0.02))
+config = learner_config(max_fields=16 if QUICK else 64)
 ld_options = ld.ILQGLDOptions(max_episodes=2 if QUICK else 12, pretrain_targets=0 if QUICK else 7,
                               ilqr=options)
-learned = ld.learn(task, ld.default_config(max_fields=16 if QUICK else 64), ld_options)
+learned = ld.learn(task, config, ld_options)
 print(f"miss on the true plant before learning: {learned.before['error_max'] * 100:.2f} cm")
 for e in learned.episodes:
     print(f"episode {e['episode']}: miss {e['error_max'] * 100:.2f} cm, nMSE {e['nmse_mean']:.3g}, "
@@ -584,12 +586,12 @@ fig.tight_layout()
 learned model can also be re-planned by hand, e.g. with another target bar — the learner state
 is data in `params["learner"]`."""),
     ("code", r'''
-comp = ld.composite_problem(problem, ld.default_config(max_fields=16 if QUICK else 64))
-p_learned = ld.with_learners(params, (learned.learner,))
+comp = ld.composite_problem(problem, BRACHIATION, config)
+p_learned = ld.with_learners(params, learned.learner)
 replan = vj.solve(comp, x0, learned.solution.u, p_learned, T, options=options)
 x_true, x_pre_true, _, cost_true = ld.execute_on_plant(problem, replan, x0, true_params, T)
 print(f"re-planned with the learned model: plan cost {float(replan.cost):.3f}, true-plant cost "
-      f"{float(cost_true):.3f}, miss {float(gripper_errors(problem)(x_true, x_pre_true, params)[-1]) * 100:.2f} cm")
+      f"{float(cost_true):.3f}, miss {float(bt.miss_distance(x_true, x_pre_true, params)[-1]) * 100:.2f} cm")
 '''),
     ("md", "The full experiments (R12-R15): `vsa-bench learning`."),
 ]
