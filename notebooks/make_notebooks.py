@@ -274,8 +274,8 @@ tasks as `HybridProblem`s.
 2. **Multi-phase task**: swing up from hanging still to a bar at 0.40 m, then swing on to bars at
    0.42 m and 0.46 m, all three phases in one hybrid problem with handhold-change transitions.""") + [
     ("code", r'''
-from vsa_jax.tasks import brachiation as bt
 from vsa_jax.plotting import brachiation as bplot
+from vsa_jax.tasks import brachiation as bt
 
 N = 100 if QUICK else 400
 problem, x0, params = bt.single_swing(N)
@@ -544,9 +544,9 @@ model, executes the feedback law on the true plant, trains the learner on the vi
 Durations stay fixed at the thesis' optimal swing time during learning. In quick mode the swing
 is short (N = 100), there is no pre-training and only two episodes."""),
     ("code", r'''
-from vsa_jax.tasks import brachiation as bt
 from vsa_jax.experiments.learning import BRACHIATION, jitter_targets, learner_config, true_robot_kappa
 from vsa_jax.learning import ilqg_ld as ld
+from vsa_jax.tasks import brachiation as bt
 
 N = 100 if QUICK else 400
 problem, x0, params = bt.single_swing(N)
