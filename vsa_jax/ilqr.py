@@ -941,18 +941,29 @@ def line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardResult, cos
         finite = jnp.all(jnp.isfinite(xn)) & jnp.all(jnp.isfinite(xpn))
         return xn, xpn, un, jnp.where(finite, _sanitise(cn), jnp.inf)
 
-    def acceptable(alpha, c_new):
+    def acceptable(alpha, c_new, _xn, _xpn):
         expected = -(alpha * bw.dV1 + alpha**2 * bw.dV2)
         ratio = (cost - c_new) / jnp.where(expected > 0, expected, 1.0)
         ok = jnp.where(expected > 0, ratio > options.accept_ratio, c_new < cost)
         return ok & jnp.isfinite(c_new), expected
 
+    def cheapest(ok, cs):
+        return jnp.argmin(jnp.where(ok, cs, jnp.inf))
+
+    return _choose_step(alphas, attempt, acceptable, cheapest, x, x_pre, u, cost, options)
+
+
+def _choose_step(alphas, attempt, acceptable, best, x, x_pre, u, cost, options: ILQROptions) -> LineSearchResult:
+    """The step-size search both forward passes share: with ``parallel_line_search`` every
+    alpha is rolled out at once and ``best(ok, costs)`` picks the index; otherwise
+    backtracking from the first alpha takes the first acceptable one (or returns the
+    current trajectory, not accepted). ``attempt(alpha) -> (x, x_pre, u, cost)``,
+    ``acceptable(alpha, cost, x, x_pre) -> (ok, expected reduction)``."""
     if options.parallel_line_search:
         xs, xps, us, cs = jax.vmap(attempt)(alphas)
-        ok, expected = jax.vmap(acceptable)(alphas, cs)
-        best = jnp.argmin(jnp.where(ok, cs, jnp.inf))
-        return LineSearchResult(xs[best], xps[best], us[best], cs[best], alphas[best],
-                                expected[best], ok[best])
+        ok, expected = jax.vmap(acceptable)(alphas, cs, xs, xps)
+        i = best(ok, cs)
+        return LineSearchResult(xs[i], xps[i], us[i], cs[i], alphas[i], expected[i], ok[i])
 
     def cond(state):
         i, found = state[0], state[1]
@@ -961,7 +972,7 @@ def line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardResult, cos
     def body(state):
         i = state[0]
         xn, xpn, un, cn = attempt(alphas[i])
-        ok, expected = acceptable(alphas[i], cn)
+        ok, expected = acceptable(alphas[i], cn, xn, xpn)
         return (i + 1, ok, LineSearchResult(xn, xpn, un, cn, alphas[i], expected, ok))
 
     zero = jnp.zeros((), x.dtype)
@@ -1022,27 +1033,10 @@ def _gapped_line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardRes
                        jnp.where(feasible, c_new < cost, actual > options.gap_accept_ratio * expected))
         return ok & jnp.isfinite(c_new), expected
 
-    if options.parallel_line_search:
-        xs, xps, us, cs = jax.vmap(attempt)(alphas)
-        ok, expected = jax.vmap(acceptable)(alphas, cs, xs, xps)
-        best = jnp.where(feasible, jnp.argmin(jnp.where(ok, cs, jnp.inf)), jnp.argmax(ok))
-        return LineSearchResult(xs[best], xps[best], us[best], cs[best], alphas[best],
-                                expected[best], ok[best])
+    def best(ok, cs):  # the cheapest acceptable step once feasible, the longest before
+        return jnp.where(feasible, jnp.argmin(jnp.where(ok, cs, jnp.inf)), jnp.argmax(ok))
 
-    def cond(state):
-        i, found = state[0], state[1]
-        return (~found) & (i < alphas.shape[0])
-
-    def body(state):
-        i = state[0]
-        xn, xpn, un, cn = attempt(alphas[i])
-        ok, expected = acceptable(alphas[i], cn, xn, xpn)
-        return (i + 1, ok, LineSearchResult(xn, xpn, un, cn, alphas[i], expected, ok))
-
-    zero = jnp.zeros((), x.dtype)
-    init = LineSearchResult(x, x_pre, u, cost, zero, zero, jnp.asarray(False))
-    _, _, res = jax.lax.while_loop(cond, body, (0, jnp.asarray(False), init))
-    return res
+    return _choose_step(alphas, attempt, acceptable, best, x, x_pre, u, cost, options)
 
 
 # --------------------------------------------------------------------------------------
