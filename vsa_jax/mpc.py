@@ -277,7 +277,8 @@ def phase_schedule(nominal, current, elapsed, *, min_remaining: float):
         nominal durations.
     """
     nominal = jnp.asarray(nominal, jnp.float64)
-    idx = jnp.arange(nominal.shape[0])
+    idx = jnp.arange(nominal.shape[0], dtype=jnp.int32)
+    current = jnp.asarray(current, jnp.int32)
     remaining = jnp.maximum(nominal[current] - elapsed, min_remaining)
     durations = jnp.where(idx < current, DONE_DURATION, jnp.where(idx == current, remaining, nominal))
     return durations, (idx >= current).astype(jnp.float64)
@@ -304,18 +305,21 @@ def window_position(phase, num_phases: int, options: MPCOptions):
 
 
 def _layout(problem: HybridProblem):
-    steps = np.asarray(problem.steps)
-    offsets = np.asarray(problem.offsets)
-    phase_of_step = problem.phase_of_step
-    local = np.arange(problem.num_steps) - offsets[phase_of_step]
+    # int32, the dtype of the phase and step indices they are compared with
+    steps = np.asarray(problem.steps, np.int32)
+    offsets = np.asarray(problem.offsets, np.int32)
+    phase_of_step = np.asarray(problem.phase_of_step, np.int32)
+    local = np.arange(problem.num_steps, dtype=np.int32) - offsets[phase_of_step]
     return steps, offsets, phase_of_step, local
 
 
 def _step_in_phase(time_in_phase, duration, num_steps):
     """(index, fraction): the step of a phase of ``num_steps`` steps over ``duration`` that
     contains ``time_in_phase``, clipped to the phase, and the fraction of it done."""
+    duration = jnp.asarray(duration)
+    num_steps = jnp.asarray(num_steps).astype(duration.dtype)
     q = time_in_phase / (duration / num_steps)
-    i = jnp.clip(jnp.floor(q + _INDEX_SLACK), 0, num_steps - 1)
+    i = jnp.clip(jnp.floor(q + _INDEX_SLACK), 0.0, num_steps - 1.0)
     return i.astype(jnp.int32), jnp.clip(q - i, 0.0, 1.0)
 
 
@@ -335,7 +339,9 @@ def shift_plan(problem: HybridProblem, plan: Plan, reference: Reference, current
     steps, offsets, phase_of_step, local = _layout(problem)
     K = problem.num_phases - 1
     j = jnp.asarray(phase_of_step)
-    s = jnp.where(j == current, elapsed, 0.0) + local * (durations[phase_of_step] / steps[phase_of_step])
+    durations = jnp.asarray(durations)
+    step_length = durations[phase_of_step] / steps[phase_of_step].astype(durations.dtype)
+    s = jnp.where(j == current, elapsed, 0.0) + local.astype(durations.dtype) * step_length
     jp = origin + j - plan.origin  # the same absolute phase in the previous window
     if options.period is not None:
         over = jp > K
@@ -387,7 +393,7 @@ def plan_step(problem: HybridProblem, plan: Plan, phase, elapsed):
     j = jnp.clip(jnp.asarray(phase, jnp.int32) - plan.origin, plan.current, K)
     s = elapsed - jnp.where(j == plan.current, plan.elapsed, 0.0)
     i, frac = _step_in_phase(s, plan.durations[j], jnp.asarray(steps)[j])
-    return jnp.asarray(offsets)[j] + i, frac
+    return jnp.asarray(offsets, jnp.int32)[j] + i, frac
 
 
 def feedback(problem: HybridProblem, plan: Plan, x, phase, elapsed):

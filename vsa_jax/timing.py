@@ -359,7 +359,10 @@ def optimise_durations(problem: HybridProblem, x0, u_init, params, durations, *,
             proposal = durations / (1.0 + step)
         else:
             # d J / d log T = -d J / d beta at beta = 1.
-            updates, opt_state = options.optimizer.update(jnp.asarray(-g), opt_state)
+            # optax mixes its int32 step count with floats: give it the default promotion
+            # rules even where the caller asked JAX for strict ones.
+            with jax.numpy_dtype_promotion("standard"):
+                updates, opt_state = options.optimizer.update(jnp.asarray(-g), opt_state)
             proposal = np.exp(np.log(durations) + np.asarray(updates))
         if not np.all(np.isfinite(proposal)):
             hist["stopped"] = "non_finite_step"

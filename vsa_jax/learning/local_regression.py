@@ -432,7 +432,7 @@ def _allocate(fields, zt, valid, config):
             fresh=fields.fresh.at[s].set(True),
         )
         w_new = jnp.exp(-0.5 * jnp.sum(((zt - zt[i]) @ init_D) * (zt - zt[i]), axis=1))
-        return fields, jnp.maximum(cover, w_new), n_above + (w_new > config.w_prune)
+        return fields, jnp.maximum(cover, w_new), n_above + (w_new > config.w_prune).astype(n_above.dtype)
 
     fields, cover, n_above = lax.while_loop(cond, body, (fields, cover, n_above))
     # The loop stops with uncovered samples only when every slot is in use: each of them

@@ -406,7 +406,7 @@ def _step(run: _Run, carry: _Carry, k):
     """One fixed step of the run (an event inside it located and applied), the events
     recorded, a fall detected (the state is frozen from then on)."""
     p, dt, max_events = run.p, run.dt, run.max_events
-    t = k * dt
+    t = k.astype(dt.dtype) * dt
     x, mode = carry.x, carry.mode
     f_ext = push_force(t + 0.5 * dt, run.push)
     u = run.control(x, mode, t - carry.t_event)
@@ -432,8 +432,8 @@ def _step(run: _Run, carry: _Carry, k):
         mode=jnp.where(keep, mode, mode_next),
         t_event=t_event,
         x_f=x_f,
-        n_td=carry.n_td + is_td,
-        n_lo=carry.n_lo + is_lo,
+        n_td=carry.n_td + is_td.astype(carry.n_td.dtype),
+        n_lo=carry.n_lo + is_lo.astype(carry.n_lo.dtype),
         td_times=carry.td_times.at[td_idx].set(t_event, mode="drop"),
         lo_times=carry.lo_times.at[lo_idx].set(t_event, mode="drop"),
         lo_states=carry.lo_states.at[lo_idx].set(x_event, mode="drop"),
@@ -471,7 +471,7 @@ def _simulate(policy, n_steps, max_events, newton_iterations, x0, mode0, p, dt, 
     final, (xs, modes, us) = lax.scan(functools.partial(_step, run), _initial_carry(x0, mode0, max_events),
                                       jnp.arange(n_steps))
     return HopperSimulation(
-        t=jnp.arange(n_steps + 1) * dt,
+        t=jnp.arange(n_steps + 1, dtype=dt.dtype) * dt,
         x=jnp.concatenate([x0[None], xs]),
         u=us,
         mode=jnp.concatenate([jnp.asarray(mode0)[None], modes]),
