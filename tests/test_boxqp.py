@@ -6,7 +6,7 @@ The reference enumerates the 3^m faces of the box in numpy (every control free, 
 or at its upper bound), solves each face's equality-constrained problem with
 ``numpy.linalg.solve`` and keeps the best feasible point: the global minimiser of the convex
 QP. It is checked against scipy's L-BFGS-B. ``solve_box_qp`` enumerates faces itself for
-m <= ENUMERATE_MAX and runs projected Newton for m >= 3, the path of robots with three or more
+m <= ENUMERATE_MAX and runs active-set Newton for m >= 3, the path of robots with three or more
 controls (the hopper has four).
 """
 
@@ -245,20 +245,35 @@ def test_property_optimal_and_kkt(data, m):
     assert_kkt(H, g, lo, hi, x, tol=1e-8)
 
 
-@pytest.mark.xfail(strict=True, reason="projected Newton stalls next to a bound when H is ill-conditioned: the "
-                   "shortest step of the line search (0.5^9 of the Newton step) still crosses the bound, and every "
-                   "clipped step fails the Armijo test, so no iteration makes progress")
 def test_ill_conditioned_problem_next_to_a_bound():
-    """H = I + 1e5 11' (cond 3e5): the minimiser is (0, -1, 1); the iteration stops at
-    (-0.125, -0.873, 0.998), the third control 2e-3 inside its upper bound, whatever the
-    iteration count: the Newton step reaches that bound at 0.0013 of its length."""
+    """H = I + 1e5 11' (cond 3e5): the minimiser is (0, -1, 1). From 0 the Newton step
+    meets the third control's upper bound at 0.0013 of its length, where a backtracking
+    search on the projected arc stalls 2e-3 inside the bound; the ratio test stops there
+    and goes on with that control clamped."""
     H = np.eye(3) + 1e5 * np.ones((3, 3))
     g = np.array([0.0, 2.0, -3.0])
     lo, hi = -np.ones(3), np.ones(3)
     x_ref, _ = reference_box_qp(H, g, lo, hi)
     np.testing.assert_allclose(x_ref, [0.0, -1.0, 1.0], atol=1e-9)
-    x, _, _ = solve(H, g, lo, hi, iterations=50)
-    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-6)
+    x, _, _ = solve(H, g, lo, hi)
+    np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("m", NEWTON_SIZES)
+def test_ill_conditioned_problems_from_interior_and_vertex_starts(m):
+    """Condition 1e6, bounds of widths 0.01 to 1.5, half the starts at a vertex of the box
+    (every control on a bound, where several released controls can block one another's
+    step): 12 iterations reach the global minimiser's value in every problem."""
+    rng = np.random.default_rng(1000 + m)
+    for _ in range(40):
+        H = random_spd(rng, m, 1e6)
+        g = 5.0 * rng.normal(size=m)
+        lo, hi = -rng.uniform(0.01, 1.5, m), rng.uniform(0.01, 1.5, m)
+        x0 = rng.uniform(lo, hi) if rng.uniform() < 0.5 else np.where(rng.uniform(size=m) < 0.5, lo, hi)
+        x, _, _ = solve(H, g, lo, hi, x0, iterations=12)
+        x_ref, _ = reference_box_qp(H, g, lo, hi)
+        value = objective(H, g, x_ref)
+        assert objective(H, g, x) <= value + 1e-9 * (1.0 + abs(value))
 
 
 # --------------------------------------------------------------------------------------

@@ -2,10 +2,17 @@
 
     minimise_du  1/2 du' H du + g' du   subject to  lo <= du <= hi
 
-solved by projected Newton (Bertsekas 1982, as used by Tassa, Mansard & Todorov 2014):
-each iteration splits the controls into *clamped* ones (at a bound with the gradient
-pushing outwards) and *free* ones, takes a Newton step on the free subspace and a
-projected Armijo line search. The gains of the box-DDP backward pass then live on the
+solved by a primal active-set Newton method (the structure of Bertsekas' projected
+Newton, 1982, as used for box-DDP by Tassa, Mansard & Todorov 2014, with an exact step
+length): each iteration splits the controls into *clamped* ones (at a bound with the
+gradient pushing outwards) and *free* ones, takes the Newton step on the free subspace and
+follows it up to the first bound it meets (the ratio test), where that control stops.
+Along a Newton step the quadratic decreases monotonically up to the full step, so no line
+search is needed, and stopping at the first bound makes progress however ill-conditioned
+H is: a backtracking search on the projected arc stalls when the Newton step crosses a
+nearby bound at a tiny fraction of its length. Free controls that sit on a bound while
+the Newton step points out of the box are clamped and the step recomputed, so a step
+never starts with length zero. The gains of the box-DDP backward pass then live on the
 free subspace: L = -[H_ff^-1 G_f ; 0].
 
 The iteration count is fixed (static) so the solver runs unchanged under ``vmap`` and
@@ -26,9 +33,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .smallmat import inverse_spd
-
-_ARMIJO = 0.1
-_STEPS = 0.5 ** np.arange(10.0)
 
 
 def free_subspace_inverse(H, free):
@@ -72,7 +76,7 @@ def _solve_by_enumeration(H, g, lo, hi):
 
 
 def solve_box_qp(H, g, lo, hi, x0, iterations: int = 8):
-    """Projected-Newton solution of the box QP above.
+    """Active-set Newton solution of the box QP above (module docstring).
 
     Args:
         H: (m, m) symmetric positive definite.
@@ -80,7 +84,9 @@ def solve_box_qp(H, g, lo, hi, x0, iterations: int = 8):
         lo: (m,) lower bounds (lo <= hi, -inf allowed).
         hi: (m,) upper bounds (+inf allowed).
         x0: (m,) warm start.
-        iterations: static iteration count.
+        iterations: static iteration count; each adds at most one bound to the active
+            set (and may release several), so ``m`` plus a few reach the minimiser from a
+            cold start, and a warm start from a nearby solution needs one or two.
 
     Returns:
         (x, free, H_free_inv): the minimiser, the boolean free set at the solution and
@@ -91,20 +97,40 @@ def solve_box_qp(H, g, lo, hi, x0, iterations: int = 8):
         x, free = _solve_by_enumeration(H, g, lo, hi)
         return x, free, free_subspace_inverse(H, free)
 
-    def objective(x):
-        return g @ x + 0.5 * x @ (H @ x)
+    m = H.shape[0]
 
-    def newton_step(x, _):
-        grad = g + H @ x
+    def blocked(x, free, dx):
+        # free controls on a bound whose Newton step leaves the box: they cannot move
+        return free & (((x <= lo) & (dx < 0.0)) | ((x >= hi) & (dx > 0.0)))
+
+    def direction(x, grad):
+        """The Newton step on the free subspace, controls that block it clamped (at most m
+        rounds; almost always none)."""
         free = ~_clamped(x, grad, lo, hi)
         dx = -free_subspace_inverse(H, free) @ grad
-        candidates = jnp.clip(x + _STEPS[:, None] * dx, lo, hi)
-        q0 = objective(x)
-        q = jax.vmap(objective)(candidates)
-        decrease_ok = q <= q0 + _ARMIJO * (candidates - x) @ grad
-        first = jnp.argmax(decrease_ok)
-        x_new = jnp.where(decrease_ok[first], candidates[first], x)
-        return x_new, None
+
+        def more(carry):
+            free, dx, k = carry
+            return jnp.any(blocked(x, free, dx)) & (k < m)
+
+        def clamp(carry):
+            free, dx, k = carry
+            free = free & ~blocked(x, free, dx)
+            return free, -free_subspace_inverse(H, free) @ grad, k + 1
+
+        free, dx, _ = jax.lax.while_loop(more, clamp, (free, dx, 0))
+        return free, dx
+
+    def newton_step(x, _):
+        free, dx = direction(x, g + H @ x)
+        # ratio test: the fraction of the step at which each free control meets a bound
+        bound = jnp.where(dx > 0.0, hi, lo)
+        moving = free & (dx != 0.0)
+        t_hit = jnp.where(moving, (bound - x) / jnp.where(moving, dx, 1.0), jnp.inf)
+        t = jnp.minimum(1.0, jnp.min(t_hit))
+        # the controls that meet their bound at t land on it exactly, not a rounding inside
+        x_new = jnp.where(moving & (t_hit <= t), bound, x + t * dx)
+        return jnp.clip(x_new, lo, hi), None
 
     x, _ = jax.lax.scan(newton_step, jnp.clip(x0, lo, hi), None, length=iterations)
     free = ~_clamped(x, g + H @ x, lo, hi)

@@ -67,7 +67,7 @@ class Status(enum.IntEnum):
 class BoundsMode(enum.Enum):
     """How control bounds enter the backward pass."""
 
-    BOX_QP = "box_qp"  # projected-Newton box QP per step, gains on the free subspace
+    BOX_QP = "box_qp"  # box QP per step (active-set Newton), gains on the free subspace
     CLAMP = "clamp"  # the thesis: unconstrained step, clamp u, zero gains of clamped u
 
 
@@ -200,7 +200,7 @@ class ILQROptions:
         alpha_decrease, alpha_increase: an accepted step of at least ``alpha_decrease``
             lowers mu; one of at most ``alpha_increase`` raises it (between:
             unchanged). alpha_decrease in (0, 1], alpha_increase in [0, alpha_decrease).
-        qp_iterations: projected-Newton iterations of the box QP, an int in [1, 1000].
+        qp_iterations: active-set Newton iterations of the box QP (3+ controls), an int in [1, 1000].
         final_gains: after convergence recompute the gains at the final trajectory, so
             that the feedback law u_opt + L (x - x_opt) is expanded about x_opt itself.
         shooting: :class:`Shooting`, or its value ``"single"`` (default) / ``"multiple"``.
