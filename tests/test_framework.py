@@ -64,8 +64,8 @@ def _compute(s, progress):
                                figures={"demo_pendulum.png": draw})
 
 
-DEMO = fw.Experiment(name="demo", description="a pendulum", settings=_settings, compute=_compute,
-                     thesis=THESIS, run_time="seconds")
+DEMO = fw.Experiment(name="demo", settings=_settings, compute=_compute,
+                     thesis=THESIS)
 
 
 def test_run_writes_json_solutions_figures_and_replays(tmp_path, capsys):

@@ -68,7 +68,7 @@ def test_batch_input_errors():
         solve_batch(PROBLEM, jnp.zeros(2), np.zeros((60, 1)), {"target": 1.0}, 2.0)
     with pytest.raises(ValueError, match="every leaf needs a leading axis"):
         solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), {"target": 1.0}, 2.0, batch_params=True)
-    with pytest.raises(ValueError, match="strategy must be one of"):
+    with pytest.raises(ValueError, match="strategy must be a BatchStrategy or one of"):
         solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), {"target": 1.0}, 2.0, strategy="pmap")
     with pytest.raises(ValueError, match="x0 contains non-finite"):
         solve_batch(PROBLEM, jnp.array([[0.0, 0.0], [np.nan, 0.0]]), np.zeros((2, 60, 1)),

@@ -48,7 +48,7 @@ from .ilqr import (  # noqa: E402
 )
 from .integrators import RK4, Euler, SemiImplicitEuler, euler, rk4  # noqa: E402
 from .joining import join_solutions, time_grid  # noqa: E402
-from .multistart import BatchResult, random_initial_controls, solve_batch  # noqa: E402
+from .multistart import BatchResult, BatchStrategy, random_initial_controls, solve_batch  # noqa: E402
 from .orbit import PeriodicGains, periodic_gains, saltation_matrix  # noqa: E402
 from .problem import ArgumentTypeError, HybridProblem, Phase, ProblemFunctionError, single_phase_problem  # noqa: E402
 from .timing import (  # noqa: E402
@@ -62,8 +62,8 @@ from .timing import (  # noqa: E402
 )
 
 __all__ = [
-    "ArgumentTypeError", "BatchResult", "BoundsMode", "Euler", "GAP_TOL", "HybridProblem", "ILQROptions",
-    "PeriodicGains", "Phase", "ProblemFunctionError", "RK4", "STOP_REASONS", "SemiImplicitEuler",
+    "ArgumentTypeError", "BatchResult", "BatchStrategy", "BoundsMode", "Euler", "GAP_TOL", "HybridProblem",
+    "ILQROptions", "PeriodicGains", "Phase", "ProblemFunctionError", "RK4", "STOP_REASONS", "SemiImplicitEuler",
     "Shooting", "Solution", "Status", "StepIndexError", "TimingMethod", "TimingOptions", "TimingResult",
     "__version__", "backward_pass", "check_problem_functions", "closed_loop_rollout", "compile_count",
     "defects", "duration_derivatives", "envelope_derivatives", "euler", "integrators", "io", "join_solutions",

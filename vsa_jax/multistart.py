@@ -39,6 +39,7 @@ are checked to agree across processes (a hash of them is compared) before solvin
 
 from __future__ import annotations
 
+import enum
 import hashlib
 from typing import NamedTuple
 
@@ -48,7 +49,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import xla_tuning
-from .ilqr import ILQROptions, Solution, Status, _real_array, _solve, validate_inputs
+from .ilqr import ILQROptions, Solution, Status, _option_enum, _real_array, _solve, validate_inputs
 from .problem import ArgumentTypeError, HybridProblem
 
 try:  # jax >= 0.6
@@ -60,7 +61,14 @@ except ImportError:  # pragma: no cover - older jax
 
     _NO_REPLICATION_CHECK = {"check_rep": False}
 
-STRATEGIES = ("auto", "vmap", "map")
+
+
+class BatchStrategy(enum.Enum):
+    """How the members of a batch run on a device (module docstring); strings accepted."""
+
+    AUTO = "auto"  # MAP on CPU devices, VMAP on accelerators
+    VMAP = "vmap"  # the solver vmapped over the batch
+    MAP = "map"  # the members one after another (lax.map), each with its own iterations
 
 
 class BatchResult(NamedTuple):
@@ -90,7 +98,7 @@ def _batched_solve(problem, options, axes, strategy, mesh, x0, u_init, params, d
     """All members, vmapped or mapped; with a ``mesh`` the batch is split over its devices
     by ``shard_map``, so every device runs its own members independently (no collective
     inside the solver loop: with vmap each device stops when its own members have)."""
-    if strategy == "vmap":
+    if strategy is BatchStrategy.VMAP:
         one = lambda *a: _solve(problem, options, *a)  # noqa: E731
         run = lambda *a: jax.vmap(one, in_axes=axes)(*a)  # noqa: E731
     else:
@@ -114,19 +122,19 @@ _single_like_batched_solve_jit = jax.jit(_batched_solve, static_argnums=(0, 1, 2
 _BATCH_PROGRAMS = (_batched_solve_jit, _single_like_batched_solve_jit)  # for ilqr.compile_count
 
 
-def _batched_jit(batch: int, strategy: str):
+def _batched_jit(batch: int, strategy: BatchStrategy):
     """The compiled batched solver used for a batch of this size and (resolved) strategy."""
-    if strategy == "map" or batch <= SMALL_BATCH:
+    if strategy is BatchStrategy.MAP or batch <= SMALL_BATCH:
         return _single_like_batched_solve_jit
     return _batched_solve_jit
 
 
-def resolve_strategy(strategy: str, devices) -> str:
-    """``"auto"`` -> ``"map"`` on CPU devices, ``"vmap"`` on accelerators."""
-    if strategy not in STRATEGIES:
-        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
-    if strategy == "auto":
-        return "map" if all(d.platform == "cpu" for d in devices) else "vmap"
+def resolve_strategy(strategy: BatchStrategy | str, devices) -> BatchStrategy:
+    """The strategy that runs on ``devices``: ``AUTO`` -> ``MAP`` on CPU devices, ``VMAP`` on
+    accelerators; ``VMAP`` and ``MAP`` as given."""
+    strategy = _option_enum("strategy", strategy, BatchStrategy)
+    if strategy is BatchStrategy.AUTO:
+        return BatchStrategy.MAP if all(d.platform == "cpu" for d in devices) else BatchStrategy.VMAP
     return strategy
 
 
@@ -223,7 +231,7 @@ def _check_same_inputs(*trees) -> None:
 def solve_batch(problem: HybridProblem, x0, u_init, params, durations, *,
                 options: ILQROptions = ILQROptions(), batch_x0: bool = False,
                 batch_params: bool = False, batch_durations: bool = False,
-                devices=None, strategy: str = "auto") -> BatchResult:
+                devices=None, strategy: BatchStrategy | str = BatchStrategy.AUTO) -> BatchResult:
     """Solve a batch of problems in one compiled call.
 
     Args:
@@ -239,7 +247,8 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations, *,
             With several devices a B that does not divide by their number is padded
             with copies of member 0, solved and dropped (a single member on one
             process runs on one device).
-        strategy: ``"auto"``, ``"vmap"`` or ``"map"`` (module docstring).
+        strategy: a :class:`BatchStrategy` or its value, ``"auto"``, ``"vmap"`` or ``"map"``
+            (module docstring).
 
     Several processes: every process passes the same full arguments (not its own slice)
     and all processes call ``solve_batch`` the same number of times in the same order;
@@ -357,7 +366,10 @@ def random_initial_controls(seed: int, batch: int, problem: HybridProblem, *, ce
 
 
 def smooth_noise(rng: np.random.Generator, num_steps: int, knots: int, scale) -> np.ndarray:
-    """Random command perturbation (num_steps, m): Gaussian knots, linearly interpolated."""
+    """Random command perturbation (num_steps, m): Gaussian knots, linearly interpolated.
+
+    ``rng`` continues the caller's stream (a generator it made from its ``seed``), so that
+    several draws in a row differ."""
     scale = np.atleast_1d(np.asarray(scale, float))
     grid = np.linspace(0.0, 1.0, knots)
     t = np.linspace(0.0, 1.0, num_steps)

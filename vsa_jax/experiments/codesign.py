@@ -24,7 +24,7 @@ without redesigning the arm (link masses, lengths and the servos stay as in Tabl
 so the design must stay near the built one for the model to remain valid), and the
 bounds keep every design physical: all positive and C >= 0.0625 m > 0.06 m >= B, the
 MACCEPA's non-singularity condition C > B. The swing time T is optimised jointly,
-within ``swing.T_BOUNDS``.
+within ``tasks.brachiation.T_BOUNDS``.
 
 Method: implicit gradients of the optimal cost
 ----------------------------------------------
@@ -315,7 +315,8 @@ def codesign_path(ev: _Evaluator, start: Point, s: dict, progress):
     cur, history, reason = start, [_row(0, start, "initial")], "iteration limit"
     for k in progress.bar(range(1, n + 1), "Adam"):
         grads = {"design": jnp.asarray(cur.g_z), "log_T": jnp.asarray(np.float64(cur.g_log_T))}
-        upd, state = update(grads, state)
+        with jax.numpy_dtype_promotion("standard"):  # optax mixes its int32 step count with floats
+            upd, state = update(grads, state)
         dz = np.clip(cur.z + np.asarray(upd["design"]), z_lo, z_hi) - cur.z
         dT = float(np.clip(cur.log_T + float(upd["log_T"]), t_lo, t_hi)) - cur.log_T
         if max(np.max(np.abs(dz)), abs(dT)) < 1e-7:
@@ -554,8 +555,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
 
 
 EXPERIMENT = framework.Experiment(
-    name=NAME, description="MACCEPA co-design: spring and geometry optimised with the swing time (implicit gradients)",
-    settings=settings, compute=compute, thesis=THESIS, run_time="about 40 s (--quick: 15 s)")
+    name=NAME, settings=settings, compute=compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

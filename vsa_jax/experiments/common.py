@@ -1,11 +1,10 @@
-"""Shared plumbing of the experiments: result files, comparison tables, progress."""
+"""Shared plumbing of the experiments: JSON result files and comparison tables."""
 
 from __future__ import annotations
 
 import json
 import math
-import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -54,18 +53,3 @@ def comparison_table(rows: Sequence[Sequence], header=("quantity", "ours", "thes
     line = lambda r: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
     sep = "  ".join("-" * w for w in widths)
     return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]])
-
-
-def progress(iterable: Iterable, desc: str, total=None, enabled: bool = True):
-    """A tqdm progress bar on stderr (plain iteration when disabled or not installed)."""
-    if not enabled:
-        return iterable
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        return iterable
-    return tqdm(iterable, desc=desc, total=total, file=sys.stderr, leave=False)
-
-
-def relative_gap(ours, thesis) -> float:
-    return (float(ours) - float(thesis)) / abs(float(thesis))

@@ -2,8 +2,7 @@
 
 An experiment is its science plus a declaration::
 
-    EXPERIMENT = Experiment(name="swing", description="R3, R4, R6: ...", thesis=THESIS,
-                            settings=settings, compute=compute, run_time="about 6 min")
+    EXPERIMENT = Experiment(name="swing", thesis=THESIS, settings=settings, compute=compute)
 
     def run(out_dir, quick=False, seed=0):
         return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
@@ -110,19 +109,17 @@ class ExperimentResult:
 class Experiment:
     """An experiment's declaration (see the module docstring).
 
-    name: the CLI name and the stem of its files. description: one line for ``--help``.
-    thesis: the thesis' values, the one source the comparison rows take them from; written
-    under ``"thesis"``. settings: ``(quick, seed) -> dict``. compute: ``(settings,
-    progress) -> ExperimentResult``. run_time: how long a full and a quick run take on
-    two CPU cores, for ``--help``.
+    name: the CLI name and the stem of its files. thesis: the thesis' values, the one
+    source the comparison rows take them from; written under ``"thesis"``. settings:
+    ``(quick, seed) -> dict``. compute: ``(settings, progress) -> ExperimentResult``. The
+    one-line description and run time shown by ``vsa-bench --help`` live in the CLI's
+    table (:data:`vsa_jax.cli.EXPERIMENTS`), so that ``--help`` imports no experiment.
     """
 
     name: str
-    description: str
     settings: Callable[[bool, int], dict]
     compute: Callable[[dict, Progress], ExperimentResult]
     thesis: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-    run_time: str = ""
 
 
 # --------------------------------------------------------------------------------------

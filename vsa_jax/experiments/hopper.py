@@ -437,8 +437,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
 
 
 EXPERIMENT = framework.Experiment(
-    name=NAME, description="R9-R11: monopod hopping, joint vs individual phases, pushes",
-    settings=settings, compute=compute, thesis=THESIS, run_time="about 3 min (--quick: 45 s)")
+    name=NAME, settings=settings, compute=compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -615,9 +615,7 @@ def _arrays(runs: dict, r13: dict) -> dict:
     return arrays
 
 
-EXPERIMENT = framework.Experiment(
-    name=NAME, description="R12-R15: iLQG with learned dynamics", settings=_settings, compute=_compute,
-    thesis=THESIS, run_time="30-60 min (--quick: under 30 s)")
+EXPERIMENT = framework.Experiment(name=NAME, settings=_settings, compute=_compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

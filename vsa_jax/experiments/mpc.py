@@ -354,7 +354,7 @@ def _hopper_segment(problem, replan_every, dt, state: HopperPlantState, plan, pl
     elapsed = jnp.where(events > 0, length - last, state.elapsed + length)
     fall_time = jnp.where(state.fallen, state.fall_time, state.t + sim.fall_time)
     new = hopper_state(sim.x[-1], sim.mode[-1], state.phase + events, elapsed, state.t + length,
-                       state.hops + sim.n_hops, state.fallen | sim.fallen, fall_time)
+                       state.hops + sim.n_hops.astype(state.hops.dtype), state.fallen | sim.fallen, fall_time)
     return new, mpc.Measurement(new.x, new.phase, new.elapsed), {"x": sim.x[1:], "mode": sim.mode[1:], "u": sim.u}
 
 
@@ -611,8 +611,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
                                       figures=_figures(s, hop, swing, swing_rows), tables=(_table(rows),))
 
 
-EXPERIMENT = framework.Experiment(name=NAME, description="receding-horizon iLQR", settings=_settings,
-                                  compute=compute)
+EXPERIMENT = framework.Experiment(name=NAME, settings=_settings, compute=compute)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -52,7 +52,7 @@ from ..joining import join_solutions
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
 from ..tasks import brachiation as bt
-from ..tasks.brachiation import natural_frequency, pumping_starts  # noqa: F401  (also importable here)
+from ..tasks.brachiation import natural_frequency, pumping_starts
 from ..timing import TimingMethod, TimingOptions, optimise_durations
 from . import framework
 from .framework import Quantity, SavedSolution
@@ -182,8 +182,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
 
 
 EXPERIMENT = framework.Experiment(
-    name=NAME, description="R7, R8: swing-up and two swings, joint vs sequential",
-    settings=settings, compute=compute, thesis=THESIS, run_time="about 1 min (--quick: 30 s)")
+    name=NAME, settings=settings, compute=compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -37,18 +37,15 @@ from __future__ import annotations
 import contextlib
 import io as stdio
 import tempfile
-from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import distributed
-from ..ilqr import ILQROptions
 from ..models import brachiation as br
 from ..plotting import brachiation as plots
 from ..tasks import brachiation as bt
-from ..timing import TimingOptions
 from . import framework
 from .framework import Quantity, SavedSolution
 
@@ -77,24 +74,6 @@ def settings(quick: bool, seed: int) -> dict:
             "processes": jax.process_count()}
 
 
-class Swing(NamedTuple):
-    """What the swing to every target shares."""
-
-    settings: dict
-    x0: Any
-    params: dict
-    options: ILQROptions
-    timing: TimingOptions
-    starts: list
-
-
-def swing_setup(s: dict) -> Swing:
-    task = bt.swing_task(s["num_steps"])
-    options = ILQROptions(max_iter=s["max_iter"])
-    starts = bt.swing_starts(s["num_steps"], s["num_random_starts"], s["seed"])
-    return Swing(s, task.x0, task.params, options, TimingOptions(ilqr=options, max_outer=s["max_outer"]), starts)
-
-
 def target_params(params: dict, d_R: float, **changes) -> dict:
     """The swing's parameters with the bar at d_R (and ``changes``)."""
     return dict(params, target=br.target(d_R)[None], **changes)
@@ -103,16 +82,13 @@ def target_params(params: dict, d_R: float, **changes) -> dict:
 def _row(d_R: float, result, params: dict, miss: float, hold_u2: bool, **extra) -> dict:
     """One target: the JSON row, and (under ``"solution"``) what was applied."""
     u = np.asarray(result.solution.u)
-    applied = u.copy()
-    if hold_u2:  # the problem applies params["u2"] as the pre-tension command
-        applied[:, 1] = float(params["u2"])
-    solution = {"u": u, "applied_u": applied, "x": np.asarray(result.solution.x), "params": params,
-                "durations": np.asarray(result.durations)}
+    solution = {"u": u, "applied_u": bt.applied_controls(u, params, hold_u2), "x": np.asarray(result.solution.x),
+                "params": params, "durations": np.asarray(result.durations)}
     return {"d_R": d_R, "T": float(result.durations[0]), "cost": float(result.cost), **extra,
             "miss_m": miss, "solution": solution}
 
 
-def variable_target(sw: Swing, d_R: float, prev: dict | None) -> dict:
+def variable_target(sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
     """Both commands and T optimised; from the neighbour's solution, else the standard guesses."""
     problem = bt.swing_problem(sw.settings["num_steps"])
     p = target_params(sw.params, d_R)
@@ -130,7 +106,7 @@ def variable_target(sw: Swing, d_R: float, prev: dict | None) -> dict:
     return _row(d_R, best, p, miss, hold_u2=False)
 
 
-def constant_target(sw: Swing, d_R: float, prev: dict | None) -> dict:
+def constant_target(sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
     """The pre-tension c held constant, c, u1 and T optimised (from the neighbour's c)."""
     s = sw.settings
     problem = bt.swing_problem(s["num_steps"], hold_u2=True)
@@ -147,7 +123,7 @@ def constant_target(sw: Swing, d_R: float, prev: dict | None) -> dict:
 SOLVERS = {"variable": variable_target, "fixed_stiffness": constant_target}
 
 
-def march(solve_target, sw: Swing, first: dict, sign: int, progress, desc: str) -> list[dict]:
+def march(solve_target, sw: bt.SwingStudy, first: dict, sign: int, progress, desc: str) -> list[dict]:
     """The targets d_start + sign i step_m, i = 1, 2, ..., each warm started from its
     neighbour, up to and including the first one that is missed."""
     s, rows, prev = sw.settings, [], first
@@ -160,7 +136,7 @@ def march(solve_target, sw: Swing, first: dict, sign: int, progress, desc: str) 
     return rows
 
 
-def solve_chains(sw: Swing, chains, progress) -> tuple[dict, dict]:
+def solve_chains(sw: bt.SwingStudy, chains, progress) -> tuple[dict, dict]:
     """(mode -> the first target's row, (mode, sign) -> the rows of each chain in ``chains``)."""
     first, rows = {}, {}
     for mode, sign in chains:
@@ -171,7 +147,7 @@ def solve_chains(sw: Swing, chains, progress) -> tuple[dict, dict]:
     return first, rows
 
 
-def sweep(sw: Swing, progress) -> dict:
+def sweep(sw: bt.SwingStudy, progress) -> dict:
     """mode -> every target's row, sorted by d_R; the chains shared over the processes."""
     i, n = jax.process_index(), jax.process_count()
     mine = CHAINS[i * len(CHAINS) // n:(i + 1) * len(CHAINS) // n]  # one mode per process where it can
@@ -185,7 +161,7 @@ def sweep(sw: Swing, progress) -> dict:
     return {mode: sorted([first[mode]] + rows[mode, +1] + rows[mode, -1], key=lambda r: r["d_R"]) for mode in MODES}
 
 
-def saved_solution(sw: Swing, mode: str, row: dict) -> SavedSolution:
+def saved_solution(sw: bt.SwingStudy, mode: str, row: dict) -> SavedSolution:
     sol = row["solution"]
     return SavedSolution(TASK, {"num_steps": sw.settings["num_steps"], "hold_u2": mode == "fixed_stiffness"},
                          sw.x0, sol["applied_u"], sol["params"], sol["durations"], row["cost"], sol["x"])
@@ -199,7 +175,7 @@ def comparison(summary: dict) -> tuple[Quantity, ...]:
 
 
 def compute(s: dict, progress) -> framework.ExperimentResult:
-    sw = swing_setup(s)
+    sw = bt.swing_study(s)
     rows = sweep(sw, progress)
     tables = {mode: [{k: v for k, v in r.items() if k != "solution"} for r in rows[mode]] for mode in MODES}
     summary = {}
@@ -217,9 +193,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
 
 
 EXPERIMENT = framework.Experiment(
-    name=NAME, description="R5: reachable bar distances, variable vs constant stiffness",
-    settings=settings, compute=compute, thesis=THESIS,
-    run_time="about 1 min (--quick: 25 s); --processes N splits the sweep")
+    name=NAME, settings=settings, compute=compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -492,8 +492,7 @@ def compute(s: dict, progress: framework.Progress) -> framework.ExperimentResult
 
 
 EXPERIMENT = framework.Experiment(
-    name=NAME, description="R1, R2: one-link MACCEPA-VD rapid reaching, variable damping",
-    settings=_settings, compute=compute, thesis=THESIS, run_time="about 2-4 min (--quick: about 20 s)")
+    name=NAME, settings=_settings, compute=compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -133,7 +133,7 @@ def _timed_batches(problem, x0, u0, params, durations, options, iterations, batc
                          1 if B >= 32 else max(1, min(3, repeats)))
         assert compile_count() == before_b
         its = np.asarray(res.solutions.iterations)
-        batch.append({"B": B, "strategy": strategy, "devices": jax.local_device_count(),
+        batch.append({"B": B, "strategy": strategy.value, "devices": jax.local_device_count(),
                       "solves_per_s": B / t, "seconds": t, "max_iter": batch_options.max_iter,
                       "member_iterations_per_s": int(np.sum(its)) / t, "iterations_max": int(np.max(its)),
                       "best_cost": float(res.best.cost) if res.best is not None else None,
@@ -319,7 +319,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
                                       tables=(comparison_table([_table_row(r) for r in results], header=HEADER),))
 
 
-EXPERIMENT = framework.Experiment(name="speed", description="solver speed", settings=settings, compute=compute)
+EXPERIMENT = framework.Experiment(name="speed", settings=settings, compute=compute)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

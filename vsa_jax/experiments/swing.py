@@ -40,16 +40,13 @@ Method and assumptions
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
-
 import jax.numpy as jnp
 import numpy as np
 
-from ..ilqr import ILQROptions
 from ..plotting import brachiation as plots
 from ..tasks import brachiation as bt
-from ..tasks.brachiation import T_BOUNDS, best_of, swing_problem, swing_starts  # noqa: F401  (also importable here)
-from ..timing import TimingMethod, TimingOptions
+from ..tasks.brachiation import T_BOUNDS, best_of, swing_problem, swing_starts
+from ..timing import TimingMethod
 from . import framework
 from .framework import Quantity, SavedSolution
 
@@ -75,31 +72,12 @@ def settings(quick: bool, seed: int) -> dict:
             "fixed_stiffness_search": "c grid + envelope-gradient Newton"}
 
 
-class Swing(NamedTuple):
-    """What every solve of the swing shares."""
-
-    settings: dict
-    x0: Any
-    params: dict
-    options: ILQROptions
-    timing: TimingOptions
-    starts: list
-
-    def saved(self, result, cost: float, hold_u2: bool = False, params=None) -> SavedSolution:
-        """A solution (u, x, durations of ``result``) as applied, for replay."""
-        params = self.params if params is None else params
-        u = np.array(result.u, dtype=np.float64)
-        if hold_u2:  # the problem applies params["u2"] in place of u[:, 1]
-            u[:, 1] = float(params["u2"])
-        return SavedSolution(TASK, {"num_steps": self.settings["num_steps"], "hold_u2": hold_u2}, self.x0, u,
-                             params, np.asarray(result.durations), cost, result.x)
-
-
-def setup(s: dict) -> Swing:
-    task = bt.swing_task(s["num_steps"])
-    options = ILQROptions(max_iter=s["max_iter"])
-    return Swing(s, task.x0, task.params, options, TimingOptions(ilqr=options, max_outer=s["max_outer"]),
-                 swing_starts(s["num_steps"], s["num_random_starts"], s["seed"]))
+def saved(sw: bt.SwingStudy, result, cost: float, hold_u2: bool = False, params=None) -> SavedSolution:
+    """A solution (u, x, durations of ``result``) as applied, for replay."""
+    params = sw.params if params is None else params
+    return SavedSolution(TASK, {"num_steps": sw.settings["num_steps"], "hold_u2": hold_u2}, sw.x0,
+                         bt.applied_controls(result.u, params, hold_u2), params, np.asarray(result.durations),
+                         cost, result.x)
 
 
 def peak_profiles(x, robot) -> dict:
@@ -116,7 +94,7 @@ def _final_miss(solution, params) -> float:
     return float(bt.miss_distance(solution.x, solution.x_pre, params)[-1])
 
 
-def variable_stiffness(sw: Swing, progress):
+def variable_stiffness(sw: bt.SwingStudy, progress):
     """R3: the multi-start at T_init, then temporal optimisation from the best start.
 
     Returns (TimingResult, best start's Solution, table of the starts)."""
@@ -128,7 +106,7 @@ def variable_stiffness(sw: Swing, progress):
     return r3, sol0, table
 
 
-def fixed_stiffness(sw: Swing, u_inits, T0: float, progress):
+def fixed_stiffness(sw: bt.SwingStudy, u_inits, T0: float, progress):
     """R4: the constant pre-tension c, u1 and T optimised jointly (grid, then Newton in c).
 
     Returns (best {"c", "T", "cost", "result"}, the grid's table, the params at c)."""
@@ -139,7 +117,7 @@ def fixed_stiffness(sw: Swing, u_inits, T0: float, progress):
     return best, grid, dict(sw.params, u2=jnp.asarray(best["c"]))
 
 
-def sweep(sw: Swing, u_inits, progress) -> list:
+def sweep(sw: bt.SwingStudy, u_inits, progress) -> list:
     """R6: every fixed T solved from each of ``u_inits``, the lower cost kept: [(T, Solution)]."""
     problem = swing_problem(sw.settings["num_steps"])
     out = []
@@ -164,7 +142,7 @@ def comparison(variable: dict, fixed: dict, sweep_rows: list) -> tuple[Quantity,
             *(Quantity(f"R6 J at T = {r['T']:.2f} s", r["cost"], None) for r in sweep_rows))
 
 
-def figures(sw: Swing, solutions: dict, summary: dict) -> dict:
+def figures(sw: bt.SwingStudy, solutions: dict, summary: dict) -> dict:
     """The swing with variable and with fixed stiffness (fig. 4.6 style), and the R6 sweep."""
     robot, N = sw.params["robot"][0], sw.settings["num_steps"]
     v, f = summary["variable"], summary["fixed_stiffness"]
@@ -182,7 +160,7 @@ def figures(sw: Swing, solutions: dict, summary: dict) -> dict:
 
 
 def compute(s: dict, progress) -> framework.ExperimentResult:
-    sw = setup(s)
+    sw = bt.swing_study(s)
     robot = sw.params["robot"][0]
     r3, sol0, start_table = variable_stiffness(sw, progress)
     variable = {"T": float(r3.durations[0]), "cost": r3.cost, "miss_m": _final_miss(r3.solution, sw.params),
@@ -195,9 +173,9 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
     swept = sweep(sw, [("R3 optimum", r3.solution.u), ("best start", sol0.u)], progress)
     sweep_rows = [{"T": T, "cost": float(sol.cost), "miss_m": _final_miss(sol, sw.params),
                    **peak_profiles(sol.x, robot)} for T, sol in swept]
-    solutions = {"variable": sw.saved(r3.solution, r3.cost),
-                 "fixed_stiffness": sw.saved(r4_sol, r4["cost"], hold_u2=True, params=params_c),
-                 **{f"sweep_T{T:.2f}": sw.saved(sol, float(sol.cost)) for T, sol in swept}}
+    solutions = {"variable": saved(sw, r3.solution, r3.cost),
+                 "fixed_stiffness": saved(sw, r4_sol, r4["cost"], hold_u2=True, params=params_c),
+                 **{f"sweep_T{T:.2f}": saved(sw, sol, float(sol.cost)) for T, sol in swept}}
     summary = {"variable": variable, "fixed_stiffness": fixed, "sweep": sweep_rows,
                "fixed_stiffness_grid": c_table, "starts": start_table}
     return framework.ExperimentResult(
@@ -207,8 +185,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
 
 
 EXPERIMENT = framework.Experiment(
-    name=NAME, description="R3, R4, R6: single brachiation swing, temporal optimisation",
-    settings=settings, compute=compute, thesis=THESIS, run_time="about 40 s (--quick: 25 s)")
+    name=NAME, settings=settings, compute=compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -220,6 +221,39 @@ def swing_starts(num_steps: int, num_random: int, seed: int) -> list[tuple[str, 
         u[:, 1] = np.abs(u[:, 1])
         starts.append((f"random_{i}", u))
     return starts
+
+
+class SwingStudy(NamedTuple):
+    """What every solve of a study of the single swing shares: its settings, the start
+    state and parameters of :func:`swing_task`, the iLQR and timing options, and the
+    initial command sequences of :func:`swing_starts`. Built by :func:`swing_study`."""
+
+    settings: dict
+    x0: Any
+    params: dict
+    options: ILQROptions
+    timing: TimingOptions
+    starts: list
+
+
+def swing_study(settings: dict) -> SwingStudy:
+    """The :class:`SwingStudy` of ``settings``, which holds ``num_steps``, ``max_iter``
+    (iLQR iterations per solve), ``max_outer`` (temporal-optimisation steps),
+    ``num_random_starts`` and ``seed``."""
+    task = swing_task(settings["num_steps"])
+    options = ILQROptions(max_iter=settings["max_iter"])
+    return SwingStudy(settings, task.x0, task.params, options,
+                      TimingOptions(ilqr=options, max_outer=settings["max_outer"]),
+                      swing_starts(settings["num_steps"], settings["num_random_starts"], settings["seed"]))
+
+
+def applied_controls(u, params: dict, hold_u2: bool) -> np.ndarray:
+    """The commands a swing problem applies: ``u``, with the pre-tension column replaced by
+    ``params["u2"]`` where the problem holds it (``hold_u2``)."""
+    applied = np.array(u, dtype=np.float64)
+    if hold_u2:
+        applied[:, 1] = float(params["u2"])
+    return applied
 
 
 @jax.jit
