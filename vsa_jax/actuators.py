@@ -35,6 +35,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from .arraytypes import Array, ArrayLike
+
 
 class MaccepaParams(NamedTuple):
     """MACCEPA parameters (defaults: the brachiation robot, Table 4.1).
@@ -62,7 +64,7 @@ def _beta_s(qm2, p: MaccepaParams):
     return p.r_d * qm2 - (p.C - p.B)
 
 
-def maccepa_torque(q, qm1, qm2, p: MaccepaParams):
+def maccepa_torque(q: ArrayLike, qm1: ArrayLike, qm2: ArrayLike, p: MaccepaParams) -> Array:
     """Joint torque of the MACCEPA (4.34), N m.
 
     tau = kappa_s B C sin(alpha) (1 + beta_s / gamma).
@@ -77,7 +79,7 @@ def maccepa_torque(q, qm1, qm2, p: MaccepaParams):
     return p.kappa_s * p.B * p.C * jnp.sin(alpha) * (1.0 + _beta_s(qm2, p) / gamma)
 
 
-def maccepa_stiffness(q, qm1, qm2, p: MaccepaParams):
+def maccepa_stiffness(q: ArrayLike, qm1: ArrayLike, qm2: ArrayLike, p: MaccepaParams) -> Array:
     """Joint stiffness k = -d tau / d q of the MACCEPA in closed form (4.35), N m/rad.
 
     k = kappa_s B C cos(alpha) (1 + beta_s/gamma)
@@ -91,18 +93,18 @@ def maccepa_stiffness(q, qm1, qm2, p: MaccepaParams):
     ) ** 2 * bc**2 * beta_s / gamma**3
 
 
-def spring_length(q, qm1, qm2, p: MaccepaParams):
+def spring_length(q: ArrayLike, qm1: ArrayLike, qm2: ArrayLike, p: MaccepaParams) -> Array:
     """Spring length l = gamma + r_d qm2 (4.36), m."""
     _, gamma = _alpha_gamma(q, qm1, p)
     return gamma + p.r_d * qm2
 
 
-def spring_tension(q, qm1, qm2, p: MaccepaParams):
+def spring_tension(q: ArrayLike, qm1: ArrayLike, qm2: ArrayLike, p: MaccepaParams) -> Array:
     """Spring tension F = kappa_s (l - l0), rest length l0 = C - B (4.36), N."""
     return p.kappa_s * (spring_length(q, qm1, qm2, p) - (p.C - p.B))
 
 
-def spring_energy(q, qm1, qm2, p: MaccepaParams):
+def spring_energy(q: ArrayLike, qm1: ArrayLike, qm2: ArrayLike, p: MaccepaParams) -> Array:
     """Elastic energy 1/2 kappa_s (l - l0)^2 of the MACCEPA spring, J.
 
     With the motors held still, tau = -d(spring_energy)/dq, so the MACCEPA is a
@@ -111,7 +113,7 @@ def spring_energy(q, qm1, qm2, p: MaccepaParams):
     return 0.5 * p.kappa_s * (spring_length(q, qm1, qm2, p) - (p.C - p.B)) ** 2
 
 
-def maccepa_torque_from_tension(q, qm1, qm2, p: MaccepaParams):
+def maccepa_torque_from_tension(q: ArrayLike, qm1: ArrayLike, qm2: ArrayLike, p: MaccepaParams) -> Array:
     """Joint torque written through the spring tension (4.37): tau = B C sin(alpha) F / gamma.
 
     Equal to maccepa_torque (4.34); kept as the independent form the tests compare with.
@@ -155,12 +157,12 @@ class RbfDampingParams(NamedTuple):
 AnyDampingParams = DampingParams | RbfDampingParams
 
 
-def damping_coefficient_linear(u3, p: DampingParams):
+def damping_coefficient_linear(u3: ArrayLike, p: DampingParams) -> ArrayLike:
     """Link-side damping b(u3) = b_min + (b_max - b_min) u3, N m s/rad (the default law)."""
     return p.b_min + (p.b_max - p.b_min) * u3
 
 
-def damping_coefficient_rbf(u3, p: RbfDampingParams):
+def damping_coefficient_rbf(u3: ArrayLike, p: RbfDampingParams) -> Array:
     """Link-side damping from a normalised Gaussian RBF network (B.3), N m s/rad.
 
     Args:
@@ -170,19 +172,19 @@ def damping_coefficient_rbf(u3, p: RbfDampingParams):
     return jnp.sum(p.weights * phi) / jnp.sum(phi)
 
 
-def damping_coefficient(u3, p: AnyDampingParams):
+def damping_coefficient(u3: ArrayLike, p: AnyDampingParams) -> ArrayLike:
     """Damping b(u3) for either law; the law is chosen by the (static) parameter type."""
     if isinstance(p, RbfDampingParams):
         return damping_coefficient_rbf(u3, p)
     return damping_coefficient_linear(u3, p)
 
 
-def damping_torque(qdot, u3, p: AnyDampingParams):
+def damping_torque(qdot: ArrayLike, u3: ArrayLike, p: AnyDampingParams) -> ArrayLike:
     """Variable-damping joint torque tau_b = -b(u3) q' (3.11), N m."""
     return -damping_coefficient(u3, p) * qdot
 
 
-def damping_command(b, p: DampingParams):
+def damping_command(b: ArrayLike, p: DampingParams) -> Array:
     """Duty cycle u3 in [0, 1] that realises damping b, clipped to [0, 1].
 
     Inverse of the linear law ``damping_coefficient_linear`` (the RBF law has no closed
@@ -193,7 +195,7 @@ def damping_command(b, p: DampingParams):
     return jnp.clip((b - p.b_min) / (p.b_max - p.b_min), 0.0, 1.0)
 
 
-def servo_acceleration(qm, qm_dot, u, a):
+def servo_acceleration(qm: ArrayLike, qm_dot: ArrayLike, u: ArrayLike, a: ArrayLike) -> ArrayLike:
     """Critically damped second-order servo (4.7): qm'' = a^2 (u - qm) - 2 a qm'.
 
     Args:

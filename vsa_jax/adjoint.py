@@ -50,10 +50,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import ilqr
+from .arraytypes import Array, ArrayLike, PyTree
 from .problem import HybridProblem
 
 
-def costates(problem: HybridProblem, d: ilqr.Derivatives):
+def costates(problem: HybridProblem, d: ilqr.Derivatives) -> tuple[Array, Array]:
     """dJ/dx along the trajectory for fixed controls.
 
     Returns (nu_next (N, n), lam_plus (K, n)): ``nu_next[k]`` is the derivative with
@@ -80,7 +81,8 @@ def costates(problem: HybridProblem, d: ilqr.Derivatives):
     return jnp.concatenate(nus), stack
 
 
-def lagrangian_hessians(problem: HybridProblem, x, x_pre, u, params, durations, nu_next, lam_plus):
+def lagrangian_hessians(problem: HybridProblem, x: Array, x_pre: Array, u: Array, params: PyTree, durations: Array,
+                        nu_next: Array, lam_plus: Array) -> tuple[Array, Array, Array, Array]:
     """Second derivatives of the Lagrangian: per step (lxx, luu, lux), per switch the via
     cost's Hessian plus the transition's curvature weighted by lam_plus."""
     n = problem.state_dim
@@ -130,7 +132,7 @@ def _linear_sweep(problem: HybridProblem, d: ilqr.Derivatives, l, L):
     return jnp.concatenate(dus)
 
 
-def active_bounds(problem: HybridProblem, u):
+def active_bounds(problem: HybridProblem, u: ArrayLike) -> Array:
     """Controls on a bound, (N, m) booleans (the solver puts them exactly on it)."""
     return (u <= jnp.asarray(problem.lower)) | (u >= jnp.asarray(problem.upper))
 
@@ -153,8 +155,8 @@ def _split_inexact(tree):
     return diff, rebuild, merge
 
 
-def solution_vjp(problem: HybridProblem, solution: ilqr.Solution, x0, params, durations,
-                 cotangent: ilqr.Solution):
+def solution_vjp(problem: HybridProblem, solution: ilqr.Solution, x0: ArrayLike, params: PyTree, durations: Array,
+                 cotangent: ilqr.Solution) -> tuple[Array, PyTree, Array]:
     """Cotangents (x0_bar, params_bar, durations_bar) of the solution (module docstring)."""
     x, x_pre, u = solution.x, solution.x_pre, solution.u
     x_bar, x_pre_bar, u_bar, c_bar = cotangent.x, cotangent.x_pre, cotangent.u, cotangent.cost

@@ -32,10 +32,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .arraytypes import Array, ArrayLike
 from .smallmat import inverse_spd
 
 
-def free_subspace_inverse(H, free):
+def free_subspace_inverse(H: ArrayLike, free: ArrayLike) -> Array:
     """H_ff^-1 embedded in an (m, m) matrix with zeros on clamped rows and columns.
 
     Clamped rows/columns are replaced by the identity before inverting so the matrix stays
@@ -75,7 +76,8 @@ def _solve_by_enumeration(H, g, lo, hi):
     return x, free[best]
 
 
-def solve_box_qp(H, g, lo, hi, x0, iterations: int = 8):
+def solve_box_qp(H: Array, g: ArrayLike, lo: ArrayLike, hi: ArrayLike, x0: ArrayLike,
+                 iterations: int = 8) -> tuple[Array, Array, Array]:
     """Active-set Newton solution of the box QP above (module docstring).
 
     Args:

@@ -30,7 +30,9 @@ import sys
 import tempfile
 import time
 import traceback
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -64,7 +66,7 @@ def _enable_cpu_collectives() -> None:
 
 
 def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
-               process_id: int | None = None, *, local_device_ids=None,
+               process_id: int | None = None, *, local_device_ids: int | Sequence[int] | None = None,
                initialization_timeout: int = 300, coordinator_bind_address: str | None = None) -> bool:
     """Join this process to a multi-process JAX group (``jax.distributed.initialize``).
 
@@ -131,7 +133,8 @@ def _target_spec(target) -> tuple[str, str | None]:
     return f"{module}:{name}", root
 
 
-def launch_local(num_processes: int, target, args=(), kwargs=None, *, devices_per_process: int = 1,
+def launch_local(num_processes: int, target: Callable[..., Any] | str, args: Sequence[Any] = (),
+                 kwargs: Mapping[str, Any] | None = None, *, devices_per_process: int = 1,
                  timeout: float = 300.0, env: dict | None = None) -> list:
     """Run ``target(*args, **kwargs)`` in ``num_processes`` new CPU processes on this
     machine, joined into one JAX group, and return their results in process order.
@@ -248,7 +251,7 @@ def _worker() -> None:
     jax.distributed.shutdown()
 
 
-def allgather_objects(obj) -> list:
+def allgather_objects(obj: Any) -> list:
     """``obj`` of every process, in process order (a list of one outside a multi-process
     run). Any picklable object travels, pickled, through JAX's collectives, so this is
     for results a trusted set of processes exchanges (e.g. their shares of a sweep)."""

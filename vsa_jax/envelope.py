@@ -20,11 +20,13 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from .arraytypes import Array, ArrayLike, PyTree
 from .ilqr import Solution, closed_loop_rollout
 from .problem import HybridProblem
 
 
-def policy_cost(problem: HybridProblem, solution: Solution, x0, params, durations):
+def policy_cost(problem: HybridProblem, solution: Solution, x0: ArrayLike, params: PyTree,
+                durations: ArrayLike) -> Array:
     """Cost of running the time-indexed feedback policy of ``solution`` (controls, states
     and gains held fixed) from ``x0`` with ``params`` and ``durations``."""
     _, _, _, cost = closed_loop_rollout(problem, x0, solution.u, solution.x, solution.gains, params, durations)
@@ -66,8 +68,9 @@ def _difference_hessian(problem, vary, solution, x0, params, durations, theta):
     return H.reshape(theta.shape + theta.shape)
 
 
-def envelope_derivatives(problem: HybridProblem, solution: Solution, x0, params, durations, *,
-                         vary: Callable, theta, hessian: bool | str = True):
+def envelope_derivatives(problem: HybridProblem, solution: Solution, x0: ArrayLike, params: PyTree,
+                         durations: ArrayLike, *, vary: Callable, theta: ArrayLike,
+                         hessian: bool | str = True) -> tuple[Array, Array, Array | None]:
     """(J, dJ/dtheta, d2J/dtheta2) of the policy cost of ``solution`` at ``theta``.
 
     ``vary(theta, params, durations) -> (params, durations)`` says where theta enters; it

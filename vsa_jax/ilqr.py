@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import xla_tuning
+from .arraytypes import Array, ArrayLike, PyTree
 from .boxqp import solve_box_qp
 from .problem import ArgumentTypeError, HybridProblem, ProblemFunctionError, _describe, _is_int
 from .smallmat import clamp_eigenvalues, inverse_spd
@@ -404,7 +405,7 @@ def _trace_call(name: str, fn, args: tuple, arg_text: str, expected: tuple) -> N
     _check_output(name, out, expected)
 
 
-def check_problem_functions(problem: HybridProblem, params) -> None:
+def check_problem_functions(problem: HybridProblem, params: PyTree) -> None:
     """Trace every function of ``problem`` once on abstract inputs and check what it returns.
 
     Dynamics, transitions and the integrator must return a real floating-point (n,)
@@ -485,7 +486,7 @@ def _check_trajectory_args(problem, params, **arrays) -> None:
 # --------------------------------------------------------------------------------------
 
 
-def phase_dts(problem: HybridProblem, durations):
+def phase_dts(problem: HybridProblem, durations: Array) -> Array:
     """dt_j = T_j / N_j for each phase, shape (K+1,)."""
     return durations / jnp.asarray(problem.steps, dtype=durations.dtype)
 
@@ -558,7 +559,8 @@ def _run(problem: HybridProblem, x0, params, durations, control_law, defects=Non
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def rollout(problem: HybridProblem, x0, u, params, durations):
+def rollout(problem: HybridProblem, x0: ArrayLike, u: ArrayLike, params: PyTree,
+            durations: ArrayLike) -> tuple[Array, Array, Array]:
     """Open-loop rollout of controls u (N, m). Returns (x, x_pre, cost).
 
     Shapes and dtypes of the arguments and of what the problem functions return are
@@ -570,8 +572,10 @@ def rollout(problem: HybridProblem, x0, u, params, durations):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def closed_loop_rollout(problem: HybridProblem, x0, u_bar, x_bar, gains, params, durations,
-                        feedforward=None, alpha=1.0):
+def closed_loop_rollout(problem: HybridProblem, x0: ArrayLike, u_bar: ArrayLike, x_bar: ArrayLike,
+                        gains: ArrayLike, params: PyTree, durations: ArrayLike,
+                        feedforward: ArrayLike | None = None,
+                        alpha: ArrayLike = 1.0) -> tuple[Array, Array, Array, Array]:
     """Rollout of the feedback law u_k = clip(u_bar_k + alpha l_k + L_k (x_k - x_bar_k)).
 
     This is the forward pass of iLQR (with ``feedforward`` l) and, with l = None, the
@@ -592,7 +596,8 @@ def closed_loop_rollout(problem: HybridProblem, x0, u_bar, x_bar, gains, params,
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def trajectory_cost(problem: HybridProblem, x, x_pre, u, params, durations):
+def trajectory_cost(problem: HybridProblem, x: ArrayLike, x_pre: ArrayLike, u: ArrayLike, params: PyTree,
+                    durations: ArrayLike) -> Array:
     """The composite cost (4.9) of a given trajectory (no simulation); shapes are checked
     while tracing, as for :func:`rollout`."""
     _check_trajectory_args(problem, params, x=x, x_pre=x_pre, u=u, durations=durations)
@@ -651,7 +656,8 @@ def _defects(problem: HybridProblem, x, x_pre, u, params, durations):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def defects(problem: HybridProblem, x, x_pre, u, params, durations):
+def defects(problem: HybridProblem, x: ArrayLike, x_pre: ArrayLike, u: ArrayLike, params: PyTree,
+            durations: ArrayLike) -> tuple[Array, Array]:
     """The defects (gaps) of a trajectory whose states are not the rollout of its controls.
 
     Returns (gaps (N, n), transition_gaps (K, n)): gaps[k] = F_j(x_k, u_k) - x_next(k),
@@ -674,7 +680,8 @@ def _max_gap(gaps, transition_gaps):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def linearize(problem: HybridProblem, x, x_pre, u, params, durations) -> Derivatives:
+def linearize(problem: HybridProblem, x: ArrayLike, x_pre: ArrayLike, u: ArrayLike, params: PyTree,
+              durations: ArrayLike) -> Derivatives:
     """Jacobians of the discrete dynamics and derivatives of the costs along (x, u); shapes
     are checked while tracing, as for :func:`rollout`."""
     _check_trajectory_args(problem, params, x=x, x_pre=x_pre, u=u, durations=durations)
@@ -802,8 +809,9 @@ def _exact_step(H, g, G, lo, hi):
     return -H_inv @ g, -H_inv @ G, H
 
 
-def backward_pass(problem: HybridProblem, d: Derivatives, u, l_warm, mu,
-                  options: ILQROptions, *, exact: bool = False, box=None, gaps=None) -> BackwardResult:
+def backward_pass(problem: HybridProblem, d: Derivatives, u: ArrayLike, l_warm: Array, mu: ArrayLike,
+                  options: ILQROptions, *, exact: bool = False, box: tuple[Array, Array] | None = None,
+                  gaps: tuple[Array, Array] | None = None) -> BackwardResult:
     """Riccati recursion with box-constrained steps; the value function is
     v_k(dx) = 1/2 dx' S_k dx + dx' s_k, S_N = phi_xx, s_N = phi_x.
 
@@ -917,8 +925,9 @@ def _sanitise(cost):
     return jnp.where(jnp.isfinite(cost), cost, jnp.inf)
 
 
-def line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardResult, cost, params, durations,
-                options: ILQROptions, *, gaps=None, max_gap=None) -> LineSearchResult:
+def line_search(problem: HybridProblem, x0: Array, x: Array, x_pre: Array, u: Array, bw: BackwardResult,
+                cost: Array, params: PyTree, durations: Array, options: ILQROptions, *,
+                gaps: tuple[Array, Array] | None = None, max_gap: ArrayLike | None = None) -> LineSearchResult:
     """Forward passes u = u_bar + alpha l + L (x - x_bar) for the alphas of ``options``.
 
     A step is acceptable when its rollout is finite and the actual reduction is at least
@@ -1328,7 +1337,8 @@ def _real_array(value, name):
     return jnp.asarray(concrete), concrete
 
 
-def validate_inputs(problem: HybridProblem, x0, u_init, params, durations, *, u_name: str = "u_init"):
+def validate_inputs(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree,
+                    durations: ArrayLike, *, u_name: str = "u_init") -> tuple[Array, Array, Array]:
     """Check an argument set of :func:`solve` before anything is compiled; returns the
     cleaned (x0, u_init, durations) as float64 arrays.
 
@@ -1435,8 +1445,9 @@ def _prepare(problem, x0, u_init, params, durations, options, warm_start, x_init
     return x0, u_init, params, durations, x_init, x_pre_init
 
 
-def solve(problem: HybridProblem, x0, u_init, params, durations, *, options: ILQROptions = ILQROptions(),
-          warm_start: Solution | None = None, x_init=None, x_pre_init=None) -> Solution:
+def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, params: PyTree, durations: ArrayLike,
+          *, options: ILQROptions = ILQROptions(), warm_start: Solution | None = None,
+          x_init: ArrayLike | None = None, x_pre_init: ArrayLike | None = None) -> Solution:
     """Solve the hybrid optimal-control problem with iLQR.
 
     Args:
@@ -1507,8 +1518,9 @@ def solve(problem: HybridProblem, x0, u_init, params, durations, *, options: ILQ
     return _solve_jit(problem, options, *args)
 
 
-def lower_solve(problem: HybridProblem, x0, u_init, params, durations, *,
-                options: ILQROptions = ILQROptions(), x_init=None, x_pre_init=None) -> jax.stages.Lowered:
+def lower_solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, params: PyTree,
+                durations: ArrayLike, *, options: ILQROptions = ILQROptions(), x_init: ArrayLike | None = None,
+                x_pre_init: ArrayLike | None = None) -> jax.stages.Lowered:
     """The program :func:`solve` runs for these arguments, lowered but not run.
 
     ``.compile()`` gives the executable (call it with ``(x0, u_init, params, durations)``
@@ -1558,7 +1570,7 @@ def _step_index(k, N: int):
     return k
 
 
-def policy(problem: HybridProblem, solution: Solution, x, k):
+def policy(problem: HybridProblem, solution: Solution, x: ArrayLike, k: int | Array) -> Array:
     """Time-indexed feedback law u = clip(u_opt[k] + L[k] (x - x_opt[k])) at global step k.
 
     Args:
@@ -1592,5 +1604,5 @@ def policy(problem: HybridProblem, solution: Solution, x, k):
     return jnp.clip(u, jnp.asarray(problem.lower)[k], jnp.asarray(problem.upper)[k])
 
 
-def status_name(code) -> str:
+def status_name(code: int | Array) -> str:
     return Status(int(code)).name.lower()

@@ -30,10 +30,14 @@ import os
 import tempfile
 import zipfile
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
+from typing import IO, Any, TypeVar
 
 import jax
 import numpy as np
+
+from .arraytypes import ArrayLike
 
 FORMAT = "vsa_jax.io"
 # Version 1 files (no "format_version" in the header) are read as well; a file with a higher
@@ -42,6 +46,7 @@ FORMAT_VERSION = 2
 _HEADER = "__header__"
 _JSON_SCALARS = (type(None), bool, int, float, str)
 _REGISTRY: dict = {}
+_NamedTupleClass = TypeVar("_NamedTupleClass", bound=type)
 
 
 def _new_file_mode() -> int:
@@ -56,7 +61,7 @@ def _new_file_mode() -> int:
 
 
 @contextlib.contextmanager
-def atomic_open(path, mode: str = "wb"):
+def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path`` for writing (``mode`` "wb", or "w" for UTF-8
     text); on success it is flushed, fsynced and renamed over ``path`` (``os.replace``), so a
     reader (or a crash) sees either the old file or the complete new one, never a partial
@@ -88,21 +93,21 @@ def atomic_open(path, mode: str = "wb"):
             os.close(dir_fd)
 
 
-def write_text(path, text: str) -> Path:
+def write_text(path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path`` atomically; returns the path."""
     with atomic_open(path, "w") as f:
         f.write(text)
     return Path(path)
 
 
-def save_arrays(path, /, **arrays) -> Path:
+def save_arrays(path: str | os.PathLike, /, **arrays: ArrayLike) -> Path:
     """``np.savez(path, **arrays)``, but atomic and at exactly ``path`` (no ".npz" added)."""
     with atomic_open(path, "wb") as f:
         np.savez(f, **arrays)
     return Path(path)
 
 
-def register(cls):
+def register(cls: _NamedTupleClass) -> _NamedTupleClass:
     """Make a NamedTuple class loadable by name (returns the class: usable as decorator)."""
     if not (isinstance(cls, type) and issubclass(cls, tuple) and hasattr(cls, "_fields")):
         raise TypeError(f"register() takes a NamedTuple class, got {cls!r}")
@@ -247,7 +252,7 @@ def _metadata_json(value, where: str = "metadata"):
     raise TypeError(f"{where}: {type(value).__name__} is not JSON-serialisable")
 
 
-def save(path, obj, metadata: dict | None = None) -> Path:
+def save(path: str | os.PathLike, obj: Any, metadata: dict | None = None) -> Path:
     """Write ``obj`` (and JSON ``metadata``, numpy numbers allowed) to exactly ``path``
     (conventionally ``.npz``; no suffix is added or changed), atomically. Returns the path.
 
@@ -269,7 +274,7 @@ def _not_result_file(path, reason) -> ValueError:
     return ValueError(f"{path}: not a vsa_jax result file ({reason})")
 
 
-def load_metadata(path) -> dict:
+def load_metadata(path: str | os.PathLike) -> dict:
     """The metadata ``save`` stored in ``path``, without decoding the object (e.g. to
     import the modules that register the types it holds before :func:`load`)."""
     with np.load(Path(path), allow_pickle=False) as data:
@@ -279,7 +284,7 @@ def load_metadata(path) -> dict:
     return dict(header.get("metadata", {}))
 
 
-def load(path):
+def load(path: str | os.PathLike) -> tuple[Any, dict]:
     """Read what ``save`` wrote: returns (obj, metadata); arrays come back as numpy.
 
     Raises ``ValueError`` naming the file if it is not such a file (another .npz, a text

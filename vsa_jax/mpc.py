@@ -72,6 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import xla_tuning
+from .arraytypes import Array, ArrayLike, PyTree
 from .ilqr import ILQROptions, _option_float, _option_int, closed_loop_rollout, solve
 from .problem import ArgumentTypeError, HybridProblem, Phase, _describe, _is_int
 
@@ -257,12 +258,13 @@ def windowed(problem: HybridProblem) -> HybridProblem:
     return win
 
 
-def window_params(params, active) -> dict:
+def window_params(params: PyTree, active: ArrayLike) -> dict:
     """The parameter pytree of :func:`windowed`: the task's params and the phase mask."""
     return {"task": params, "active": jnp.asarray(active, jnp.float64)}
 
 
-def phase_schedule(nominal, current, elapsed, *, min_remaining: float):
+def phase_schedule(nominal: ArrayLike, current: ArrayLike, elapsed: ArrayLike, *,
+                   min_remaining: float) -> tuple[Array, Array]:
     """Durations and mask of the window for the plant in window position ``current``.
 
     Args:
@@ -284,7 +286,7 @@ def phase_schedule(nominal, current, elapsed, *, min_remaining: float):
     return durations, (idx >= current).astype(jnp.float64)
 
 
-def window_position(phase, num_phases: int, options: MPCOptions):
+def window_position(phase: ArrayLike, num_phases: int, options: MPCOptions) -> tuple[Array, Array]:
     """(current, origin): the window position of absolute phase ``phase`` and the
     absolute phase of window position 0. A task that runs once maps phase p to position
     p (clamped to the last phase); a periodic one by type (module docstring)."""
@@ -323,8 +325,8 @@ def _step_in_phase(time_in_phase, duration, num_steps):
     return i.astype(jnp.int32), jnp.clip(q - i, 0.0, 1.0)
 
 
-def shift_plan(problem: HybridProblem, plan: Plan, reference: Reference, current, elapsed, origin, durations,
-               options: MPCOptions):
+def shift_plan(problem: HybridProblem, plan: Plan, reference: Reference, current: ArrayLike, elapsed: ArrayLike,
+               origin: ArrayLike, durations: ArrayLike, options: MPCOptions) -> tuple[Array, Array, Array]:
     """The previous plan shifted onto the time grid of a new window: (u (N, m), x_ref (N, n),
     gains (N, m, n)) per step of the new window.
 
@@ -360,8 +362,9 @@ def shift_plan(problem: HybridProblem, plan: Plan, reference: Reference, current
     return u, x_ref, gains
 
 
-def warm_start(problem: HybridProblem, plan: Plan, reference: Reference, x, params, current, elapsed, origin,
-               durations, active, options: MPCOptions):
+def warm_start(problem: HybridProblem, plan: Plan, reference: Reference, x: ArrayLike, params: PyTree,
+               current: ArrayLike, elapsed: ArrayLike, origin: ArrayLike, durations: ArrayLike,
+               active: ArrayLike, options: MPCOptions) -> Array:
     """Initial controls (N, m) of a re-plan: the shifted previous plan (:func:`shift_plan`)
     run as a feedback law, u = clip(u + L (x - x_ref)), on the planner's model from the
     measured state ``x``. After a disturbance that is a far better start than the shifted
@@ -384,7 +387,7 @@ def _end_of_step_states(problem: HybridProblem, x, x_pre):
     return ends
 
 
-def plan_step(problem: HybridProblem, plan: Plan, phase, elapsed):
+def plan_step(problem: HybridProblem, plan: Plan, phase: ArrayLike, elapsed: ArrayLike) -> tuple[Array, Array]:
     """(k, fraction): the global step of ``plan`` for the plant in absolute phase ``phase``
     at time ``elapsed`` into it, and how far into that step it is (module docstring,
     re-indexing)."""
@@ -396,7 +399,7 @@ def plan_step(problem: HybridProblem, plan: Plan, phase, elapsed):
     return jnp.asarray(offsets, jnp.int32)[j] + i, frac
 
 
-def feedback(problem: HybridProblem, plan: Plan, x, phase, elapsed):
+def feedback(problem: HybridProblem, plan: Plan, x: ArrayLike, phase: ArrayLike, elapsed: ArrayLike) -> Array:
     """The plan's feedback law at the plant's state, phase and time in phase:
 
         u = clip(u_bar[k] + L[k] (x - x_ref)),
@@ -430,7 +433,7 @@ def _start_plan(problem: HybridProblem, options: MPCOptions, reference: Referenc
 _start_plan_jit = jax.jit(_start_plan, static_argnums=(0, 1))
 
 
-def start_plan(problem: HybridProblem, reference: Reference, phase=0, elapsed=0.0, *,
+def start_plan(problem: HybridProblem, reference: Reference, phase: ArrayLike = 0, elapsed: ArrayLike = 0.0, *,
                options: MPCOptions = MPCOptions()) -> Plan:
     """A :class:`Plan` standing for "nothing solved yet" at (phase, elapsed): the
     reference's controls on the nominal schedule, zero gains. Hand it to the first
@@ -475,7 +478,7 @@ def _as_measurement(m: Measurement) -> Measurement:
                        jnp.asarray(m.elapsed, jnp.float64))
 
 
-def replan(problem: HybridProblem, plan: Plan, reference: Reference, measurement: Measurement, params, *,
+def replan(problem: HybridProblem, plan: Plan, reference: Reference, measurement: Measurement, params: PyTree, *,
            options: MPCOptions = MPCOptions()) -> Plan:
     """One re-plan from the measured state: schedule the window (:func:`phase_schedule`),
     warm-start it from ``plan`` shifted in time (:func:`warm_start`) and solve it
@@ -502,7 +505,8 @@ def _segment(plant, plant_state, plan, plant_params):
     return plant(plant_state, plan, plant_params)
 
 
-def segment(plant: Callable, plant_state, plan: Plan, plant_params):
+def segment(plant: Callable, plant_state: PyTree, plan: Plan,
+            plant_params: PyTree) -> tuple[PyTree, Measurement, PyTree]:
     """One jitted plant segment under ``plan``: (plant_state, measurement, log)."""
     if isinstance(plant_state, TimedPlantState):  # fixed dtypes: one compiled segment
         plant_state = TimedPlantState(jnp.asarray(plant_state.x, jnp.float64),
@@ -514,7 +518,8 @@ def segment(plant: Callable, plant_state, plan: Plan, plant_params):
 _segment_jit = jax.jit(_segment, static_argnums=0, **xla_tuning.jit_kwargs())
 
 
-def execute(plant: Callable, plan: Plan, plant_state, plant_params, segments: int):
+def execute(plant: Callable, plan: Plan, plant_state: PyTree, plant_params: PyTree,
+            segments: int) -> tuple[PyTree, Measurement, PyTree]:
     """Run the plant for ``segments`` segments under one fixed plan (no re-planning):
     open-loop or time-indexed feedback baselines on the same plant program as the MPC.
     Returns (final plant state, last measurement, stacked logs)."""
@@ -531,9 +536,9 @@ def _stack(logs):
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *logs)
 
 
-def run(problem: HybridProblem, reference: Reference, measurement: Measurement, params, *, plant: Callable,
-        plant_state, plant_params, num_replans: int, options: MPCOptions = MPCOptions(), plan: Plan | None = None,
-        stop: Callable | None = None) -> MPCRun:
+def run(problem: HybridProblem, reference: Reference, measurement: Measurement, params: PyTree, *,
+        plant: Callable, plant_state: PyTree, plant_params: PyTree, num_replans: int,
+        options: MPCOptions = MPCOptions(), plan: Plan | None = None, stop: Callable | None = None) -> MPCRun:
     """Receding-horizon control of ``plant``: re-plan, run a segment, repeat.
 
     Args:

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import enum
 import hashlib
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -49,6 +50,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import xla_tuning
+from .arraytypes import ArrayLike, PyTree
 from .ilqr import ILQROptions, Solution, Status, _option_enum, _real_array, _solve, validate_inputs
 from .problem import ArgumentTypeError, HybridProblem
 
@@ -129,7 +131,7 @@ def _batched_jit(batch: int, strategy: BatchStrategy):
     return _batched_solve_jit
 
 
-def resolve_strategy(strategy: BatchStrategy | str, devices) -> BatchStrategy:
+def resolve_strategy(strategy: BatchStrategy | str, devices: Sequence[jax.Device]) -> BatchStrategy:
     """The strategy that runs on ``devices``: ``AUTO`` -> ``MAP`` on CPU devices, ``VMAP`` on
     accelerators; ``VMAP`` and ``MAP`` as given."""
     strategy = _option_enum("strategy", strategy, BatchStrategy)
@@ -228,10 +230,11 @@ def _check_same_inputs(*trees) -> None:
                          "different ones than process 0")
 
 
-def solve_batch(problem: HybridProblem, x0, u_init, params, durations, *,
-                options: ILQROptions = ILQROptions(), batch_x0: bool = False,
+def solve_batch(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree, durations: ArrayLike,
+                *, options: ILQROptions = ILQROptions(), batch_x0: bool = False,
                 batch_params: bool = False, batch_durations: bool = False,
-                devices=None, strategy: BatchStrategy | str = BatchStrategy.AUTO) -> BatchResult:
+                devices: Sequence[jax.Device] | None = None,
+                strategy: BatchStrategy | str = BatchStrategy.AUTO) -> BatchResult:
     """Solve a batch of problems in one compiled call.
 
     Args:
@@ -333,8 +336,9 @@ def solve_batch(problem: HybridProblem, x0, u_init, params, durations, *,
     return BatchResult(sols, i, take(sols, i) if i >= 0 else None)
 
 
-def random_initial_controls(seed: int, batch: int, problem: HybridProblem, *, centre=None,
-                            amplitude=None, num_knots: int = 8, include_centre: bool = True) -> np.ndarray:
+def random_initial_controls(seed: int, batch: int, problem: HybridProblem, *, centre: ArrayLike | None = None,
+                            amplitude: ArrayLike | None = None, num_knots: int = 8,
+                            include_centre: bool = True) -> np.ndarray:
     """Smooth random control sequences inside the bounds, shape (B, N, m).
 
     Each sequence interpolates ``num_knots`` random knots linearly over the horizon. Knots
@@ -365,7 +369,7 @@ def random_initial_controls(seed: int, batch: int, problem: HybridProblem, *, ce
     return u
 
 
-def smooth_noise(rng: np.random.Generator, num_steps: int, knots: int, scale) -> np.ndarray:
+def smooth_noise(rng: np.random.Generator, num_steps: int, knots: int, scale: ArrayLike) -> np.ndarray:
     """Random command perturbation (num_steps, m): Gaussian knots, linearly interpolated.
 
     ``rng`` continues the caller's stream (a generator it made from its ``seed``), so that

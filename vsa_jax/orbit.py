@@ -46,11 +46,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .ilqr import ILQROptions, backward_pass, linearize
+from .arraytypes import Array, ArrayLike, PyTree
+from .ilqr import ILQROptions, Solution, backward_pass, linearize
 from .problem import HybridProblem
 
 
-def saltation_matrix(transition_jacobian, f_minus, f_plus, guard_gradient, *, clock_reset: bool = True):
+def saltation_matrix(transition_jacobian: ArrayLike, f_minus: Array, f_plus: ArrayLike, guard_gradient: ArrayLike,
+                     *, clock_reset: bool = True) -> Array:
     """Saltation matrix of an event at the guard g(x) = 0 (module docstring, item 1).
 
     Args:
@@ -106,10 +108,10 @@ def _event_matrix(phase_before, phase_after, transition, guard, x_minus, u_minus
     return saltation_matrix(D, f_minus, f_plus, jax.grad(guard)(x_minus, params), clock_reset=clock_reset)
 
 
-def periodic_gains(problem: HybridProblem, solution, params, guards: Sequence[Callable | None],
+def periodic_gains(problem: HybridProblem, solution: Solution, params: PyTree, guards: Sequence[Callable | None],
                    cycle_map: Callable | None = None, *, clock_reset: bool = True,
                    options: ILQROptions = ILQROptions(), max_cycles: int = 200, tol: float = 1e-10,
-                   durations=None) -> PeriodicGains:
+                   durations: ArrayLike | None = None) -> PeriodicGains:
     """Feedback gains of the plan ``solution`` repeated as a periodic, event-switched cycle.
 
     Args:

@@ -28,6 +28,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from .arraytypes import ArrayLike
 from .integrators import euler
 
 
@@ -272,8 +273,8 @@ def single_phase_problem(
     terminal_cost: Callable,
     state_dim: int,
     control_dim: int,
-    u_min=-np.inf,
-    u_max=np.inf,
+    u_min: ArrayLike = -np.inf,
+    u_max: ArrayLike = np.inf,
     integrator: Callable = euler,
 ) -> HybridProblem:
     """Shorthand for the common one-phase case."""
@@ -281,7 +282,7 @@ def single_phase_problem(
     return HybridProblem((phase,), terminal_cost, state_dim, control_dim, integrator=integrator)
 
 
-def time_grid(steps: Sequence[int], durations) -> np.ndarray:
+def time_grid(steps: Sequence[int], durations: ArrayLike) -> np.ndarray:
     """Times (s) of the N+1 state nodes of a plan whose phases have ``steps`` steps and
     ``durations`` seconds: within phase j the nodes are T_0 + ... + T_{j-1} + k T_j / N_j;
     the last node is at the total duration. (At a switch the node holds the

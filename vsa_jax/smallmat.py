@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .arraytypes import Array
+
 UNROLL_MAX = 4
 
 
-def inverse_spd(H):
+def inverse_spd(H: Array) -> Array:
     """Inverse of a symmetric positive-definite (m, m) matrix.
 
     Unrolled Gauss-Jordan elimination without pivoting for m <= UNROLL_MAX (pivoting is
@@ -41,7 +43,7 @@ def inverse_spd(H):
     return jnp.stack([jnp.stack(row) for row in e])
 
 
-def clamp_eigenvalues(H):
+def clamp_eigenvalues(H: Array) -> Array:
     """V max(Lambda, 0) V' for symmetric H: the eigenvalue clamp of (2.30).
 
     Closed form for m <= 2 (spectral projectors of a 2x2 matrix), ``eigh`` otherwise.

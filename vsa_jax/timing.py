@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import time
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import envelope
+from .arraytypes import Array, ArrayLike, PyTree
 from .ilqr import (
     ILQROptions,
     Solution,
@@ -154,7 +156,8 @@ def _time_scaled(time_scale, params, durations):
     return params, durations / time_scale
 
 
-def policy_cost(problem: HybridProblem, time_scale, solution: Solution, x0, params, durations):
+def policy_cost(problem: HybridProblem, time_scale: ArrayLike, solution: Solution, x0: ArrayLike, params: PyTree,
+                durations: ArrayLike) -> Array:
     """J(beta): cost of running the feedback policy of ``solution`` with dt_j / beta_j,
     where beta = ``time_scale`` (K+1,).
 
@@ -164,8 +167,8 @@ def policy_cost(problem: HybridProblem, time_scale, solution: Solution, x0, para
     return envelope.policy_cost(problem, solution, x0, *_time_scaled(time_scale, params, durations))
 
 
-def duration_derivatives(problem: HybridProblem, solution: Solution, x0, params, durations,
-                         hessian: bool | str = True):
+def duration_derivatives(problem: HybridProblem, solution: Solution, x0: ArrayLike, params: PyTree,
+                         durations: ArrayLike, hessian: bool | str = True) -> tuple[Array, Array, Array | None]:
     """(J, dJ/dbeta, d2J/dbeta2) at beta = 1 for the policy of ``solution`` (4.27)-(4.30).
 
     With ``hessian=False`` the third entry is None (the Hessian through the whole rollout
@@ -234,9 +237,11 @@ def _usable(cand: Solution, current_converged: bool) -> bool:
     return not current_converged and status in (Status.MAX_ITER, Status.REGULARISATION_LIMIT)
 
 
-def optimise_durations(problem: HybridProblem, x0, u_init, params, durations, *,
-                       duration_min=None, duration_max=None, options: TimingOptions = TimingOptions(),
-                       fixed=None, progress=None) -> TimingResult:
+def optimise_durations(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree,
+                       durations: ArrayLike, *, duration_min: ArrayLike | None = None,
+                       duration_max: ArrayLike | None = None, options: TimingOptions = TimingOptions(),
+                       fixed: ArrayLike | None = None,
+                       progress: Callable[..., object] | None = None) -> TimingResult:
     """Algorithm 2: alternate iLQR and duration updates until the durations settle.
 
     Args:
