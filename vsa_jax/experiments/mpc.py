@@ -465,59 +465,76 @@ def warm_up_hopper(s: dict) -> None:
     mpc.segment(plant, hopper_state(x0), zeros, {"robot": robot, "push": _push_array([])})
 
 
+def _hopper_gain_runs(s: dict, setup: HopperSetup, case: str, push, feedback_s: dict) -> tuple[list, dict]:
+    """One push case under each fixed-gain controller: (rows, runs)."""
+    dt, t_final, x0 = s["hopper_dt"], s["hopper_t_final"], setup.x0
+    cycle_time = float(np.sum(HOPPER_DURATIONS))
+    rows, runs = [], {}
+    for name, ctrl in setup.controllers.items():
+        sim = ht.run_controller(ctrl, x0, setup.params["robot"], t_final, dt, push if push else None)
+        t, x, u, mode = (np.asarray(a) for a in (sim.t, sim.x, sim.u, sim.mode))
+        if name not in feedback_s:
+            feedback_s[name] = _seconds_per_call(
+                lambda row, ctrl=ctrl: ht.phase_indexed_policy(row[0], row[1], row[2], ctrl),
+                (x[:-1], mode[:-1], np.mod(t[:-1], cycle_time)))
+        out = _hopper_outcome(t, x, u, mode, int(sim.n_hops), bool(sim.fallen), float(sim.fall_time),
+                              setup.nominal_speed)
+        rows.append({"controller": name, "case": case, **out,
+                     **_timing([], int(round(t_final / dt)), feedback_s[name], dt)})
+        runs[name] = {"t": t, "x": x, "mode": mode, "fallen": out["fallen"], "fall_time": out["fall_time"]}
+    return rows, runs
+
+
+def _hopper_mpc_runs(s: dict, setup: HopperSetup, case: str, push, feedback_s: dict) -> tuple[list, dict]:
+    """One push case under the MPC (and, if asked, the MPC without its cost-to-go): (rows, runs)."""
+    r, dt, x0 = s["hopper_replan_every"], s["hopper_dt"], setup.x0
+    cycle_time = float(np.sum(HOPPER_DURATIONS))
+    variants = {"mpc": setup.params}
+    if s["hopper_mpc_without_cost_to_go"]:
+        variants["mpc_without_cost_to_go"] = hopper_params(None, None)
+    rows, runs = [], {}
+    for name, params in variants.items():
+        res = mpc.run(setup.problem, setup.reference, mpc.Measurement(x0, 0, 0.0), params, plant=setup.plant,
+                      plant_state=hopper_state(x0),
+                      plant_params={"robot": setup.params["robot"], "push": _push_array(push)},
+                      num_replans=int(round(s["hopper_t_final"] / dt)) // r, options=setup.options,
+                      plan=setup.nominal, stop=lambda st: bool(st.fallen))
+        x = np.concatenate([np.asarray(x0)[None], res.logs["x"].reshape(-1, 10)])
+        mode = np.concatenate([[hp.FLIGHT], res.logs["mode"].reshape(-1)])
+        u = res.logs["u"].reshape(-1, 4)
+        t = np.arange(x.shape[0]) * dt
+        if "mpc" not in feedback_s:
+            policy = _segment_policy(setup.problem)
+            pp = {"plan": res.plan, "mode0": res.state.mode, "phase0": res.state.phase, "elapsed0": 0.0}
+            feedback_s["mpc"] = _seconds_per_call(lambda row: policy(row[0], row[1], row[2], pp),
+                                                  (x[:-1], mode[:-1], np.mod(t[:-1], cycle_time)))
+        out = _hopper_outcome(t, x, u, mode, int(res.state.hops), bool(res.state.fallen),
+                              float(res.state.fall_time), setup.nominal_speed)
+        rows.append({"controller": name, "case": case, **out,
+                     **_timing(res.replan_seconds, len(res.replan_seconds) * r, feedback_s["mpc"], dt),
+                     "replan_iterations_mean": float(np.mean(res.iterations)),
+                     "replans_converged": float(np.mean(res.status == Status.CONVERGED))})
+        runs[name] = {"t": t, "x": x, "mode": mode, "fallen": out["fallen"], "fall_time": out["fall_time"],
+                      "replan_ms": 1e3 * res.replan_seconds}
+    return rows, runs
+
+
 def run_hopper(s: dict, setup: HopperSetup, say=None) -> tuple[list, dict]:
     """The hopper cases: (rows, data for the figures)."""
-    r, dt, t_final = s["hopper_replan_every"], s["hopper_dt"], s["hopper_t_final"]
-    problem, x0, robot = setup.problem, setup.x0, setup.params["robot"]
-    start = hopper_state(x0)
-    meas0 = mpc.Measurement(x0, 0, 0.0)
-    periods = int(round(t_final / dt))
-    cycle_time = float(np.sum(HOPPER_DURATIONS))
     rows, runs, feedback_s = [], {}, {}
     for case, push in s["hopper_cases"].items():
-        runs[case] = {}
-        for name, ctrl in setup.controllers.items():
-            sim = ht.run_controller(ctrl, x0, robot, t_final, dt, push if push else None)
-            t, x, u, mode = (np.asarray(a) for a in (sim.t, sim.x, sim.u, sim.mode))
-            if name not in feedback_s:
-                feedback_s[name] = _seconds_per_call(
-                    lambda row, ctrl=ctrl: ht.phase_indexed_policy(row[0], row[1], row[2], ctrl),
-                    (x[:-1], mode[:-1], np.mod(t[:-1], cycle_time)))
-            out = _hopper_outcome(t, x, u, mode, int(sim.n_hops), bool(sim.fallen), float(sim.fall_time),
-                                  setup.nominal_speed)
-            rows.append({"controller": name, "case": case, **out, **_timing([], periods, feedback_s[name], dt)})
-            runs[case][name] = {"t": t, "x": x, "mode": mode, "fallen": out["fallen"], "fall_time": out["fall_time"]}
-        variants = {"mpc": setup.params}
-        if s["hopper_mpc_without_cost_to_go"]:
-            variants["mpc_without_cost_to_go"] = hopper_params(None, None)
-        for name, params in variants.items():
-            res = mpc.run(problem, setup.reference, meas0, params, plant=setup.plant, plant_state=start,
-                          plant_params={"robot": robot, "push": _push_array(push)}, num_replans=periods // r,
-                          options=setup.options, plan=setup.nominal, stop=lambda st: bool(st.fallen))
-            x = np.concatenate([np.asarray(x0)[None], res.logs["x"].reshape(-1, 10)])
-            mode = np.concatenate([[hp.FLIGHT], res.logs["mode"].reshape(-1)])
-            u = res.logs["u"].reshape(-1, 4)
-            t = np.arange(x.shape[0]) * dt
-            if "mpc" not in feedback_s:
-                policy = _segment_policy(problem)
-                pp = {"plan": res.plan, "mode0": res.state.mode, "phase0": res.state.phase, "elapsed0": 0.0}
-                feedback_s["mpc"] = _seconds_per_call(lambda row: policy(row[0], row[1], row[2], pp),
-                                                      (x[:-1], mode[:-1], np.mod(t[:-1], cycle_time)))
-            out = _hopper_outcome(t, x, u, mode, int(res.state.hops), bool(res.state.fallen),
-                                  float(res.state.fall_time), setup.nominal_speed)
-            rows.append({"controller": name, "case": case, **out,
-                         **_timing(res.replan_seconds, len(res.replan_seconds) * r, feedback_s["mpc"], dt),
-                         "replan_iterations_mean": float(np.mean(res.iterations)),
-                         "replans_converged": float(np.mean(res.status == Status.CONVERGED))})
-            runs[case][name] = {"t": t, "x": x, "mode": mode, "fallen": out["fallen"], "fall_time": out["fall_time"],
-                                "replan_ms": 1e3 * res.replan_seconds}
+        gain_rows, gain_runs = _hopper_gain_runs(s, setup, case, push, feedback_s)
+        mpc_rows, mpc_runs = _hopper_mpc_runs(s, setup, case, push, feedback_s)
+        rows += gain_rows + mpc_rows
+        runs[case] = {**gain_runs, **mpc_runs}
         if say is not None:
             say(f"  hopper {case}: " + ", ".join(
-                f"{r_['controller']} {r_['hops']} hops"
-                + (f" (fell at {r_['fall_time']:.2f} s)" if r_["fallen"] else "")
-                for r_ in rows if r_["case"] == case))
+                f"{row['controller']} {row['hops']} hops"
+                + (f" (fell at {row['fall_time']:.2f} s)" if row["fallen"] else "")
+                for row in gain_rows + mpc_rows))
     data = {"runs": runs, "nominal_speed": setup.nominal_speed, "nominal_cost": float(setup.nominal.cost),
-            "periodic_gains_converged": bool(setup.gains.converged), "replan_every": r, "dt": dt}
+            "periodic_gains_converged": bool(setup.gains.converged), "replan_every": s["hopper_replan_every"],
+            "dt": s["hopper_dt"]}
     return rows, data
 
 
