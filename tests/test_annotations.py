@@ -1,6 +1,7 @@
 """The public API is fully annotated: every parameter and every return of the functions
-``vsa_jax`` exports and of the public module-level functions of its core modules, and the
-annotations (strings, under ``from __future__ import annotations``) name real types."""
+``vsa_jax`` exports and of the public module-level functions of its core modules, its
+models, tasks, learner (``vsa_jax.learning``) and experiment framework, and the annotations
+(strings, under ``from __future__ import annotations``) name real types."""
 
 import importlib
 import inspect
@@ -15,6 +16,9 @@ MODULES = [
     "vsa_jax.adjoint", "vsa_jax.envelope", "vsa_jax.joining", "vsa_jax.io", "vsa_jax.integrators",
     "vsa_jax.orbit", "vsa_jax.boxqp", "vsa_jax.smallmat", "vsa_jax.actuators", "vsa_jax.distributed",
     "vsa_jax.xla_tuning",
+    "vsa_jax.tasks.brachiation", "vsa_jax.tasks.hopper", "vsa_jax.tasks.one_link", "vsa_jax.models.brachiation",
+    "vsa_jax.models.hopper", "vsa_jax.models.one_link", "vsa_jax.models.acrobot", "vsa_jax.learning.local_regression",
+    "vsa_jax.learning.ilqg_ld", "vsa_jax.experiments.framework", "vsa_jax.experiments.common",
 ]
 
 

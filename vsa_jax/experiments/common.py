@@ -6,13 +6,14 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..io import write_text
 
 
-def to_jsonable(obj):
+def to_jsonable(obj: Any) -> Any:
     """Convert numpy/JAX scalars and arrays (nested in dicts/lists) to plain JSON types."""
     if isinstance(obj, dict):
         return {str(k): to_jsonable(v) for k, v in obj.items()}
@@ -46,7 +47,7 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def comparison_table(rows: Sequence[Sequence], header=("quantity", "ours", "thesis")) -> str:
+def comparison_table(rows: Sequence[Sequence], header: Sequence[str] = ("quantity", "ours", "thesis")) -> str:
     """A plain-text table; each row is (label, ours, thesis[, more...])."""
     cells = [list(map(str, header))] + [[_fmt(c) if i else str(c) for i, c in enumerate(r)] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]

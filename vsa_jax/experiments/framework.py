@@ -25,6 +25,7 @@ import dataclasses
 import importlib
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -35,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from .. import io
+from ..problem import HybridProblem
 from .common import comparison_table, write_json
 
 # --------------------------------------------------------------------------------------
@@ -329,7 +331,7 @@ class _Stage:
 # --------------------------------------------------------------------------------------
 
 
-def build_task(task: str, kwargs: Mapping[str, Any]):
+def build_task(task: str, kwargs: Mapping[str, Any]) -> HybridProblem:
     """The problem of a saved solution: ``module:function(**kwargs)`` (or its first element)."""
     module, _, function = task.partition(":")
     built = getattr(importlib.import_module(module), function)(**dict(kwargs))
@@ -360,7 +362,7 @@ def _numpy_tree(tree):
                                   tree)
 
 
-def load_result(out_dir, name: str) -> tuple[dict, dict]:
+def load_result(out_dir: str | os.PathLike, name: str) -> tuple[dict, dict]:
     """(contents, metadata) of ``NAME_solutions.npz``: ``contents["solutions"][key]`` has
     x0, u, params, durations (and x); ``metadata["tasks"][key]`` the task and its cost."""
     path = _solutions_file(Path(out_dir), name)
@@ -370,7 +372,7 @@ def load_result(out_dir, name: str) -> tuple[dict, dict]:
     return io.load(path)
 
 
-def replay(out_dir, name: str) -> dict[str, tuple[float, float]]:
+def replay(out_dir: str | os.PathLike, name: str) -> dict[str, tuple[float, float]]:
     """Re-run every saved solution of experiment ``name`` open loop, as saved.
 
     Returns key -> (replayed cost, reported cost): the saved controls through
@@ -398,7 +400,7 @@ def replay(out_dir, name: str) -> dict[str, tuple[float, float]]:
 # --------------------------------------------------------------------------------------
 
 
-def run(experiment: Experiment, out_dir, *, quick: bool = False, seed: int = 0,
+def run(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = False, seed: int = 0,
         show_progress: bool = True) -> dict:
     """Run ``experiment`` and write its files to ``out_dir``; returns the JSON data.
 

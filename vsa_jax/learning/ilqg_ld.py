@@ -42,7 +42,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Executor, Future
 from typing import Any, NamedTuple
 
@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..arraytypes import Array, ArrayLike, ProgressReporter, PyTree
 from ..ilqr import ILQROptions, Solution, closed_loop_rollout, lower_solve, solve
 from ..multistart import smooth_noise
 from ..problem import HybridProblem
@@ -168,7 +169,7 @@ def composite_problem(problem: HybridProblem, residual: Residual,
     return dataclasses.replace(problem, phases=phases)
 
 
-def with_learners(params: dict, learners) -> dict:
+def with_learners(params: dict, learners: Iterable[lr.LocalRegressionState]) -> dict:
     """params with ``"learner"`` set: a tuple of per-phase states."""
     return dict(params, learner=tuple(learners))
 
@@ -187,7 +188,8 @@ def _residual_targets(problem: HybridProblem, residual: Residual, x, u, model_pa
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def training_samples(problem: HybridProblem, residual: Residual, x, u, model_params, true_params):
+def training_samples(problem: HybridProblem, residual: Residual, x: ArrayLike, u: ArrayLike, model_params: PyTree,
+                     true_params: PyTree) -> tuple[Array, Array, Array]:
     """The learner's training samples along a trajectory (x (N+1, n), u (N, m)) of the
     analytic ``problem``: inputs z = ``residual.inputs(x[:-1], u)`` (N, n_in), targets
     y = f_true(x, u) - f_model(x, u) in the corrected rows (N, n_out) (the exact model error)
@@ -200,7 +202,8 @@ _execute = jax.jit(closed_loop_rollout, static_argnums=0)
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def execute_noisy(problem, x0, u_bar, x_bar, gains, noise, params, durations):
+def execute_noisy(problem: HybridProblem, x0: ArrayLike, u_bar: ArrayLike, x_bar: ArrayLike, gains: ArrayLike,
+                  noise: ArrayLike, params: PyTree, durations: ArrayLike) -> tuple[Array, Array, Array, Array]:
     """Closed-loop rollouts of u_bar + noise_i + L (x - x_bar) for a batch of command noise
     (S, N, m): (x (S, N+1, n), x_pre, u (S, N, m) applied, cost (S,))."""
     def one(du):
@@ -209,13 +212,14 @@ def execute_noisy(problem, x0, u_bar, x_bar, gains, noise, params, durations):
     return jax.vmap(one)(noise)
 
 
-def execute_on_plant(problem: HybridProblem, solution: Solution, x0, true_params, durations):
+def execute_on_plant(problem: HybridProblem, solution: Solution, x0: ArrayLike, true_params: PyTree,
+                     durations: ArrayLike) -> tuple[Array, Array, Array, Array]:
     """Run u_bar + L (x - x_bar) of ``solution`` on the true plant: (x, x_pre, u applied, cost)."""
     return _execute(problem, jnp.asarray(x0), solution.u, solution.x, solution.gains, true_params,
                     jnp.asarray(durations))
 
 
-def nmse(y, y_hat) -> np.ndarray:
+def nmse(y: ArrayLike, y_hat: ArrayLike) -> np.ndarray:
     """nMSE per output, mean((y - y_hat)^2) / var(y): (B, n_out) -> (n_out,)."""
     y, y_hat = np.asarray(y), np.asarray(y_hat)
     return np.mean((y - y_hat) ** 2, axis=0) / np.maximum(np.var(y, axis=0), 1e-300)
@@ -340,7 +344,8 @@ def _concatenate(batches) -> dict:
             "phase": np.concatenate([np.asarray(a) for a in phase])}
 
 
-def train(learners: tuple, config, z, y, phase, shared: bool) -> tuple:
+def train(learners: tuple, config: lr.LocalRegressionConfig, z: ArrayLike, y: ArrayLike, phase: ArrayLike,
+          shared: bool) -> tuple:
     """Update per-phase learners (phase j learns from its samples) or one shared learner."""
     z, y, phase = np.asarray(z), np.asarray(y), np.asarray(phase)
     ok = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(y), axis=1)
@@ -391,8 +396,8 @@ def empty_learners(problem: HybridProblem, config: lr.LocalRegressionConfig) -> 
     return tuple(empty for _ in range(problem.num_phases))
 
 
-def analytic_solve(problem: HybridProblem, residual: Residual, config: lr.LocalRegressionConfig, x0, u_init,
-                   params, durations, options: ILQROptions) -> Solution:
+def analytic_solve(problem: HybridProblem, residual: Residual, config: lr.LocalRegressionConfig, x0: ArrayLike,
+                   u_init: ArrayLike, params: dict, durations: ArrayLike, options: ILQROptions) -> Solution:
     """iLQR on the analytic model of ``problem`` (with parameters ``params``), solved with the
     composite problem and empty learners: the same compiled program as the iLQG-LD plans, so
     the analytic problem's solver never needs compiling (saves one solver compile per problem)."""
@@ -575,7 +580,7 @@ def _initial_learners(task: LearningTask, config, learners) -> tuple:
 
 def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDOptions = ILQGLDOptions(), *,
           learners: tuple | None = None, shared: bool = False, oracle: Solution | None = None,
-          progress=None) -> LearningResult:
+          progress: ProgressReporter | None = None) -> LearningResult:
     """Algorithm 3 on ``task`` (module docstring).
 
     Args:
@@ -586,7 +591,8 @@ def learn(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDO
         learners: initial learner states, one per phase (default: empty ones).
         shared: one learner for all phases (trained on every phase's data).
         oracle: the true plant's optimum if already known (else solved here).
-        progress: a :class:`vsa_jax.experiments.framework.Progress` (its ``bar``) or None.
+        progress: a :class:`~vsa_jax.arraytypes.ProgressReporter` (its ``bar``), such as
+            the experiments' ``Progress``, or None.
 
     Returns:
         ``LearningResult``.

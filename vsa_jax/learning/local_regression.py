@@ -93,6 +93,7 @@ import enum
 import functools
 import json
 import math
+import os
 import zipfile
 import zlib
 from pathlib import Path
@@ -105,6 +106,7 @@ from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
 from .. import io
+from ..arraytypes import Array, ArrayLike
 
 _FORMAT_VERSION = 1  # of the learner metadata in a saved file
 
@@ -626,7 +628,8 @@ def _check_batch(config, z, y=None):
         raise ValueError(f"y must have shape ({z.shape[0]}, {config.n_out}) (batch, n_out), got {y.shape}")
 
 
-def update(state: LocalRegressionState, z, y, config: LocalRegressionConfig, *, donate: bool = False):
+def update(state: LocalRegressionState, z: ArrayLike, y: ArrayLike, config: LocalRegressionConfig, *,
+           donate: bool = False) -> LocalRegressionState:
     """Learn from a batch of samples in stream order (jit-compiled; config is static).
 
     Args:
@@ -695,7 +698,7 @@ def _inputs(z, config):
     return (z[None], True) if z.ndim == 1 else (z, False)
 
 
-def predict(state: LocalRegressionState, z, config: LocalRegressionConfig):
+def predict(state: LocalRegressionState, z: ArrayLike, config: LocalRegressionConfig) -> Array:
     """y_hat(z): (B, n_in) -> (B, n_out), or (n_in,) -> (n_out,); z as in :func:`update`.
 
     Exactly 0 (never NaN) where no field is active, e.g. far from all data, also for huge or
@@ -706,7 +709,8 @@ def predict(state: LocalRegressionState, z, config: LocalRegressionConfig):
     return y_hat[0] if single else y_hat
 
 
-def predict_with_jacobian(state: LocalRegressionState, z, config: LocalRegressionConfig):
+def predict_with_jacobian(state: LocalRegressionState, z: ArrayLike,
+                          config: LocalRegressionConfig) -> tuple[Array, Array]:
     """y_hat(z) and d y_hat / d z (autodiff, jacfwd): (B, n_in) -> (B, n_out), (B, n_out, n_in).
 
     z is unnormalised, so the Jacobian is with respect to the raw inputs (what iLQR needs).
@@ -755,7 +759,7 @@ def _check_arrays(arrays, config, source):
                              f"n_random_features={config.n_random_features}) needs shape {shape} and dtype {dtype}")
 
 
-def save(path, state: LocalRegressionState, config: LocalRegressionConfig) -> Path:
+def save(path: str | os.PathLike, state: LocalRegressionState, config: LocalRegressionConfig) -> Path:
     """Write the state's arrays and the config to one file at exactly ``path`` through
     :func:`vsa_jax.io.save` (the argument order of ``io.save(path, obj, metadata)``): lossless
     and atomic (a crash or a concurrent reader sees the old file or the complete new one, never
@@ -780,7 +784,7 @@ def _read(path) -> tuple[dict, LocalRegressionConfig]:
     return obj["learner_state"], config
 
 
-def load(path) -> tuple[LocalRegressionState, LocalRegressionConfig]:
+def load(path: str | os.PathLike) -> tuple[LocalRegressionState, LocalRegressionConfig]:
     """Read a file written by :func:`save`: returns (state, config), bit-identical.
 
     Raises ValueError naming the file if it is not a learner file (not a ``vsa_jax.io``

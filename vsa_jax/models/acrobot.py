@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from ..arraytypes import Array, ArrayLike
 from ..integrators import SemiImplicitEuler
 from ..problem import HybridProblem, Phase
 from . import brachiation as br
@@ -36,7 +37,7 @@ def default_params() -> dict:
     return {"robot": robot, "target": TIP_TARGET}
 
 
-def dynamics(x, u, prm):
+def dynamics(x: ArrayLike, u: ArrayLike, prm: dict) -> Array:
     """x' = [q', q''] with elbow torque u[0] (N m)."""
     q, qd = x[:2], x[2:]
     return jnp.concatenate([qd, br.joint_acceleration(q, qd, jnp.array([0.0, u[0]]), prm["robot"])])

@@ -49,6 +49,7 @@ import numpy as np
 
 from vsa_jax import actuators
 from vsa_jax.actuators import MaccepaParams
+from vsa_jax.arraytypes import Array, ArrayLike
 
 U_MIN = np.array([-np.pi / 2, 0.0])
 U_MAX = np.array([np.pi / 2, np.pi / 2])
@@ -89,7 +90,7 @@ class BrachiationParams(NamedTuple):
     g: float = 9.81
 
 
-def mass_matrix(q, p: BrachiationParams):
+def mass_matrix(q: ArrayLike, p: BrachiationParams) -> Array:
     """Joint-space inertia matrix M(q) of (4.33), (2, 2), kg m^2; q = [q1, q2]."""
     m, inertia, l, lc = p.links.m, p.links.I, p.links.l, p.links.lc
     c2 = jnp.cos(q[1])
@@ -111,7 +112,7 @@ def _coriolis_gravity(q, qd, p: BrachiationParams):
     return coriolis + gravity
 
 
-def joint_acceleration(q, qd, tau, p: BrachiationParams):
+def joint_acceleration(q: ArrayLike, qd: ArrayLike, tau: ArrayLike, p: BrachiationParams) -> Array:
     """q'' of the two-link rigid body (4.33) under joint torques tau (2,), rad/s^2.
 
     M(q) q'' = tau - C(q, q') q' - g(q) - D q', solved in closed form (a 2x2 solve is
@@ -125,22 +126,22 @@ def joint_acceleration(q, qd, tau, p: BrachiationParams):
     ) / det
 
 
-def joint_torque(x, p: BrachiationParams):
+def joint_torque(x: ArrayLike, p: BrachiationParams) -> Array:
     """MACCEPA elbow torque tau(q2, qm) (4.34), N m; x the state (8,)."""
     return actuators.maccepa_torque(x[1], x[4], x[5], p.maccepa)
 
 
-def joint_stiffness(x, p: BrachiationParams):
+def joint_stiffness(x: ArrayLike, p: BrachiationParams) -> Array:
     """MACCEPA elbow stiffness k (4.35), N m/rad."""
     return actuators.maccepa_stiffness(x[1], x[4], x[5], p.maccepa)
 
 
-def spring_tension(x, p: BrachiationParams):
+def spring_tension(x: ArrayLike, p: BrachiationParams) -> Array:
     """MACCEPA spring tension F (4.36), N — the R2 F^2 term of the swing cost (4.42)."""
     return actuators.spring_tension(x[1], x[4], x[5], p.maccepa)
 
 
-def dynamics(x, u, p: BrachiationParams):
+def dynamics(x: ArrayLike, u: ArrayLike, p: BrachiationParams) -> Array:
     """Continuous dynamics (4.33) with servo motors (4.7).
 
     Args:
@@ -157,7 +158,7 @@ def dynamics(x, u, p: BrachiationParams):
     return jnp.concatenate([qd, qdd, qm_d, qm_dd])
 
 
-def gripper_position(x, p: BrachiationParams):
+def gripper_position(x: ArrayLike, p: BrachiationParams) -> Array:
     """Free-gripper position r (2,), m, relative to the current handhold."""
     l = p.links.l
     q1, q12 = x[0], x[0] + x[1]
@@ -166,7 +167,7 @@ def gripper_position(x, p: BrachiationParams):
     )
 
 
-def gripper_velocity(x, p: BrachiationParams):
+def gripper_velocity(x: ArrayLike, p: BrachiationParams) -> Array:
     """Free-gripper velocity r' (2,), m/s."""
     l = p.links.l
     q1, q12 = x[0], x[0] + x[1]
@@ -179,35 +180,35 @@ def gripper_velocity(x, p: BrachiationParams):
     )
 
 
-def gripper_state(x, p: BrachiationParams):
+def gripper_state(x: ArrayLike, p: BrachiationParams) -> Array:
     """Task output y = [r, r'] (4,) of the swing cost (4.42)."""
     return jnp.concatenate([gripper_position(x, p), gripper_velocity(x, p)])
 
 
-def elbow_position(x, p: BrachiationParams):
+def elbow_position(x: ArrayLike, p: BrachiationParams) -> Array:
     """Elbow position (2,), m, relative to the current handhold."""
     return p.links.l[0] * jnp.array([jnp.sin(x[0]), -jnp.cos(x[0])])
 
 
-def target(d_R):
+def target(d_R: ArrayLike) -> Array:
     """Swing target y* = [d_R, 0, 0, 0] (4,): gripper on the bar at (d_R, 0), at rest."""
     return jnp.array([d_R, 0.0, 0.0, 0.0])
 
 
-def kinetic_energy(x, p: BrachiationParams):
+def kinetic_energy(x: ArrayLike, p: BrachiationParams) -> Array:
     """Kinetic energy 1/2 q'^T M(q) q', J."""
     qd = x[2:4]
     return 0.5 * qd @ mass_matrix(x[0:2], p) @ qd
 
 
-def potential_energy(x, p: BrachiationParams):
+def potential_energy(x: ArrayLike, p: BrachiationParams) -> Array:
     """Gravitational potential energy, J, zero with both COMs at the pivot height."""
     m, l, lc = p.links.m, p.links.l, p.links.lc
     c1, c12 = jnp.cos(x[0]), jnp.cos(x[0] + x[1])
     return -p.g * (m[0] * lc[0] * c1 + m[1] * (l[0] * c1 + lc[1] * c12))
 
 
-def total_energy(x, p: BrachiationParams):
+def total_energy(x: ArrayLike, p: BrachiationParams) -> Array:
     """Kinetic + gravitational + MACCEPA spring energy, J (see Assumptions)."""
     return (
         kinetic_energy(x, p)
@@ -238,7 +239,7 @@ _GAMMA_OFFSET = np.zeros(8)
 _GAMMA_OFFSET[0] = -np.pi
 
 
-def handhold_transition(x, p: BrachiationParams | None = None):
+def handhold_transition(x: ArrayLike, p: BrachiationParams | None = None) -> ArrayLike:
     """Handhold change (4.38)-(4.39): x+ = Gamma x- + gamma.
 
     Gamma = blockdiag([[1, 1], [0, -1]], 0_2x2, diag(-1, 1), diag(-1, 1)),
@@ -260,7 +261,7 @@ def handhold_transition(x, p: BrachiationParams | None = None):
     return _GAMMA @ x + _GAMMA_OFFSET
 
 
-def start_state(d_L, p: BrachiationParams):
+def start_state(d_L: ArrayLike, p: BrachiationParams) -> Array:
     """Start posture of a swing: both grippers on bars d_L apart, at rest.
 
     Link 1 hangs from the bar at the origin, the free gripper holds the rear bar at

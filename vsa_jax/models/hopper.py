@@ -54,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from vsa_jax.arraytypes import Array, ArrayLike, PyTree
 from vsa_jax.integrators import rk4
 
 FLIGHT = 0
@@ -84,17 +85,17 @@ class HopperParams(NamedTuple):
     g: float = 9.81
 
 
-def hip_torque(x, u):
+def hip_torque(x: ArrayLike, u: ArrayLike) -> ArrayLike:
     """tau_hip = u1 - u3 (phi - theta) (5.4), N m."""
     return u[0] - u[2] * (x[3] - x[2])
 
 
-def leg_force(x, u, p: HopperParams):
+def leg_force(x: ArrayLike, u: ArrayLike, p: HopperParams) -> ArrayLike:
     """tau_leg = u2 - u4 (r - r0) (5.5), N."""
     return u[1] - u[3] * (x[4] - p.r0)
 
 
-def flight_dynamics(x, u, p: HopperParams, f_ext=0.0):
+def flight_dynamics(x: ArrayLike, u: ArrayLike, p: HopperParams, f_ext: ArrayLike = 0.0) -> Array:
     """Flight dynamics (5.1): ballistic hip, leg and body rotate against each other.
 
     M x'' = f_ext, M y'' = -M g, J_l theta'' = -tau_hip, J_b phi'' = tau_hip, r'' = 0.
@@ -121,7 +122,7 @@ def flight_dynamics(x, u, p: HopperParams, f_ext=0.0):
     return jnp.concatenate([x[5:], acc])
 
 
-def stance_dynamics(x, u, p: HopperParams, f_ext=0.0):
+def stance_dynamics(x: ArrayLike, u: ArrayLike, p: HopperParams, f_ext: ArrayLike = 0.0) -> Array:
     """Stance dynamics (5.2), foot fixed at (x_f, 0), x = x_f - r sin theta, y = r cos theta.
 
       (J_l + M r^2) theta'' + 2 M r r' theta' - M g r sin theta = -tau_hip - f_ext r cos theta
@@ -155,13 +156,13 @@ def stance_dynamics(x, u, p: HopperParams, f_ext=0.0):
     return jnp.concatenate([x[5:], jnp.stack([xdd, ydd, thdd, phidd, rdd])])
 
 
-def foot_position(x, p: HopperParams | None = None):
+def foot_position(x: ArrayLike, p: HopperParams | None = None) -> Array:
     """Foot position (x + r sin theta, y - r cos theta) (2,), m."""
     del p
     return jnp.stack([x[0] + x[4] * jnp.sin(x[2]), x[1] - x[4] * jnp.cos(x[2])])
 
 
-def foot_velocity(x, p: HopperParams | None = None):
+def foot_velocity(x: ArrayLike, p: HopperParams | None = None) -> Array:
     """Foot velocity (2,), m/s (zero in a consistent stance state)."""
     del p
     s, c = jnp.sin(x[2]), jnp.cos(x[2])
@@ -177,14 +178,14 @@ def _impact_jacobian(x, p: HopperParams):
     return J, m_inv
 
 
-def energy_loss_coefficient(x, p: HopperParams):
+def energy_loss_coefficient(x: ArrayLike, p: HopperParams) -> Array:
     """mu = x' cos theta + y' sin theta + r0 theta' (5.11), m/s: the foot velocity
     perpendicular to the leg just before touch-down (mu = 0: no impact loss)."""
     J, _ = _impact_jacobian(x, p)
     return J @ x[5:9]
 
 
-def touchdown(x, p: HopperParams):
+def touchdown(x: ArrayLike, p: HopperParams) -> Array:
     """Touch-down map (5.7)-(5.8): q+ = q-, q'+ = Gamma(q) q'-, x (10,) -> x+ (10,).
 
     Gamma = I - M_f^-1 J' (J M_f^-1 J')^-1 J on [x', y', theta', phi'], M_f =
@@ -199,12 +200,12 @@ def touchdown(x, p: HopperParams):
     return jnp.concatenate([x[:5], v_plus, rd_plus[None]])
 
 
-def liftoff(x, p: HopperParams):
+def liftoff(x: Array, p: HopperParams) -> Array:
     """Lift-off map: r = r0, r' = 0 (the massless leg's radial motion stops)."""
     return x.at[4].set(p.r0).at[9].set(0.0)
 
 
-def mechanical_energy(x, p: HopperParams):
+def mechanical_energy(x: ArrayLike, p: HopperParams) -> ArrayLike:
     """1/2 M |v_hip|^2 + 1/2 J_l theta'^2 + 1/2 J_b phi'^2 + M g y, J (both phases)."""
     return (
         0.5 * p.M * (x[5] ** 2 + x[6] ** 2)
@@ -214,7 +215,7 @@ def mechanical_energy(x, p: HopperParams):
     )
 
 
-def total_energy(x, u, p: HopperParams):
+def total_energy(x: ArrayLike, u: ArrayLike, p: HopperParams) -> ArrayLike:
     """Mechanical energy + hip spring 1/2 u3 (phi - theta)^2 + leg spring 1/2 u4 (r - r0)^2.
 
     Conserved with u1 = u2 = 0 and constant u3, u4 in either phase (no push).
@@ -226,7 +227,7 @@ def total_energy(x, u, p: HopperParams):
     )
 
 
-def ground_reaction_force(x, u, p: HopperParams, f_ext=0.0):
+def ground_reaction_force(x: ArrayLike, u: ArrayLike, p: HopperParams, f_ext: ArrayLike = 0.0) -> Array:
     """Ground reaction force on the foot in stance, (F_t, F_n) (2,), N.
 
     All mass is at the hip, so F = M a_hip - (f_ext, -M g).
@@ -235,7 +236,7 @@ def ground_reaction_force(x, u, p: HopperParams, f_ext=0.0):
     return jnp.stack([p.M * a[5] - f_ext, p.M * (a[6] + p.g)])
 
 
-def push_force(t, push):
+def push_force(t: ArrayLike, push: ArrayLike) -> Array:
     """Total horizontal push (N) at time t from an array of (t_start, duration, force)
     rows (P, 3): each force acts on t_start <= t < t_start + duration."""
     active = (t >= push[:, 0]) & (t < push[:, 0] + push[:, 1])
@@ -308,13 +309,13 @@ def _mode_dynamics(x, u, mode, p, f_ext):
     )
 
 
-def touchdown_guard(x, p: HopperParams):
+def touchdown_guard(x: ArrayLike, p: HopperParams) -> Array:
     """Guard of the touch-down event: the foot height y - r cos theta (m); positive in
     flight, reaching 0 (moving down) at touch-down."""
     return foot_position(x, p)[1]
 
 
-def liftoff_guard(x, p: HopperParams):
+def liftoff_guard(x: ArrayLike, p: HopperParams) -> ArrayLike:
     """Guard of the lift-off event: r0 - r (m); positive in stance (leg compressed),
     reaching 0 (extending) at lift-off."""
     return p.r0 - x[4]
@@ -491,14 +492,14 @@ _simulate_jit = jax.jit(_simulate, static_argnums=(0, 1, 2, 3))
 
 def simulate(
     policy: Callable,
-    x0,
+    x0: ArrayLike,
     params: HopperParams,
     t_final: float,
     dt: float = 1e-3,
-    push=None,
+    push: ArrayLike | None = None,
     *,
     mode0: int = FLIGHT,
-    policy_params=None,
+    policy_params: PyTree | None = None,
     limits: FallLimits = FallLimits(),
     max_events: int = 512,
     newton_iterations: int = 3,

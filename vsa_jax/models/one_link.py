@@ -44,6 +44,7 @@ from vsa_jax.actuators import (
     maccepa_torque,
     servo_acceleration,
 )
+from vsa_jax.arraytypes import Array, ArrayLike
 
 U_MIN = np.array([-np.pi / 2, 0.0, 0.0])
 U_MAX = np.array([np.pi / 2, np.pi / 2, 1.0])
@@ -74,14 +75,14 @@ def _motor_angles(x, u):
     return x[2], x[3]
 
 
-def dynamics(x, u, p: OneLinkParams):
+def dynamics(x: ArrayLike, u: ArrayLike, p: OneLinkParams) -> Array:
     """Ideal-servo dynamics (3.9): x = (q, q') (2,), u = (u1, u2, u3) (3,) -> x' (2,)."""
     q, qd = x[0], x[1]
     qdd = (maccepa_torque(q, u[0], u[1], p.maccepa) + damping_torque(qd, u[2], p.damping)) / p.M
     return jnp.stack([qd, qdd])
 
 
-def dynamics_servo(x, u, p: OneLinkParams):
+def dynamics_servo(x: ArrayLike, u: ArrayLike, p: OneLinkParams) -> Array:
     """Dynamics with second-order servos (3.9), (4.7).
 
     x = (q, q', qm1, qm2, qm1', qm2') (6,), u = (u1, u2, u3) (3,) -> x' (6,).
@@ -93,7 +94,7 @@ def dynamics_servo(x, u, p: OneLinkParams):
     return jnp.concatenate([jnp.stack([qd, qdd]), qm_d, qm_dd])
 
 
-def joint_stiffness(x, u, p: OneLinkParams):
+def joint_stiffness(x: ArrayLike, u: ArrayLike, p: OneLinkParams) -> Array:
     """MACCEPA joint stiffness k (4.35), N m/rad, for either state layout."""
     qm1, qm2 = _motor_angles(x, u)
     return maccepa_stiffness(x[0], qm1, qm2, p.maccepa)
@@ -105,14 +106,14 @@ def _safe_sqrt_km(k, M):
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, k, 1.0) * M), 0.0), positive
 
 
-def damping_ratio(x, u, p: OneLinkParams):
+def damping_ratio(x: ArrayLike, u: ArrayLike, p: OneLinkParams) -> Array:
     """Damping ratio xi = b(u3) / (2 sqrt(k M)) (ch. 3); +inf where k <= 0."""
     root, positive = _safe_sqrt_km(joint_stiffness(x, u, p), p.M)
     b = damping_coefficient(u[2], p.damping)
     return jnp.where(positive, b / (2.0 * jnp.where(positive, root, 1.0)), jnp.inf)
 
 
-def coupled_damping_command(x, u, p: OneLinkParams, xi=1.0):
+def coupled_damping_command(x: ArrayLike, u: ArrayLike, p: OneLinkParams, xi: ArrayLike = 1.0) -> Array:
     """Duty cycle u3 realising b = 2 xi sqrt(k M), clipped to [0, 1] (R1 scheme (i)).
 
     Uses the linear damping law; u[2] is ignored (only the motor angles matter).

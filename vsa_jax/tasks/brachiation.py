@@ -25,7 +25,7 @@ pre-tension search (:func:`optimise_pretension`), and :func:`miss_distance`.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -34,12 +34,13 @@ import numpy as np
 
 from .. import io
 from ..actuators import MaccepaParams
+from ..arraytypes import Array, ArrayLike, ProgressReporter, PyTree
 from ..envelope import envelope_derivatives
-from ..ilqr import ILQROptions, solve
+from ..ilqr import ILQROptions, Solution, solve
 from ..models import brachiation as br
 from ..multistart import smooth_noise
 from ..problem import HybridProblem, Phase
-from ..timing import TimingOptions, optimise_durations
+from ..timing import TimingOptions, TimingResult, optimise_durations
 from . import Task
 
 Q_T = np.diag([1e4, 1e4, 10.0, 10.0])
@@ -96,7 +97,7 @@ def swing_phase(j: int, num_steps: int, *, hold_u2: bool = False, q2_limit: bool
     return Phase(dynamics, num_steps, running, br.U_MIN, br.U_MAX, via, transition, name)
 
 
-def gripper_cost(x, prm, j: int):
+def gripper_cost(x: ArrayLike, prm: dict, j: int) -> Array:
     """(y - y*_j)' Q_T (y - y*_j) with y = [r, r'] of the gripper (4.42)."""
     e = br.gripper_state(x, prm["robot"][j]) - prm["target"][j]
     return e @ Q_T @ e
@@ -137,7 +138,7 @@ def robots_for_phases(num_phases: int, robot: br.BrachiationParams | None = None
 
 
 def task_params(bars: Sequence[float], robot: br.BrachiationParams | None = None, u2: float = 0.0,
-                w_T=0.0, w_q2: float = 0.0) -> dict:
+                w_T: ArrayLike = 0.0, w_q2: float = 0.0) -> dict:
     """The parameter pytree for a chain of swings to bars at ``bars`` (m, each measured
     from the current handhold)."""
     K1 = len(bars)
@@ -161,7 +162,7 @@ def swing_task(num_steps: int = 400, *, hold_u2: bool = False, d_L: float = SWIN
 
 
 def single_swing(num_steps: int = 400, d_L: float = SWING_D_L, d_R: float = SWING_D_R,
-                 hold_u2: bool = False, robot: br.BrachiationParams | None = None):
+                 hold_u2: bool = False, robot: br.BrachiationParams | None = None) -> tuple[HybridProblem, Array, dict]:
     """(problem, x0, params) of :func:`swing_task`."""
     return tuple(swing_task(num_steps, hold_u2=hold_u2, d_L=d_L, d_R=d_R, robot=robot))[:3]
 
@@ -179,12 +180,13 @@ def multiphase_swing_task(steps: Sequence[int] = (2000, 300, 300), *, bars: Sequ
 
 
 def multiphase_task(steps: Sequence[int] = (2000, 300, 300), bars: Sequence[float] = MULTI_BARS,
-                    w_T: float = 1.0, w_q2: float = 1e3, robot: br.BrachiationParams | None = None):
+                    w_T: float = 1.0, w_q2: float = 1e3,
+                    robot: br.BrachiationParams | None = None) -> tuple[HybridProblem, Array, dict]:
     """(problem, x0, params) of :func:`multiphase_swing_task`."""
     return tuple(multiphase_swing_task(steps, bars=bars, w_T=w_T, w_q2=w_q2, robot=robot))[:3]
 
 
-def miss_distance(x, x_pre, params) -> np.ndarray:
+def miss_distance(x: ArrayLike | HybridProblem, x_pre: ArrayLike | Solution, params: dict) -> np.ndarray:
     """Gripper-to-bar distance (m) at the end of each phase, shape (K+1,).
 
     x: (N+1, n) states, x_pre: (K, n) pre-transition states (the layout of
@@ -247,7 +249,7 @@ def swing_study(settings: dict) -> SwingStudy:
                       swing_starts(settings["num_steps"], settings["num_random_starts"], settings["seed"]))
 
 
-def applied_controls(u, params: dict, hold_u2: bool) -> np.ndarray:
+def applied_controls(u: ArrayLike, params: dict, hold_u2: bool) -> np.ndarray:
     """The commands a swing problem applies: ``u``, with the pre-tension column replaced by
     ``params["u2"]`` where the problem holds it (``hold_u2``)."""
     applied = np.array(u, dtype=np.float64)
@@ -267,7 +269,8 @@ def natural_frequency(robot: br.BrachiationParams) -> float:
     return float(np.min(np.abs(ev.imag[np.abs(ev.imag) > 1e-6])))
 
 
-def pumping_starts(num_steps: int, T: float, omega: float, amplitudes, phases):
+def pumping_starts(num_steps: int, T: float, omega: float, amplitudes: Iterable[float],
+                   phases: Sequence[float]) -> list[tuple[str, np.ndarray]]:
     """u1 = A sin(omega t + phi), u2 = 0, for every (A, phi): list of (name, (N, 2))."""
     t = np.arange(num_steps) * T / num_steps
     out = []
@@ -292,15 +295,16 @@ def _counted(items, progress, desc: str):
     return items if progress is None else progress.bar(items, desc)
 
 
-def best_of(problem, x0, starts, params, durations, options: ILQROptions, desc: str = "starts",
-            progress=None):
+def best_of(problem: HybridProblem, x0: ArrayLike, starts: Iterable[tuple[str, ArrayLike]], params: PyTree,
+            durations: ArrayLike, options: ILQROptions, desc: str = "starts",
+            progress: ProgressReporter | None = None) -> tuple[Solution | None, list[dict]]:
     """Solve from every (name, u_init) and keep the lowest finite cost.
 
     The starts are solved one after another by :func:`vsa_jax.solve`, which runs the one
     compiled program every other solve of this problem uses (a batched solve would compile
     a program per batch size, more than the few starts of a swing save). ``progress``: a
-    :class:`vsa_jax.experiments.framework.Progress` (or None). Returns (best Solution, list
-    of {"start", "cost", "iterations", "status"})."""
+    :class:`~vsa_jax.arraytypes.ProgressReporter` such as the experiments' ``Progress``
+    (or None). Returns (best Solution, list of {"start", "cost", "iterations", "status"})."""
     best, table = None, []
     for name, u in _counted(starts, progress, desc):
         sol = solve(problem, x0, u, params, durations, options=options)
@@ -316,7 +320,8 @@ def _with_pretension(c, params, durations):
     return dict(params, u2=c), durations
 
 
-def optimise_at(problem, x0, u_init, params, T0, timing: TimingOptions, progress=None):
+def optimise_at(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree, T0: float,
+                timing: TimingOptions, progress: ProgressReporter | None = None) -> TimingResult:
     """Temporal optimisation of a one-phase swing from u_init within :data:`T_BOUNDS`;
     returns the TimingResult. ``progress``: a framework Progress (or None) that counts the
     outer iterations."""
@@ -325,8 +330,9 @@ def optimise_at(problem, x0, u_init, params, T0, timing: TimingOptions, progress
                               progress=None if progress is None else progress.callback("outer iterations"))
 
 
-def optimise_pretension(problem, x0, params, u_inits, T0, timing: TimingOptions, c_grid,
-                        newton_steps: int = 3, progress=None):
+def optimise_pretension(problem: HybridProblem, x0: ArrayLike, params: dict, u_inits: Sequence[ArrayLike], T0: float,
+                        timing: TimingOptions, c_grid: Iterable[float], newton_steps: int = 3,
+                        progress: ProgressReporter | None = None) -> tuple[dict, list[dict]]:
     """Jointly optimise (u1, T, c) of a hold_u2 swing (R4).
 
     J*(c) = min over (u1, T) is a 1-D function on [0, pi/2] with possibly several local
@@ -401,7 +407,8 @@ def _newton_in_pretension(problem, x0, params, best: dict, bracket, timing: Timi
     return best
 
 
-def reach_interval(rows, d0: float, tolerance: float = REACH_TOLERANCE):
+def reach_interval(rows: Iterable[Mapping[str, float]], d0: float,
+                   tolerance: float = REACH_TOLERANCE) -> tuple[float | None, float | None]:
     """(min, max) of the contiguous reached bar distances around d0 (None, None if d0 is
     missed); rows: dicts with "d_R" (m) and "miss_m", reached when the miss is below
     ``tolerance``."""

@@ -54,7 +54,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import io, orbit
-from ..ilqr import ILQROptions
+from ..arraytypes import Array, ArrayLike
+from ..ilqr import ILQROptions, Solution
 from ..integrators import rk4
 from ..models import hopper as hp
 from ..problem import HybridProblem, Phase
@@ -96,8 +97,9 @@ io.register(hp.HopperParams)
 # --------------------------------------------------------------------------------------
 
 
-def liftoff_state(params: hp.HopperParams = hp.HopperParams(), x_d=LIFTOFF_SPEED, theta=LIFTOFF_ANGLE,
-                  y_d=LIFTOFF_VERTICAL_SPEED, stance_time=DURATIONS_GUESS[1]):
+def liftoff_state(params: hp.HopperParams = hp.HopperParams(), x_d: float = LIFTOFF_SPEED,
+                  theta: float = LIFTOFF_ANGLE, y_d: float = LIFTOFF_VERTICAL_SPEED,
+                  stance_time: float = DURATIONS_GUESS[1]) -> Array:
     """The lift-off state x0 (10,) of the cycle (module docstring).
 
     theta' solves the stance kinematics x' = -r' sin theta - r theta' cos theta,
@@ -115,7 +117,8 @@ def liftoff_state(params: hp.HopperParams = hp.HopperParams(), x_d=LIFTOFF_SPEED
     return jnp.array([0.0, r * c, theta, 0.0, r, x_d, y_d, theta_d, phi_d, 0.0])
 
 
-def cycle_params(x0=None, robot: hp.HopperParams = hp.HopperParams(), active=BOTH_PHASES) -> dict:
+def cycle_params(x0: ArrayLike | None = None, robot: hp.HopperParams = hp.HopperParams(),
+                 active: ArrayLike = BOTH_PHASES) -> dict:
     """The parameter pytree of :func:`cycle` (module docstring); x0 defaults to
     :func:`liftoff_state`."""
     return {
@@ -128,23 +131,23 @@ def cycle_params(x0=None, robot: hp.HopperParams = hp.HopperParams(), active=BOT
     }
 
 
-def with_phases(params: dict, active) -> dict:
+def with_phases(params: dict, active: ArrayLike) -> dict:
     """``params`` with the phase mask ``active`` (``BOTH_PHASES``, ``FLIGHT_ONLY``, ...)."""
     return {**params, "active": jnp.asarray(active, float)}
 
 
-def effort(u, prm):
+def effort(u: ArrayLike, prm: dict) -> ArrayLike:
     """u' R u (the running cost of an active phase; integrated over time)."""
     return u @ (prm["weights"]["R"] * u)
 
 
-def touchdown_cost(x, prm):
+def touchdown_cost(x: ArrayLike, prm: dict) -> Array:
     """Q1 y_foot(T1^-)^2 + Q2 mu(T1^-)^2 (5.9), (5.11)."""
     w = prm["weights"]
     return w["Q1"] * hp.foot_position(x)[1] ** 2 + w["Q2"] * hp.energy_loss_coefficient(x, prm["robot"]) ** 2
 
 
-def periodicity_cost(x, prm):
+def periodicity_cost(x: ArrayLike, prm: dict) -> Array:
     """(z(T_f) - z0)' Q_Tf (z(T_f) - z0) + Q_lo min(r'(T_f), 0)^2 (5.10), z without the
     horizontal position and the leg rate (module docstring)."""
     w = prm["weights"]
@@ -200,7 +203,7 @@ def cycle(flight_steps: int, stance_steps: int) -> Task:
     return Task(problem, params["x0"], params, jnp.asarray(DURATIONS_GUESS))
 
 
-def initial_controls(problem: HybridProblem):
+def initial_controls(problem: HybridProblem) -> Array:
     """(N, 4): ``U_GUESS`` at every step."""
     return jnp.broadcast_to(jnp.asarray(U_GUESS), (problem.num_steps, hp.CONTROL_DIM))
 
@@ -230,7 +233,8 @@ def _liftoff(x, prm):
     return hp.liftoff(x, prm["robot"])
 
 
-def cycle_gains(problem: HybridProblem, plan, params, *, options: ILQROptions = ILQROptions()):
+def cycle_gains(problem: HybridProblem, plan: Solution, params: dict, *,
+                options: ILQROptions = ILQROptions()) -> orbit.PeriodicGains:
     """Periodic gains (``orbit.PeriodicGains``) of a one-cycle plan of :func:`cycle`'s
     ``problem`` (params with both phases active) repeated with event switching:
     touch-down at foot height 0, lift-off at r = r0 followed by the lift-off map onto the
@@ -239,7 +243,8 @@ def cycle_gains(problem: HybridProblem, plan, params, *, options: ILQROptions = 
                                 clock_reset=True, options=options)
 
 
-def controller_params(u_flight, x_flight, L_flight, T1, u_stance, x_stance, L_stance, T2) -> dict:
+def controller_params(u_flight: ArrayLike, x_flight: ArrayLike, L_flight: ArrayLike, T1: float,
+                      u_stance: ArrayLike, x_stance: ArrayLike, L_stance: ArrayLike, T2: float) -> dict:
     """policy_params of ``phase_indexed_policy`` from the two parts of a plan.
 
     Dynamics and costs are invariant to the horizontal position x, so the x column of
@@ -274,7 +279,7 @@ def _part_control(part, x, tau):
     return part["u"][k] + part["L"][k] @ (x - part["x"][k])
 
 
-def phase_indexed_policy(x, mode, tau, policy_params):
+def phase_indexed_policy(x: ArrayLike, mode: ArrayLike, tau: ArrayLike, policy_params: dict) -> Array:
     """The execution rule of every controller (``EXECUTION_RULE``): u = u_opt[k] + L[k]
     (x - x_opt[k]) with the plan's part of the simulator's mode and k = floor(tau /
     dt_part), tau the time since the last event, clipped to the part (a static function
@@ -284,7 +289,7 @@ def phase_indexed_policy(x, mode, tau, policy_params):
     return jnp.where(mode == hp.FLIGHT, u_f, u_s)
 
 
-def controller(problem: HybridProblem, plan, gains=None) -> dict:
+def controller(problem: HybridProblem, plan: Solution, gains: ArrayLike | None = None) -> dict:
     """policy_params of a plan of :func:`cycle`'s ``problem``; gains: (N, 4, 10), default
     the plan's own (one-cycle iLQR) gains."""
     n1 = problem.steps[0]
@@ -293,7 +298,8 @@ def controller(problem: HybridProblem, plan, gains=None) -> dict:
     return controller_params(plan.u[:n1], plan.x[:n1], L[:n1], d[0], plan.u[n1:], plan.x[n1:-1], L[n1:], d[1])
 
 
-def run_controller(ctrl: dict, x0, robot, t_final, dt=1e-3, push=None):
+def run_controller(ctrl: dict, x0: ArrayLike, robot: hp.HopperParams, t_final: float, dt: float = 1e-3,
+                   push: ArrayLike | None = None) -> hp.HopperSimulation:
     """Run a controller (``phase_indexed_policy``) on the event-based simulator from the
     lift-off state x0 (room for the events of ``MAX_HOPS`` hops and more)."""
     return hp.simulate(phase_indexed_policy, x0, robot, t_final, dt, push, mode0=hp.FLIGHT,
@@ -311,13 +317,13 @@ def simulation_time(max_hops: int, cycle_time: float) -> float:
     return float(np.ceil(1.2 * max_hops * float(cycle_time)))
 
 
-def hops_survived(sim, max_hops: int = MAX_HOPS) -> int:
+def hops_survived(sim: hp.HopperSimulation, max_hops: int = MAX_HOPS) -> int:
     """Lift-offs before a fall (``hopper.FallLimits`` defaults) or the end of the run, at
     most ``max_hops``."""
     return min(int(sim.n_hops), int(max_hops))
 
 
-def cycle_speeds(sim) -> np.ndarray:
+def cycle_speeds(sim: hp.HopperSimulation) -> np.ndarray:
     """Mean forward speed of each completed cycle (lift-off to lift-off), m/s."""
     lo = np.asarray(sim.liftoff_times)
     lo = np.concatenate([[0.0], lo[np.isfinite(lo)]])
@@ -327,7 +333,7 @@ def cycle_speeds(sim) -> np.ndarray:
     return (xs[ib[done], 0] - xs[ia[done], 0]) / (t[ib[done]] - t[ia[done]])
 
 
-def push_recovery(unpushed, pushed) -> dict:
+def push_recovery(unpushed: hp.HopperSimulation, pushed: hp.HopperSimulation) -> dict:
     """R11's criterion: recovered = the pushed run did not fall and its mean forward speed
     over its last three cycles is within 10 % of the unpushed run's over its first three."""
     v_base, v_push = cycle_speeds(unpushed), cycle_speeds(pushed)

@@ -36,6 +36,7 @@ import numpy as np
 
 from .. import io
 from ..actuators import DampingParams, MaccepaParams
+from ..arraytypes import Array, ArrayLike
 from ..integrators import euler, rk4
 from ..models import one_link as ol
 from ..problem import HybridProblem, Phase
@@ -58,9 +59,9 @@ for _cls in (ol.OneLinkParams, MaccepaParams, DampingParams):
     io.register(_cls)
 
 
-def reaching_params(robot: ol.OneLinkParams = ol.OneLinkParams(), *, q_target=Q_TARGET,
-                    fixed=(0.0, 0.0, 0.0), u_fixed=(U1_FIXED, U2_FIXED, 0.0), coupled=0.0,
-                    xi=1.0, eps=EPS) -> dict:
+def reaching_params(robot: ol.OneLinkParams = ol.OneLinkParams(), *, q_target: ArrayLike = Q_TARGET,
+                    fixed: ArrayLike = (0.0, 0.0, 0.0), u_fixed: ArrayLike = (U1_FIXED, U2_FIXED, 0.0),
+                    coupled: ArrayLike = 0.0, xi: ArrayLike = 1.0, eps: ArrayLike = EPS) -> dict:
     """The traced parameters of the reaching problem (see the module docstring).
 
     Args:
@@ -104,7 +105,7 @@ def held_controls(num_steps: int, u1: float, u2: float, u3: float) -> np.ndarray
     return np.broadcast_to(np.array([u1, u2, u3]), (num_steps, 3)).copy()
 
 
-def applied_controls(x, u, prm):
+def applied_controls(x: ArrayLike, u: ArrayLike, prm: dict) -> Array:
     """The commands the plant sees: held ones replaced, u3 coupled where asked. (3,)."""
     ue = prm["fixed"] * prm["u_fixed"] + (1.0 - prm["fixed"]) * u
     u3c = ol.coupled_damping_command(x, ue, prm["robot"], prm["xi"])
@@ -165,7 +166,7 @@ def _task(num_steps: int, servo: bool, integrator: str) -> Task:
 
 
 @jax.jit
-def actuator_profiles(x, u, prm):
+def actuator_profiles(x: ArrayLike, u: ArrayLike, prm: dict) -> tuple[Array, Array, Array, Array]:
     """Applied commands (N, 3), damping b (N,) in N m s/rad, stiffness k (N,) in N m/rad
     and damping ratio xi (N,) along states x (N+1, n) and decisions u (N, 3)."""
     ue = jax.vmap(applied_controls, in_axes=(0, 0, None))(x[:-1], u, prm)
