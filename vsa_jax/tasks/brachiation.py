@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -231,11 +231,11 @@ class SwingStudy(NamedTuple):
     initial command sequences of :func:`swing_starts`. Built by :func:`swing_study`."""
 
     settings: dict
-    x0: Any
+    x0: Array
     params: dict
     options: ILQROptions
     timing: TimingOptions
-    starts: list
+    starts: list[tuple[str, np.ndarray]]
 
 
 def swing_study(settings: dict) -> SwingStudy:
