@@ -97,12 +97,18 @@ def _dense_lq(ph, term, steps, durations, lo=None, hi=None):
     return u.reshape(-1, N_U), float(np.sum((M @ u + r0) ** 2))
 
 
-@pytest.mark.parametrize("num_phases, steps", [(1, (40,)), (3, (15, 10, 20))])
-def test_unconstrained_lq_matches_dense_solution_in_one_iteration(num_phases, steps):
+def _lq_case(num_phases, steps):
+    """(term, durations, problem, u_ref, J_ref): a random unconstrained LQ problem of
+    ``num_phases`` phases and its dense least-squares solution."""
     ph, term = _lq_data(num_phases)
     durations = np.array([0.8, 0.5, 0.6][:num_phases])
-    problem = _lq_problem(ph, term, steps)
     u_ref, J_ref = _dense_lq(ph, term, steps, durations)
+    return term, durations, _lq_problem(ph, term, steps), u_ref, J_ref
+
+
+@pytest.mark.parametrize("num_phases, steps", [(1, (40,)), (3, (15, 10, 20))])
+def test_unconstrained_lq_matches_dense_solution_in_one_iteration(num_phases, steps):
+    term, durations, problem, u_ref, J_ref = _lq_case(num_phases, steps)
     opts = ILQROptions(mu_init=0.0, mu_min=0.0, max_iter=5)
     sol = solve(problem, term["x0"], np.zeros((sum(steps), N_U)), {}, durations, options=opts)
     assert int(sol.status) == Status.CONVERGED

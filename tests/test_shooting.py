@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_ilqr import N_U, N_X, _dense_lq, _lq_data, _lq_problem
+from test_ilqr import N_U, N_X, _dense_lq, _lq_case, _lq_data, _lq_problem
 
 from vsa_jax import HybridProblem, ILQROptions, Phase, Status, ilqr, solve, solve_batch, status_name
 from vsa_jax.ilqr import GAP_TOL, Shooting, defects
@@ -38,10 +38,7 @@ def _random_guess(problem, seed=3, scale=2.0):
 
 @pytest.mark.parametrize("num_phases, steps", [(1, (40,)), (3, (15, 10, 20))])
 def test_lq_is_solved_in_one_iteration_from_an_infeasible_state_guess(num_phases, steps):
-    ph, term = _lq_data(num_phases)
-    durations = np.array([0.8, 0.5, 0.6][:num_phases])
-    problem = _lq_problem(ph, term, steps)
-    u_ref, J_ref = _dense_lq(ph, term, steps, durations)
+    term, durations, problem, u_ref, J_ref = _lq_case(num_phases, steps)
     x_guess, x_pre_guess = _random_guess(problem)
     opts = ILQROptions(mu_init=0.0, mu_min=0.0, max_iter=5, shooting=MS)
     for x_pre in (x_pre_guess, None):  # given, or derived from the guess
