@@ -518,23 +518,16 @@ def _run(problem: HybridProblem, x0, params, durations, control_law, defects=Non
         dt = dts[j]
         ks = problem.offsets[j] + jnp.arange(phase.num_steps)
 
-        if defects is None:
-            def body(carry, k, step=step, dt=dt, phase=phase):
-                x, c = carry
-                u = control_law(k, x)
-                x_next = step(x, u, dt, params)
-                return (x_next, c + phase.running_cost(x, u, params) * dt), (x, u)
+        def body(carry, inp, step=step, dt=dt, phase=phase):
+            k, d = (inp, None) if defects is None else inp
+            x, c = carry
+            u = control_law(k, x)
+            x_next = step(x, u, dt, params)
+            if d is not None:
+                x_next = x_next - defects[2] * d
+            return (x_next, c + phase.running_cost(x, u, params) * dt), (x, u)
 
-            xs_in = ks
-        else:
-            def body(carry, k_d, step=step, dt=dt, phase=phase):
-                k, d = k_d
-                x, c = carry
-                u = control_law(k, x)
-                x_next = step(x, u, dt, params) - defects[2] * d
-                return (x_next, c + phase.running_cost(x, u, params) * dt), (x, u)
-
-            xs_in = (ks, defects[0][problem.phase_slice(j)])
+        xs_in = ks if defects is None else (ks, defects[0][problem.phase_slice(j)])
 
         (x_end, cost), (x_phase, u_phase) = jax.lax.scan(body, (x_start, cost), xs_in)
         xs.append(x_phase)
@@ -1096,8 +1089,8 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         valid = valid & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(x_pre))
         cost = trajectory_cost(problem, x, x_pre, u_init, params, durations)
         gaps, t_gaps = _defects(problem, x, x_pre, u_init, params, durations)
-        finite = (jnp.isfinite(cost) & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(x_pre))
-                  & jnp.all(jnp.isfinite(gaps)) & jnp.all(jnp.isfinite(t_gaps)))
+        # (x and x_pre are finite where valid: an invalid guess is INVALID_INPUT anyway)
+        finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(gaps)) & jnp.all(jnp.isfinite(t_gaps))
     else:
         x, x_pre, cost = rollout(problem, x0, u_init, params, durations)
         finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
@@ -1147,16 +1140,16 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
             gains=jnp.where(bw.ok, bw.gains, 0.0),
             dV1=jnp.where(bw.ok, bw.dV1, 0.0), dV2=jnp.where(bw.ok, bw.dV2, 0.0))
         full_expected = -(safe.dV1 + safe.dV2)
-        # Nothing left to gain: the full step promises less than tol relative.
-        stationary = bw.ok & (full_expected < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12))
+        # Only a dynamically feasible trajectory can be a solution; before, every iteration
+        # steps (closing defects may have to raise the cost). Single shooting always is.
+        feasible = jnp.asarray(True)
         if multiple:
             safe = safe._replace(gap1=jnp.where(bw.ok, bw.gap1, 0.0), gap2=jnp.where(bw.ok, bw.gap2, 0.0),
                                  Sf=jnp.where(bw.ok, bw.Sf, 0.0), St=jnp.where(bw.ok, bw.St, 0.0))
             full_expected = full_expected - (safe.gap1 + safe.gap2)
-            # Only a dynamically feasible trajectory can be a solution; before, every
-            # iteration steps (closing defects may have to raise the cost).
             feasible = c.max_gap < GAP_TOL
-            stationary = feasible & bw.ok & (full_expected < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12))
+        # Nothing left to gain: the full step promises less than tol relative.
+        stationary = feasible & bw.ok & (full_expected < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12))
         # A finishing iteration only needs the gains at the final trajectory: skip the
         # forward passes (a real branch, except under vmap where both sides run).
         skip = finishing | stationary | ~bw.ok
@@ -1181,11 +1174,9 @@ def _solve(problem: HybridProblem, options: ILQROptions, x0, u_init, params, dur
         new_dmu = jnp.where(good, dmu_ok, jnp.where(bad, dmu_bad, c.dmu))
         new_cost = jnp.where(accepted, ls.cost, c.cost)
         small = reduction < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12)
-        converged = stationary | (accepted & small)
-        if multiple:
-            # A small change counts only for a step from a feasible trajectory: closing
-            # the last defects may change the cost by little, or raise it.
-            converged = stationary | (accepted & small & feasible)
+        # A small change counts only for a step from a feasible trajectory: closing the last
+        # defects may change the cost by little, or raise it.
+        converged = stationary | (accepted & small & feasible)
         it = c.it + 1
         stop = jnp.where(
             converged, Status.CONVERGED,
@@ -1371,9 +1362,7 @@ def validate_inputs(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, pa
     # Value checks on concrete inputs here; traced ones are checked inside the program
     # (Status.INVALID_INPUT).
     for name, arr in (("x0", x0_np), (u_name, u_np), ("durations", d_np)):
-        if arr is not None and not np.all(np.isfinite(arr)):
-            bad = np.argwhere(~np.isfinite(np.atleast_1d(arr)))[0].tolist()
-            raise ValueError(f"{name} contains non-finite values (first at index {tuple(bad)})")
+        _refuse_non_finite(name, arr)
     if d_np is not None and np.any(d_np <= 0):
         raise ValueError(f"durations must be positive, got {np.atleast_1d(d_np).tolist()}")
     _check_params(params)
@@ -1384,6 +1373,14 @@ def validate_inputs(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, pa
         # run-time check (Status.INVALID_INPUT); keep them non-finite.
         clipped = jnp.where(jnp.isfinite(u_init), clipped, jnp.nan)
     return x0, clipped, durations
+
+
+def _refuse_non_finite(name: str, arr: np.ndarray | None) -> None:
+    """Raise naming ``name`` and the first bad index if the concrete ``arr`` holds a NaN or
+    an infinity (None: a traced value, checked at run time)."""
+    if arr is not None and not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(np.atleast_1d(arr)))[0].tolist()
+        raise ValueError(f"{name} contains non-finite values (first at index {tuple(bad)})")
 
 
 def _validate_state_guess(problem: HybridProblem, options: ILQROptions, x_init, x_pre_init, *,
@@ -1409,9 +1406,7 @@ def _validate_state_guess(problem: HybridProblem, options: ILQROptions, x_init, 
         arr, arr_np = _real_array(value, name)
         if arr.shape != shape:
             raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-        if arr_np is not None and not np.all(np.isfinite(arr_np)):
-            bad = np.argwhere(~np.isfinite(arr_np))[0].tolist()
-            raise ValueError(f"{name} contains non-finite values (first at index {tuple(bad)})")
+        _refuse_non_finite(name, arr_np)
         out.append(arr)
     return tuple(out)
 
