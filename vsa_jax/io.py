@@ -274,25 +274,10 @@ def _not_result_file(path, reason) -> ValueError:
     return ValueError(f"{path}: not a vsa_jax result file ({reason})")
 
 
-def load_metadata(path: str | os.PathLike) -> dict:
-    """The metadata ``save`` stored in ``path``, without decoding the object (e.g. to
-    import the modules that register the types it holds before :func:`load`)."""
-    with np.load(Path(path), allow_pickle=False) as data:
-        if _HEADER not in data.files:
-            raise _not_result_file(path, "an .npz archive without the vsa_jax header")
-        header = json.loads(bytes(data[_HEADER]).decode())
-    return dict(header.get("metadata", {}))
-
-
-def load(path: str | os.PathLike) -> tuple[Any, dict]:
-    """Read what ``save`` wrote: returns (obj, metadata); arrays come back as numpy.
-
-    Raises ``ValueError`` naming the file if it is not such a file (another .npz, a text
-    file, a truncated or damaged file) or was written in a newer format than this vsa_jax
-    reads; ``OSError`` (e.g. FileNotFoundError) as usual if it cannot be opened.
-    """
-    _known()
-    path = Path(path)
+def _read(path: Path, *, arrays: bool) -> tuple[dict, dict]:
+    """(header, arrays) of a file ``save`` wrote (arrays empty unless asked for), with every
+    check of :func:`load`: an .npz archive, undamaged, with a vsa_jax header of a known
+    format version."""
     with open(path, "rb") as f:
         magic = f.read(4)
     if magic != b"PK\x03\x04":  # an .npz is a zip archive
@@ -307,7 +292,7 @@ def load(path: str | os.PathLike) -> tuple[Any, dict]:
             raise _not_result_file(path, "an .npz archive without the vsa_jax header")
         try:
             header = json.loads(bytes(data[_HEADER]).decode())
-            arrays = {k: data[k] for k in data.files if k != _HEADER}
+            stored = {k: data[k] for k in data.files if k != _HEADER} if arrays else {}
         except broken + (OSError,) as err:
             raise _not_result_file(path, f"damaged: {err}") from None
     if not (isinstance(header, dict) and "structure" in header and header.get("format", FORMAT) == FORMAT):
@@ -319,6 +304,27 @@ def load(path: str | os.PathLike) -> tuple[Any, dict]:
         raise ValueError(f"{path}: vsa_jax result format version {version!r} (written by vsa_jax "
                          f"{header.get('vsa_jax_version')}) is unknown to vsa_jax {__version__}, "
                          f"which reads versions 1 to {FORMAT_VERSION}; upgrade vsa_jax to load it")
+    return header, stored
+
+
+def load_metadata(path: str | os.PathLike) -> dict:
+    """The metadata ``save`` stored in ``path``, without decoding the object (e.g. to
+    import the modules that register the types it holds before :func:`load`). Raises as
+    :func:`load` does for a file that is not one ``save`` wrote."""
+    header, _ = _read(Path(path), arrays=False)
+    return dict(header.get("metadata", {}))
+
+
+def load(path: str | os.PathLike) -> tuple[Any, dict]:
+    """Read what ``save`` wrote: returns (obj, metadata); arrays come back as numpy.
+
+    Raises ``ValueError`` naming the file if it is not such a file (another .npz, a text
+    file, a truncated or damaged file) or was written in a newer format than this vsa_jax
+    reads; ``OSError`` (e.g. FileNotFoundError) as usual if it cannot be opened.
+    """
+    _known()
+    path = Path(path)
+    header, arrays = _read(path, arrays=True)
     try:
         obj = _decode(header["structure"], arrays)
     except (KeyError, TypeError, IndexError, AttributeError) as err:
