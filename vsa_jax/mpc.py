@@ -73,7 +73,7 @@ import numpy as np
 
 from . import xla_tuning
 from .arraytypes import Array, ArrayLike, PyTree
-from .ilqr import ILQROptions, _option_float, _option_int, closed_loop_rollout, solve
+from .ilqr import ILQROptions, _next_nodes, _option_float, _option_int, closed_loop_rollout, solve
 from .problem import ArgumentTypeError, HybridProblem, Phase, _describe, _is_int
 
 DONE_DURATION = 1e-9
@@ -355,7 +355,7 @@ def shift_plan(problem: HybridProblem, plan: Plan, reference: Reference, current
     i_old, frac = _step_in_phase(s_old, plan.durations[jp], steps_j[jp])
     i_ref, _ = _step_in_phase(s, reference.durations[j], steps_j[j])
     k_old = offsets_j[jp] + i_old
-    ends = _end_of_step_states(problem, plan.x, plan.x_pre)
+    ends = _next_nodes(problem, plan.x, plan.x_pre)  # the state at the end of every step
     x_ref = plan.x[k_old] + frac[:, None] * (ends[k_old] - plan.x[k_old])
     u = jnp.where(valid[:, None], plan.u[k_old], reference.u[offsets_j[j] + i_ref])
     gains = jnp.where(valid[:, None, None], plan.gains[k_old], 0.0)
@@ -377,14 +377,16 @@ def warm_start(problem: HybridProblem, plan: Plan, reference: Reference, x: Arra
     return u_cl
 
 
-def _end_of_step_states(problem: HybridProblem, x, x_pre):
-    """(N, n): the state at the end of every step (x_pre at the last step of a phase j < K,
-    before its transition)."""
-    ends = x[1:]
-    if problem.num_phases > 1:
-        last = np.asarray([o + n - 1 for o, n in zip(problem.offsets[:-1], problem.steps[:-1])])
-        ends = ends.at[last].set(x_pre)
-    return ends
+def _end_of_step(problem: HybridProblem, x, x_pre, k):
+    """The state at the end of step k: x[k + 1], or x_pre[j] (before the transition) if k
+    is the last step of a phase j < K; row k of ``ilqr._next_nodes`` without building the
+    others (this runs once per control period)."""
+    if problem.num_phases == 1:
+        return x[k + 1]
+    closes = np.full(problem.num_steps, -1, np.int32)  # the phase step k closes, else -1
+    closes[np.asarray(problem.offsets[1:]) - 1] = np.arange(problem.num_phases - 1)
+    j = jnp.asarray(closes)[k]
+    return jnp.where(j >= 0, x_pre[jnp.maximum(j, 0)], x[k + 1])
 
 
 def plan_step(problem: HybridProblem, plan: Plan, phase: ArrayLike, elapsed: ArrayLike) -> tuple[Array, Array]:
@@ -410,8 +412,7 @@ def feedback(problem: HybridProblem, plan: Plan, x: ArrayLike, phase: ArrayLike,
     """
     plan = _as_plan(plan)
     k, frac = plan_step(problem, plan, phase, elapsed)
-    ends = _end_of_step_states(problem, plan.x, plan.x_pre)
-    x_ref = plan.x[k] + frac * (ends[k] - plan.x[k])
+    x_ref = plan.x[k] + frac * (_end_of_step(problem, plan.x, plan.x_pre, k) - plan.x[k])
     u = plan.u[k] + plan.gains[k] @ (x - x_ref)
     return jnp.clip(u, jnp.asarray(problem.lower)[k], jnp.asarray(problem.upper)[k])
 
