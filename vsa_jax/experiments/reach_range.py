@@ -115,7 +115,7 @@ def constant_target(sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
     T = s["T_init"] if prev is None else prev["T"]
     best, _ = bt.optimise_pretension(problem, sw.x0, target_params(sw.params, d_R), inits, T, sw.timing, grid,
                                      s["newton_steps"])
-    p = target_params(sw.params, d_R, u2=jnp.asarray(best["c"]))
+    p = bt.at_pretension(target_params(sw.params, d_R), best["c"])
     miss = float(bt.miss_distance(problem, best["result"].solution, p)[-1])
     return _row(d_R, best["result"], p, miss, hold_u2=True, u2=best["c"])
 

@@ -114,7 +114,7 @@ def fixed_stiffness(sw: bt.SwingStudy, u_inits, T0: float, progress):
     with progress.stage("R4 constant pre-tension"):
         best, grid = bt.optimise_pretension(problem, sw.x0, sw.params, u_inits, T0, sw.timing,
                                             sw.settings["c_grid"], sw.settings["newton_steps"], progress)
-    return best, grid, dict(sw.params, u2=jnp.asarray(best["c"]))
+    return best, grid, bt.at_pretension(sw.params, best["c"])
 
 
 def sweep(sw: bt.SwingStudy, u_inits, progress) -> list:

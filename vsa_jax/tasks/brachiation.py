@@ -317,7 +317,7 @@ def best_of(problem: HybridProblem, x0: ArrayLike, starts: Iterable[tuple[str, A
 
 
 def _with_pretension(c, params, durations):
-    return dict(params, u2=c), durations
+    return at_pretension(params, c), durations
 
 
 def optimise_at(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree, T0: float,
@@ -354,7 +354,9 @@ def optimise_pretension(problem: HybridProblem, x0: ArrayLike, params: dict, u_i
     return best, [{k: v for k, v in g.items() if k != "result"} for g in grid]
 
 
-def _at_pretension(params, c) -> dict:
+def at_pretension(params: dict, c: ArrayLike) -> dict:
+    """The swing's parameters with the constant pre-tension command u2 = c, a float64 array
+    (not a weakly typed Python float, which would compile a second solver program)."""
     return dict(params, u2=jnp.asarray(c, jnp.float64))
 
 
@@ -367,7 +369,7 @@ def _pretension_grid(problem, x0, params, u_inits, T0, timing: TimingOptions, c_
     ``u_inits``), then from its right neighbour, keeping the better."""
     grid, prev = [], None
     for c in _counted(list(c_grid), progress, "pretension grid"):
-        p = _at_pretension(params, c)
+        p = at_pretension(params, c)
         cands = list(u_inits) if prev is None else [prev.solution.u] + list(u_inits)
         T_start = T0 if prev is None else float(prev.durations[0])
         sol0, _ = best_of(problem, x0, [(str(i), u) for i, u in enumerate(cands)], p,
@@ -377,7 +379,7 @@ def _pretension_grid(problem, x0, params, u_inits, T0, timing: TimingOptions, c_
     # Backward pass: a forward warm start alone can leave the low-c end in a poor local minimum.
     for i in range(len(grid) - 2, -1, -1):
         right = grid[i + 1]["result"]
-        res = optimise_at(problem, x0, right.solution.u, _at_pretension(params, grid[i]["c"]),
+        res = optimise_at(problem, x0, right.solution.u, at_pretension(params, grid[i]["c"]),
                           float(right.durations[0]), timing)
         if res.cost < grid[i]["cost"]:
             grid[i] = _grid_point(grid[i]["c"], res)
@@ -391,7 +393,7 @@ def _newton_in_pretension(problem, x0, params, best: dict, bracket, timing: Timi
     lo, hi = bracket
     for _ in range(steps):
         res = best["result"]
-        p = _at_pretension(params, best["c"])
+        p = at_pretension(params, best["c"])
         _, g, h = (float(a) for a in envelope_derivatives(
             problem, res.solution, jnp.asarray(x0), p, jnp.asarray(res.durations), vary=_with_pretension,
             theta=p["u2"]))
@@ -399,7 +401,7 @@ def _newton_in_pretension(problem, x0, params, best: dict, bracket, timing: Timi
         c_new = float(np.clip(best["c"] + step, lo, hi))
         if abs(c_new - best["c"]) < 1e-4:
             break
-        cand = optimise_at(problem, x0, res.solution.u, dict(params, u2=jnp.asarray(c_new)),
+        cand = optimise_at(problem, x0, res.solution.u, at_pretension(params, c_new),
                            float(res.durations[0]), timing)
         if not cand.cost < best["cost"]:
             break
