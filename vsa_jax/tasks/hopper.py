@@ -193,11 +193,17 @@ def _terminal_cost(x, prm):
     return prm["active"][1] * periodicity_cost(x, prm)
 
 
-@functools.cache
 def cycle(flight_steps: int, stance_steps: int) -> Task:
     """The one-cycle problem (flight, stance; RK4), built once per step counts, with the
     lift-off state, :func:`cycle_params` (both phases active) and ``DURATIONS_GUESS``."""
-    problem = HybridProblem((flight_phase(int(flight_steps)), stance_phase(int(stance_steps))), _terminal_cost,
+    return _cycle(int(flight_steps), int(stance_steps))
+
+
+# Cached on the canonical positional arguments: the same structure, however it is asked
+# for (by keyword when a saved solution is replayed), is one problem and one compiled solver.
+@functools.cache
+def _cycle(flight_steps: int, stance_steps: int) -> Task:
+    problem = HybridProblem((flight_phase(flight_steps), stance_phase(stance_steps)), _terminal_cost,
                             hp.STATE_DIM, hp.CONTROL_DIM, integrator=rk4)
     params = cycle_params()
     return Task(problem, params["x0"], params, jnp.asarray(DURATIONS_GUESS))
