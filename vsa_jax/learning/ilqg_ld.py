@@ -123,7 +123,7 @@ class Residual:
 
     def outputs(self, xdot):
         """The corrected rows of x' (..., n_out)."""
-        return xdot[..., jnp.asarray(self.state_rows)]
+        return _take(xdot, self.state_rows)
 
     def config(self, **settings) -> lr.LocalRegressionConfig:
         """A learner config of this residual's dimensions and normalisation; ``settings`` are
@@ -414,7 +414,7 @@ def _batch_sizes(task: LearningTask, options: ILQGLDOptions, shared: bool, pretr
         if pretraining:
             sizes.add(options.pretrain_sequences * len(phase[::options.stride]))
         return sizes
-    sizes = {int(np.sum(phase == j)) for j in range(task.problem.num_phases)}
+    sizes = set(task.problem.steps)
     if pretraining:
         sizes |= {options.pretrain_sequences * int(np.sum(phase[::options.stride] == j))
                   for j in range(task.problem.num_phases)}
@@ -441,8 +441,7 @@ def _lowerings(task: LearningTask, config, options: ILQGLDOptions, shared: bool 
     layouts = (False, True) if shared is None else (shared,)
     sizes = set().union(*(_batch_sizes(task, options, s, pretraining) for s in layouts))
     out += [functools.partial(lr.lower_update, config, b) for b in sorted(sizes)]
-    steps = {int(np.sum(np.asarray(problem.phase_of_step) == j)) for j in range(problem.num_phases)}
-    return out + [functools.partial(lr.lower_predict, config, b) for b in sorted(steps)]
+    return out + [functools.partial(lr.lower_predict, config, b) for b in sorted(set(problem.steps))]
 
 
 def compile_ahead(task: LearningTask, config: lr.LocalRegressionConfig, options: ILQGLDOptions = ILQGLDOptions(),
@@ -502,7 +501,7 @@ def _before_learning(run: _Learning, learners):
     executed = run.execute(plan)
     before = {**run.record(executed, learners), **_plan_record(plan, t0, 0)}
     batch = _samples(run.task, executed[0], executed[2])
-    return plan, executed, before, batch, run.train(learners, *_concatenate([batch]).values())
+    return plan, executed, before, batch, run.train(learners, *batch)
 
 
 def _pretrain(run: _Learning, plan: Solution, learners, rng):
