@@ -111,13 +111,11 @@ def _run_over_processes(module: str, out: Path, args) -> None:
     """Run ``module`` in ``args.processes`` local processes and print its comparison table
     (the workers' own output is not shown; process 0 writes the files)."""
     from .distributed import launch_local
-    from .experiments.common import comparison_table
+    from .experiments.framework import print_comparison
 
     data = launch_local(args.processes, "vsa_jax.cli:_run_in_process", (module, str(out), args.quick, args.seed),
                         timeout=math.inf)[0]
-    rows = [(f"{q['quantity']} ({q['unit']})" if q["unit"] else q["quantity"], q["ours"], q["thesis"])
-            for q in data.get("comparison", [])]
-    print(comparison_table(rows))
+    print_comparison(data.get("comparison", []))
     print(f"{args.processes} processes, {data['settings']['wall_time_s']:.1f} s in the experiment", flush=True)
 
 
@@ -141,8 +139,8 @@ def main(argv=None) -> int:
     """Run ``vsa-bench``; returns the exit status: 0 done, 2 bad usage or an unwritable
     --out (one line on stderr), 130 interrupted (Ctrl-C). Files are written atomically, so
     an interruption leaves no partial result file behind."""
-    epilog = "experiments (run time):\n" + "\n".join(
-        f"  {name:12s} {e.description} ({e.run_time})" for name, e in EXPERIMENTS.items())
+    listing = [f"{name:12s} {e.description} ({e.run_time})" for name, e in EXPERIMENTS.items()]
+    epilog = "experiments (run time):\n" + "\n".join(f"  {line}" for line in listing)
     parser = argparse.ArgumentParser(prog="vsa-bench", description=__doc__, epilog=epilog,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("experiment", nargs="?", default=DEFAULT,
@@ -162,8 +160,7 @@ def main(argv=None) -> int:
     if args.processes > 1 and not split:
         parser.error(f"--processes applies to {', '.join(SPLIT_OVER_PROCESSES)} only")
     if args.list:
-        for name, e in EXPERIMENTS.items():
-            print(f"{name:12s} {e.description} ({e.run_time})")
+        print("\n".join(listing))
         return 0
     out = Path(args.out)
     try:

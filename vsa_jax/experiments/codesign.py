@@ -543,7 +543,6 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
                "range": range_rows, "range_summary": range_summary,
                "gradient_check": next(c for c in checks if c["variable"] == CHECK_VARIABLE),
                "gradient_check_all": checks}
-    progress.write(tables(range_rows, checks))
     solutions = {"initial": saved_solution(initial, params["target"], x0, params, s["num_steps"]),
                  "final": saved_solution(final_re, params["target"], x0, params, s["num_steps"])}
     solutions.update({f"range_{key}_d{d:.2f}": saved_solution(p, br.target(d)[None], x0, params, s["num_steps"])
@@ -551,7 +550,8 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
     arrays = {"initial_design": initial.design, "final_design": final.design, "initial_T": initial.T,
               "final_T": final.T}
     return framework.ExperimentResult(summary=summary, comparison=comparison(summary), solutions=solutions,
-                                      arrays=arrays, figures=figures(history, initial, final_re, range_rows))
+                                      arrays=arrays, figures=figures(history, initial, final_re, range_rows),
+                                      tables=(tables(range_rows, checks),))
 
 
 EXPERIMENT = framework.Experiment(

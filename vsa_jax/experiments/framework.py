@@ -29,7 +29,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -81,9 +81,6 @@ class SavedSolution:
     durations: Any
     cost: float
     x: Any = None
-
-    def problem(self):
-        return build_task(self.task, self.task_kwargs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -400,6 +397,15 @@ def replay(out_dir: str | os.PathLike, name: str) -> dict[str, tuple[float, floa
 # --------------------------------------------------------------------------------------
 
 
+def print_comparison(comparison: Sequence[Mapping[str, Any]]) -> None:
+    """Print the comparison rows, in their JSON form (``Quantity.as_dict``), as a table
+    (nothing if there are none)."""
+    rows = [(f"{q['quantity']} ({q['unit']})" if q["unit"] else q["quantity"], q["ours"], q["thesis"])
+            for q in comparison]
+    if rows:
+        print(comparison_table(rows))
+
+
 def run(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = False, seed: int = 0,
         show_progress: bool = True) -> dict:
     """Run ``experiment`` and write its files to ``out_dir``; returns the JSON data.
@@ -434,9 +440,7 @@ def run(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = Fal
                 draw(out_dir / fname)
             data["figures"] = sorted(result.figures)
             write_json(out_dir, experiment.name, data)
-    rows = [(f"{q.label} ({q.unit})" if q.unit else q.label, q.ours, q.thesis) for q in result.comparison]
-    if rows:
-        print(comparison_table(rows))
+    print_comparison(data["comparison"])
     for table in result.tables:
         print(table)
     return data
