@@ -104,7 +104,6 @@ NAME = "mpc"
 SWING_T = 0.806
 SWING_CASES = {"link1_mass+20%": 1.2, "link1_mass-20%": 0.8}
 SWING_TOLERANCE = 0.04
-REACH_TOLERANCE = 0.01
 HOPPER_DURATIONS = (0.409, 0.090)
 HOPPER_DT = 1e-3
 PUSH_DURATION = 0.05
@@ -175,12 +174,6 @@ def _timing(replan_seconds, periods: int, feedback_s: float, dt: float) -> dict:
 # --------------------------------------------------------------------------------------
 
 
-@functools.cache
-def swing_problem(num_steps: int) -> HybridProblem:
-    """The single swing with the cost (4.42), built once per step count."""
-    return tb.swing_problem(num_steps)
-
-
 def _with_link1_mass(robot: br.BrachiationParams, scale: float) -> br.BrachiationParams:
     m = np.array(robot.links.m, dtype=np.float64)
     m[0] *= scale
@@ -198,7 +191,7 @@ def _swing_outcome(problem, x_end, cost_rates, params, dt) -> dict:
     """Miss (m) and executed cost (4.42) of a swing ending in x_end on the plant params."""
     miss, terminal = (float(v) for v in _swing_end(problem, x_end, params))
     cost = float(np.sum(cost_rates) * dt) + terminal
-    return {"miss_m": miss, "success": miss < SWING_TOLERANCE, "within_1cm": miss < REACH_TOLERANCE, "cost": cost}
+    return {"miss_m": miss, "success": miss < SWING_TOLERANCE, "within_1cm": miss < tb.REACH_TOLERANCE, "cost": cost}
 
 
 class SwingSetup(NamedTuple):
@@ -219,9 +212,7 @@ def prepare_swing(s: dict) -> SwingSetup:
     """The nominal swing plan (the MPC's solve repeated at t = 0 from zeros) and one plant
     segment run, so that both programs are compiled before anything is timed."""
     N, r, T = s["swing_steps"], s["swing_replan_every"], s["swing_T"]
-    problem = swing_problem(N)
-    params = tb.task_params((tb.SWING_D_R,))
-    x0 = br.start_state(tb.SWING_D_L, params["robot"][0])
+    problem, x0, params, _ = tb.swing_task(N)
     options = _mpc_options(s)
     reference = mpc.Reference(np.zeros((N, 2)), np.array([T]))
     nominal = _converge(problem, reference, mpc.Measurement(x0, 0, 0.0), params, options)
@@ -426,8 +417,7 @@ def prepare_hopper(s: dict, before_gains=None) -> HopperSetup:
     params = hopper_params()
     x0 = params["x0"]
     options = _hopper_options(s)
-    reference = mpc.Reference(np.tile(np.asarray(ht.U_GUESS, np.float64), (sum(steps), 1)),
-                              np.asarray(HOPPER_DURATIONS))
+    reference = mpc.Reference(np.asarray(ht.initial_controls(problem), np.float64), np.asarray(HOPPER_DURATIONS))
     nominal = _converge(problem, reference, mpc.Measurement(x0, 0, 0.0), params, options)
     if before_gains is not None:
         before_gains()
@@ -550,7 +540,7 @@ def _prepare(s: dict) -> tuple[HopperSetup, SwingSetup]:
     same objects; nothing is timed until both are done."""
     hopper_problem(tuple(s["hopper_steps"]))
     ht.cycle(*s["hopper_steps"])
-    swing_problem(s["swing_steps"])
+    tb.swing_task(s["swing_steps"])
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         warm = pool.submit(warm_up_hopper, s)
         swing_job = pool.submit(lambda: (warm.result(), prepare_swing(s))[1])
@@ -612,7 +602,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
     rows = hop_rows + swing_rows
     s.update({"hopper_cost_to_go": "1/2 dx' Xi' S0 Xi dx (periodic Riccati solution, lift-off saltation)",
               "swing_tolerance_m": SWING_TOLERANCE, "swing_tolerance_source": "eps_T of the thesis' R12-R15",
-              "reach_tolerance_m": REACH_TOLERANCE, "push_duration_s": PUSH_DURATION,
+              "reach_tolerance_m": tb.REACH_TOLERANCE, "push_duration_s": PUSH_DURATION,
               "recovery_speed_tolerance": RECOVERY_SPEED_TOLERANCE,
               "hopper_nominal_speed": hop["nominal_speed"], "hopper_nominal_cost": hop["nominal_cost"],
               "hopper_periodic_gains_converged": hop["periodic_gains_converged"],

@@ -79,17 +79,15 @@ def draw_sticks(ax, x, steps: Sequence[int], robots: Sequence[br.BrachiationPara
 
 
 def plot_swing(path: Path, x, u, steps: Sequence[int], durations, robots, bars, title: str = "",
-               d_rear: float | None = None, hold_u2: float | None = None) -> Path:
+               d_rear: float | None = None) -> Path:
     """Stick figures plus angles, torque, tension and stiffness over time (fig. 4.6 style).
 
-    x (N+1, 8) states, u (N, 2) the commands applied; ``hold_u2`` a constant pre-tension
-    (R4) drawn instead of u[:, 1].
+    x (N+1, 8) states, u (N, 2) the commands applied (a held pre-tension in its column, as
+    the experiments save them).
     """
-    x, u = np.asarray(x), np.array(u, dtype=np.float64)
+    x, u = np.asarray(x), np.asarray(u, dtype=np.float64)
     t = time_grid(steps, durations)
     prof = actuator_profiles(x, robots[0])
-    if hold_u2 is not None:
-        u[:, 1] = hold_u2
     fig = plt.figure(figsize=(11, 8.5))
     gs = fig.add_gridspec(3, 2, height_ratios=[1.3, 1, 1])
     ax = fig.add_subplot(gs[0, :])

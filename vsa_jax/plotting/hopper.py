@@ -19,8 +19,9 @@ def _push_color(force: float) -> str:
     return "tab:red" if force > 0 else "tab:purple"
 
 
-def _mark_pushes(axes, push) -> list:
-    """Shade the pushes; returns their legend handles."""
+def mark_pushes(axes, push) -> list:
+    """Shade the pushes (rows t_start, duration, force) on every axis of ``axes``; returns
+    their legend handles."""
     if push is None:
         return []
     for ax in axes:
@@ -81,7 +82,7 @@ def plot_simulation(path, *, sim, push=None, title=""):
     for ax in axes:
         ax.fill_between(t[:-1], 0, 1, where=stance, transform=ax.get_xaxis_transform(), color="0.85", lw=0)
         ax.grid(alpha=0.3)
-    handles = [Patch(color="0.85", label="stance")] + _mark_pushes(axes, push)
+    handles = [Patch(color="0.85", label="stance")] + mark_pushes(axes, push)
     if bool(sim.fallen):
         for ax in axes:
             ax.axvline(float(sim.fall_time), color="r", lw=1.0)

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..models import brachiation as br
 from . import save_figure
+from .hopper import mark_pushes
 
 _COLORS = {"periodic_gains": "tab:blue", "ilqr_gains": "tab:orange", "open_loop": "tab:gray", "mpc": "tab:green",
            "mpc_without_cost_to_go": "tab:olive"}
@@ -27,11 +28,6 @@ _COLORS = {"periodic_gains": "tab:blue", "ilqr_gains": "tab:orange", "open_loop"
 
 def _color(name: str, i: int) -> str:
     return _COLORS.get(name, f"C{i}")
-
-
-def _shade_pushes(ax, push) -> None:
-    for t0, dur, f in push:
-        ax.axvspan(t0, t0 + dur, color="tab:red" if f > 0 else "tab:purple", alpha=0.25, lw=0)
 
 
 def plot_hopper_runs(path: Path, runs: dict, push, title: str = "") -> Path:
@@ -60,8 +56,7 @@ def plot_hopper_runs(path: Path, runs: dict, push, title: str = "") -> Path:
     ax_y.set(ylabel="hip height y (m)")
     ax_v.set(ylabel="forward speed x' (m/s)")
     ax_phi.set(ylabel="body angle phi (deg)", xlabel="time (s)")
-    for ax in (ax_y, ax_v, ax_phi):
-        _shade_pushes(ax, push)
+    mark_pushes((ax_y, ax_v, ax_phi), push)
     for ax in axes:
         ax.grid(alpha=0.3)
     ax_path.legend(fontsize=8)
