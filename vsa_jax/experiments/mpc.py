@@ -107,7 +107,6 @@ SWING_TOLERANCE = 0.04
 HOPPER_DURATIONS = (0.409, 0.090)
 HOPPER_DT = 1e-3
 PUSH_DURATION = 0.05
-RECOVERY_SPEED_TOLERANCE = 0.1
 
 
 def _push_cases(forces, times) -> dict:
@@ -374,13 +373,10 @@ def _cycle_speeds(t, x, mode) -> np.ndarray:
 
 
 def _hopper_outcome(t, x, u, mode, hops, fallen, fall_time, nominal_speed) -> dict:
-    v = _cycle_speeds(t, x, mode)
-    v_end = float(np.mean(v[-3:])) if v.size >= 3 else float("nan")
+    recovered, v_end = ht.recovered(fallen, _cycle_speeds(t, x, mode), nominal_speed)
     R = np.asarray(ht.R_DIAG)
     alive = t[:-1] < (fall_time if fallen else np.inf)
     effort = float(np.sum((u[alive] ** 2) @ R) * (t[1] - t[0]))
-    recovered = (not fallen) and np.isfinite(v_end) and abs(v_end - nominal_speed) <= (
-        RECOVERY_SPEED_TOLERANCE * abs(nominal_speed))
     return {"hops": int(hops), "success": not fallen, "fallen": bool(fallen),
             "fall_time": float(fall_time) if fallen else None, "recovered": bool(recovered),
             "speed_end": v_end, "cost": effort}
@@ -603,7 +599,7 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
     s.update({"hopper_cost_to_go": "1/2 dx' Xi' S0 Xi dx (periodic Riccati solution, lift-off saltation)",
               "swing_tolerance_m": SWING_TOLERANCE, "swing_tolerance_source": "eps_T of the thesis' R12-R15",
               "reach_tolerance_m": tb.REACH_TOLERANCE, "push_duration_s": PUSH_DURATION,
-              "recovery_speed_tolerance": RECOVERY_SPEED_TOLERANCE,
+              "recovery_speed_tolerance": ht.RECOVERY_SPEED_TOLERANCE,
               "hopper_nominal_speed": hop["nominal_speed"], "hopper_nominal_cost": hop["nominal_cost"],
               "hopper_periodic_gains_converged": hop["periodic_gains_converged"],
               "swing_nominal_cost": swing["nominal_cost"], "swing_dt": swing["dt"],

@@ -339,11 +339,24 @@ def cycle_speeds(sim: hp.HopperSimulation) -> np.ndarray:
     return (xs[ib[done], 0] - xs[ia[done], 0]) / (t[ib[done]] - t[ia[done]])
 
 
+#: R11: a pushed run has recovered when its final speed is within this fraction of the reference.
+RECOVERY_SPEED_TOLERANCE = 0.1
+
+
+def recovered(fallen: bool, speeds: np.ndarray, reference_speed: float) -> tuple[bool, float]:
+    """R11's criterion on a run's cycle speeds (m/s): (recovered, v_end), recovered = the
+    run did not fall and v_end, its mean forward speed over its last three cycles, is
+    within :data:`RECOVERY_SPEED_TOLERANCE` of ``reference_speed``."""
+    v_end = float(np.mean(speeds[-3:])) if speeds.size >= 3 else float("nan")
+    ok = (not bool(fallen)) and bool(np.isfinite(v_end)) and (
+        abs(v_end - reference_speed) <= RECOVERY_SPEED_TOLERANCE * abs(reference_speed))
+    return bool(ok), v_end
+
+
 def push_recovery(unpushed: hp.HopperSimulation, pushed: hp.HopperSimulation) -> dict:
-    """R11's criterion: recovered = the pushed run did not fall and its mean forward speed
-    over its last three cycles is within 10 % of the unpushed run's over its first three."""
-    v_base, v_push = cycle_speeds(unpushed), cycle_speeds(pushed)
+    """R11's criterion (:func:`recovered`) for a pushed run, against the unpushed run's
+    mean speed over its first three cycles."""
+    v_base = cycle_speeds(unpushed)
     v_ref = float(np.mean(v_base[:3])) if v_base.size else float("nan")
-    v_end = float(np.mean(v_push[-3:])) if v_push.size >= 3 else float("nan")
-    ok = (not bool(pushed.fallen)) and bool(np.isfinite(v_end)) and abs(v_end - v_ref) <= 0.1 * abs(v_ref)
-    return {"recovered": bool(ok), "speed_unpushed": v_ref, "speed_end": v_end}
+    ok, v_end = recovered(pushed.fallen, cycle_speeds(pushed), v_ref)
+    return {"recovered": ok, "speed_unpushed": v_ref, "speed_end": v_end}
