@@ -1003,7 +1003,7 @@ def _gapped_line_search(problem: HybridProblem, x0, x, x_pre, u, bw: BackwardRes
     f, t = gaps
     feasible = (_max_gap(f, t) if max_gap is None else max_gap) < GAP_TOL
     lower, upper = jnp.asarray(problem.lower), jnp.asarray(problem.upper)
-    ends = np.asarray([problem.phase_slice(j).stop - 1 for j in range(problem.num_phases - 1)], np.int64)
+    ends = problem.switch_steps
 
     def node_term(xn, xpn):
         # sum_k dx_next(k)' S_{k+1} f_k + sum_j dx^+_j' S^+_j t_j, with the weights laid out
@@ -1071,7 +1071,7 @@ def _end_states(problem: HybridProblem, x, u, params, durations):
     dts = phase_dts(problem, durations)
     ends = []
     for j, phase in enumerate(problem.phases[:-1]):
-        k = problem.phase_slice(j).stop - 1
+        k = problem.switch_steps[j]
         ends.append(_step_fn(problem, phase)(x[k], u[k], dts[j], params))
     return jnp.stack(ends) if ends else jnp.zeros((0, problem.state_dim), x.dtype)
 

@@ -384,7 +384,7 @@ def _end_of_step(problem: HybridProblem, x, x_pre, k):
     if problem.num_phases == 1:
         return x[k + 1]
     closes = np.full(problem.num_steps, -1, np.int32)  # the phase step k closes, else -1
-    closes[np.asarray(problem.offsets[1:]) - 1] = np.arange(problem.num_phases - 1)
+    closes[problem.switch_steps] = np.arange(problem.num_phases - 1)
     j = jnp.asarray(closes)[k]
     return jnp.where(j >= 0, x_pre[jnp.maximum(j, 0)], x[k + 1])
 

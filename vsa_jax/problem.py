@@ -238,6 +238,12 @@ class HybridProblem:
         return tuple(int(o) for o in np.concatenate([[0], np.cumsum(self.steps)[:-1]]))
 
     @property
+    def switch_steps(self) -> np.ndarray:
+        """Index of the last step of each phase j < K, the step that ends at its switch,
+        shape (K,)."""
+        return np.asarray(self.offsets[1:], np.int64) - 1
+
+    @property
     def lower(self) -> np.ndarray:
         """Per-step lower control bounds, shape (N, m)."""
         return self._lower
