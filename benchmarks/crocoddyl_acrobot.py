@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-from vsa_jax.ilqr import _step_fn  # noqa: E402  (also switches on float64)
+from vsa_jax.ilqr import phase_step  # noqa: E402  (also switches on float64)
 from vsa_jax.io import write_text  # noqa: E402
 from vsa_jax.models import acrobot  # noqa: E402
 
@@ -40,7 +40,7 @@ def _models(bounded: bool):
     prm = acrobot.default_params()
     prob = acrobot.problem(bounded)
     dt = acrobot.DT
-    step_fn = _step_fn(prob, prob.phases[0])
+    step_fn = phase_step(prob, prob.phases[0])
     step = jax.jit(lambda x, u: step_fn(x, u, dt, prm))
     jac = jax.jit(jax.jacfwd(lambda x, u: step_fn(x, u, dt, prm), argnums=(0, 1)))
     terminal = jax.jit(lambda x: acrobot._terminal(x, prm))

@@ -5,6 +5,7 @@ models, tasks, learner (``vsa_jax.learning``) and experiment framework, and the 
 
 import importlib
 import inspect
+import pkgutil
 import typing
 
 import pytest
@@ -15,11 +16,11 @@ MODULES = [
     "vsa_jax.ilqr", "vsa_jax.problem", "vsa_jax.timing", "vsa_jax.multistart", "vsa_jax.mpc",
     "vsa_jax.adjoint", "vsa_jax.envelope", "vsa_jax.joining", "vsa_jax.io", "vsa_jax.integrators",
     "vsa_jax.orbit", "vsa_jax.boxqp", "vsa_jax.smallmat", "vsa_jax.actuators", "vsa_jax.distributed",
-    "vsa_jax.xla_tuning",
+    "vsa_jax.xla_tuning", "vsa_jax.checks", "vsa_jax.compilation",
     "vsa_jax.tasks.brachiation", "vsa_jax.tasks.hopper", "vsa_jax.tasks.one_link", "vsa_jax.models.brachiation",
     "vsa_jax.models.hopper", "vsa_jax.models.one_link", "vsa_jax.models.acrobot", "vsa_jax.learning.local_regression",
     "vsa_jax.learning.ilqg_ld", "vsa_jax.experiments.framework", "vsa_jax.experiments.common",
-]
+] + [f"vsa_jax.ilqr.{m.name}" for m in pkgutil.iter_modules(importlib.import_module("vsa_jax.ilqr").__path__)]
 
 
 def _function(obj):
@@ -68,8 +69,9 @@ FUNCTIONS = _public_functions()
 
 def test_functions_are_found():
     # Plain, jitted and cached functions and the exported ones are all collected.
-    for name in ("vsa_jax.ilqr.solve", "vsa_jax.ilqr.rollout", "vsa_jax.ilqr.linearize", "vsa_jax.io.atomic_open",
-                 "vsa_jax.mpc.time_based_plant", "vsa_jax.joining.join_solutions", "vsa_jax.problem.time_grid",
+    for name in ("vsa_jax.ilqr.program.solve", "vsa_jax.ilqr.rollout.rollout", "vsa_jax.ilqr.linearize.linearize",
+                 "vsa_jax.io.atomic_open", "vsa_jax.mpc.time_based_plant", "vsa_jax.joining.join_solutions",
+                 "vsa_jax.problem.time_grid",
                  "vsa_jax.actuators.maccepa_torque", "vsa_jax.distributed.launch_local"):
         assert name in FUNCTIONS, name
     assert len(FUNCTIONS) > 60

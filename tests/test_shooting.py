@@ -253,8 +253,8 @@ def test_options_and_state_guess_are_validated_by_name():
     sol = call(x_init=P_GUESS)
     with pytest.raises(ValueError, match="either warm_start or x_init"):
         call(warm_start=sol, x_init=P_GUESS)
-    # Guesses only known inside a caller's transformation are checked at run time (here the
-    # program solve runs, given a non-finite guess directly).
-    bad = ilqr._solve_jit(PENDULUM, P_MS, jnp.zeros(2), jnp.zeros((N_P, 1)), P_PARAMS, jnp.array([3.0]),
-                          P_GUESS.at[3, 0].set(np.inf), jnp.zeros((0, 2)))
+    # Guesses only known inside a caller's transformation are checked at run time.
+    bad = jax.jit(lambda guess: solve(PENDULUM, jnp.zeros(2), jnp.zeros((N_P, 1)), P_PARAMS, jnp.array([3.0]),
+                                      options=P_MS, x_init=guess, x_pre_init=jnp.zeros((0, 2))))(
+        P_GUESS.at[3, 0].set(np.inf))
     assert int(bad.status) == Status.INVALID_INPUT and int(bad.iterations) == 0

@@ -20,7 +20,7 @@ except PackageNotFoundError:  # running from a source tree without installation
 
 from . import (  # noqa: E402
     integrators,
-    io,  # noqa: E402
+    io,
     xla_tuning,
 )
 from .envelope import envelope_derivatives  # noqa: E402

@@ -71,10 +71,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import xla_tuning
+from . import compilation, xla_tuning
 from .arraytypes import Array, ArrayLike, PyTree
-from .ilqr import ILQROptions, _next_nodes, _option_float, _option_int, closed_loop_rollout, solve
-from .problem import ArgumentTypeError, HybridProblem, Phase, _describe, _is_int
+from .checks import ArgumentTypeError, describe, is_int, option_float, option_int
+from .ilqr import ILQROptions, closed_loop_rollout, solve
+from .ilqr.shooting import next_nodes
+from .problem import HybridProblem, Phase
 
 DONE_DURATION = 1e-9
 """Duration (s) given to the phases of a window that are done: positive, as the solver
@@ -110,13 +112,13 @@ class MPCOptions:
     def __post_init__(self):
         name = "MPCOptions."
         if not isinstance(self.ilqr, ILQROptions):
-            raise ArgumentTypeError(f"{name}ilqr must be an ILQROptions, got {_describe(self.ilqr)}")
+            raise ArgumentTypeError(f"{name}ilqr must be an ILQROptions, got {describe(self.ilqr)}")
         object.__setattr__(self, "min_remaining",
-                           _option_float(name + "min_remaining", self.min_remaining, 0.0, lo_open=True))
+                           option_float(name + "min_remaining", self.min_remaining, 0.0, lo_open=True))
         if self.period is not None:
-            object.__setattr__(self, "period", _option_int(name + "period", self.period, 1))
-        if not _is_int(self.phase_offset):
-            raise ArgumentTypeError(f"{name}phase_offset must be an int, got {_describe(self.phase_offset)}")
+            object.__setattr__(self, "period", option_int(name + "period", self.period, 1))
+        if not is_int(self.phase_offset):
+            raise ArgumentTypeError(f"{name}phase_offset must be an int, got {describe(self.phase_offset)}")
         object.__setattr__(self, "phase_offset", int(self.phase_offset))
 
 
@@ -355,7 +357,7 @@ def shift_plan(problem: HybridProblem, plan: Plan, reference: Reference, current
     i_old, frac = _step_in_phase(s_old, plan.durations[jp], steps_j[jp])
     i_ref, _ = _step_in_phase(s, reference.durations[j], steps_j[j])
     k_old = offsets_j[jp] + i_old
-    ends = _next_nodes(problem, plan.x, plan.x_pre)  # the state at the end of every step
+    ends = next_nodes(problem, plan.x, plan.x_pre)  # the state at the end of every step
     x_ref = plan.x[k_old] + frac[:, None] * (ends[k_old] - plan.x[k_old])
     u = jnp.where(valid[:, None], plan.u[k_old], reference.u[offsets_j[j] + i_ref])
     gains = jnp.where(valid[:, None, None], plan.gains[k_old], 0.0)
@@ -379,7 +381,7 @@ def warm_start(problem: HybridProblem, plan: Plan, reference: Reference, x: Arra
 
 def _end_of_step(problem: HybridProblem, x, x_pre, k):
     """The state at the end of step k: x[k + 1], or x_pre[j] (before the transition) if k
-    is the last step of a phase j < K; row k of ``ilqr._next_nodes`` without building the
+    is the last step of a phase j < K; row k of ``vsa_jax.ilqr.shooting.next_nodes`` without building the
     others (this runs once per control period)."""
     if problem.num_phases == 1:
         return x[k + 1]
@@ -457,7 +459,7 @@ def _replan(problem: HybridProblem, options: MPCOptions, plan: Plan, reference: 
                          iterations=sol.iterations))
 
 
-_replan_jit = jax.jit(_replan, static_argnums=(0, 1), **xla_tuning.jit_kwargs())
+_replan_jit = jax.jit(compilation.counted("mpc.replan")(_replan), static_argnums=(0, 1), **xla_tuning.jit_kwargs())
 
 
 _INT_FIELDS = ("current", "origin", "status", "iterations")
@@ -486,7 +488,7 @@ def replan(problem: HybridProblem, plan: Plan, reference: Reference, measurement
     with the iteration budget ``options.ilqr.max_iter``. Jitted with ``problem`` and
     ``options`` static; everything else is traced, so re-plans never recompile."""
     if not isinstance(options, MPCOptions):
-        raise ArgumentTypeError(f"options must be an MPCOptions, got {_describe(options)}")
+        raise ArgumentTypeError(f"options must be an MPCOptions, got {describe(options)}")
     return _replan_jit(problem, options, _as_plan(plan), _as_reference(reference), _as_measurement(measurement),
                        params)
 
@@ -494,7 +496,7 @@ def replan(problem: HybridProblem, plan: Plan, reference: Reference, measurement
 def replan_compile_count() -> int:
     """How many re-plan programs this process has compiled (one per problem, options
     and argument shapes)."""
-    return _replan_jit._cache_size()
+    return compilation.compile_count("mpc.replan")
 
 
 # --------------------------------------------------------------------------------------
@@ -640,6 +642,6 @@ def time_based_plant(problem: HybridProblem, replan_every: int, dt: float) -> Ca
     state after it, the control, the phase and the running-cost rate. Built once per
     (problem, replan_every, dt), so repeated calls share one compiled segment.
     """
-    replan_every = _option_int("replan_every", replan_every, 1)
-    dt = _option_float("dt", dt, 0.0, lo_open=True)
+    replan_every = option_int("replan_every", replan_every, 1)
+    dt = option_float("dt", dt, 0.0, lo_open=True)
     return functools.partial(_time_based_segment, problem, replan_every, dt)

@@ -29,35 +29,11 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from .arraytypes import ArrayLike
+from .checks import ArgumentTypeError, ProblemFunctionError, describe, is_int
 from .integrators import euler
 
-
-class ArgumentTypeError(TypeError, ValueError):
-    """An argument of the wrong type (a string where a number belongs, a non-callable
-    where a function belongs, ...).
-
-    It is both a ``TypeError`` and a ``ValueError``, so that ``except ValueError`` catches
-    every invalid input of this library, whichever of the two a caller expects.
-    """
-
-
-class ProblemFunctionError(TypeError, ValueError):
-    """A problem function (dynamics, a cost, a transition, the integrator) returned the
-    wrong shape or dtype, or raised while being traced; the message names the function
-    (``phases[1].dynamics``, ``terminal_cost``, ...). Also a ``ValueError``."""
-
-
-def _is_int(value) -> bool:
-    """A real integer: Python or NumPy int, not a bool (``True`` is not a step count)."""
-    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-
-
-def _describe(value, limit: int = 60) -> str:
-    """``repr(value) (type)``, the repr shortened to ``limit`` characters."""
-    text = repr(value)
-    if len(text) > limit:
-        text = text[:limit - 3] + "..."
-    return f"{text} ({type(value).__name__})"
+__all__ = ["ArgumentTypeError", "HybridProblem", "Phase", "ProblemFunctionError", "require_problem",
+           "single_phase_problem", "time_grid"]
 
 
 def _check_callable(value, name: str, optional: bool = False) -> None:
@@ -65,7 +41,7 @@ def _check_callable(value, name: str, optional: bool = False) -> None:
         return
     if not callable(value):
         what = "a callable or None" if optional else "a callable"
-        raise ArgumentTypeError(f"{name} must be {what}, got {_describe(value)}")
+        raise ArgumentTypeError(f"{name} must be {what}, got {describe(value)}")
 
 
 def _as_bounds(value, m: int, name: str) -> np.ndarray:
@@ -80,7 +56,7 @@ def _as_bounds(value, m: int, name: str) -> np.ndarray:
         raise ArgumentTypeError(f"{name} must be a real number or an array of shape ({m},): {err}") from None
     if raw.dtype.kind not in "iuf":
         raise ArgumentTypeError(
-            f"{name} must hold real numbers (int or float), got {_describe(value)} of dtype {raw.dtype}")
+            f"{name} must hold real numbers (int or float), got {describe(value)} of dtype {raw.dtype}")
     if raw.shape not in ((), (m,)):
         raise ValueError(f"{name} must be a scalar or have shape ({m},) (one per control), "
                          f"got shape {raw.shape}")
@@ -129,13 +105,13 @@ class Phase:
         _check_callable(self.running_cost, "Phase.running_cost")
         _check_callable(self.via_cost, "Phase.via_cost", optional=True)
         _check_callable(self.transition, "Phase.transition", optional=True)
-        if not _is_int(self.num_steps):
+        if not is_int(self.num_steps):
             raise ArgumentTypeError(
-                f"Phase.num_steps must be a positive int, got {_describe(self.num_steps)}")
+                f"Phase.num_steps must be a positive int, got {describe(self.num_steps)}")
         if self.num_steps < 1:
             raise ValueError(f"Phase.num_steps must be a positive int, got {self.num_steps}")
         if not isinstance(self.name, str):
-            raise ArgumentTypeError(f"Phase.name must be a str, got {_describe(self.name)}")
+            raise ArgumentTypeError(f"Phase.name must be a str, got {describe(self.name)}")
         object.__setattr__(self, "num_steps", int(self.num_steps))
 
 
@@ -190,8 +166,8 @@ class HybridProblem:
         _check_callable(self.integrator, "integrator")
         for name in ("state_dim", "control_dim"):
             v = getattr(self, name)
-            if not _is_int(v):
-                raise ArgumentTypeError(f"{name} must be a positive int, got {_describe(v)}")
+            if not is_int(v):
+                raise ArgumentTypeError(f"{name} must be a positive int, got {describe(v)}")
             if v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
             object.__setattr__(self, name, int(v))
@@ -270,6 +246,13 @@ class HybridProblem:
         """Time (s) at the start of every step and at the end, shape (N + 1,): :func:`time_grid`
         of this problem's steps."""
         return time_grid(self.steps, durations)
+
+
+def require_problem(value: object, name: str = "problem") -> HybridProblem:
+    """``value`` if it is a :class:`HybridProblem`, else an :class:`ArgumentTypeError` naming ``name``."""
+    if not isinstance(value, HybridProblem):
+        raise ArgumentTypeError(f"{name} must be a HybridProblem, got {type(value).__name__}")
+    return value
 
 
 def single_phase_problem(

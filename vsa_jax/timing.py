@@ -28,20 +28,9 @@ import numpy as np
 
 from . import envelope
 from .arraytypes import Array, ArrayLike, PyTree
-from .ilqr import (
-    ILQROptions,
-    Solution,
-    Status,
-    _check_problem,
-    _option_enum,
-    _option_float,
-    _option_int,
-    _real_array,
-    closed_loop_rollout,
-    solve,
-    status_name,
-)
-from .problem import ArgumentTypeError, HybridProblem
+from .checks import ArgumentTypeError, is_traced, option_enum, option_float, option_int, real_array
+from .ilqr import ILQROptions, Solution, Status, closed_loop_rollout, solve, status_name
+from .problem import HybridProblem, require_problem
 
 
 class TimingMethod(enum.Enum):
@@ -94,15 +83,15 @@ class TimingOptions:
             object.__setattr__(self, field, value)
 
         name = "TimingOptions."
-        put("max_outer", _option_int(name + "max_outer", self.max_outer, 1, 10_000))
-        put("method", _option_enum(name + "method", self.method, TimingMethod))
-        put("eta", _option_float(name + "eta", self.eta, 0.0, lo_open=True))
-        put("max_step", _option_float(name + "max_step", self.max_step, 0.0, 1.0, lo_open=True, hi_open=True))
-        put("tol", _option_float(name + "tol", self.tol, 0.0, 1.0, hi_open=True))
+        put("max_outer", option_int(name + "max_outer", self.max_outer, 1, 10_000))
+        put("method", option_enum(name + "method", self.method, TimingMethod))
+        put("eta", option_float(name + "eta", self.eta, 0.0, lo_open=True))
+        put("max_step", option_float(name + "max_step", self.max_step, 0.0, 1.0, lo_open=True, hi_open=True))
+        put("tol", option_float(name + "tol", self.tol, 0.0, 1.0, hi_open=True))
         if not self.max_step > self.tol:
             raise ValueError(f"TimingOptions.max_step ({self.max_step:g}) must be larger than "
                              f"TimingOptions.tol ({self.tol:g}): otherwise every step counts as settled")
-        put("backtracks", _option_int(name + "backtracks", self.backtracks, 0, 60))
+        put("backtracks", option_int(name + "backtracks", self.backtracks, 0, 60))
         if self.hessian not in ("autodiff", "differences"):
             raise ValueError(f"TimingOptions.hessian must be 'autodiff' or 'differences', got {self.hessian!r}")
         if not isinstance(self.ilqr, ILQROptions):
@@ -177,9 +166,9 @@ def duration_derivatives(problem: HybridProblem, solution: Solution, x0: ArrayLi
     Shapes and dtypes are checked (named
     ``ValueError``): x0 (n,), durations (K+1,), the solution's arrays those of ``problem``.
     """
-    _check_problem(problem)
-    x0 = _real_array(x0, "x0")[0]
-    durations = _real_array(durations, "durations")[0]
+    require_problem(problem)
+    x0 = real_array(x0, "x0")[0]
+    durations = real_array(durations, "durations")[0]
     if durations.ndim == 0 and problem.num_phases == 1:
         durations = durations[None]
     if durations.shape != (problem.num_phases,):
@@ -214,7 +203,7 @@ def _durations_arg(value, K1: int, name: str, *, default=None, allow_inf: bool =
     """A real (K+1,) array (a scalar is broadcast) without NaN, naming the argument."""
     if value is None:
         value = default
-    _, arr = _real_array(value, name)
+    _, arr = real_array(value, name)
     if arr is None:
         raise ArgumentTypeError(f"{name} must be concrete (optimise_durations runs outside jit)")
     if arr.shape not in ((), (K1,)):
@@ -266,14 +255,14 @@ def optimise_durations(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike,
     ``converged`` in the result means the durations settled and the final inner solve
     converged; ``history["stopped"]`` says why the loop ended (:data:`STOP_REASONS`).
     """
-    _check_problem(problem)
+    require_problem(problem)
     if not isinstance(options, TimingOptions):
         raise ArgumentTypeError(f"options must be a TimingOptions, got {type(options).__name__}")
     if progress is not None and not callable(progress):
         raise ArgumentTypeError(f"progress must be callable or None, got {type(progress).__name__}")
     for name, tree in (("x0", x0), ("u_init", u_init), ("params", params), ("durations", durations),
                        ("duration_min", duration_min), ("duration_max", duration_max)):
-        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree)):
+        if any(is_traced(leaf) for leaf in jax.tree_util.tree_leaves(tree)):
             raise ArgumentTypeError(f"{name} is traced: optimise_durations is a Python loop that needs "
                                     "concrete values, call it outside jit/vmap/grad")
     K1 = problem.num_phases
@@ -304,7 +293,7 @@ def optimise_durations(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike,
                              f"got {fixed_arr.shape}")
         free = ~np.broadcast_to(fixed_arr, (K1,))
     durations = np.clip(durations, lo, hi)
-    x0_arr = jnp.asarray(_real_array(x0, "x0")[0])
+    x0_arr = jnp.asarray(real_array(x0, "x0")[0])
 
     opt_state = None
     if options.method is TimingMethod.OPTAX:
