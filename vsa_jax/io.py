@@ -4,8 +4,9 @@
 and metadata (library version, settings); ``load`` reads it back. Supported, at any
 nesting:
 
-* NamedTuples registered here (solutions, temporal-optimisation results, learner states;
-  others via ``register``);
+* NamedTuples registered with ``register``: solutions and temporal-optimisation results
+  always, others (learner states, robot parameters) once the module that defines them,
+  which registers them, is imported;
 * dicts (and their key types: ``str`` keys, or ``int``/``float``/``bool``/``None`` keys, so
   ``{1: a, "1": b}`` comes back with both keys), lists and tuples, of exactly those types;
 * numpy and JAX arrays, bit-identical in dtype and shape, including extended dtypes such as
@@ -25,12 +26,14 @@ file or the new complete one, never a truncated one.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import tempfile
 import zipfile
 import zlib
 from collections.abc import Iterator
+from importlib import metadata as _metadata
 from pathlib import Path
 from typing import IO, Any, TypeVar
 
@@ -118,11 +121,20 @@ def register(cls: _NamedTupleClass) -> _NamedTupleClass:
 def _known():
     # Imported lazily so that this module has no import cycle with the solver.
     from .ilqr import History, Solution
-    from .learning.local_regression import LocalRegressionState
     from .timing import TimingResult
 
-    for cls in (Solution, History, TimingResult, LocalRegressionState):
+    for cls in (Solution, History, TimingResult):
         register(cls)
+
+
+@functools.cache
+def _library_version() -> str:
+    """The installed vsa_jax's version (``vsa_jax.__version__``), "0.0.0" in a source tree
+    that is not installed."""
+    try:
+        return _metadata.version("vsa_jax")
+    except _metadata.PackageNotFoundError:
+        return "0.0.0"
 
 
 def _refuse(where: str, what: str):
@@ -212,7 +224,8 @@ def _decode(spec, arrays):
     if "namedtuple" in spec:
         cls = _REGISTRY.get(spec["namedtuple"])
         if cls is None:
-            raise ValueError(f"unknown result type {spec['namedtuple']!r}: register() it first")
+            raise ValueError(f"unknown result type {spec['namedtuple']!r}: import the module that "
+                             "defines it (or register() it) first")
         return cls(**{f: _decode(v, arrays) for f, v in spec["fields"].items()})
     if "dict" in spec:
         return {k: _decode(v, arrays) for k, v in spec["dict"].items()}
@@ -259,12 +272,10 @@ def save(path: str | os.PathLike, obj: Any, metadata: dict | None = None) -> Pat
     Raises ``TypeError`` naming the offending place (``obj['a'][2]``, ``metadata['k']``)
     before anything is written if part of ``obj`` could not be loaded back exactly.
     """
-    from . import __version__
-
     _known()
     path = Path(path)
     arrays: dict = {}
-    header = {"format": FORMAT, "format_version": FORMAT_VERSION, "vsa_jax_version": __version__,
+    header = {"format": FORMAT, "format_version": FORMAT_VERSION, "vsa_jax_version": _library_version(),
               "structure": _encode(obj, arrays, "obj"), "metadata": _metadata_json(metadata or {})}
     save_arrays(path, **{_HEADER: np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)}, **arrays)
     return path
@@ -299,10 +310,8 @@ def _read(path: Path, *, arrays: bool) -> tuple[dict, dict]:
         raise _not_result_file(path, "unrecognised header")
     version = header.get("format_version", 1)
     if type(version) is not int or not 1 <= version <= FORMAT_VERSION:
-        from . import __version__
-
         raise ValueError(f"{path}: vsa_jax result format version {version!r} (written by vsa_jax "
-                         f"{header.get('vsa_jax_version')}) is unknown to vsa_jax {__version__}, "
+                         f"{header.get('vsa_jax_version')}) is unknown to vsa_jax {_library_version()}, "
                          f"which reads versions 1 to {FORMAT_VERSION}; upgrade vsa_jax to load it")
     return header, stored
 

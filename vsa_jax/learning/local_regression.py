@@ -278,6 +278,9 @@ class LocalRegressionState(NamedTuple):
         return int(jnp.sum(self.active))
 
 
+io.register(LocalRegressionState)  # so that io.load restores a saved state
+
+
 def init_state(config: LocalRegressionConfig) -> LocalRegressionState:
     """An empty learner: no fields, random features drawn from ``config.seed``."""
     K, n, d, m = config.max_fields, config.n_in, config.n_features, config.n_random_features
