@@ -16,6 +16,7 @@ nav:
   - Concepts: concepts.md
   - Models: models.md
   - Experiments: experiments.md
+  - Results: results.md
   - Receding-horizon control: mpc.md
   - Adding a robot: adding_a_robot.md
   - Differentiating through the solver: differentiating.md

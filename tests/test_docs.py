@@ -74,7 +74,8 @@ def test_docs_build_strictly(site):
     proc, out = site
     assert proc.returncode == 0, f"mkdocs build --strict failed:\n{proc.stdout}\n{proc.stderr}"
     for page in ("index.html", "concepts/index.html", "models/index.html", "experiments/index.html",
-                 "adding_a_robot/index.html", "differentiating/index.html", "api/solver/index.html"):
+                 "adding_a_robot/index.html", "differentiating/index.html", "results/index.html",
+                 "api/solver/index.html"):
         assert (out / page).is_file(), f"{page} was not built"
 
 
