@@ -43,9 +43,9 @@ def _models(bounded: bool):
     step_fn = phase_step(prob, prob.phases[0])
     step = jax.jit(lambda x, u: step_fn(x, u, dt, prm))
     jac = jax.jit(jax.jacfwd(lambda x, u: step_fn(x, u, dt, prm), argnums=(0, 1)))
-    terminal = jax.jit(lambda x: acrobot._terminal(x, prm))
-    grad = jax.jit(jax.grad(lambda x: acrobot._terminal(x, prm)))
-    hess = jax.jit(jax.hessian(lambda x: acrobot._terminal(x, prm)))
+    terminal = jax.jit(lambda x: prob.terminal_cost(x, prm))
+    grad = jax.jit(jax.grad(lambda x: prob.terminal_cost(x, prm)))
+    hess = jax.jit(jax.hessian(lambda x: prob.terminal_cost(x, prm)))
     weight = 1e-4 * dt  # running cost 1e-4 u^2 integrated over the step
 
     class Running(crocoddyl.ActionModelAbstract):

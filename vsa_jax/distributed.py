@@ -15,7 +15,8 @@ The contract (:func:`vsa_jax.solve_batch` says the same):
 - each process solves the members on its own devices, and every process gets back the
   same complete :class:`~vsa_jax.multistart.BatchResult`, equal to a one-process run.
 
-:func:`launch_local` starts such a group of CPU processes on this machine (127.0.0.1 only),
+:func:`launch_local` starts such a group of CPU processes on this machine (the coordinator
+on 127.0.0.1),
 for tests, benchmarks and trying multi-process code without a cluster.
 """
 
@@ -140,8 +141,9 @@ def launch_local(num_processes: int, target: Callable[..., Any] | str, args: Seq
     machine, joined into one JAX group, and return their results in process order.
 
     Each process gets ``devices_per_process`` CPU devices (``JAX_PLATFORMS=cpu``), calls
-    :func:`initialize` with its process id and a free port on 127.0.0.1 (the coordinator
-    and the gloo collectives use only the loopback interface), runs the target, and
+    :func:`initialize` with its process id and a free port on 127.0.0.1 for the coordinator
+    (the gloo collectives listen on the address this machine's host name resolves to, as
+    JAX chooses; it must resolve, e.g. through /etc/hosts), runs the target, and
     shuts the group down. ``target`` is a module-level function (its module's folder is
     put on the children's import path) or a ``"module:function"`` string; arguments and
     results travel pickled. ``env`` adds environment variables for the children.
@@ -205,25 +207,6 @@ def launch_local(num_processes: int, target: Callable[..., Any] | str, args: Seq
         return [pickle.loads((tmp / f"result{pid}.pkl").read_bytes()) for pid in range(num_processes)]
 
 
-def _loopback_cpu_collectives() -> None:
-    """Make the CPU backend's gloo collectives listen on 127.0.0.1 rather than on the
-    address the host name resolves to (what JAX does by default). Best effort: JAX has no
-    public switch for it, so on other versions the default stays."""
-    try:
-        from jax._src import distributed as jax_distributed
-        from jax._src import xla_bridge
-        from jax._src.lib import _jax
-
-        def factory():
-            collectives = _jax.make_gloo_tcp_collectives(
-                distributed_client=jax_distributed.global_state.client, hostname="127.0.0.1")
-            return xla_bridge.make_cpu_client(collectives)
-
-        xla_bridge.register_backend_factory("cpu", factory, priority=0, fail_quietly=False)
-    except (ImportError, AttributeError, TypeError):  # pragma: no cover - other jax layouts
-        pass
-
-
 def _worker() -> None:
     """Entry point of a :func:`launch_local` child (its spec file is ``sys.argv[1]``)."""
     spec = pickle.loads(Path(sys.argv[1]).read_bytes())
@@ -231,8 +214,6 @@ def _worker() -> None:
     initialize(spec["address"], spec["num_processes"], spec["process_id"],
                coordinator_bind_address=spec["address"],
                initialization_timeout=max(1, int(min(spec["timeout"], 300))))
-    if jax.distributed.is_initialized():
-        _loopback_cpu_collectives()
     try:
         module, _, name = spec["target"].partition(":")
         fn = importlib.import_module(module)

@@ -36,13 +36,21 @@ FIX = (f"import vsa_jax before any JAX computation runs, or start Python with "
 
 
 def _backend_started() -> bool:
-    """Whether XLA has read its flags already (best effort: JAX has no public query)."""
-    try:
-        from jax._src import xla_bridge
+    """Whether a JAX backend has started, so that XLA has read its flags already.
 
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # pragma: no cover - other jax layouts
+    JAX refuses to change the number of CPU devices once a backend exists; trying it (and
+    setting the value back) tells, with public API only. False where the option does not
+    exist (older JAX): the flag is then set, as on a fresh process."""
+    try:
+        current = jax.config.jax_num_cpu_devices
+    except AttributeError:  # pragma: no cover - older jax
         return False
+    try:
+        jax.config.update("jax_num_cpu_devices", 2 if current == 1 else 1)
+    except RuntimeError:
+        return True
+    jax.config.update("jax_num_cpu_devices", current)
+    return False
 
 
 def _request_loop_kernels() -> tuple[bool, str]:
