@@ -1,4 +1,5 @@
-"""Tests for vsa_jax.models.hopper (thesis ch. 5)."""
+"""Tests for vsa_jax.models.hopper (thesis ch. 5), and for what vsa_jax.tasks.hopper builds on
+its simulator: the closed-loop return map and the event-based plant of receding-horizon control."""
 
 
 import jax
@@ -7,8 +8,10 @@ import numpy as np
 import pytest
 from finite_differences import central_jacobian
 
+from vsa_jax import mpc
 from vsa_jax.integrators import rk4
 from vsa_jax.models import hopper as hp
+from vsa_jax.tasks import hopper as ht
 from vsa_jax.tasks.hopper import R11_PUSHES
 
 P = hp.HopperParams()
@@ -206,3 +209,80 @@ def test_simulate_rejects_bad_input():
         hp.simulate(passive_policy, _liftoff_state(), P, 1.0, dt=0.0, policy_params=PASSIVE_U)
     with pytest.raises(ValueError, match="x0"):
         hp.simulate(passive_policy, jnp.zeros(9), P, 1.0, policy_params=PASSIVE_U)
+
+
+# --------------------------------------------------------------------------------------
+# vsa_jax.tasks.hopper on the simulator: return map, receding-horizon plant
+# --------------------------------------------------------------------------------------
+
+
+def _zero_plan(problem, durations=(0.409, 0.090)):
+    """A plan of zeros (the commands sit on their lower bounds) in ``problem``'s layout."""
+    n, m, N, K1 = problem.state_dim, problem.control_dim, problem.num_steps, problem.num_phases
+    return mpc.Plan(u=np.zeros((N, m)), x=np.zeros((N + 1, n)), x_pre=np.zeros((K1 - 1, n)),
+                    gains=np.zeros((N, m, n)), durations=np.asarray(durations), active=np.ones(K1),
+                    current=np.int32(0), elapsed=0.0, origin=np.int32(0), cost=0.0, status=np.int32(0),
+                    iterations=np.int32(0))
+
+
+def test_event_plant_counts_events_and_restarts_the_phase_clock():
+    # Zero plan: the first flight lands at ~0.4 s.
+    problem = ht.cost_to_go_problem((41, 18))
+    plan = _zero_plan(problem)
+    x0 = ht.cost_to_go_params()["x0"]
+    plant = ht.event_plant(problem, 100, 1e-3)
+    assert ht.event_plant(problem, 100, 1e-3) is plant  # one plant, one compiled segment
+    state = ht.plant_state(x0)
+    pp = {"robot": hp.HopperParams(), "push": ht.padded_pushes([])}
+    for _ in range(5):
+        state, meas, log = mpc.segment(plant, state, plan, pp)
+        if int(meas.phase) > 0:
+            break
+    assert int(meas.phase) == 1 and int(state.mode) == hp.STANCE  # touched down: absolute phase 1
+    assert 0.0 < float(meas.elapsed) < 0.1 and float(state.t) == pytest.approx(0.5)
+    touchdown = float(state.t) - float(meas.elapsed)
+    assert 0.35 < touchdown < 0.45
+    assert log["x"].shape == (100, 10) and log["mode"].shape == (100,)
+
+
+def test_cost_to_go_is_zero_without_P_and_quadratic_with_it():
+    params = ht.cost_to_go_params()
+    x = params["x0"] + 0.01
+    periodicity = float(ht.periodicity_cost(x, params))
+    assert float(ht.cost_to_go_terminal_cost(x, params)) == periodicity
+    with_P = ht.cost_to_go_params(2.0 * np.eye(10), params["x0"])
+    assert float(ht.cost_to_go_terminal_cost(x, with_P)) == pytest.approx(periodicity + 10 * 0.01**2, rel=1e-12)
+    assert ht.cost_to_go_problem((41, 18)) is ht.cost_to_go_problem((41, 18))
+
+
+def test_pushes_are_padded_to_one_shape():
+    rows = np.asarray(ht.padded_pushes(R11_PUSHES))
+    assert rows.shape == (ht.MAX_PUSHES, 3)
+    np.testing.assert_array_equal(rows[:2], np.asarray(R11_PUSHES))
+    np.testing.assert_array_equal(rows[2:], 0.0)
+    np.testing.assert_array_equal(ht.padded_pushes([]), np.zeros((ht.MAX_PUSHES, 3)))
+
+
+def test_cycle_speeds_from_sampled_modes():
+    t = np.arange(0.0, 1.6, 0.1)
+    x = np.zeros((t.size, 10))
+    x[:, 0] = 2.0 * t**2
+    mode = np.array([hp.FLIGHT] * 3 + [hp.STANCE] * 2 + [hp.FLIGHT] * 5 + [hp.STANCE] + [hp.FLIGHT] * 5)
+    # lift-offs at samples 5 and 11 (the run starts at one): two complete cycles
+    np.testing.assert_allclose(ht.mode_cycle_speeds(t, x, mode), [2.0 * 0.5, 2.0 * (1.1 + 0.5)], rtol=1e-12)
+
+
+def test_return_map_of_a_controller_without_feedback():
+    # The lift-off state with the guessed commands and no feedback: one return map step
+    # is defined, the Jacobian on the section is finite; iterated, the robot falls.
+    n1, n2 = 41, 18
+    u = np.broadcast_to(np.asarray(ht.U_GUESS), (n1 + n2, 4))
+    ctrl = ht.controller_params(u[:n1], np.zeros((n1, 10)), np.zeros((n1, 4, 10)), ht.DURATIONS_GUESS[0],
+                                u[n1:], np.zeros((n2, 10)), np.zeros((n2, 4, 10)), ht.DURATIONS_GUESS[1])
+    x0, cycle_time = ht.liftoff_state(), sum(ht.DURATIONS_GUESS)
+    one = ht.return_map_multipliers(ctrl, x0, P, cycle_time, iterations=1)
+    assert len(one["multipliers"]) == len(ht.SECTION_INDEX) and len(one["fixed_point"]) == 10
+    assert np.all(np.isfinite(one["multipliers"])) and one["multipliers"] == sorted(one["multipliers"])[::-1]
+    assert one["fixed_point"][0] == 0.0 and np.isfinite(one["residual"])
+    fell = ht.return_map_multipliers(ctrl, x0, P, cycle_time, iterations=10)
+    assert np.isnan(fell["residual"]) and np.all(np.isnan(fell["fixed_point"]))

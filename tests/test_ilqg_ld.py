@@ -6,6 +6,7 @@ so the module compiles each program once."""
 
 import dataclasses
 import json
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -20,8 +21,8 @@ from vsa_jax.learning import local_regression as lr
 from vsa_jax.models import one_link as ol
 from vsa_jax.tasks import brachiation as bt
 
-QUICK = learning._settings(True, 0)
-N = QUICK["swing_steps"]
+QUICK = learning.settings(True, 0)
+N = QUICK.swing_steps
 SETUP = learning._Setup.of(QUICK)
 CONFIG = SETUP.config
 
@@ -44,7 +45,7 @@ def swing_run():
     task = learning._learning_task(problem, swing.x0, swing.params, true_params, T, nominal.u)
     # eps_T = 0: run every episode (the plan misses by less than 0.04 m already).
     options = ld.ILQGLDOptions(max_episodes=3, eps_T=0.0, pretrain_targets=1,
-                               pretrain_sequences=QUICK["pretrain_sequences"], ilqr=SETUP.ilqr)
+                               pretrain_sequences=QUICK.pretrain_sequences, ilqr=SETUP.ilqr)
     return task, ld.learn(task, CONFIG, options)
 
 
@@ -180,6 +181,19 @@ def test_residual_checks_its_dimensions():
                            lambda x, x_pre, p: np.zeros(1), lambda p, rng: p)
     with pytest.raises(ValueError, match=r"noise_scale needs one standard deviation per control \(3\)"):
         ld.learn(task, ONE_LINK.config(max_fields=4), ld.ILQGLDOptions())  # the default is the brachiator's (2)
+
+
+def test_unified_learner_trains_one_model_on_every_run_in_order():
+    config = ONE_LINK.config(max_fields=8)
+    rng = np.random.default_rng(0)
+    runs = [SimpleNamespace(data={"z": rng.uniform(-1.0, 1.0, (n, 5)), "y": rng.normal(size=(n, 1))})
+            for n in (30, 20)]
+    state = ld.unified_learner(runs, config, chunk=25)
+    z = np.concatenate([r.data["z"] for r in runs])
+    y = np.concatenate([r.data["y"] for r in runs])
+    manual = lr.update(lr.update(lr.init_state(config), z[:25], y[:25], config), z[25:], y[25:], config)
+    assert int(state.n_fields) == int(manual.n_fields) > 0
+    np.testing.assert_array_equal(lr.predict(state, z, config), lr.predict(manual, z, config))
 
 
 # --- the learning experiment in quick mode -------------------------------------------------

@@ -1,8 +1,7 @@
 """Tests for receding-horizon control (``vsa_jax.mpc``) and the ``vsa-bench mpc`` experiment:
 the phase schedule and the window mask, the warm start and the re-indexing of the
 feedback law, the closed loop on a disturbed double integrator (better than open loop,
-no recompiles), the hopper plant's event bookkeeping, a small swing run and the result
-file."""
+no recompiles), a small swing run and the result file."""
 
 import json
 from types import SimpleNamespace
@@ -13,7 +12,6 @@ import pytest
 
 from vsa_jax import HybridProblem, ILQROptions, Phase, compile_count, mpc, rollout
 from vsa_jax.experiments import mpc as mx
-from vsa_jax.models import hopper as hp
 
 N = 40
 T = 2.0
@@ -194,28 +192,8 @@ def test_options_are_checked():
         mpc.MPCOptions(ilqr="fast")
 
 
-def test_hopper_plant_counts_events_and_restarts_the_phase_clock():
-    # Zero plan (the commands sit on their lower bounds): the first flight lands at ~0.4 s.
-    s = mx._settings(True, 0)
-    problem = mx.hopper_problem(tuple(s["hopper_steps"]))
-    plan = mx._zero_plan(problem)
-    x0 = mx.hopper_params()["x0"]
-    plant = mx.hopper_plant(problem, 100, 1e-3)
-    state = mx.hopper_state(x0)
-    pp = {"robot": hp.HopperParams(), "push": mx._push_array([])}
-    for _ in range(5):
-        state, meas, log = mpc.segment(plant, state, plan, pp)
-        if int(meas.phase) > 0:
-            break
-    assert int(meas.phase) == 1 and int(state.mode) == hp.STANCE  # touched down: absolute phase 1
-    assert 0.0 < float(meas.elapsed) < 0.1 and float(state.t) == pytest.approx(0.5)
-    touchdown = float(state.t) - float(meas.elapsed)
-    assert 0.35 < touchdown < 0.45
-    assert log["x"].shape == (100, 10) and log["mode"].shape == (100,)
-
-
 def test_the_quick_swing_rows():
-    s = mx._settings(True, 0)  # N = 100 steps of 8 ms, a re-plan every 4
+    s = mx.settings(True, 0)  # N = 100 steps of 8 ms, a re-plan every 4
     setup = mx.prepare_swing(s)
     rows, data = mx.run_swing(s, setup)
     assert [r["controller"] for r in rows] == ["open_loop", "ilqr_gains", "mpc"]
@@ -236,19 +214,19 @@ def _fake_rows_and_data(s):
     runs = {case: {name: {"t": t, "x": x, "mode": mode, "fallen": name == "ilqr_gains",
                           "fall_time": 2.0 if name == "ilqr_gains" else None,
                           **({"replan_ms": np.full(300, 3.0)} if name == "mpc" else {})}
-                   for name in ("periodic_gains", "ilqr_gains", "mpc")} for case in s["hopper_cases"]}
+                   for name in ("periodic_gains", "ilqr_gains", "mpc")} for case in s.hopper_cases}
     hop_rows = [{"controller": name, "case": case, "success": name != "ilqr_gains", "hops": 6,
                  "compute_ms_per_step": 0.3, "real_time_factor": 3.3, "fallen": name == "ilqr_gains",
                  "fall_time": 2.0 if name == "ilqr_gains" else None}
-                for case in s["hopper_cases"] for name in ("periodic_gains", "ilqr_gains", "mpc")]
+                for case in s.hopper_cases for name in ("periodic_gains", "ilqr_gains", "mpc")]
     hop = {"runs": runs, "nominal_speed": 2.0, "nominal_cost": 1.69, "periodic_gains_converged": True,
            "replan_every": 10, "dt": 1e-3}
     xs = np.zeros((101, 8))
     xs[:, 0], xs[:, 1] = np.linspace(-1.5, 0.8, 101), np.linspace(-2.0, 1.2, 101)
     paths = {case: {"open_loop": xs, "ilqr_gains": xs, "mpc": xs, "replan_ms": np.full(25, 2.0)}
-             for case in s["swing_cases"]}
+             for case in s.swing_cases}
     swing_rows = [{"controller": name, "case": case, "success": True, "miss_m": 0.02, "compute_ms_per_step": 0.1,
-                   "real_time_factor": 80.0} for case in s["swing_cases"] for name in ("open_loop", "ilqr_gains",
+                   "real_time_factor": 80.0} for case in s.swing_cases for name in ("open_loop", "ilqr_gains",
                                                                                         "mpc")]
     swing = {"paths": paths, "robot": mx.tb.task_params((0.46,))["robot"][0], "nominal_cost": 2.96, "dt": 0.008,
              "replan_every": 4}
@@ -258,7 +236,7 @@ def _fake_rows_and_data(s):
 def test_run_writes_the_result_file_and_figures(tmp_path, monkeypatch):
     """run() with the solves replaced by fixed rows (the pieces are tested above): the JSON
     rows, the settings and the figures."""
-    s = mx._settings(True, 0)
+    s = mx.settings(True, 0)
     (hop_rows, hop), (swing_rows, swing) = _fake_rows_and_data(s)
     monkeypatch.setattr(mx, "warm_up_hopper", lambda s: None)
     monkeypatch.setattr(mx, "prepare_hopper", lambda s, before_gains=None: SimpleNamespace(

@@ -103,11 +103,12 @@ def test_processes_apply_to_the_reach_range_only():
 def test_chains_split_into_one_mode_per_process_for_two(monkeypatch):
     """With two processes each solves one mode (so each compiles only its own programs)."""
     calls = []
-    monkeypatch.setattr(reach_range, "solve_chains", lambda sw, chains, progress: calls.append(chains) or ({}, {}))
+    monkeypatch.setattr(reach_range, "solve_chains",
+                        lambda s, sw, chains, progress: calls.append(chains) or ({}, {}))
     monkeypatch.setattr(distributed, "allgather_objects", lambda obj: [obj])
     monkeypatch.setattr(reach_range.jax, "process_count", lambda: 2)
     for index in (0, 1):
         monkeypatch.setattr(reach_range.jax, "process_index", lambda: index)
         with pytest.raises(KeyError):  # the other process's chains are missing here
-            reach_range.sweep(None, None)
+            reach_range.sweep(None, None, None)
     assert calls == [(("variable", 1), ("variable", -1)), (("fixed_stiffness", 1), ("fixed_stiffness", -1))]

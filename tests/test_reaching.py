@@ -1,76 +1,14 @@
-"""Reaching experiments R1, R2 (one-link MACCEPA-VD) and the settling-time definition."""
+"""Reaching experiments R1, R2 (one-link MACCEPA-VD)."""
 
 import json
-import math
 
 import numpy as np
 import pytest
-from scipy.optimize import brentq
 
 from vsa_jax import rollout
 from vsa_jax.experiments import framework
 from vsa_jax.experiments import reaching as R
 from vsa_jax.tasks import one_link as tasks
-
-Q_STAR, E0 = 0.5, 0.5  # oscillators start at q = 0 at rest, target q* = 0.5
-
-
-def _oscillator(t, omega, zeta):
-    """Closed-form q(t), q'(t) of q'' + 2 zeta omega q' + omega^2 (q - q*) = 0 from rest at 0."""
-    if zeta < 1.0:
-        wd = omega * math.sqrt(1.0 - zeta**2)
-        ex = np.exp(-zeta * omega * t)
-        e = -E0 * ex * (np.cos(wd * t) + zeta * omega / wd * np.sin(wd * t))
-        v = E0 * ex * (omega**2 / wd) * np.sin(wd * t)
-    elif zeta == 1.0:
-        ex = np.exp(-omega * t)
-        e = -E0 * (1.0 + omega * t) * ex
-        v = E0 * omega**2 * t * ex
-    else:
-        s = math.sqrt(zeta**2 - 1.0)
-        r1, r2 = -omega * (zeta - s), -omega * (zeta + s)
-        c1, c2 = -E0 * r2 / (r2 - r1), E0 * r1 / (r2 - r1)
-        e = c1 * np.exp(r1 * t) + c2 * np.exp(r2 * t)
-        v = c1 * r1 * np.exp(r1 * t) + c2 * r2 * np.exp(r2 * t)
-    return Q_STAR + e, v
-
-
-def _last_exit(f, t_end):
-    """Last time f(t) = |signal| - tol crosses zero (root of the closed form by brentq)."""
-    t = np.linspace(0.0, t_end, 200_001)
-    vals = f(t)
-    idx = np.flatnonzero(vals >= 0.0)
-    if idx.size == 0:
-        return 0.0
-    i = idx[-1]
-    assert i < t.size - 1, "not settled within the record"
-    return brentq(f, t[i], t[i + 1], xtol=1e-12)
-
-
-@pytest.mark.parametrize("omega, zeta", [(6.0, 0.3), (6.0, 1.0), (6.0, 2.5), (15.0, 0.1)])
-def test_settling_time_matches_closed_form(omega, zeta):
-    t_end = 12.0
-    ref = max(
-        _last_exit(lambda t: np.abs(_oscillator(t, omega, zeta)[0] - Q_STAR) - R.POS_TOL, t_end),
-        _last_exit(lambda t: np.abs(_oscillator(t, omega, zeta)[1]) - R.VEL_TOL, t_end),
-    )
-    dt = 1e-3
-    t = np.arange(0.0, t_end, dt)
-    q, qd = _oscillator(t, omega, zeta)
-    got = R.settling_time(t, q, qd, Q_STAR)
-    assert abs(got - ref) < 0.2 * dt, (got, ref)
-    # a coarse sampling still lands within one step
-    t = np.arange(0.0, t_end, 0.02)
-    q, qd = _oscillator(t, omega, zeta)
-    assert abs(R.settling_time(t, q, qd, Q_STAR) - ref) < 0.02
-
-
-def test_settling_time_edge_cases():
-    t = np.linspace(0.0, 1.0, 11)
-    assert R.settling_time(t, np.full(11, Q_STAR), np.zeros(11), Q_STAR) == 0.0
-    q = np.full(11, Q_STAR)
-    q[-1] += 0.05
-    assert R.settling_time(t, q, np.zeros(11), Q_STAR) == math.inf
 
 
 @pytest.fixture(scope="module")

@@ -98,7 +98,7 @@ def test_swing_fixed_stiffness_saves_the_applied_pretension(swing_run):
     assert float(sol["params"]["u2"]) == c
     assert _free_rollout_cost(N, sol) == pytest.approx(res["fixed_stiffness"]["cost"], rel=1e-9)
     # The same at a pre-tension the solver's own u2 column does not hold.
-    sw = bt.swing_study(swing.settings(True, 0))
+    sw = swing.study(swing.settings(True, 0))
     p = dict(sw.params, u2=jnp.asarray(0.8))
     solved = solve(bt.swing_problem(N, hold_u2=True), sw.x0, sw.starts[1][1], p, jnp.array([0.8]),
                    options=sw.options)

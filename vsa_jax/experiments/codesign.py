@@ -103,6 +103,7 @@ the robot, target and T it was solved with.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from typing import NamedTuple
@@ -299,16 +300,16 @@ def _row(iteration: int, p: Point, stage: str, backtracks: int = 0) -> dict:
             "stage": stage}
 
 
-def codesign_path(ev: _Evaluator, start: Point, s: dict, progress):
+def codesign_path(ev: _Evaluator, start: Point, s: CodesignSettings, progress):
     """Joint projected Adam on (z, log T) from ``start`` (see the module docstring).
 
     Returns (last accepted point, history rows, why it stopped)."""
     z_lo, z_hi = np.log(BOUND_FACTORS[0]), np.log(BOUND_FACTORS[1])
     t_lo, t_hi = np.log(T_BOUNDS[0]), np.log(T_BOUNDS[1])
-    n = s["design_iterations"]
+    n = s.design_iterations
     sched = lambda lr: optax.cosine_decay_schedule(lr, max(n, 1), alpha=0.1)  # noqa: E731
-    opt = optax.multi_transform({"design": optax.adam(sched(s["lr_design"])),
-                                 "log_T": optax.adam(sched(s["lr_T"]))},
+    opt = optax.multi_transform({"design": optax.adam(sched(s.lr_design)),
+                                 "log_T": optax.adam(sched(s.lr_T))},
                                 {"design": "design", "log_T": "log_T"})
     state = opt.init({"design": jnp.asarray(start.z), "log_T": jnp.asarray(np.float64(start.log_T))})
     update = jax.jit(opt.update)
@@ -323,14 +324,14 @@ def codesign_path(ev: _Evaluator, start: Point, s: dict, progress):
             reason = "projected step below 1e-7"
             break
         new, halvings = None, 0
-        while new is None and halvings <= s["backtracks"]:
+        while new is None and halvings <= s.backtracks:
             cand = ev(cur.z + dz, cur.log_T + dT, cur.solution.u)
             if cand.ok and cand.cost <= cur.cost:
                 new = cand
             else:
                 dz, dT, halvings = 0.5 * dz, 0.5 * dT, halvings + 1
         if new is None:
-            reason = f"no acceptable step after {s['backtracks']} halvings"
+            reason = f"no acceptable step after {s.backtracks} halvings"
             break
         cur = new
         history.append(_row(k, cur, "adam", halvings))
@@ -357,7 +358,7 @@ def gradient_check(ev: _Evaluator, p: Point, rel_step: float) -> list[dict]:
     return out
 
 
-def range_sweep(program, z, log_T0: float, d_values, starts, s: dict, progress, desc: str,
+def range_sweep(program, z, log_T0: float, d_values, starts, s: CodesignSettings, progress, desc: str,
                 counter: dict | None = None) -> dict:
     """d_R -> Point at the per-target optimal T, marching outwards from the nominal bar
     (each target also warm started from its neighbour's solution and T)."""
@@ -370,50 +371,94 @@ def range_sweep(program, z, log_T0: float, d_values, starts, s: dict, progress, 
             ev = _Evaluator(program, br.target(d)[None], counter)
             guesses = [u for _, u in starts] + ([] if prev is None else [prev.solution.u])
             log_T = log_T0 if prev is None else prev.log_T
-            p = minimise_T(ev, best_start(ev, z, log_T, guesses), s["T_evals"])
+            p = minimise_T(ev, best_start(ev, z, log_T, guesses), s.T_evals)
             out[d] = p
             first = p if first is None else first
             prev = p if p.ok else prev
     return out
 
 
-def settings(quick: bool, seed: int) -> dict:
+@dataclasses.dataclass(frozen=True)
+class CodesignSettings:
+    """The settings of the co-design (defaults: the full run; :func:`settings`).
+
+    Attributes:
+        num_steps: Euler steps N of the swing.
+        max_iter: iLQR iterations per solve.
+        tol: iLQR's relative cost-change tolerance (module docstring: solver tolerance).
+        design_iterations: Adam steps on (z, log T).
+        lr_design: Adam's initial step size on the log design z.
+        lr_T: Adam's initial step size on log T.
+        backtracks: step halvings tried before the design path stops.
+        T_evals: solves of each 1-D secant search in log T.
+        range_d_R: the target bars of the reach range (m).
+        fd_rel_step: relative step h of the finite-difference gradient check.
+        T_init: the swing time the thesis' design is first solved at (s).
+        num_random_starts: smooth random initial command sequences besides zeros and the u1 ramp.
+        seed: seed of the random initial command sequences.
+        d_L: distance of the bars the swing starts from (m), recorded.
+        d_R: distance of the target bar the design is optimised for (m), recorded.
+        bound_factors: bounds of each design variable as factors of the thesis' value, recorded.
+        T_bounds: bounds of the swing time (s), recorded.
+        parametrisation: the optimisation variables, recorded.
+        optimiser: the optimiser and its safeguards, recorded.
+        start_names: the initial command sequences' names, derived.
+    """
+
+    num_steps: int = 400
+    max_iter: int = 500
+    tol: float = 1e-12
+    design_iterations: int = 40
+    lr_design: float = 0.05
+    lr_T: float = 0.005
+    backtracks: int = 4
+    T_evals: int = 8
+    range_d_R: tuple[float, ...] = tuple(round(float(d), 2) for d in np.linspace(0.38, 0.58, 11))
+    fd_rel_step: float = 1e-4
+    T_init: float = bt.SWING_T
+    num_random_starts: int = 0
+    seed: int = 0
+    d_L: float = dataclasses.field(default=bt.SWING_D_L, init=False)
+    d_R: float = dataclasses.field(default=bt.SWING_D_R, init=False)
+    bound_factors: tuple[float, float] = dataclasses.field(default=BOUND_FACTORS, init=False)
+    T_bounds: tuple[float, float] = dataclasses.field(default=T_BOUNDS, init=False)
+    parametrisation: str = dataclasses.field(default="z = log(d / d_thesis), log T", init=False)
+    optimiser: str = dataclasses.field(
+        default="optax.adam per group (cosine decay), projected, monotone backtracking", init=False)
+    start_names: tuple[str, ...] = dataclasses.field(init=False)
+
+    def __post_init__(self) -> None:
+        names = tuple(n for n, _ in swing_starts(self.num_steps, self.num_random_starts, self.seed))
+        object.__setattr__(self, "start_names", names)
+
+
+def settings(quick: bool, seed: int) -> CodesignSettings:
+    """The full settings, or the quick ones (few design steps, three bars, for tests)."""
     if quick:
-        s = {"num_steps": 100, "max_iter": 300, "tol": 1e-12, "design_iterations": 12,
-             "lr_design": 0.08, "lr_T": 0.008, "backtracks": 3, "T_evals": 5,
-             "range_d_R": [0.38, 0.46, 0.58], "fd_rel_step": 1e-4, "T_init": bt.SWING_T,
-             "num_random_starts": 0, "seed": seed}
-    else:
-        s = {"num_steps": 400, "max_iter": 500, "tol": 1e-12, "design_iterations": 40,
-             "lr_design": 0.05, "lr_T": 0.005, "backtracks": 4, "T_evals": 8,
-             "range_d_R": [round(float(d), 2) for d in np.linspace(0.38, 0.58, 11)],
-             "fd_rel_step": 1e-4, "T_init": bt.SWING_T, "num_random_starts": 0, "seed": seed}
-    names = [n for n, _ in swing_starts(s["num_steps"], s["num_random_starts"], seed)]
-    return {**s, "d_L": bt.SWING_D_L, "d_R": bt.SWING_D_R, "bound_factors": BOUND_FACTORS,
-            "T_bounds": T_BOUNDS, "parametrisation": "z = log(d / d_thesis), log T",
-            "optimiser": "optax.adam per group (cosine decay), projected, monotone backtracking",
-            "start_names": names}
+        return CodesignSettings(num_steps=100, max_iter=300, design_iterations=12, lr_design=0.08, lr_T=0.008,
+                                backtracks=3, T_evals=5, range_d_R=(0.38, 0.46, 0.58), seed=seed)
+    return CodesignSettings(seed=seed)
 
 
-def thesis_design_point(ev: _Evaluator, s: dict, guesses) -> tuple[Point, Point]:
+def thesis_design_point(ev: _Evaluator, s: CodesignSettings, guesses) -> tuple[Point, Point]:
     """(1) The thesis' design at its optimal swing time, re-solved there from the guesses.
 
     Returns (that point, the end of the T search it was re-solved from)."""
     z0 = np.zeros(len(DESIGN_NAMES))
-    first = best_start(ev, z0, np.log(s["T_init"]), guesses)
+    first = best_start(ev, z0, np.log(s.T_init), guesses)
     if not first.ok:
         raise RuntimeError(f"the thesis' design did not converge (status {first.status})")
-    searched = minimise_T(ev, first, s["T_evals"])
+    searched = minimise_T(ev, first, s.T_evals)
     initial = best_start(ev, z0, searched.log_T, guesses)
     return (initial if initial.ok else searched), searched  # keep the warm-started one if the fresh solve failed
 
 
-def optimise_design(ev: _Evaluator, initial: Point, s: dict, guesses, progress):
+def optimise_design(ev: _Evaluator, initial: Point, s: CodesignSettings, guesses, progress):
     """(2) joint design and T optimisation, (3) T polish, (4) re-solve from the guesses.
 
     Returns (end of the path, its re-solved point, history rows, why the path stopped)."""
     path_end, history, reason = codesign_path(ev, initial, s, progress)
-    final = minimise_T(ev, path_end, s["T_evals"])
+    final = minimise_T(ev, path_end, s.T_evals)
     if final is not path_end:
         history.append(_row(history[-1]["iteration"] + 1, final, "T polish"))
     return final, best_start(ev, final.z, final.log_T, guesses), history, reason
@@ -481,8 +526,7 @@ def saved_solution(p: Point, target, x0, params: dict, num_steps: int) -> SavedS
     """A point's swing with exactly the robot, target and T it was solved with."""
     robot = robot_with(jnp.asarray(thesis_design()) * jnp.exp(jnp.asarray(p.z)), params["robot"][0])
     prm = dict(params, robot=(robot,), target=jnp.asarray(target))
-    return SavedSolution(TASK, {"num_steps": num_steps}, x0, p.solution.u, prm, np.array([p.T]), p.cost,
-                         p.solution.x)
+    return framework.saved_solution(TASK, {"num_steps": num_steps}, x0, p.solution, prm, [p.T], p.cost)
 
 
 def figures(history, initial: Point, final_re: Point, range_rows) -> dict:
@@ -516,42 +560,42 @@ def tables(range_rows, checks) -> str:
     return rng + "\n" + grad
 
 
-def compute(s: dict, progress) -> framework.ExperimentResult:
-    """The schedule of the module docstring. The run's solve count and the time to the
-    thesis' design point go into the settings (``solves``, ``first_point_s``)."""
+def compute(s: CodesignSettings, progress) -> framework.ExperimentResult:
+    """The schedule of the module docstring. The time to the thesis' design point and the
+    run's solve count are its records (``first_point_s``, ``solves``)."""
     t_start = time.perf_counter()
-    program = cost_and_gradient(s["num_steps"], s["max_iter"], s["tol"])
-    _, x0, params, _ = bt.swing_task(s["num_steps"])
+    program = cost_and_gradient(s.num_steps, s.max_iter, s.tol)
+    _, x0, params, _ = bt.swing_task(s.num_steps)
     ev = _Evaluator(program, params["target"])
-    starts = swing_starts(s["num_steps"], s["num_random_starts"], s["seed"])
+    starts = swing_starts(s.num_steps, s.num_random_starts, s.seed)
     guesses = [u for _, u in starts]
     with progress.stage("thesis' design at its optimal T"):
         initial, searched = thesis_design_point(ev, s, guesses)
-    s["first_point_s"] = time.perf_counter() - t_start
+    records = {"first_point_s": time.perf_counter() - t_start}
     with progress.stage("gradient check"):
-        checks = gradient_check(ev, initial, s["fd_rel_step"])
+        checks = gradient_check(ev, initial, s.fd_rel_step)
     with progress.stage("co-design"):
         final, final_re, history, reason = optimise_design(ev, initial, s, guesses, progress)
     with progress.stage("reach range"):
-        rng = {key: range_sweep(program, p.z, p.log_T, s["range_d_R"], starts, s, progress, label, ev.counter)
+        rng = {key: range_sweep(program, p.z, p.log_T, s.range_d_R, starts, s, progress, label, ev.counter)
                for key, p, label in (("initial", initial, "thesis design"), ("final", final_re, "co-designed"))}
-    s["solves"] = ev.counter["solves"]
-    range_rows, range_summary = range_table(rng, s["range_d_R"])
+    records["solves"] = ev.counter["solves"]
+    range_rows, range_summary = range_table(rng, s.range_d_R)
     summary = {"design_names": list(DESIGN_NAMES), "design_units": list(DESIGN_UNITS),
                "design_bounds": [[BOUND_FACTORS[0] * v, BOUND_FACTORS[1] * v] for v in thesis_design()],
                **design_summaries(initial, searched, final, final_re), "history": history, "stop_reason": reason,
                "range": range_rows, "range_summary": range_summary,
                "gradient_check": next(c for c in checks if c["variable"] == CHECK_VARIABLE),
                "gradient_check_all": checks}
-    solutions = {"initial": saved_solution(initial, params["target"], x0, params, s["num_steps"]),
-                 "final": saved_solution(final_re, params["target"], x0, params, s["num_steps"])}
-    solutions.update({f"range_{key}_d{d:.2f}": saved_solution(p, br.target(d)[None], x0, params, s["num_steps"])
+    solutions = {"initial": saved_solution(initial, params["target"], x0, params, s.num_steps),
+                 "final": saved_solution(final_re, params["target"], x0, params, s.num_steps)}
+    solutions.update({f"range_{key}_d{d:.2f}": saved_solution(p, br.target(d)[None], x0, params, s.num_steps)
                       for key, points in rng.items() for d, p in points.items()})
     arrays = {"initial_design": initial.design, "final_design": final.design, "initial_T": initial.T,
               "final_T": final.T}
     return framework.ExperimentResult(summary=summary, comparison=comparison(summary), solutions=solutions,
                                       arrays=arrays, figures=figures(history, initial, final_re, range_rows),
-                                      tables=(tables(range_rows, checks),))
+                                      tables=(tables(range_rows, checks),), records=records)
 
 
 EXPERIMENT = framework.Experiment(

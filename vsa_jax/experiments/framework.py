@@ -7,10 +7,12 @@ An experiment is its science plus a declaration::
     def run(out_dir, quick=False, seed=0):
         return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
 
-``settings(quick, seed)`` returns the settings dict (written to the JSON); ``compute(settings,
-progress)`` does the science and returns an :class:`ExperimentResult`: the JSON summary,
-the rows that compare our numbers with the thesis', the solutions behind the numbers (each
-able to replay itself), further arrays, and the figures. :func:`run` does everything else
+``settings(quick, seed)`` returns the experiment's settings, a frozen dataclass whose fields
+are written to the JSON (:func:`settings_dict`); ``compute(settings, progress)`` does the
+science and returns an :class:`ExperimentResult`: the JSON summary, the rows that compare
+our numbers with the thesis', the solutions behind the numbers (each able to replay itself,
+built by :func:`saved_solution`), further arrays, the run's records (counts, seconds) and
+the figures. :func:`run` does everything else
 the same way for every experiment: the output directory, progress display (compiles
 included), the JSON file, one ``io.save`` file of solutions and arrays, the figures and the
 printed table.
@@ -36,6 +38,8 @@ from typing import Any
 import numpy as np
 
 from .. import io
+from ..arraytypes import ArrayLike, PyTree
+from ..ilqr import Solution
 from ..problem import HybridProblem
 from .common import comparison_table, write_json
 
@@ -94,6 +98,8 @@ class ExperimentResult:
     figures: file name (``"swing_variable.png"``) -> a function drawing it to a path.
     tables: further plain-text tables, printed after the comparison (for results the
     thesis has no counterpart of, e.g. one row per controller and case).
+    records: what the run measured about itself (solve counts, seconds, solver
+    statistics), written under ``"settings"`` after the settings' own fields.
     """
 
     summary: Mapping[str, Any]
@@ -102,6 +108,7 @@ class ExperimentResult:
     arrays: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     figures: Mapping[str, Callable[[Path], Any]] = dataclasses.field(default_factory=dict)
     tables: tuple[str, ...] = ()
+    records: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,14 +117,16 @@ class Experiment:
 
     name: the CLI name and the stem of its files. thesis: the thesis' values, the one
     source the comparison rows take them from; written under ``"thesis"``. settings:
-    ``(quick, seed) -> dict``. compute: ``(settings, progress) -> ExperimentResult``. The
-    one-line description and run time shown by ``vsa-bench --help`` live in the CLI's
-    table (:data:`vsa_jax.cli.EXPERIMENTS`), so that ``--help`` imports no experiment.
+    ``(quick, seed) -> settings``, a frozen dataclass instance (its fields are the JSON's
+    ``"settings"``, :func:`settings_dict`). compute: ``(settings, progress) ->
+    ExperimentResult``. The one-line description and run time shown by ``vsa-bench
+    --help`` live in the CLI's table (:data:`vsa_jax.cli.EXPERIMENTS`), so that ``--help``
+    imports no experiment.
     """
 
     name: str
-    settings: Callable[[bool, int], dict]
-    compute: Callable[[dict, Progress], ExperimentResult]
+    settings: Callable[[bool, int], Any]
+    compute: Callable[[Any, Progress], ExperimentResult]
     thesis: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
@@ -324,8 +333,41 @@ class _Stage:
 
 
 # --------------------------------------------------------------------------------------
-# Tasks, saving and replay
+# Settings, tasks, saving and replay
 # --------------------------------------------------------------------------------------
+
+
+def settings_dict(settings: Any) -> dict:
+    """The JSON form of an experiment's settings, a dataclass instance: its fields in the
+    order the class declares them, nested dataclasses as dicts (``dataclasses.asdict``)."""
+    if not dataclasses.is_dataclass(settings) or isinstance(settings, type):
+        raise TypeError(f"an experiment's settings must be a dataclass instance, got {type(settings).__name__}")
+    return dataclasses.asdict(settings)
+
+
+def saved_solution(task: str, task_kwargs: Mapping[str, Any], x0: ArrayLike, solution: Solution | ArrayLike,
+                   params: PyTree, durations: ArrayLike | None = None, cost: float | None = None,
+                   x: ArrayLike | None = None) -> SavedSolution:
+    """A :class:`SavedSolution` of ``task(**task_kwargs)``'s problem (``"module:function"``).
+
+    solution: a :class:`~vsa_jax.Solution`, whose controls u (N, m) are saved, and whose
+    durations, cost and states stand in for those not given; or the (N, m) controls
+    themselves (then ``durations`` and ``cost`` are required). x0 (n,), params: the start
+    state and parameters the problem was solved (or executed) with. durations: (K+1,)
+    phase durations (s), saved as a float64 array. cost: the cost the JSON reports, which
+    ``rollout(problem, x0, u, params, durations)`` gives. x: (N+1, n) states.
+    """
+    if isinstance(solution, Solution):
+        u = solution.u
+        durations = solution.durations if durations is None else durations
+        cost = solution.cost if cost is None else cost
+        x = solution.x if x is None else x
+    else:
+        u = solution
+        if durations is None or cost is None:
+            raise TypeError("saved_solution: durations and cost are required with controls instead of a Solution")
+    return SavedSolution(task, dict(task_kwargs), x0, u, params, np.atleast_1d(np.asarray(durations, np.float64)),
+                         float(cost), x)
 
 
 def build_task(task: str, kwargs: Mapping[str, Any]) -> HybridProblem:
@@ -413,13 +455,14 @@ def run(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = Fal
     Files: ``NAME.json`` (the summary, ``"settings"`` with the wall and compile time,
     ``"thesis"``, ``"comparison"`` rows and ``"solutions"``: key -> {"cost", "task"}),
     ``NAME_solutions.npz`` (:func:`save_result`, read with :func:`load_result`) and the
-    figures (PNG). The comparison table is printed. ``compute`` receives the settings
-    dict that is written: what it adds to it (run-time records such as counts or
-    seconds) is written too.
+    figures (PNG). The comparison table is printed. ``"settings"`` holds the fields of
+    the settings ``compute`` received (:func:`settings_dict`), then the result's
+    ``records``, then ``quick`` and the times.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    settings = dict(experiment.settings(quick, seed))
+    settings = experiment.settings(quick, seed)
+    written = settings_dict(settings)
     t0 = time.perf_counter()
     _CompileClock.install()
     c0 = _CompileClock.seconds
@@ -428,7 +471,7 @@ def run(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = Fal
             result = experiment.compute(settings, progress)
         with progress.stage("saving results and figures"):
             data = {**result.summary,
-                    "settings": {**settings, "quick": quick,
+                    "settings": {**written, **result.records, "quick": quick,
                                  "wall_time_s": time.perf_counter() - t0,
                                  "compile_time_s": _CompileClock.seconds - c0},
                     "thesis": dict(experiment.thesis),

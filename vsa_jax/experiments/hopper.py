@@ -16,7 +16,7 @@ stance T_f - T1) are optimised by Algorithm 2.
   L are the periodic gains of the plan repeated with event switching (``vsa_jax.orbit``,
   see Assumptions); the plans' own one-cycle iLQR gains are run as a diagnostic. The
   closed-loop return map at lift-off is iterated to its fixed point and its multipliers
-  reported (:func:`return_map_multipliers`).
+  reported (:func:`vsa_jax.tasks.hopper.return_map_multipliers`).
 
 Why these stiffness weights (``tasks.hopper.R_DIAG``, one choice for all controllers):
 lighter weights on the stiffness commands, e.g. (1e-4, 1e-8), make the stance plan's leg
@@ -69,6 +69,7 @@ Assumptions
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from typing import NamedTuple
@@ -84,7 +85,7 @@ from ..problem import HybridProblem
 from ..tasks import hopper as ht
 from ..timing import TimingOptions, TimingResult, optimise_durations
 from . import framework
-from .framework import Quantity, SavedSolution
+from .framework import Quantity, saved_solution
 
 NAME = "hopper"
 TASK = "vsa_jax.tasks.hopper:cycle"
@@ -115,11 +116,81 @@ class PhaseSequence(NamedTuple):
     plan: Solution
 
 
-def timing_options(s: dict) -> TimingOptions:
+@dataclasses.dataclass(frozen=True)
+class HopperTimingSettings:
+    """Algorithm 2's settings of every plan (defaults: the full run).
+
+    Attributes:
+        max_outer: outer iterations on the durations.
+        tol: the outer loop's tolerance on the duration step.
+        ilqr_max_iter: iLQR iterations per inner solve.
+        ilqr_tol: iLQR's relative cost-change tolerance.
+        hessian: how the Newton curvature is taken ("autodiff", or "differences" of the gradient).
+        max_step: the largest step on the log duration scale.
+    """
+
+    max_outer: int = 30
+    tol: float = 1e-4
+    ilqr_max_iter: int = 200
+    ilqr_tol: float = 1e-8
+    hessian: str = "autodiff"
+    max_step: float = 0.1
+
+
+def _weights_record() -> dict:
+    return {"R": list(ht.R_DIAG), "Q1": ht.Q1, "Q2": ht.Q2, "Q_Tf": list(ht.Q_TF_DIAG),
+            "Q_Tf_index": list(ht.PERIODIC_INDEX), "Q_lo": ht.Q_LO}
+
+
+def _liftoff_record() -> list:
+    return np.asarray(ht.liftoff_state()).tolist()
+
+
+@dataclasses.dataclass(frozen=True)
+class HopperSettings:
+    """Discretisation, solver and run settings of R9-R11 (defaults: the full run;
+    :func:`settings`).
+
+    Attributes:
+        quick: a quick run (fewer hops, only the joint controller's figures, no pushed
+            one-cycle-gain run).
+        steps: RK4 steps of the flight and the stance.
+        integrator: the planner's discretisation, recorded.
+        sim_dt: the event-based simulator's step (s), recorded.
+        max_hops: the most hops a run counts (its length: :func:`vsa_jax.tasks.hopper.simulation_time`).
+        return_map_iterations: iterations of the return map towards its fixed point.
+        timing: Algorithm 2's settings (:class:`HopperTimingSettings`).
+        execution_rule: how a plan is executed on the simulator, recorded.
+        gains: which feedback gains the controllers use, recorded.
+        weights: the cost weights of :mod:`vsa_jax.tasks.hopper`, recorded.
+        x0: the lift-off state (10,), recorded.
+        u_guess: the initial controls (N m, N, N m/rad, N/m), recorded.
+        durations_guess: the initial (flight, stance) durations (s), recorded.
+        duration_bounds: lower and upper bounds of the durations (s), recorded.
+    """
+
+    quick: bool = False
+    steps: tuple[int, int] = (410, 80)
+    integrator: str = dataclasses.field(default="rk4", init=False)
+    sim_dt: float = dataclasses.field(default=SIM_DT, init=False)
+    max_hops: int = MAX_HOPS
+    return_map_iterations: int = 40
+    timing: HopperTimingSettings = HopperTimingSettings()
+    execution_rule: str = dataclasses.field(default=ht.EXECUTION_RULE, init=False)
+    gains: str = dataclasses.field(default=ht.GAINS, init=False)
+    weights: dict = dataclasses.field(default_factory=_weights_record, init=False)
+    x0: list = dataclasses.field(default_factory=_liftoff_record, init=False)
+    u_guess: tuple[float, ...] = dataclasses.field(default=ht.U_GUESS, init=False)
+    durations_guess: tuple[float, float] = dataclasses.field(default=ht.DURATIONS_GUESS, init=False)
+    duration_bounds: tuple[tuple[float, float], tuple[float, float]] = dataclasses.field(
+        default=(ht.DURATION_MIN, ht.DURATION_MAX), init=False)
+
+
+def timing_options(s: HopperSettings) -> TimingOptions:
     """Algorithm 2's options of every plan (one options object: one compiled solver)."""
-    t = s["timing"]
-    return TimingOptions(max_outer=t["max_outer"], max_step=t["max_step"], tol=t["tol"], hessian=t["hessian"],
-                         ilqr=ILQROptions(max_iter=t["ilqr_max_iter"], tol=t["ilqr_tol"]))
+    t = s.timing
+    return TimingOptions(max_outer=t.max_outer, max_step=t.max_step, tol=t.tol, hessian=t.hessian,
+                         ilqr=ILQROptions(max_iter=t.ilqr_max_iter, tol=t.ilqr_tol))
 
 
 def _optimise(task, x0, params, durations, fixed, options, progress, desc) -> TimingResult:
@@ -165,46 +236,6 @@ def _phase_part(sol: Solution, problem: HybridProblem, j: int) -> Solution:
 # --------------------------------------------------------------------------------------
 # The closed loop: runs, return maps
 # --------------------------------------------------------------------------------------
-
-
-# the lift-off section of the return map: y, theta, phi, x', y', theta', phi' (r = r0 and
-# r' = 0 after the lift-off map, x does not matter)
-SECTION_INDEX = (1, 2, 3, 5, 6, 7, 8)
-
-
-def _first_liftoff(ctrl, x, robot, t_final, dt):
-    sim = hp.simulate(ht.phase_indexed_policy, x, robot, t_final, dt, None, mode0=hp.FLIGHT,
-                      policy_params=ctrl, max_events=4)
-    return np.asarray(sim.liftoff_states[0])
-
-
-def return_map_multipliers(ctrl, x_start, robot, cycle_time, iterations=40, eps=1e-5, dt=SIM_DT):
-    """Stability of the closed-loop hopping cycle: the return map P (lift-off state ->
-    next lift-off state, on the event-based simulator, x excluded) is iterated from
-    x_start to its fixed point, where its Jacobian is taken by central differences
-    (step eps) on ``SECTION_INDEX``.
-
-    Returns a dict: multipliers (sorted |eigenvalues|, descending; the orbit is
-    asymptotically stable when all are < 1), fixed_point (10,), residual |P(x*) - x*|_inf
-    (NaN entries: the robot fell during the iteration: no stable orbit near x_start).
-    """
-    t_final = float(np.ceil(1.5 * float(cycle_time) / dt) * dt)  # rounded: one compiled program
-    x = np.asarray(x_start, np.float64)
-    for _ in range(iterations):
-        x_next = _first_liftoff(ctrl, x, robot, t_final, dt)
-        if not np.all(np.isfinite(x_next)):
-            nan = float("nan")
-            return {"multipliers": [nan], "fixed_point": [nan] * 10, "residual": nan}
-        x = x_next.copy()
-        x[0] = 0.0
-    idx = np.asarray(SECTION_INDEX)
-    images = [_first_liftoff(ctrl, x + sign * eps * np.eye(10)[i], robot, t_final, dt)
-              for sign in (1.0, -1.0) for i in idx]
-    plus, minus = np.stack(images[:idx.size]), np.stack(images[idx.size:])
-    jac = (plus[:, idx] - minus[:, idx]).T / (2 * eps)
-    mult = np.sort(np.abs(np.linalg.eigvals(jac)))[::-1] if np.all(np.isfinite(jac)) else np.full(1, np.nan)
-    residual = np.max(np.abs(_first_liftoff(ctrl, x, robot, t_final, dt)[idx] - x[idx]))
-    return {"multipliers": mult.tolist(), "fixed_point": x.tolist(), "residual": float(residual)}
 
 
 def controllers(task, plans: dict, gains: dict) -> dict:
@@ -255,9 +286,9 @@ def _bound_fractions(u, problem: HybridProblem) -> dict:
     return {ph.name: at[problem.phase_slice(j)].mean(axis=0).tolist() for j, ph in enumerate(problem.phases)}
 
 
-def _plan_summaries(r: dict, s: dict, task) -> dict:
+def _plan_summaries(r: dict, s: HopperSettings, task) -> dict:
     """The JSON records of the three plans."""
-    mh, sims, floquet, gains = s["max_hops"], r["sims"], r["floquet"], r["gains"]
+    mh, sims, floquet, gains = s.max_hops, r["sims"], r["floquet"], r["gains"]
     out = {}
     for name in PLANS:
         status = int(r["joint"].solution.status) if name == "joint" else \
@@ -317,9 +348,8 @@ def saved_solutions(r: dict, task) -> dict:
     flight plan's pre-touch-down state)."""
     kwargs = {"flight_steps": task.problem.steps[0], "stance_steps": task.problem.steps[1]}
 
-    def saved(x0, sol, params, cost=None):
-        return SavedSolution(TASK, kwargs, x0, sol.u, params, sol.durations,
-                             float(sol.cost if cost is None else cost), sol.x)
+    def saved(x0, sol, params):
+        return saved_solution(TASK, kwargs, x0, sol, params)
 
     out = {name: saved(task.x0, r["plans"][name], task.params) for name in PLANS}
     for name in PLANS[1:]:
@@ -360,23 +390,17 @@ def figures(r: dict, task, quick: bool) -> dict:
 # --------------------------------------------------------------------------------------
 
 
-def settings(quick: bool, seed: int) -> dict:
-    """Discretisation, solver and run settings (deterministic: ``seed`` is unused)."""
+def settings(quick: bool, seed: int) -> HopperSettings:
+    """The full settings, or the quick ones (a coarser grid, fewer hops; for tests).
+    Deterministic: ``seed`` is unused."""
     del seed
+    if not quick:
+        return HopperSettings()
     # Quick runs take the first Newton curvature from differences of the gradient: the
     # Hessian program through the cycle would be the largest compile of the run.
-    timing = ({"max_outer": 8, "tol": 1e-3, "ilqr_max_iter": 60, "ilqr_tol": 1e-6, "hessian": "differences"}
-              if quick else
-              {"max_outer": 30, "tol": 1e-4, "ilqr_max_iter": 200, "ilqr_tol": 1e-8, "hessian": "autodiff"})
-    return {"quick": quick, "steps": [164, 32] if quick else [410, 80], "integrator": "rk4", "sim_dt": SIM_DT,
-            "max_hops": QUICK_MAX_HOPS if quick else MAX_HOPS, "return_map_iterations": 10 if quick else 40,
-            "timing": {**timing, "max_step": 0.1},
-            "execution_rule": ht.EXECUTION_RULE, "gains": ht.GAINS,
-            "weights": {"R": list(ht.R_DIAG), "Q1": ht.Q1, "Q2": ht.Q2, "Q_Tf": list(ht.Q_TF_DIAG),
-                        "Q_Tf_index": list(ht.PERIODIC_INDEX), "Q_lo": ht.Q_LO},
-            "x0": np.asarray(ht.liftoff_state()).tolist(), "u_guess": list(ht.U_GUESS),
-            "durations_guess": list(ht.DURATIONS_GUESS),
-            "duration_bounds": [list(ht.DURATION_MIN), list(ht.DURATION_MAX)]}
+    timing = HopperTimingSettings(max_outer=8, tol=1e-3, ilqr_max_iter=60, ilqr_tol=1e-6, hessian="differences")
+    return HopperSettings(quick=True, steps=(164, 32), max_hops=QUICK_MAX_HOPS, return_map_iterations=10,
+                          timing=timing)
 
 
 def plan_cycles(task, options: TimingOptions, progress) -> tuple[dict, dict]:
@@ -401,7 +425,7 @@ def plan_cycles(task, options: TimingOptions, progress) -> tuple[dict, dict]:
     return r, seconds
 
 
-def run_closed_loop(r: dict, s: dict, task, progress) -> None:
+def run_closed_loop(r: dict, s: HopperSettings, task, progress) -> None:
     """Periodic gains, the simulated runs and the return maps of the plans (into ``r``)."""
     with progress.stage("periodic gains"):
         # (the backward pass reads only the bounds handling of the options: the defaults
@@ -410,30 +434,29 @@ def run_closed_loop(r: dict, s: dict, task, progress) -> None:
     ctrls = controllers(task, r["plans"], r["gains"])
     cycle_time = float(np.sum(r["joint"].durations))
     with progress.stage("event-based runs"):
-        r["sims"] = simulate_runs(ctrls, task, ht.simulation_time(s["max_hops"], cycle_time), s["quick"], progress)
+        r["sims"] = simulate_runs(ctrls, task, ht.simulation_time(s.max_hops, cycle_time), s.quick, progress)
     keys = ("joint", "individual", "individual_fixed_T1", "joint_one_cycle_gains")
-    r["floquet"] = {k: return_map_multipliers(ctrls[k], task.x0, task.params["robot"], cycle_time,
-                                              iterations=s["return_map_iterations"])
+    r["floquet"] = {k: ht.return_map_multipliers(ctrls[k], task.x0, task.params["robot"], cycle_time,
+                                                 iterations=s.return_map_iterations, dt=SIM_DT)
                     for k in progress.bar(keys, "return maps at lift-off")}
 
 
-def compute(s: dict, progress) -> framework.ExperimentResult:
-    """R9-R11. Adds the run's statistics (timing_outer_iterations, return_maps, seconds) to
-    the settings ``s``, which the JSON keeps under "settings"."""
+def compute(s: HopperSettings, progress) -> framework.ExperimentResult:
+    """R9-R11. The run's statistics (timing_outer_iterations, return_maps, seconds) are
+    its records, which the JSON keeps under "settings"."""
     t_start = time.perf_counter()
-    task = ht.cycle(*s["steps"])
+    task = ht.cycle(*s.steps)
     options = timing_options(s)
     r, seconds = plan_cycles(task, options, progress)
     run_closed_loop(r, s, task, progress)
-    summary = {**_plan_summaries(r, s, task), "push": _push_summary(r["sims"], s["max_hops"]),
-               "max_hops": s["max_hops"]}
-    s["timing_outer_iterations"] = {"joint": r["joint"].outer_iterations,
-                                    "flight": r["individual"].flight.outer_iterations,
-                                    "stance": r["individual"].stance.outer_iterations}
-    s["return_maps"] = r["floquet"]
-    s["seconds"] = {**seconds, "total": time.perf_counter() - t_start}
+    summary = {**_plan_summaries(r, s, task), "push": _push_summary(r["sims"], s.max_hops),
+               "max_hops": s.max_hops}
+    records = {"timing_outer_iterations": {"joint": r["joint"].outer_iterations,
+                                           "flight": r["individual"].flight.outer_iterations,
+                                           "stance": r["individual"].stance.outer_iterations},
+               "return_maps": r["floquet"], "seconds": {**seconds, "total": time.perf_counter() - t_start}}
     return framework.ExperimentResult(summary, comparison(summary), saved_solutions(r, task), _arrays(r),
-                                      figures(r, task, s["quick"]))
+                                      figures(r, task, s.quick), records=records)
 
 
 EXPERIMENT = framework.Experiment(

@@ -92,6 +92,7 @@ Method and assumptions
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import time
@@ -178,25 +179,83 @@ def phase_params(params: dict, j: int) -> dict:
     return p if j == 0 else dict(p, w_q2=jnp.zeros_like(p["w_q2"]))
 
 
-def _settings(quick: bool, seed: int) -> dict:
+_LD_DEFAULTS = ld.ILQGLDOptions()  # the stop rule and pre-training noise of every learning run
+
+
+@dataclasses.dataclass(frozen=True)
+class LearningSettings:
+    """The settings of R12-R15 (defaults: the full run; :func:`settings`).
+
+    Attributes:
+        swing_steps: Euler steps N of the single swing (R14, R15).
+        multi_steps: Euler steps of the swing-up and the two swings (R12, R13).
+        max_iter: iLQR iterations per one-phase plan.
+        max_episodes: most iLQG-LD episodes per learning run.
+        pretrain_targets: pre-training task variants (jittered bars) per learning run.
+        pretrain_sequences: noisy command sequences executed per variant.
+        pump_amplitudes: amplitudes A of the swing-up's pumping starts (rad).
+        pump_phases: their phases phi (rad).
+        max_fields: the learner's capacity (receptive fields).
+        field_buckets: the learner evaluates only the fields in use, in power-of-four buckets.
+        multi_max_iter: iLQR iterations per multi-phase plan (R13).
+        multi_episodes: most iLQG-LD episodes of R13's joint re-optimisation.
+        unified_chunk: samples per update when the unified learner is trained (R13).
+        seed: seed of the learner's random features, the pre-training noise and the initial commands.
+        eps_T: the task-error target of the stop rule (m), recorded.
+        settle_rtol: relative nMSE change below which the model has settled, recorded.
+        noise_scale: std of the pre-training command noise (rad, rad), recorded.
+        stride: every stride-th visited sample is trained on, recorded.
+        target_jitter_m: std of the pre-training variants' bar distances (m), recorded.
+        swing_T: the single swing's fixed duration (s), recorded.
+        multi_durations: the multi-phase task's fixed durations (s), recorded.
+        durations: how the durations are treated, recorded.
+        table_6_1: the true plant's link 1 (kg, kg m^2, m), recorded.
+        kappa_true: the true plant's spring constant in R14 (N/m), recorded.
+        learner: the learner's configuration (JSON), derived.
+        integrator: the discretisation, recorded.
+    """
+
+    swing_steps: int = 400
+    multi_steps: tuple[int, int, int] = (1000, 400, 400)
+    max_iter: int = 150
+    max_episodes: int = 10
+    pretrain_targets: int = 7
+    pretrain_sequences: int = 10
+    pump_amplitudes: tuple[float, ...] = (0.5, 1.0)
+    pump_phases: tuple[float, ...] = (0.0, np.pi)
+    max_fields: int = 64
+    field_buckets: bool = True
+    multi_max_iter: int = 100
+    multi_episodes: int = 6
+    unified_chunk: int = 2000
+    seed: int = 0
+    eps_T: float = dataclasses.field(default=_LD_DEFAULTS.eps_T, init=False)
+    settle_rtol: float = dataclasses.field(default=_LD_DEFAULTS.settle_rtol, init=False)
+    noise_scale: tuple[float, ...] = dataclasses.field(default=_LD_DEFAULTS.noise_scale, init=False)
+    stride: int = dataclasses.field(default=_LD_DEFAULTS.stride, init=False)
+    target_jitter_m: float = dataclasses.field(default=TARGET_JITTER_M, init=False)
+    swing_T: float = dataclasses.field(default=SWING_T, init=False)
+    multi_durations: tuple[float, float, float] = dataclasses.field(default=MULTI_DURATIONS, init=False)
+    durations: str = dataclasses.field(default="fixed during learning", init=False)
+    table_6_1: dict = dataclasses.field(default_factory=lambda: dict(TABLE_6_1), init=False)
+    kappa_true: float = dataclasses.field(default=KAPPA_TRUE, init=False)
+    learner: str = dataclasses.field(init=False)
+    integrator: str = dataclasses.field(default="euler", init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "learner", learner_config(self.max_fields, self.seed, self.field_buckets).to_json())
+
+
+def settings(quick: bool, seed: int) -> LearningSettings:
+    """The full settings, or the quick ones (a smoke test of the mechanics)."""
     if quick:
         # One step count for every phase: every one-phase run shares one compiled solver, and
         # the training batches have two sizes (a phase, the whole multi-phase task).
-        s = {"swing_steps": 120, "multi_steps": [120, 120, 120], "max_iter": 40, "max_episodes": 3,
-             "pretrain_targets": 2, "pretrain_sequences": 2, "pump_amplitudes": [1.0], "pump_phases": [0.0],
-             "max_fields": 16, "field_buckets": False, "multi_max_iter": 20, "multi_episodes": 2,
-             "unified_chunk": 120, "seed": seed}
-    else:
-        s = {"swing_steps": 400, "multi_steps": [1000, 400, 400], "max_iter": 150, "max_episodes": 10,
-             "pretrain_targets": 7, "pretrain_sequences": 10, "pump_amplitudes": [0.5, 1.0],
-             "pump_phases": [0.0, np.pi], "max_fields": 64, "field_buckets": True, "multi_max_iter": 100,
-             "multi_episodes": 6, "unified_chunk": 2000, "seed": seed}
-    opts = ld.ILQGLDOptions()
-    return {**s, "eps_T": opts.eps_T, "settle_rtol": opts.settle_rtol, "noise_scale": opts.noise_scale,
-            "stride": opts.stride, "target_jitter_m": TARGET_JITTER_M, "swing_T": SWING_T,
-            "multi_durations": MULTI_DURATIONS, "durations": "fixed during learning", "table_6_1": TABLE_6_1,
-            "kappa_true": KAPPA_TRUE, "learner": learner_config(s["max_fields"], seed, s["field_buckets"]).to_json(),
-            "integrator": "euler"}
+        return LearningSettings(swing_steps=120, multi_steps=(120, 120, 120), max_iter=40, max_episodes=3,
+                                pretrain_targets=2, pretrain_sequences=2, pump_amplitudes=(1.0,), pump_phases=(0.0,),
+                                max_fields=16, field_buckets=False, multi_max_iter=20, multi_episodes=2,
+                                unified_chunk=120, seed=seed)
+    return LearningSettings(seed=seed)
 
 
 class _Setup(NamedTuple):
@@ -209,17 +268,17 @@ class _Setup(NamedTuple):
     seed: int
 
     @classmethod
-    def of(cls, s: dict) -> _Setup:
+    def of(cls, s: LearningSettings) -> _Setup:
         # Sequential line search (the parallel one evaluates the learner 8x per step) and a
         # looser tolerance: every plan is a composite-model solve.
-        opts = ILQROptions(max_iter=s["max_iter"], parallel_line_search=False, tol=1e-5)
-        multi_opts = ILQROptions(max_iter=s["multi_max_iter"], parallel_line_search=False, tol=1e-5)
-        learning = ld.ILQGLDOptions(max_episodes=s["max_episodes"], pretrain_targets=s["pretrain_targets"],
-                                    pretrain_sequences=s["pretrain_sequences"], ilqr=opts, seed=s["seed"])
+        opts = ILQROptions(max_iter=s.max_iter, parallel_line_search=False, tol=1e-5)
+        multi_opts = ILQROptions(max_iter=s.multi_max_iter, parallel_line_search=False, tol=1e-5)
+        learning = ld.ILQGLDOptions(max_episodes=s.max_episodes, pretrain_targets=s.pretrain_targets,
+                                    pretrain_sequences=s.pretrain_sequences, ilqr=opts, seed=s.seed)
         # R13's joint re-optimisation: episodes without pre-training, the same stop rule.
-        multi = ld.ILQGLDOptions(max_episodes=s["multi_episodes"], pretrain_targets=0, ilqr=multi_opts,
-                                 eps_T=learning.eps_T, settle_rtol=learning.settle_rtol, seed=s["seed"])
-        return cls(learner_config(s["max_fields"], s["seed"], s["field_buckets"]), opts, learning, multi, s["seed"])
+        multi = ld.ILQGLDOptions(max_episodes=s.multi_episodes, pretrain_targets=0, ilqr=multi_opts,
+                                 eps_T=learning.eps_T, settle_rtol=learning.settle_rtol, seed=s.seed)
+        return cls(learner_config(s.max_fields, s.seed, s.field_buckets), opts, learning, multi, s.seed)
 
     def composite(self, problem):
         return ld.composite_problem(problem, BRACHIATION, self.config)
@@ -251,10 +310,10 @@ def _learn(key: str, task: ld.LearningTask, setup: _Setup, write, timings: dict)
     return Learned(task, res)
 
 
-def single_swing_runs(s: dict, setup: _Setup, compiled, write, timings: dict) -> dict:
+def single_swing_runs(s: LearningSettings, setup: _Setup, compiled, write, timings: dict) -> dict:
     """R14, R15: the single swing learned with a wrong spring constant and wrong masses
     (once ``compiled``, the Futures of its programs, are done)."""
-    N = s["swing_steps"]
+    N = s.swing_steps
     swing = bt.swing_task(N)
     x0, params = swing.x0, swing.params
     problem = task_problem((N,))
@@ -296,20 +355,20 @@ class MultiTask(NamedTuple):
                                u_init, bt.miss_distance, None)
 
 
-def _phase_start(s: dict, multi: MultiTask, j: int, seed: int):
+def _phase_start(s: LearningSettings, multi: MultiTask, j: int, seed: int):
     """Phase j's start state and initial command sequences (module docstring, R12)."""
     steps, pj = multi.steps, phase_params(multi.params, j)
     if j == 0:
         # The swing-up starts hanging still (x = 0), as in the multi-phase task.
         omega = bt.natural_frequency(multi.params["robot"][0])
         return jnp.asarray(multi.x0), bt.pumping_starts(steps[0], MULTI_DURATIONS[0], omega,
-                                                         s["pump_amplitudes"], s["pump_phases"])
+                                                         s.pump_amplitudes, s.pump_phases)
     # Swing j starts from the start posture on the previous two bars, at rest: phase j's
     # robot (links swapped after every handhold change, so phase 1 uses the swapped-link robot).
     return br.start_state(bt.MULTI_BARS[j - 1], pj["robot"][0]), bt.swing_starts(steps[j], 0, seed)
 
 
-def phase_runs(s: dict, multi: MultiTask, setup: _Setup, compiled, write, timings: dict):
+def phase_runs(s: LearningSettings, multi: MultiTask, setup: _Setup, compiled, write, timings: dict):
     """R12: each phase of the multi-phase task learned on its own (once ``compiled`` are
     done). Returns (runs, per-phase {"analytic_model_miss_m", "start_state"})."""
     runs, info = {}, []
@@ -366,16 +425,6 @@ def sequential_learned(multi: MultiTask, phase_results, setup: _Setup) -> dict:
     return {"solutions": sols, "phases": table}
 
 
-def unified_learner(phase_results, setup: _Setup, chunk: int) -> lr.LocalRegressionState:
-    """One learner trained on every phase's data, in chunks of ``chunk`` samples."""
-    z_all = np.concatenate([r.data["z"] for r in phase_results])
-    y_all = np.concatenate([r.data["y"] for r in phase_results])
-    unified = lr.init_state(setup.config)
-    for i in range(0, len(z_all), chunk):
-        unified = lr.update(unified, z_all[i:i + chunk], y_all[i:i + chunk], setup.config)
-    return unified
-
-
 class Executed(NamedTuple):
     """A feedback law executed on the true plant: what it applied and what it cost."""
 
@@ -390,7 +439,7 @@ def _execute_multi(multi: MultiTask, plan) -> Executed:
     return Executed(x, x_pre, u, float(cost))
 
 
-def joint_runs(s: dict, multi: MultiTask, phase_results, setup: _Setup, progress, compiled) -> dict:
+def joint_runs(s: LearningSettings, multi: MultiTask, phase_results, setup: _Setup, progress, compiled) -> dict:
     """R13's joint re-optimisation: iLQG-LD episodes on the whole multi-phase task (no
     pre-training), warm started from the joined individual plans, the learners continuing
     from the per-phase ones (or the unified one) and training on the multi-phase task's own
@@ -399,7 +448,7 @@ def joint_runs(s: dict, multi: MultiTask, phase_results, setup: _Setup, progress
     solves wait for ``compiled``, the multi-phase programs."""
     options = setup.multi_learning
     task = multi.learning_task(jnp.concatenate([r.solution.u for r in phase_results]))
-    unified = unified_learner(phase_results, setup, s["unified_chunk"])
+    unified = ld.unified_learner(phase_results, setup.config, s.unified_chunk)
     with progress.stage("compiling the multi-phase programs"):
         _wait(compiled)
     with progress.stage("true plant's multi-phase optimum"):
@@ -413,7 +462,7 @@ def joint_runs(s: dict, multi: MultiTask, phase_results, setup: _Setup, progress
     return {"oracle": oracle, "learned": joint, "unified": uni, "unified_fields": unified.n_fields}
 
 
-def multiphase_runs(s: dict, multi: MultiTask, phase_results, setup: _Setup, progress, timings: dict,
+def multiphase_runs(s: LearningSettings, multi: MultiTask, phase_results, setup: _Setup, progress, timings: dict,
                     compiled) -> dict:
     """R13: the two references (sequence, chained plans), which need the one-phase programs
     only, then the joint re-optimisations (once ``compiled``, the multi-phase programs)."""
@@ -433,12 +482,12 @@ def multiphase_runs(s: dict, multi: MultiTask, phase_results, setup: _Setup, pro
     return {**joint, "chained": chained, "sequence": sequence, "sequential": seq, "individual": individual}
 
 
-def _compile_ahead(s: dict, multi: MultiTask, setup: _Setup, pool) -> dict:
+def _compile_ahead(s: LearningSettings, multi: MultiTask, setup: _Setup, pool) -> dict:
     """Every program of the learning runs, compiled in ``pool``'s threads, in parallel with
     each other and with the runs: steps -> Futures, per one-phase step count and for the
     multi-phase task (both learner layouts: per-phase and unified)."""
     ahead = {}
-    for n in dict.fromkeys([s["swing_steps"], *multi.steps]):
+    for n in dict.fromkeys([s.swing_steps, *multi.steps]):
         problem = task_problem((n,))
         shapes = _learning_task(problem, multi.x0, phase_params(multi.params, 0),
                                 phase_params(multi.true_params, 0), jnp.array([SWING_T]),
@@ -455,15 +504,15 @@ def _wait(futures) -> None:
         f.result()
 
 
-def _compute(s: dict, progress) -> framework.ExperimentResult:
+def _compute(s: LearningSettings, progress) -> framework.ExperimentResult:
     from ..plotting import learning as plots
 
     setup, timings = _Setup.of(s), {}
-    multi = MultiTask.of(s["multi_steps"])
+    multi = MultiTask.of(s.multi_steps)
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="compile") as pool:
         ahead = _compile_ahead(s, multi, setup, pool)
         with progress.stage("R14, R15: the single swing"):
-            runs = single_swing_runs(s, setup, ahead[(s["swing_steps"],)], progress.write, timings)
+            runs = single_swing_runs(s, setup, ahead[(s.swing_steps,)], progress.write, timings)
         with progress.stage("R12: each phase on its own"):
             phases, phase_info = phase_runs(s, multi, setup, [f for n in multi.steps for f in ahead[(n,)]],
                                             progress.write, timings)
@@ -572,8 +621,8 @@ def _comparison(summary: dict) -> tuple[framework.Quantity, ...]:
 
 def _saved(steps, x0, executed, params, durations, cost) -> framework.SavedSolution:
     x, u = executed
-    return framework.SavedSolution(TASK, {"steps": [int(n) for n in steps]}, np.asarray(x0), np.asarray(u), params,
-                                   np.atleast_1d(np.asarray(durations, np.float64)), float(cost), np.asarray(x))
+    return framework.saved_solution(TASK, {"steps": [int(n) for n in steps]}, np.asarray(x0), np.asarray(u), params,
+                                    durations, cost, np.asarray(x))
 
 
 def _solutions(runs: dict, r13: dict, multi: MultiTask) -> dict:
@@ -615,7 +664,7 @@ def _arrays(runs: dict, r13: dict) -> dict:
     return arrays
 
 
-EXPERIMENT = framework.Experiment(name=NAME, settings=_settings, compute=_compute, thesis=THESIS)
+EXPERIMENT = framework.Experiment(name=NAME, settings=settings, compute=_compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -30,9 +30,10 @@ angle then drifts further every hop until the robot falls; the full run shows it
 the value of the cycles after it, the quadratic cost-to-go 1/2 dx' Xi' S0 Xi dx of the
 periodic Riccati solution (``PeriodicGains.S0``, Xi the saltation matrix of the lift-off,
 dx the deviation from the nominal end of the cycle): the MPC's window is one cycle, its
-tail the LQR of the repeated cycle. The simulator's events re-index the plan at once (an
-early touch-down switches the controller to the plan's stance part), and the next
-re-plan starts in the new phase.
+tail the LQR of the repeated cycle (``tasks.hopper.cost_to_go_problem``). The simulator's
+events re-index the plan at once (an early touch-down switches the controller to the
+plan's stance part), and the next re-plan starts in the new phase
+(``tasks.hopper.event_plant``).
 
 All three start from one nominal plan: the cycle at R9's optimal durations (T1 = 0.409 s,
 T_f - T1 = 0.090 s, the temporal optimum of ``vsa-bench hopper``) on the MPC's grid of
@@ -80,6 +81,7 @@ loop over the run's states). ``real_time_factor`` = simulated time / that comput
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import functools
 import os
 import time
@@ -91,7 +93,6 @@ import numpy as np
 
 from .. import mpc
 from ..ilqr import ILQROptions, Status
-from ..integrators import rk4
 from ..models import brachiation as br
 from ..models import hopper as hp
 from ..problem import HybridProblem
@@ -113,24 +114,65 @@ def _push_cases(forces, times) -> dict:
     return {f"push {f:+.0f} N at {t:.2f} s": [[t, PUSH_DURATION, f]] for f in forces for t in times}
 
 
-def _settings(quick: bool, seed: int) -> dict:
-    common = {"seed": seed, "hopper_steps": [41, 18], "hopper_replan_every": 10, "swing_replan_every": 4,
-              "max_iter": 10, "tol": 1e-6, "mu_init": 1e-2, "min_remaining": 0.01,
-              "swing_T": SWING_T, "hopper_durations": list(HOPPER_DURATIONS), "hopper_dt": HOPPER_DT,
-              "hopper_figure_case": "push -400 N at 1.00 s"}
-    if quick:
-        return {**common, "swing_steps": 100, "swing_cases": ["link1_mass+20%"], "hopper_t_final": 3.0,
-                "hopper_mpc_without_cost_to_go": False,
-                "hopper_cases": _push_cases((-400.0,), (1.0,))}
+def _full_hopper_cases() -> dict:
     pair = {"push +400 N at 1.00 s, -400 N at 2.00 s": [[1.0, PUSH_DURATION, 400.0], [2.0, PUSH_DURATION, -400.0]]}
-    return {**common, "swing_steps": 400, "swing_cases": list(SWING_CASES), "hopper_t_final": 8.0,
-            "hopper_mpc_without_cost_to_go": True,
-            "hopper_cases": {"no push": [], **pair, **_push_cases((400.0, -400.0), (1.0, 1.2, 1.42, 1.46))}}
+    return {"no push": [], **pair, **_push_cases((400.0, -400.0), (1.0, 1.2, 1.42, 1.46))}
 
 
-def _mpc_options(s: dict, **kw) -> mpc.MPCOptions:
-    ilqr = ILQROptions(max_iter=s["max_iter"], tol=s["tol"], mu_init=s["mu_init"])
-    return mpc.MPCOptions(ilqr=ilqr, min_remaining=s["min_remaining"], **kw)
+@dataclasses.dataclass(frozen=True)
+class MPCSettings:
+    """The settings of both cases (defaults: the full run; :func:`settings`).
+
+    Attributes:
+        seed: recorded only (the experiment is deterministic).
+        hopper_steps: the hopper window's flight and stance steps.
+        hopper_replan_every: simulator steps (control periods) between the hopper's re-plans.
+        swing_replan_every: control periods between the swing's re-plans.
+        max_iter: iLQR iterations per re-plan.
+        tol: iLQR's relative cost-change tolerance.
+        mu_init: iLQR's initial regularisation.
+        min_remaining: shortest phase duration a window keeps (s).
+        swing_T: the swing's fixed duration (s).
+        hopper_durations: the nominal cycle's (flight, stance) durations (s), recorded.
+        hopper_dt: the hopper simulator's step and control period (s).
+        hopper_figure_case: the push case the hopper figure shows.
+        swing_steps: Euler steps N of the swing.
+        swing_cases: the swing's plant cases (link-1 mass errors).
+        hopper_t_final: length of each hopper run (s).
+        hopper_mpc_without_cost_to_go: also run the MPC without its cost-to-go.
+        hopper_cases: case name -> push rows [t_start (s), duration (s), force (N)].
+    """
+
+    seed: int
+    hopper_steps: tuple[int, int] = (41, 18)
+    hopper_replan_every: int = 10
+    swing_replan_every: int = 4
+    max_iter: int = 10
+    tol: float = 1e-6
+    mu_init: float = 1e-2
+    min_remaining: float = 0.01
+    swing_T: float = SWING_T
+    hopper_durations: tuple[float, float] = dataclasses.field(default=HOPPER_DURATIONS, init=False)
+    hopper_dt: float = HOPPER_DT
+    hopper_figure_case: str = "push -400 N at 1.00 s"
+    swing_steps: int = 400
+    swing_cases: tuple[str, ...] = tuple(SWING_CASES)
+    hopper_t_final: float = 8.0
+    hopper_mpc_without_cost_to_go: bool = True
+    hopper_cases: dict = dataclasses.field(default_factory=_full_hopper_cases)
+
+
+def settings(quick: bool, seed: int) -> MPCSettings:
+    """The full settings, or the quick ones (one swing case, one push, 3 s of hopping)."""
+    if quick:
+        return MPCSettings(seed, swing_steps=100, swing_cases=("link1_mass+20%",), hopper_t_final=3.0,
+                           hopper_mpc_without_cost_to_go=False, hopper_cases=_push_cases((-400.0,), (1.0,)))
+    return MPCSettings(seed)
+
+
+def _mpc_options(s: MPCSettings, **kw) -> mpc.MPCOptions:
+    ilqr = ILQROptions(max_iter=s.max_iter, tol=s.tol, mu_init=s.mu_init)
+    return mpc.MPCOptions(ilqr=ilqr, min_remaining=s.min_remaining, **kw)
 
 
 def _converge(problem, reference, measurement, params, options, max_calls: int = 60) -> mpc.Plan:
@@ -207,10 +249,10 @@ class SwingSetup(NamedTuple):
     dt: float
 
 
-def prepare_swing(s: dict) -> SwingSetup:
+def prepare_swing(s: MPCSettings) -> SwingSetup:
     """The nominal swing plan (the MPC's solve repeated at t = 0 from zeros) and one plant
     segment run, so that both programs are compiled before anything is timed."""
-    N, r, T = s["swing_steps"], s["swing_replan_every"], s["swing_T"]
+    N, r, T = s.swing_steps, s.swing_replan_every, s.swing_T
     problem, x0, params, _ = tb.swing_task(N)
     options = _mpc_options(s)
     reference = mpc.Reference(np.zeros((N, 2)), np.array([T]))
@@ -222,10 +264,10 @@ def prepare_swing(s: dict) -> SwingSetup:
                       start, T / N)
 
 
-def run_swing(s: dict, setup: SwingSetup, say=None) -> tuple[list, dict]:
+def run_swing(s: MPCSettings, setup: SwingSetup, say=None) -> tuple[list, dict]:
     """The swing cases on the plants with the wrong link-1 mass: (rows, data for the
     figures)."""
-    N, r, T, dt = s["swing_steps"], s["swing_replan_every"], s["swing_T"], setup.dt
+    N, r, T, dt = s.swing_steps, s.swing_replan_every, s.swing_T, setup.dt
     problem, x0, nominal = setup.problem, setup.x0, setup.nominal
     robot = setup.params["robot"][0]
     meas0 = mpc.Measurement(x0, 0, 0.0)
@@ -236,7 +278,7 @@ def run_swing(s: dict, setup: SwingSetup, say=None) -> tuple[list, dict]:
                                  (xs, np.arange(xs.shape[0]) * dt))
 
     rows, paths = [], {}
-    for case in s["swing_cases"]:
+    for case in s.swing_cases:
         true = tb.task_params((tb.SWING_D_R,), _with_link1_mass(robot, SWING_CASES[case]))
         pp = {"params": true, "durations": np.array([T])}
         paths[case] = {}
@@ -269,111 +311,8 @@ def run_swing(s: dict, setup: SwingSetup, say=None) -> tuple[list, dict]:
 # --------------------------------------------------------------------------------------
 
 
-def hopper_terminal_cost(x, prm):
-    """The periodicity cost (5.10) plus the cost-to-go of the following cycles,
-    1/2 (x - x_end)' P (x - x_end) with P = Xi' S0 Xi (module docstring; P = 0: R9's
-    cycle problem)."""
-    e = x - prm["x_end"]
-    return ht.periodicity_cost(x, prm) + 0.5 * e @ prm["P"] @ e
-
-
-@functools.cache
-def hopper_problem(steps: tuple[int, int]) -> HybridProblem:
-    """The MPC's cycle problem: R9's flight and stance phases, the terminal cost
-    :func:`hopper_terminal_cost`; RK4 as in R9."""
-    return HybridProblem((ht.flight_phase(steps[0]), ht.stance_phase(steps[1])), hopper_terminal_cost,
-                         hp.STATE_DIM, hp.CONTROL_DIM, integrator=rk4)
-
-
-def hopper_params(P=None, x_end=None) -> dict:
-    """R9's parameters with the cost-to-go (P (10, 10), x_end (10,); zeros: none)."""
-    return dict(ht.cycle_params(), P=np.zeros((10, 10)) if P is None else np.asarray(P, np.float64),
-                x_end=np.zeros(10) if x_end is None else np.asarray(x_end, np.float64))
-
-
-class HopperPlantState(NamedTuple):
-    """The hopper plant between MPC segments: state, contact mode, absolute phase
-    (0 = the first flight, odd = stance), time in it, absolute time, lift-offs so far,
-    fall flag and fall time (s, NaN while standing)."""
-
-    x: jax.Array
-    mode: jax.Array
-    phase: jax.Array
-    elapsed: jax.Array
-    t: jax.Array
-    hops: jax.Array
-    fallen: jax.Array
-    fall_time: jax.Array
-
-
-def hopper_state(x, mode=hp.FLIGHT, phase=0, elapsed=0.0, t=0.0, hops=0, fallen=False, fall_time=np.nan):
-    """A :class:`HopperPlantState` with fixed dtypes (the start state and every segment's
-    result then share one compiled segment)."""
-    f64, i32 = jnp.float64, jnp.int32
-    return HopperPlantState(jnp.asarray(x, f64), jnp.asarray(mode, i32), jnp.asarray(phase, i32),
-                            jnp.asarray(elapsed, f64), jnp.asarray(t, f64), jnp.asarray(hops, i32),
-                            jnp.asarray(fallen, bool), jnp.asarray(fall_time, f64))
-
-
-@functools.cache
-def _segment_policy(problem: HybridProblem):
-    """The simulator's policy during a segment: ``mpc.feedback`` of the plan, with the
-    phase and the time in it from the simulator's events (an event inside the segment
-    moves the controller to the next phase, its clock restarted at the event). A bounce
-    (touch-down and lift-off at the same instant) leaves the mode unchanged and is not
-    seen until the segment ends; the segment's bookkeeping counts both events."""
-
-    def policy(x, mode, tau, pp):
-        same = mode == pp["mode0"]
-        phase = jnp.where(same, pp["phase0"], pp["phase0"] + 1)
-        elapsed = jnp.where(same, pp["elapsed0"] + tau, tau)
-        return mpc.feedback(problem, pp["plan"], x, phase, elapsed)
-
-    return policy
-
-
-def _hopper_segment(problem, replan_every, dt, state: HopperPlantState, plan, plant_params):
-    pp = {"plan": plan, "mode0": state.mode, "phase0": state.phase, "elapsed0": state.elapsed}
-    push = plant_params["push"].at[:, 0].add(-state.t)  # the simulator's clock starts at the segment
-    length = replan_every * dt
-    sim = hp.simulate(_segment_policy(problem), state.x, plant_params["robot"], length, dt, push,
-                      mode0=state.mode, policy_params=pp, max_events=8)
-    events = (sim.n_touchdowns + sim.n_hops).astype(jnp.int32)
-    times = jnp.concatenate([sim.touchdown_times, sim.liftoff_times])
-    last = jnp.max(jnp.where(jnp.isfinite(times), times, -jnp.inf))
-    elapsed = jnp.where(events > 0, length - last, state.elapsed + length)
-    fall_time = jnp.where(state.fallen, state.fall_time, state.t + sim.fall_time)
-    new = hopper_state(sim.x[-1], sim.mode[-1], state.phase + events, elapsed, state.t + length,
-                       state.hops + sim.n_hops.astype(state.hops.dtype), state.fallen | sim.fallen, fall_time)
-    return new, mpc.Measurement(new.x, new.phase, new.elapsed), {"x": sim.x[1:], "mode": sim.mode[1:], "u": sim.u}
-
-
-@functools.cache
-def hopper_plant(problem: HybridProblem, replan_every: int, dt: float):
-    """The hopper as a plant of ``mpc.run``: ``replan_every`` steps of the event-based
-    simulator per segment (``plant_params`` = {"robot", "push" (P, 3) absolute times})."""
-    return functools.partial(_hopper_segment, problem, int(replan_every), float(dt))
-
-
-MAX_PUSHES = 4
-
-
-def _push_array(push) -> jnp.ndarray:
-    """(MAX_PUSHES, 3) pushes, padded with zero-force rows (one compiled segment for all)."""
-    rows = np.zeros((MAX_PUSHES, 3))
-    rows[:len(push)] = np.asarray(push, float).reshape(-1, 3)
-    return jnp.asarray(rows)
-
-
-def _cycle_speeds(t, x, mode) -> np.ndarray:
-    """Mean forward speed (m/s) of each cycle between consecutive lift-offs on the grid."""
-    lo = np.flatnonzero((mode[:-1] == hp.STANCE) & (mode[1:] == hp.FLIGHT)) + 1
-    lo = np.concatenate([[0], lo])
-    return np.asarray([(x[b, 0] - x[a, 0]) / (t[b] - t[a]) for a, b in zip(lo[:-1], lo[1:]) if b > a])
-
-
 def _hopper_outcome(t, x, u, mode, hops, fallen, fall_time, nominal_speed) -> dict:
-    recovered, v_end = ht.recovered(fallen, _cycle_speeds(t, x, mode), nominal_speed)
+    recovered, v_end = ht.recovered(fallen, ht.mode_cycle_speeds(t, x, mode), nominal_speed)
     R = np.asarray(ht.R_DIAG)
     alive = t[:-1] < (fall_time if fallen else np.inf)
     effort = float(np.sum((u[alive] ** 2) @ R) * (t[1] - t[0]))
@@ -398,19 +337,19 @@ class HopperSetup(NamedTuple):
     nominal_speed: float
 
 
-def _hopper_options(s: dict) -> mpc.MPCOptions:
+def _hopper_options(s: MPCSettings) -> mpc.MPCOptions:
     return _mpc_options(s, period=2, phase_offset=hp.FLIGHT)
 
 
-def prepare_hopper(s: dict, before_gains=None) -> HopperSetup:
+def prepare_hopper(s: MPCSettings, before_gains=None) -> HopperSetup:
     """The nominal cycle (the MPC's solve repeated at the lift-off from ``U_GUESS``), its
     periodic gains and cost-to-go, and the controllers of R11 built from it.
     ``before_gains``: called (if given) before the gains are computed (to wait for
     another thread compiling them)."""
-    steps = tuple(s["hopper_steps"])
-    problem = hopper_problem(steps)
+    steps = tuple(s.hopper_steps)
+    problem = ht.cost_to_go_problem(steps)
     cycle = ht.cycle(*steps)
-    params = hopper_params()
+    params = ht.cost_to_go_params()
     x0 = params["x0"]
     options = _hopper_options(s)
     reference = mpc.Reference(np.asarray(ht.initial_controls(problem), np.float64), np.asarray(HOPPER_DURATIONS))
@@ -419,12 +358,12 @@ def prepare_hopper(s: dict, before_gains=None) -> HopperSetup:
         before_gains()
     gains = ht.cycle_gains(cycle.problem, nominal, cycle.params)
     xi, nominal_x = np.asarray(gains.saltations[-1]), np.asarray(nominal.x)
-    params = hopper_params(xi.T @ np.asarray(gains.S0) @ xi, nominal_x[-1])
+    params = ht.cost_to_go_params(xi.T @ np.asarray(gains.S0) @ xi, nominal_x[-1])
     ctrls = {"periodic_gains": ht.controller(cycle.problem, nominal, gains.gains),
              "ilqr_gains": ht.controller(cycle.problem, nominal)}
     speed = float((nominal_x[-1, 0] - nominal_x[0, 0]) / np.sum(HOPPER_DURATIONS))
     return HopperSetup(problem, params, x0, options, nominal, mpc.Reference(nominal.u, reference.durations), gains,
-                       ctrls, hopper_plant(problem, s["hopper_replan_every"], s["hopper_dt"]), speed)
+                       ctrls, ht.event_plant(problem, s.hopper_replan_every, s.hopper_dt), speed)
 
 
 def _zero_plan(problem: HybridProblem) -> mpc.Plan:
@@ -436,24 +375,24 @@ def _zero_plan(problem: HybridProblem) -> mpc.Plan:
                     iterations=np.int32(0))
 
 
-def warm_up_hopper(s: dict) -> None:
+def warm_up_hopper(s: MPCSettings) -> None:
     """Compile the hopper's programs other than the re-plan (the periodic gains, R11's
     controllers' simulator and the MPC's segments) on plans of zeros with the shapes of
     the real ones (their results are discarded)."""
-    steps = tuple(s["hopper_steps"])
-    problem = hopper_problem(steps)
+    steps = tuple(s.hopper_steps)
+    problem = ht.cost_to_go_problem(steps)
     cycle = ht.cycle(*steps)
     zeros = _zero_plan(problem)
     ht.cycle_gains(cycle.problem, zeros, cycle.params)
     x0, robot = cycle.params["x0"], cycle.params["robot"]
-    ht.run_controller(ht.controller(cycle.problem, zeros), x0, robot, s["hopper_t_final"], s["hopper_dt"], None)
-    plant = hopper_plant(problem, s["hopper_replan_every"], s["hopper_dt"])
-    mpc.segment(plant, hopper_state(x0), zeros, {"robot": robot, "push": _push_array([])})
+    ht.run_controller(ht.controller(cycle.problem, zeros), x0, robot, s.hopper_t_final, s.hopper_dt, None)
+    plant = ht.event_plant(problem, s.hopper_replan_every, s.hopper_dt)
+    mpc.segment(plant, ht.plant_state(x0), zeros, {"robot": robot, "push": ht.padded_pushes([])})
 
 
-def _hopper_gain_runs(s: dict, setup: HopperSetup, case: str, push, feedback_s: dict) -> tuple[list, dict]:
+def _hopper_gain_runs(s: MPCSettings, setup: HopperSetup, case: str, push, feedback_s: dict) -> tuple[list, dict]:
     """One push case under each fixed-gain controller: (rows, runs)."""
-    dt, t_final, x0 = s["hopper_dt"], s["hopper_t_final"], setup.x0
+    dt, t_final, x0 = s.hopper_dt, s.hopper_t_final, setup.x0
     cycle_time = float(np.sum(HOPPER_DURATIONS))
     rows, runs = [], {}
     for name, ctrl in setup.controllers.items():
@@ -471,26 +410,26 @@ def _hopper_gain_runs(s: dict, setup: HopperSetup, case: str, push, feedback_s: 
     return rows, runs
 
 
-def _hopper_mpc_runs(s: dict, setup: HopperSetup, case: str, push, feedback_s: dict) -> tuple[list, dict]:
+def _hopper_mpc_runs(s: MPCSettings, setup: HopperSetup, case: str, push, feedback_s: dict) -> tuple[list, dict]:
     """One push case under the MPC (and, if asked, the MPC without its cost-to-go): (rows, runs)."""
-    r, dt, x0 = s["hopper_replan_every"], s["hopper_dt"], setup.x0
+    r, dt, x0 = s.hopper_replan_every, s.hopper_dt, setup.x0
     cycle_time = float(np.sum(HOPPER_DURATIONS))
     variants = {"mpc": setup.params}
-    if s["hopper_mpc_without_cost_to_go"]:
-        variants["mpc_without_cost_to_go"] = hopper_params(None, None)
+    if s.hopper_mpc_without_cost_to_go:
+        variants["mpc_without_cost_to_go"] = ht.cost_to_go_params(None, None)
     rows, runs = [], {}
     for name, params in variants.items():
         res = mpc.run(setup.problem, setup.reference, mpc.Measurement(x0, 0, 0.0), params, plant=setup.plant,
-                      plant_state=hopper_state(x0),
-                      plant_params={"robot": setup.params["robot"], "push": _push_array(push)},
-                      num_replans=int(round(s["hopper_t_final"] / dt)) // r, options=setup.options,
+                      plant_state=ht.plant_state(x0),
+                      plant_params={"robot": setup.params["robot"], "push": ht.padded_pushes(push)},
+                      num_replans=int(round(s.hopper_t_final / dt)) // r, options=setup.options,
                       plan=setup.nominal, stop=lambda st: bool(st.fallen))
         x = np.concatenate([np.asarray(x0)[None], res.logs["x"].reshape(-1, 10)])
         mode = np.concatenate([[hp.FLIGHT], res.logs["mode"].reshape(-1)])
         u = res.logs["u"].reshape(-1, 4)
         t = np.arange(x.shape[0]) * dt
         if "mpc" not in feedback_s:
-            policy = _segment_policy(setup.problem)
+            policy = ht.segment_policy(setup.problem)
             pp = {"plan": res.plan, "mode0": res.state.mode, "phase0": res.state.phase, "elapsed0": 0.0}
             feedback_s["mpc"] = _seconds_per_call(lambda row: policy(row[0], row[1], row[2], pp),
                                                   (x[:-1], mode[:-1], np.mod(t[:-1], cycle_time)))
@@ -505,10 +444,10 @@ def _hopper_mpc_runs(s: dict, setup: HopperSetup, case: str, push, feedback_s: d
     return rows, runs
 
 
-def run_hopper(s: dict, setup: HopperSetup, say=None) -> tuple[list, dict]:
+def run_hopper(s: MPCSettings, setup: HopperSetup, say=None) -> tuple[list, dict]:
     """The hopper cases: (rows, data for the figures)."""
     rows, runs, feedback_s = [], {}, {}
-    for case, push in s["hopper_cases"].items():
+    for case, push in s.hopper_cases.items():
         gain_rows, gain_runs = _hopper_gain_runs(s, setup, case, push, feedback_s)
         mpc_rows, mpc_runs = _hopper_mpc_runs(s, setup, case, push, feedback_s)
         rows += gain_rows + mpc_rows
@@ -519,8 +458,8 @@ def run_hopper(s: dict, setup: HopperSetup, say=None) -> tuple[list, dict]:
                 + (f" (fell at {row['fall_time']:.2f} s)" if row["fallen"] else "")
                 for row in gain_rows + mpc_rows))
     data = {"runs": runs, "nominal_speed": setup.nominal_speed, "nominal_cost": float(setup.nominal.cost),
-            "periodic_gains_converged": bool(setup.gains.converged), "replan_every": s["hopper_replan_every"],
-            "dt": s["hopper_dt"]}
+            "periodic_gains_converged": bool(setup.gains.converged), "replan_every": s.hopper_replan_every,
+            "dt": s.hopper_dt}
     return rows, data
 
 
@@ -529,14 +468,14 @@ def run_hopper(s: dict, setup: HopperSetup, say=None) -> tuple[list, dict]:
 # --------------------------------------------------------------------------------------
 
 
-def _prepare(s: dict) -> tuple[HopperSetup, SwingSetup]:
+def _prepare(s: MPCSettings) -> tuple[HopperSetup, SwingSetup]:
     """The nominal plans, compiled on two threads (XLA compiles outside the GIL): the
     hopper's solver (and its nominal plan) on one, the hopper's other programs and the
     swing on the other. The problems are built first, here, so that both threads use the
     same objects; nothing is timed until both are done."""
-    hopper_problem(tuple(s["hopper_steps"]))
-    ht.cycle(*s["hopper_steps"])
-    tb.swing_task(s["swing_steps"])
+    ht.cost_to_go_problem(tuple(s.hopper_steps))
+    ht.cycle(*s.hopper_steps)
+    tb.swing_task(s.swing_steps)
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         warm = pool.submit(warm_up_hopper, s)
         swing_job = pool.submit(lambda: (warm.result(), prepare_swing(s))[1])
@@ -544,13 +483,13 @@ def _prepare(s: dict) -> tuple[HopperSetup, SwingSetup]:
         return hop_setup, swing_job.result()
 
 
-def _figures(s: dict, hop: dict, swing: dict, swing_rows: list) -> dict:
+def _figures(s: MPCSettings, hop: dict, swing: dict, swing_rows: list) -> dict:
     from ..plotting import mpc as plots
 
-    case = s["hopper_figure_case"]
-    figures = {"mpc_hopper_push.png": _drawing(plots.plot_hopper_runs, hop["runs"][case], s["hopper_cases"][case],
+    case = s.hopper_figure_case
+    figures = {"mpc_hopper_push.png": _drawing(plots.plot_hopper_runs, hop["runs"][case], s.hopper_cases[case],
                                                title=f"hopper, {case}")}
-    for c in s["swing_cases"]:
+    for c in s.swing_cases:
         runs = {k: v for k, v in swing["paths"][c].items() if k != "replan_ms"}
         misses = {r_["controller"]: r_["miss_m"] for r_ in swing_rows if r_["case"] == c}
         figures[f"mpc_swing_{_slug(c)}.png"] = _drawing(
@@ -558,7 +497,7 @@ def _figures(s: dict, hop: dict, swing: dict, swing_rows: list) -> dict:
             title=f"swing 0.42 -> 0.46 m on a plant with {c}")
     figures["mpc_replan_times.png"] = _drawing(plots.plot_replan_times, {
         "hopper": (hop["runs"][case]["mpc"]["replan_ms"], hop["replan_every"] * hop["dt"]),
-        "swing": (swing["paths"][s["swing_cases"][0]]["replan_ms"], swing["replan_every"] * swing["dt"])})
+        "swing": (swing["paths"][s.swing_cases[0]]["replan_ms"], swing["replan_every"] * swing["dt"])})
     return figures
 
 
@@ -580,7 +519,7 @@ def _table(rows: list) -> str:
                                            "real-time factor"))
 
 
-def compute(s: dict, progress) -> framework.ExperimentResult:
+def compute(s: MPCSettings, progress) -> framework.ExperimentResult:
     """Both cases: one row per controller and case, the closed-loop trajectories, figures."""
     t_start = time.perf_counter()
     with progress.stage("nominal plans (compiles the hopper's and the swing's programs)"):
@@ -596,25 +535,26 @@ def compute(s: dict, progress) -> framework.ExperimentResult:
     with progress.stage("brachiation swing with a wrong link-1 mass: open loop, iLQR gains, MPC"):
         swing_rows, swing = run_swing(s, swing_setup, say=progress.write)
     rows = hop_rows + swing_rows
-    s.update({"hopper_cost_to_go": "1/2 dx' Xi' S0 Xi dx (periodic Riccati solution, lift-off saltation)",
-              "swing_tolerance_m": SWING_TOLERANCE, "swing_tolerance_source": "eps_T of the thesis' R12-R15",
-              "reach_tolerance_m": tb.REACH_TOLERANCE, "push_duration_s": PUSH_DURATION,
-              "recovery_speed_tolerance": ht.RECOVERY_SPEED_TOLERANCE,
-              "hopper_nominal_speed": hop["nominal_speed"], "hopper_nominal_cost": hop["nominal_cost"],
-              "hopper_periodic_gains_converged": hop["periodic_gains_converged"],
-              "swing_nominal_cost": swing["nominal_cost"], "swing_dt": swing["dt"],
-              "outer_loop": "Python loop over re-plans; each re-plan and each plant segment one jitted call",
-              "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-              "seconds": {"compile_and_nominal_plans": t_prepare, "hopper": t_hop,
-                          "swing": time.perf_counter() - t0}})
+    records = {"hopper_cost_to_go": "1/2 dx' Xi' S0 Xi dx (periodic Riccati solution, lift-off saltation)",
+               "swing_tolerance_m": SWING_TOLERANCE, "swing_tolerance_source": "eps_T of the thesis' R12-R15",
+               "reach_tolerance_m": tb.REACH_TOLERANCE, "push_duration_s": PUSH_DURATION,
+               "recovery_speed_tolerance": ht.RECOVERY_SPEED_TOLERANCE,
+               "hopper_nominal_speed": hop["nominal_speed"], "hopper_nominal_cost": hop["nominal_cost"],
+               "hopper_periodic_gains_converged": hop["periodic_gains_converged"],
+               "swing_nominal_cost": swing["nominal_cost"], "swing_dt": swing["dt"],
+               "outer_loop": "Python loop over re-plans; each re-plan and each plant segment one jitted call",
+               "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+               "seconds": {"compile_and_nominal_plans": t_prepare, "hopper": t_hop,
+                           "swing": time.perf_counter() - t0}}
     arrays = {**{f"hopper_{_slug(c)}_{k}_x": v["x"] for c, d in hop["runs"].items() for k, v in d.items()},
               **{f"swing_{_slug(c)}_{k}_x": v for c, d in swing["paths"].items() for k, v in d.items()
                  if k != "replan_ms"}}
     return framework.ExperimentResult(summary={"rows": rows}, arrays=arrays,
-                                      figures=_figures(s, hop, swing, swing_rows), tables=(_table(rows),))
+                                      figures=_figures(s, hop, swing, swing_rows), tables=(_table(rows),),
+                                      records=records)
 
 
-EXPERIMENT = framework.Experiment(name=NAME, settings=_settings, compute=compute)
+EXPERIMENT = framework.Experiment(name=NAME, settings=settings, compute=compute)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

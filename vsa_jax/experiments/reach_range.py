@@ -35,6 +35,7 @@ on one process, hence the same numbers. Process 0 writes the files.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io as stdio
 import tempfile
 
@@ -58,20 +59,61 @@ CHAINS = tuple((mode, sign) for mode in MODES for sign in (+1, -1))
 TASK = "vsa_jax.tasks.brachiation:swing_task"
 
 
-def settings(quick: bool, seed: int) -> dict:
+@dataclasses.dataclass(frozen=True)
+class ReachRangeSettings:
+    """The settings of R5 (defaults: the full run; :func:`settings`).
+
+    Attributes:
+        num_steps: Euler steps N of each swing.
+        max_iter: iLQR iterations per solve.
+        max_outer: outer iterations of each target's temporal optimisation.
+        step_m: spacing of the targets (m).
+        max_steps_each_side: most targets tried on each side of the nominal bar.
+        c_grid: the constant pre-tension commands c (rad) bracketing c at the first target.
+        newton_steps: envelope-gradient Newton steps in c per target.
+        num_random_starts: smooth random initial command sequences besides zeros and the u1 ramp.
+        T_init: the swing time the first target is solved at (s).
+        seed: seed of the random initial command sequences.
+        d_L: distance of the bars the swing starts from (m), recorded.
+        d_start: the first target, where both directions start (m).
+        tolerance_m: a target is reached when the gripper misses it by less (m), recorded.
+        starts: number of initial command sequences, derived.
+        start_names: their names, derived.
+        fixed_stiffness_mode: how the constant stiffness is chosen, recorded.
+        processes: number of ``jax.distributed`` processes sharing the sweep, recorded.
+    """
+
+    num_steps: int = 400
+    max_iter: int = 500
+    max_outer: int = 15
+    step_m: float = 0.01
+    max_steps_each_side: int = 25
+    c_grid: tuple[float, ...] = (0.0, np.pi / 4, np.pi / 2)
+    newton_steps: int = 2
+    num_random_starts: int = 0
+    T_init: float = bt.SWING_T
+    seed: int = 0
+    d_L: float = dataclasses.field(default=bt.SWING_D_L, init=False)
+    d_start: float = bt.SWING_D_R
+    tolerance_m: float = dataclasses.field(default=TOLERANCE, init=False)
+    starts: int = dataclasses.field(init=False)
+    start_names: tuple[str, ...] = dataclasses.field(init=False)
+    fixed_stiffness_mode: str = dataclasses.field(default="constant u2 re-optimised per target", init=False)
+    processes: int = dataclasses.field(init=False)
+
+    def __post_init__(self) -> None:
+        names = tuple(n for n, _ in bt.swing_starts(self.num_steps, self.num_random_starts, self.seed))
+        object.__setattr__(self, "starts", len(names))
+        object.__setattr__(self, "start_names", names)
+        object.__setattr__(self, "processes", jax.process_count())
+
+
+def settings(quick: bool, seed: int) -> ReachRangeSettings:
+    """The full settings, or the quick ones (one target each side, for tests)."""
     if quick:
-        s = {"num_steps": 100, "max_iter": 100, "max_outer": 3, "step_m": 0.02,
-             "max_steps_each_side": 1, "c_grid": [0.0], "newton_steps": 0,
-             "num_random_starts": 0, "T_init": bt.SWING_T, "seed": seed}
-    else:
-        s = {"num_steps": 400, "max_iter": 500, "max_outer": 15, "step_m": 0.01,
-             "max_steps_each_side": 25, "c_grid": [0.0, np.pi / 4, np.pi / 2], "newton_steps": 2,
-             "num_random_starts": 0, "T_init": bt.SWING_T, "seed": seed}
-    names = [n for n, _ in bt.swing_starts(s["num_steps"], s["num_random_starts"], seed)]
-    return {**s, "d_L": bt.SWING_D_L, "d_start": bt.SWING_D_R, "tolerance_m": TOLERANCE,
-            "starts": len(names), "start_names": names,
-            "fixed_stiffness_mode": "constant u2 re-optimised per target",
-            "processes": jax.process_count()}
+        return ReachRangeSettings(num_steps=100, max_iter=100, max_outer=3, step_m=0.02, max_steps_each_side=1,
+                                  c_grid=(0.0,), newton_steps=0, seed=seed)
+    return ReachRangeSettings(seed=seed)
 
 
 def target_params(params: dict, d_R: float, **changes) -> dict:
@@ -88,12 +130,12 @@ def _row(d_R: float, result, params: dict, miss: float, hold_u2: bool, **extra) 
             "miss_m": miss, "solution": solution}
 
 
-def variable_target(sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
+def variable_target(s: ReachRangeSettings, sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
     """Both commands and T optimised; from the neighbour's solution, else the standard guesses."""
-    problem = bt.swing_problem(sw.settings["num_steps"])
+    problem = bt.swing_problem(sw.num_steps)
     p = target_params(sw.params, d_R)
     tries = [sw.starts] if prev is None else [[("neighbour", prev["solution"]["u"])], sw.starts]
-    T = sw.settings["T_init"] if prev is None else prev["T"]
+    T = s.T_init if prev is None else prev["T"]
     best, miss = None, np.inf
     for guesses in tries:
         sol0, _ = bt.best_of(problem, sw.x0, guesses, p, jnp.array([T]), sw.options)
@@ -106,15 +148,14 @@ def variable_target(sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
     return _row(d_R, best, p, miss, hold_u2=False)
 
 
-def constant_target(sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
+def constant_target(s: ReachRangeSettings, sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
     """The pre-tension c held constant, c, u1 and T optimised (from the neighbour's c)."""
-    s = sw.settings
-    problem = bt.swing_problem(s["num_steps"], hold_u2=True)
-    grid = s["c_grid"] if prev is None else [prev["u2"]]
+    problem = bt.swing_problem(sw.num_steps, hold_u2=True)
+    grid = s.c_grid if prev is None else [prev["u2"]]
     inits = [u for _, u in sw.starts[:2]] if prev is None else [prev["solution"]["u"]]
-    T = s["T_init"] if prev is None else prev["T"]
+    T = s.T_init if prev is None else prev["T"]
     best, _ = bt.optimise_pretension(problem, sw.x0, target_params(sw.params, d_R), inits, T, sw.timing, grid,
-                                     s["newton_steps"])
+                                     s.newton_steps)
     p = bt.at_pretension(target_params(sw.params, d_R), best["c"])
     miss = float(bt.miss_distance(problem, best["result"].solution, p)[-1])
     return _row(d_R, best["result"], p, miss, hold_u2=True, u2=best["c"])
@@ -123,12 +164,13 @@ def constant_target(sw: bt.SwingStudy, d_R: float, prev: dict | None) -> dict:
 SOLVERS = {"variable": variable_target, "fixed_stiffness": constant_target}
 
 
-def march(solve_target, sw: bt.SwingStudy, first: dict, sign: int, progress, desc: str) -> list[dict]:
+def march(solve_target, s: ReachRangeSettings, sw: bt.SwingStudy, first: dict, sign: int, progress,
+          desc: str) -> list[dict]:
     """The targets d_start + sign i step_m, i = 1, 2, ..., each warm started from its
     neighbour, up to and including the first one that is missed."""
-    s, rows, prev = sw.settings, [], first
-    for i in progress.bar(range(1, s["max_steps_each_side"] + 1), desc):
-        row = solve_target(sw, round(s["d_start"] + sign * i * s["step_m"], 4), prev)
+    rows, prev = [], first
+    for i in progress.bar(range(1, s.max_steps_each_side + 1), desc):
+        row = solve_target(s, sw, round(s.d_start + sign * i * s.step_m, 4), prev)
         rows.append(row)
         if row["miss_m"] >= TOLERANCE:
             break
@@ -136,18 +178,18 @@ def march(solve_target, sw: bt.SwingStudy, first: dict, sign: int, progress, des
     return rows
 
 
-def solve_chains(sw: bt.SwingStudy, chains, progress) -> tuple[dict, dict]:
+def solve_chains(s: ReachRangeSettings, sw: bt.SwingStudy, chains, progress) -> tuple[dict, dict]:
     """(mode -> the first target's row, (mode, sign) -> the rows of each chain in ``chains``)."""
     first, rows = {}, {}
     for mode, sign in chains:
         if mode not in first:
-            with progress.stage(f"{mode}: d_R = {sw.settings['d_start']:.2f} m"):
-                first[mode] = SOLVERS[mode](sw, sw.settings["d_start"], None)
-        rows[mode, sign] = march(SOLVERS[mode], sw, first[mode], sign, progress, f"{mode} {'+-'[sign < 0]}")
+            with progress.stage(f"{mode}: d_R = {s.d_start:.2f} m"):
+                first[mode] = SOLVERS[mode](s, sw, s.d_start, None)
+        rows[mode, sign] = march(SOLVERS[mode], s, sw, first[mode], sign, progress, f"{mode} {'+-'[sign < 0]}")
     return first, rows
 
 
-def sweep(sw: bt.SwingStudy, progress) -> dict:
+def sweep(s: ReachRangeSettings, sw: bt.SwingStudy, progress) -> dict:
     """mode -> every target's row, sorted by d_R; the chains shared over the processes."""
     i, n = jax.process_index(), jax.process_count()
     mine = CHAINS[i * len(CHAINS) // n:(i + 1) * len(CHAINS) // n]  # one mode per process where it can
@@ -155,16 +197,17 @@ def sweep(sw: bt.SwingStudy, progress) -> dict:
     # within 30 s: make it now, while they are in step, not when one waits for another's chains.
     distributed.allgather_objects(None)
     first, rows = {}, {}
-    for part_first, part_rows in distributed.allgather_objects(solve_chains(sw, mine, progress)):
+    for part_first, part_rows in distributed.allgather_objects(solve_chains(s, sw, mine, progress)):
         first.update(part_first)
         rows.update(part_rows)
     return {mode: sorted([first[mode]] + rows[mode, +1] + rows[mode, -1], key=lambda r: r["d_R"]) for mode in MODES}
 
 
 def saved_solution(sw: bt.SwingStudy, mode: str, row: dict) -> SavedSolution:
+    """A target's swing as applied (the constant pre-tension in its u2 column), for replay."""
     sol = row["solution"]
-    return SavedSolution(TASK, {"num_steps": sw.settings["num_steps"], "hold_u2": mode == "fixed_stiffness"},
-                         sw.x0, sol["applied_u"], sol["params"], sol["durations"], row["cost"], sol["x"])
+    return framework.saved_solution(TASK, {"num_steps": sw.num_steps, "hold_u2": mode == "fixed_stiffness"}, sw.x0,
+                                    sol["applied_u"], sol["params"], sol["durations"], row["cost"], sol["x"])
 
 
 def comparison(summary: dict) -> tuple[Quantity, ...]:
@@ -174,13 +217,14 @@ def comparison(summary: dict) -> tuple[Quantity, ...]:
                  for mode in MODES for end in ("min", "max"))
 
 
-def compute(s: dict, progress) -> framework.ExperimentResult:
-    sw = bt.swing_study(s)
-    rows = sweep(sw, progress)
+def compute(s: ReachRangeSettings, progress) -> framework.ExperimentResult:
+    sw = bt.swing_study(num_steps=s.num_steps, max_iter=s.max_iter, max_outer=s.max_outer,
+                        num_random_starts=s.num_random_starts, seed=s.seed)
+    rows = sweep(s, sw, progress)
     tables = {mode: [{k: v for k, v in r.items() if k != "solution"} for r in rows[mode]] for mode in MODES}
     summary = {}
     for mode in MODES:
-        lo, hi = bt.reach_interval(tables[mode], s["d_start"])
+        lo, hi = bt.reach_interval(tables[mode], s.d_start)
         summary[mode] = {"min_m": lo, "max_m": hi, "targets": tables[mode]}
     solutions = {f"{mode}_d{r['d_R']:.2f}": saved_solution(sw, mode, r) for mode in MODES for r in rows[mode]}
 

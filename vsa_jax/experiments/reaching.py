@@ -38,7 +38,7 @@ the optimum and reported as a check that it vanishes there (or points out of the
 when the optimum is at a bound).
 
 Settling time: the first time after which |q - q*| < 0.01 rad and
-|q'| < 0.02 rad/s for good (:func:`settling_time`).
+|q'| < 0.02 rad/s for good (:func:`vsa_jax.tasks.one_link.settling_time`).
 
 Assumptions
 -----------
@@ -73,6 +73,7 @@ Known gaps (full run, dt = 2 ms; see ``checks`` in reaching.json)
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -93,8 +94,8 @@ from .common import comparison_table
 
 NAME = "reaching"
 TASK = "vsa_jax.tasks.one_link:reaching_task"
-POS_TOL = 0.01
-VEL_TOL = 0.02
+POS_TOL = tasks.SETTLING_POS_TOL
+VEL_TOL = tasks.SETTLING_VEL_TOL
 SCHEMES = tasks.R1_SCHEMES
 SPEEDS = {"fast": False, "slow": True}  # R2 servo label -> with the servo model
 COST_UNIT = "rad^2 s"
@@ -113,37 +114,78 @@ THESIS = {
 
 
 # --------------------------------------------------------------------------------------
-# Settling time and the constant-damping search
+# Settings
 # --------------------------------------------------------------------------------------
 
 
-def settling_time(t, q, qd, q_target, pos_tol=POS_TOL, vel_tol=VEL_TOL) -> float:
-    """First time after which |q - q*| < pos_tol and |q'| < vel_tol for good.
+def _robot_record() -> dict:
+    """The robot's parameters as nested dicts (for the JSON)."""
+    return {k: (v._asdict() if hasattr(v, "_asdict") else v) for k, v in ol.OneLinkParams()._asdict().items()}
 
-    The violation measure g = max(|q - q*| / pos_tol, |q'| / vel_tol) - 1 is sampled at
-    the times ``t``; the answer is where g crosses zero for the last time, linearly
-    interpolated between the last violating sample and the next one.
 
-    Args:
-        t: (N,) increasing times (s).
-        q: (N,) joint angle (rad).
-        qd: (N,) joint velocity (rad/s).
-        q_target: q* (rad).
+@dataclasses.dataclass(frozen=True)
+class ReachingSettings:
+    """The discretisation and search settings of R1 and R2 (defaults: the full run;
+    :func:`settings`).
 
-    Returns:
-        The settling time in s; ``t[0]`` if the band is never left; ``inf`` if the last
-        sample still violates it (not settled within the record).
+    Attributes:
+        dt: the Euler step (s).
+        max_iter: iLQR iterations per solve.
+        tol: iLQR's relative cost-change tolerance.
+        grid: points of the constant-damping search's grid over u3 in [0, 1].
+        golden_iters: golden-section steps after the grid.
+        horizon: the task's duration T (s).
+        servo_a: bandwidth a of R2's slow servos (rad/s).
+        num_steps: steps N = horizon / dt, derived.
+        integrator: the discretisation, recorded.
+        q_target: the target angle q* (rad), recorded.
+        u_fixed_r1: R1's held commands (u1, u2) (rad), recorded.
+        eps: the control-cost weight of (3.18), recorded.
+        u_lower: lower command bounds (rad, rad, duty cycle), recorded.
+        u_upper: upper command bounds (rad, rad, duty cycle), recorded.
+        pos_tol: the settling band in angle (rad), recorded.
+        vel_tol: the settling band in velocity (rad/s), recorded.
+        robot: the one-link robot's parameters, recorded.
+        run_checks: run the checks of the assumptions (integrator, sensitivity, servo bandwidth).
+        seed: recorded only (the experiment is deterministic).
     """
-    t, q, qd = (np.asarray(a, dtype=np.float64) for a in (t, q, qd))
-    g = np.maximum(np.abs(q - q_target) / pos_tol, np.abs(qd) / vel_tol) - 1.0
-    bad = np.flatnonzero(g >= 0.0)
-    if bad.size == 0:
-        return float(t[0])
-    i = bad[-1]
-    if i == t.size - 1:
-        return math.inf
-    frac = g[i] / (g[i] - g[i + 1])
-    return float(t[i] + frac * (t[i + 1] - t[i]))
+
+    dt: float = 0.002
+    max_iter: int = 200
+    tol: float = 1e-9
+    grid: int = 6
+    golden_iters: int = 12
+    horizon: float = HORIZON
+    servo_a: float = SLOW_SERVO_A
+    num_steps: int = dataclasses.field(init=False)
+    integrator: str = dataclasses.field(default="euler", init=False)
+    q_target: float = dataclasses.field(default=Q_TARGET, init=False)
+    u_fixed_r1: tuple[float, float] = dataclasses.field(default=(U1_FIXED, U2_FIXED), init=False)
+    eps: float = dataclasses.field(default=EPS, init=False)
+    u_lower: tuple[float, float, float] = dataclasses.field(default=U_LOWER, init=False)
+    u_upper: tuple[float, float, float] = dataclasses.field(default=U_UPPER, init=False)
+    pos_tol: float = dataclasses.field(default=POS_TOL, init=False)
+    vel_tol: float = dataclasses.field(default=VEL_TOL, init=False)
+    robot: dict = dataclasses.field(default_factory=_robot_record, init=False)
+    run_checks: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "num_steps", int(round(self.horizon / self.dt)))
+
+
+def settings(quick: bool, seed: int) -> ReachingSettings:
+    """The full settings, or the quick ones (dt = 10 ms, a short search, no checks).
+    ``seed`` is recorded only (deterministic)."""
+    if quick:
+        return ReachingSettings(dt=0.01, max_iter=40, tol=1e-7, grid=3, golden_iters=2, run_checks=False,
+                                seed=seed)
+    return ReachingSettings(seed=seed)
+
+
+# --------------------------------------------------------------------------------------
+# The constant-damping search
+# --------------------------------------------------------------------------------------
 
 
 def golden_section(f: Callable[[float], float], lo: float, hi: float, grid: int, iters: int,
@@ -208,8 +250,8 @@ def envelope_gradient(problem, sol, x0, prm, T) -> float:
 # --------------------------------------------------------------------------------------
 
 
-def _options(s: dict) -> ILQROptions:
-    return ILQROptions(max_iter=s["max_iter"], tol=s["tol"])
+def _options(s: ReachingSettings) -> ILQROptions:
+    return ILQROptions(max_iter=s.max_iter, tol=s.tol)
 
 
 def _record(task_kwargs: dict, x, u, prm, cost, T, extra: dict | None = None) -> dict:
@@ -220,10 +262,9 @@ def _record(task_kwargs: dict, x, u, prm, cost, T, extra: dict | None = None) ->
     t = time_grid([x.shape[0] - 1], [T])
     # x[N] lies outside the integral (3.18) (no terminal cost), so the last control is
     # free to kick it: settle on the costed states x[0..N-1].
-    settle = settling_time(t[:-1], x[:-1, 0], x[:-1, 1], float(prm["q_target"]))
+    settle = tasks.settling_time(t[:-1], x[:-1, 0], x[:-1, 1], float(prm["q_target"]))
     x0 = tasks.initial_state(task_kwargs["servo"])
-    saved = framework.SavedSolution(TASK, task_kwargs, x0, np.asarray(u), prm, np.array([float(T)]),
-                                    float(cost), x)
+    saved = framework.saved_solution(TASK, task_kwargs, x0, np.asarray(u), prm, [float(T)], cost, x)
     return {"cost": float(cost), "settling_s": settle, "t": t, "x": x, "u": ue, "b": b, "k": k, "xi": xi,
             "solution": saved, **(extra or {})}
 
@@ -237,9 +278,9 @@ def _solver_stats(sol) -> dict:
 # --------------------------------------------------------------------------------------
 
 
-def r1(s: dict, robot: ol.OneLinkParams, progress: framework.Progress) -> dict:
+def r1(s: ReachingSettings, robot: ol.OneLinkParams, progress: framework.Progress) -> dict:
     """Table 3.1: fixed xi = 1 vs optimal constant b vs optimal variable b(t)."""
-    N, T = s["num_steps"], s["horizon"]
+    N, T = s.num_steps, s.horizon
     kwargs = {"num_steps": N, "servo": False, "integrator": "euler"}
     task = tasks.reaching_task(**kwargs)
 
@@ -252,7 +293,7 @@ def r1(s: dict, robot: ol.OneLinkParams, progress: framework.Progress) -> dict:
     out = {"fixed_xi": _record(kwargs, sol.x, sol.u, prm, sol.cost, T)}
 
     cheapest = _Cheapest(lambda u3: solve_scheme("fixed_b", u3)[1])
-    _, _, evals = golden_section(cheapest, 0.0, 1.0, s["grid"], s["golden_iters"], progress, "R1 constant b")
+    _, _, evals = golden_section(cheapest, 0.0, 1.0, s.grid, s.golden_iters, progress, "R1 constant b")
     sol, u3 = cheapest.best, cheapest.u3
     prm = tasks.r1_params("fixed_b", robot, u3)
     out["fixed_b"] = _record(kwargs, sol.x, sol.u, prm, sol.cost, T, {
@@ -269,10 +310,10 @@ def r1(s: dict, robot: ol.OneLinkParams, progress: framework.Progress) -> dict:
 # --------------------------------------------------------------------------------------
 
 
-def solve_constant_damping(s: dict, servo: bool, robot: ol.OneLinkParams, u3: float):
+def solve_constant_damping(s: ReachingSettings, servo: bool, robot: ol.OneLinkParams, u3: float):
     """R2's constant scheme at damping command u3: iLQR over u1(t), u2(t) from the guess
     u = (q*, pi/8, u3). Returns (Solution with the held u3 in u[:, 2], params)."""
-    N, T = s["num_steps"], s["horizon"]
+    N, T = s.num_steps, s.horizon
     task = tasks.reaching_task(N, servo)
     prm = tasks.r2_params(robot, u3)
     sol = solve(task.problem, task.x0, tasks.held_controls(N, Q_TARGET, U2_FIXED, u3), prm, T,
@@ -281,19 +322,19 @@ def solve_constant_damping(s: dict, servo: bool, robot: ol.OneLinkParams, u3: fl
     return sol._replace(u=sol.u.at[:, 2].set(u3)), prm
 
 
-def r2(servo: bool, s: dict, robot: ol.OneLinkParams, progress: framework.Progress) -> dict:
+def r2(servo: bool, s: ReachingSettings, robot: ol.OneLinkParams, progress: framework.Progress) -> dict:
     """Optimal constant vs variable damping with u1(t), u2(t) optimised.
 
-    servo=False: ideal ("fast") servos; True: second-order servos at ``s["servo_a"]``.
+    servo=False: ideal ("fast") servos; True: second-order servos at ``s.servo_a``.
     """
-    T = s["horizon"]
-    kwargs = {"num_steps": s["num_steps"], "servo": servo, "integrator": "euler"}
+    T = s.horizon
+    kwargs = {"num_steps": s.num_steps, "servo": servo, "integrator": "euler"}
     task = tasks.reaching_task(**kwargs)
-    robot = robot._replace(servo_a=s["servo_a"])
+    robot = robot._replace(servo_a=s.servo_a)
     label = "slow" if servo else "fast"
 
     cheapest = _Cheapest(lambda u3: solve_constant_damping(s, servo, robot, u3)[0])
-    _, _, evals = golden_section(cheapest, 0.0, 1.0, s["grid"], s["golden_iters"], progress,
+    _, _, evals = golden_section(cheapest, 0.0, 1.0, s.grid, s.golden_iters, progress,
                                  f"R2 {label} constant b")
     sol, u3 = cheapest.best, cheapest.u3
     prm = tasks.r2_params(robot, u3)
@@ -316,11 +357,11 @@ def r2(servo: bool, s: dict, robot: ol.OneLinkParams, progress: framework.Progre
 _rollout = jax.jit(rollout, static_argnums=0)
 
 
-def integrator_check(r1_out: dict, s: dict, robot: ol.OneLinkParams, refine: int = 4) -> dict:
+def integrator_check(r1_out: dict, s: ReachingSettings, robot: ol.OneLinkParams, refine: int = 4) -> dict:
     """R1 costs and settling times of the same decisions re-simulated with RK4 at dt/refine
     (the coupled scheme keeps its state feedback; the others replay u(t))."""
-    T = s["horizon"]
-    kwargs = {"num_steps": s["num_steps"] * refine, "servo": False, "integrator": "rk4"}
+    T = s.horizon
+    kwargs = {"num_steps": s.num_steps * refine, "servo": False, "integrator": "rk4"}
     task = tasks.reaching_task(**kwargs)
     out = {}
     for scheme in SCHEMES:
@@ -333,7 +374,7 @@ def integrator_check(r1_out: dict, s: dict, robot: ol.OneLinkParams, refine: int
     return out
 
 
-def sensitivity(s: dict, progress: framework.Progress, factors=(0.8, 1.25)) -> list:
+def sensitivity(s: ReachingSettings, progress: framework.Progress, factors=(0.8, 1.25)) -> list:
     """R1 (costs, settling times) with M or kappa_s scaled — the two values the thesis omits.
 
     Only kappa_s / M and b / M shape the motion, so scaling M by f is the same as scaling
@@ -351,20 +392,21 @@ def sensitivity(s: dict, progress: framework.Progress, factors=(0.8, 1.25)) -> l
     return out
 
 
-def servo_bandwidth_check(s: dict, u3: float, progress: framework.Progress, bandwidths=(40.0, 80.0)) -> list:
+def servo_bandwidth_check(s: ReachingSettings, u3: float, progress: framework.Progress,
+                          bandwidths=(40.0, 80.0)) -> list:
     """R2 with constant damping u3 and second-order servos of other bandwidths a: how the
     cost and settling time move between the slow (a = 20) and ideal servos."""
-    kwargs = {"num_steps": s["num_steps"], "servo": True, "integrator": "euler"}
+    kwargs = {"num_steps": s.num_steps, "servo": True, "integrator": "euler"}
     out = []
     for a in progress.bar(bandwidths, "servo bandwidths"):
         sol, prm = solve_constant_damping(s, True, ol.OneLinkParams()._replace(servo_a=a), u3)
-        rec = _record(kwargs, sol.x, sol.u, prm, sol.cost, s["horizon"])
+        rec = _record(kwargs, sol.x, sol.u, prm, sol.cost, s.horizon)
         out.append({"a": a, "u3": u3, "cost": rec["cost"], "settling_s": rec["settling_s"],
                     "solution": rec["solution"]})
     return out
 
 
-def run_checks(s: dict, res1: dict, servo: dict, progress: framework.Progress) -> dict:
+def run_checks(s: ReachingSettings, res1: dict, servo: dict, progress: framework.Progress) -> dict:
     """The checks of the assumptions (full runs only), with their tables printed."""
     checks = {"integrator_rk4": integrator_check(res1, s, ol.OneLinkParams()),
               "sensitivity": sensitivity(s, progress),
@@ -394,19 +436,6 @@ def _scalars(rec: dict, keys=_SCALARS) -> dict:
 
 def _pct(a, b) -> float:
     return 100.0 * (a / b - 1.0)
-
-
-def _settings(quick: bool, seed: int) -> dict:
-    """Discretisation and search settings. ``seed`` is recorded only (deterministic)."""
-    if quick:
-        search = {"dt": 0.01, "max_iter": 40, "tol": 1e-7, "grid": 3, "golden_iters": 2}
-    else:
-        search = {"dt": 0.002, "max_iter": 200, "tol": 1e-9, "grid": 6, "golden_iters": 12}
-    robot = {k: (v._asdict() if hasattr(v, "_asdict") else v) for k, v in ol.OneLinkParams()._asdict().items()}
-    return {**search, "horizon": HORIZON, "servo_a": SLOW_SERVO_A, "num_steps": int(round(HORIZON / search["dt"])),
-            "integrator": "euler", "q_target": Q_TARGET, "u_fixed_r1": [U1_FIXED, U2_FIXED], "eps": EPS,
-            "u_lower": U_LOWER, "u_upper": U_UPPER, "pos_tol": POS_TOL, "vel_tol": VEL_TOL, "robot": robot,
-            "run_checks": not quick, "seed": seed}
 
 
 def _comparison(res1: dict, servo: dict) -> tuple[framework.Quantity, ...]:
@@ -458,7 +487,7 @@ def _trajectories(res1: dict, servo: dict) -> dict:
     return out
 
 
-def compute(s: dict, progress: framework.Progress) -> framework.ExperimentResult:
+def compute(s: ReachingSettings, progress: framework.Progress) -> framework.ExperimentResult:
     """R1, R2 and (full runs) the checks of the assumptions."""
     from ..plotting import reaching as plots
 
@@ -475,7 +504,7 @@ def compute(s: dict, progress: framework.Progress) -> framework.ExperimentResult
         servo[label]["fixed_cost_worse_pct"] = _pct(servo[label]["fixed_b"]["cost"], servo[label]["variable_b"]["cost"])
         timings[f"r2_{label}_s"] = time.perf_counter() - t0
     checks = {}
-    if s["run_checks"]:
+    if s.run_checks:
         t0 = time.perf_counter()
         with progress.stage("checks"):
             checks = run_checks(s, res1, servo, progress)
@@ -486,13 +515,13 @@ def compute(s: dict, progress: framework.Progress) -> framework.ExperimentResult
                "checks": _strip_solutions(checks), "timings": timings}
     figures = {f"{NAME}_r1.png": functools.partial(plots.plot_r1, res1, q_target=Q_TARGET),
                f"{NAME}_r2.png": functools.partial(plots.plot_r2, servo, q_target=Q_TARGET,
-                                                       servo_a=s["servo_a"])}
+                                                       servo_a=s.servo_a)}
     return framework.ExperimentResult(summary, _comparison(res1, servo), _solutions(res1, servo, checks),
                                       _trajectories(res1, servo), figures)
 
 
 EXPERIMENT = framework.Experiment(
-    name=NAME, settings=_settings, compute=compute, thesis=THESIS)
+    name=NAME, settings=settings, compute=compute, thesis=THESIS)
 
 
 def run(out_dir, quick: bool = False, seed: int = 0) -> dict:

@@ -294,20 +294,41 @@ REFERENCE = {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration
              "acrobot_x0_goal_iterations": 25, "multiphase_goal_iterations": 100}
 
 
-def settings(quick: bool, seed: int) -> dict:
-    return {"quick": quick, "seed": seed, "repeats": 2 if quick else 5,
-            "batch_sizes": [8] if quick else [1, 8, 32, 128],  # quick: one batch program per problem
-            # whether importing vsa_jax could still set XLA's single-kernel loop option
-            "loop_kernels": bool(xla_tuning.LOOP_KERNELS), "xla_tuning": xla_tuning.status()}
+@dataclasses.dataclass(frozen=True)
+class SpeedSettings:
+    """The settings of the speed report (defaults: the full run; :func:`settings`).
+
+    Attributes:
+        quick: a quick run (the bounded acrobot with single shooting and the swing at N = 100 only).
+        seed: seed of the batched multi-starts' initial controls.
+        repeats: timed repeats of each solve (the median is reported).
+        batch_sizes: the multi-start batch sizes B timed.
+        loop_kernels: whether importing vsa_jax could still set XLA's single-kernel loop option, recorded.
+        xla_tuning: the XLA options in effect (``xla_tuning.status()``), recorded.
+    """
+
+    quick: bool = False
+    seed: int = 0
+    repeats: int = 5
+    batch_sizes: tuple[int, ...] = (1, 8, 32, 128)
+    loop_kernels: bool = dataclasses.field(default_factory=lambda: bool(xla_tuning.LOOP_KERNELS), init=False)
+    xla_tuning: dict = dataclasses.field(default_factory=xla_tuning.status, init=False)
 
 
-def compute(s: dict, progress) -> framework.ExperimentResult:
-    cases = _acrobot_cases(s["quick"]) + _swing_cases(s["quick"]) + ([] if s["quick"] else _multiphase_cases())
+def settings(quick: bool, seed: int) -> SpeedSettings:
+    """The full settings, or the quick ones (one batch program per problem)."""
+    if quick:
+        return SpeedSettings(quick=True, seed=seed, repeats=2, batch_sizes=(8,))
+    return SpeedSettings(seed=seed)
+
+
+def compute(s: SpeedSettings, progress) -> framework.ExperimentResult:
+    cases = _acrobot_cases(s.quick) + _swing_cases(s.quick) + ([] if s.quick else _multiphase_cases())
     results = []
     for name, prob, x0, u0, prm, new, T, opts, bounded, guess, start in progress.bar(cases, "speed"):
-        bs = tuple(b for b in s["batch_sizes"] if b <= 8 or not name.startswith("multiphase"))
-        row = time_problem(name, prob, x0, u0, prm, T, opts, bounded=bounded, repeats=s["repeats"],
-                           batch_sizes=bs, seed=s["seed"], reference=CROCODDYL.get(name), start=start, **guess)
+        bs = tuple(b for b in s.batch_sizes if b <= 8 or not name.startswith("multiphase"))
+        row = time_problem(name, prob, x0, u0, prm, T, opts, bounded=bounded, repeats=s.repeats,
+                           batch_sizes=bs, seed=s.seed, reference=CROCODDYL.get(name), start=start, **guess)
         row["recompiled_on_new_target"] = _no_recompile_check(prob, x0, u0, prm, new, jnp.atleast_1d(
             jnp.asarray(T, jnp.float64)), opts, guess)
         results.append(row)

@@ -360,6 +360,29 @@ def train(learners: tuple, config: lr.LocalRegressionConfig, z: ArrayLike, y: Ar
     return tuple(out)
 
 
+def unified_learner(results: Iterable[LearningResult], config: lr.LocalRegressionConfig,
+                    chunk: int) -> lr.LocalRegressionState:
+    """One learner trained on the data of several learning runs, e.g. the runs of a task's
+    phases, for a model shared by all phases (``learn(..., shared=True)``).
+
+    Args:
+        results: ``LearningResult``s; their ``data`` (z (S_i, n_in), y (S_i, n_out)) are
+            learned in the order given.
+        config: the learner settings of those runs.
+        chunk: samples per update (the last update takes the rest).
+
+    Returns:
+        The learner state, trained from empty.
+    """
+    results = list(results)
+    z_all = np.concatenate([r.data["z"] for r in results])
+    y_all = np.concatenate([r.data["y"] for r in results])
+    state = lr.init_state(config)
+    for i in range(0, len(z_all), chunk):
+        state = lr.update(state, z_all[i:i + chunk], y_all[i:i + chunk], config)
+    return state
+
+
 def _unique(learners):
     seen, out = set(), []
     for s in learners:

@@ -226,11 +226,11 @@ def swing_starts(num_steps: int, num_random: int, seed: int) -> list[tuple[str, 
 
 
 class SwingStudy(NamedTuple):
-    """What every solve of a study of the single swing shares: its settings, the start
+    """What every solve of a study of the single swing shares: its step count, the start
     state and parameters of :func:`swing_task`, the iLQR and timing options, and the
     initial command sequences of :func:`swing_starts`. Built by :func:`swing_study`."""
 
-    settings: dict
+    num_steps: int
     x0: Array
     params: dict
     options: ILQROptions
@@ -238,15 +238,15 @@ class SwingStudy(NamedTuple):
     starts: list[tuple[str, np.ndarray]]
 
 
-def swing_study(settings: dict) -> SwingStudy:
-    """The :class:`SwingStudy` of ``settings``, which holds ``num_steps``, ``max_iter``
-    (iLQR iterations per solve), ``max_outer`` (temporal-optimisation steps),
-    ``num_random_starts`` and ``seed``."""
-    task = swing_task(settings["num_steps"])
-    options = ILQROptions(max_iter=settings["max_iter"])
-    return SwingStudy(settings, task.x0, task.params, options,
-                      TimingOptions(ilqr=options, max_outer=settings["max_outer"]),
-                      swing_starts(settings["num_steps"], settings["num_random_starts"], settings["seed"]))
+def swing_study(*, num_steps: int, max_iter: int, max_outer: int, num_random_starts: int, seed: int) -> SwingStudy:
+    """The :class:`SwingStudy` of the single swing with ``num_steps`` steps: ``max_iter``
+    iLQR iterations per solve, ``max_outer`` temporal-optimisation steps, and the initial
+    command sequences of :func:`swing_starts` with ``num_random_starts`` random ones drawn
+    with ``seed``."""
+    task = swing_task(num_steps)
+    options = ILQROptions(max_iter=max_iter)
+    return SwingStudy(num_steps, task.x0, task.params, options, TimingOptions(ilqr=options, max_outer=max_outer),
+                      swing_starts(num_steps, num_random_starts, seed))
 
 
 def applied_controls(u: ArrayLike, params: dict, hold_u2: bool) -> np.ndarray:

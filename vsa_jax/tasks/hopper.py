@@ -49,11 +49,13 @@ is the guess. Initial controls ``U_GUESS`` = [0, 0, 13, 17000]: the hip stiffnes
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from .. import io, orbit
+from .. import io, mpc, orbit
 from ..arraytypes import Array, ArrayLike
 from ..ilqr import ILQROptions, Solution
 from ..integrators import rk4
@@ -312,6 +314,49 @@ def run_controller(ctrl: dict, x0: ArrayLike, robot: hp.HopperParams, t_final: f
                        policy_params=ctrl, max_events=2 * MAX_HOPS * 2 + 16)
 
 
+#: The lift-off section of the return map: y, theta, phi, x', y', theta', phi' (r = r0 and
+#: r' = 0 after the lift-off map, x does not matter).
+SECTION_INDEX = (1, 2, 3, 5, 6, 7, 8)
+
+
+def _first_liftoff(ctrl, x, robot, t_final, dt):
+    sim = hp.simulate(phase_indexed_policy, x, robot, t_final, dt, None, mode0=hp.FLIGHT,
+                      policy_params=ctrl, max_events=4)
+    return np.asarray(sim.liftoff_states[0])
+
+
+def return_map_multipliers(ctrl: dict, x_start: ArrayLike, robot: hp.HopperParams, cycle_time: float,
+                           iterations: int = 40, eps: float = 1e-5, dt: float = 1e-3) -> dict:
+    """Stability of the closed-loop hopping cycle of a controller (``phase_indexed_policy``
+    with policy_params ``ctrl``): the return map P (lift-off state -> next lift-off state,
+    on the event-based simulator with steps of ``dt`` s, x excluded) is iterated
+    ``iterations`` times from the lift-off state x_start (10,) towards its fixed point,
+    where its Jacobian is taken by central differences (step eps) on ``SECTION_INDEX``.
+    cycle_time: the plan's cycle duration (s); each map runs for 1.5 of it.
+
+    Returns a dict: multipliers (sorted |eigenvalues|, descending; the orbit is
+    asymptotically stable when all are < 1), fixed_point (10,), residual |P(x*) - x*|_inf
+    (NaN entries: the robot fell during the iteration: no stable orbit near x_start).
+    """
+    t_final = float(np.ceil(1.5 * float(cycle_time) / dt) * dt)  # rounded: one compiled program
+    x = np.asarray(x_start, np.float64)
+    for _ in range(iterations):
+        x_next = _first_liftoff(ctrl, x, robot, t_final, dt)
+        if not np.all(np.isfinite(x_next)):
+            nan = float("nan")
+            return {"multipliers": [nan], "fixed_point": [nan] * 10, "residual": nan}
+        x = x_next.copy()
+        x[0] = 0.0
+    idx = np.asarray(SECTION_INDEX)
+    images = [_first_liftoff(ctrl, x + sign * eps * np.eye(10)[i], robot, t_final, dt)
+              for sign in (1.0, -1.0) for i in idx]
+    plus, minus = np.stack(images[:idx.size]), np.stack(images[idx.size:])
+    jac = (plus[:, idx] - minus[:, idx]).T / (2 * eps)
+    mult = np.sort(np.abs(np.linalg.eigvals(jac)))[::-1] if np.all(np.isfinite(jac)) else np.full(1, np.nan)
+    residual = np.max(np.abs(_first_liftoff(ctrl, x, robot, t_final, dt)[idx] - x[idx]))
+    return {"multipliers": mult.tolist(), "fixed_point": x.tolist(), "residual": float(residual)}
+
+
 # --------------------------------------------------------------------------------------
 # What a run achieved
 # --------------------------------------------------------------------------------------
@@ -339,6 +384,16 @@ def cycle_speeds(sim: hp.HopperSimulation) -> np.ndarray:
     return (xs[ib[done], 0] - xs[ia[done], 0]) / (t[ib[done]] - t[ia[done]])
 
 
+def mode_cycle_speeds(t: ArrayLike, x: ArrayLike, mode: ArrayLike) -> np.ndarray:
+    """Mean forward speed (m/s) of each cycle between consecutive lift-offs of a run
+    sampled on a grid: t (S,) times (s), x (S, 10) states, mode (S,) contact modes (a
+    lift-off is a sample in flight after one in stance; the run starts at a lift-off)."""
+    t, x, mode = np.asarray(t), np.asarray(x), np.asarray(mode)
+    lo = np.flatnonzero((mode[:-1] == hp.STANCE) & (mode[1:] == hp.FLIGHT)) + 1
+    lo = np.concatenate([[0], lo])
+    return np.asarray([(x[b, 0] - x[a, 0]) / (t[b] - t[a]) for a, b in zip(lo[:-1], lo[1:]) if b > a])
+
+
 #: R11: a pushed run has recovered when its final speed is within this fraction of the reference.
 RECOVERY_SPEED_TOLERANCE = 0.1
 
@@ -360,3 +415,116 @@ def push_recovery(unpushed: hp.HopperSimulation, pushed: hp.HopperSimulation) ->
     v_ref = float(np.mean(v_base[:3])) if v_base.size else float("nan")
     ok, v_end = recovered(pushed.fallen, cycle_speeds(pushed), v_ref)
     return {"recovered": ok, "speed_unpushed": v_ref, "speed_end": v_end}
+
+
+# --------------------------------------------------------------------------------------
+# Receding-horizon control (``vsa_jax.mpc``): the cycle with a cost-to-go, the plant
+# --------------------------------------------------------------------------------------
+
+
+def cost_to_go_terminal_cost(x: ArrayLike, prm: dict) -> Array:
+    """The periodicity cost (5.10) plus the cost-to-go of the cycles that follow,
+    1/2 (x - x_end)' P (x - x_end), with P (10, 10) and x_end (10,) from ``prm`` (e.g.
+    P = Xi' S0 Xi of the periodic Riccati solution, Xi the lift-off saltation matrix, x_end
+    the nominal end of the cycle; P = 0: the cycle problem's own terminal cost)."""
+    e = x - prm["x_end"]
+    return periodicity_cost(x, prm) + 0.5 * e @ prm["P"] @ e
+
+
+@functools.cache
+def cost_to_go_problem(steps: tuple[int, int]) -> HybridProblem:
+    """The cycle problem of :func:`cycle` (flight, stance; RK4) with the terminal cost
+    :func:`cost_to_go_terminal_cost`: a receding-horizon window of the periodic hopping
+    task (``vsa_jax.mpc``); steps: (flight, stance) step counts. Built once per steps."""
+    return HybridProblem((flight_phase(steps[0]), stance_phase(steps[1])), cost_to_go_terminal_cost,
+                         hp.STATE_DIM, hp.CONTROL_DIM, integrator=rk4)
+
+
+def cost_to_go_params(P: ArrayLike | None = None, x_end: ArrayLike | None = None) -> dict:
+    """:func:`cycle_params` with the cost-to-go of :func:`cost_to_go_terminal_cost`:
+    P (10, 10), x_end (10,) (None: zeros, no cost-to-go)."""
+    return dict(cycle_params(), P=np.zeros((10, 10)) if P is None else np.asarray(P, np.float64),
+                x_end=np.zeros(10) if x_end is None else np.asarray(x_end, np.float64))
+
+
+class PlantState(NamedTuple):
+    """The hopper plant between MPC segments: state x (10,), contact mode, absolute phase
+    (0 = the first flight, odd = stance), time in it (s), absolute time (s), lift-offs so
+    far, fall flag and fall time (s, NaN while standing)."""
+
+    x: Array
+    mode: Array
+    phase: Array
+    elapsed: Array
+    t: Array
+    hops: Array
+    fallen: Array
+    fall_time: Array
+
+
+def plant_state(x: ArrayLike, mode: int = hp.FLIGHT, phase: int = 0, elapsed: float = 0.0, t: float = 0.0,
+                hops: int = 0, fallen: bool = False, fall_time: float = np.nan) -> PlantState:
+    """A :class:`PlantState` with fixed dtypes (the start state and every segment's
+    result then share one compiled segment)."""
+    f64, i32 = jnp.float64, jnp.int32
+    return PlantState(jnp.asarray(x, f64), jnp.asarray(mode, i32), jnp.asarray(phase, i32),
+                      jnp.asarray(elapsed, f64), jnp.asarray(t, f64), jnp.asarray(hops, i32),
+                      jnp.asarray(fallen, bool), jnp.asarray(fall_time, f64))
+
+
+@functools.cache
+def segment_policy(problem: HybridProblem) -> Callable:
+    """The simulator's policy (x, mode, tau, policy_params) -> u during a segment:
+    ``mpc.feedback`` of the plan ``policy_params["plan"]`` of ``problem``, with the phase
+    and the time in it from the simulator's events (an event inside the segment moves the
+    controller to the next phase, its clock restarted at the event). policy_params also
+    hold the segment's start: "mode0", "phase0", "elapsed0". A bounce (touch-down and
+    lift-off at the same instant) leaves the mode unchanged and is not seen until the
+    segment ends; the segment's bookkeeping counts both events."""
+
+    def policy(x, mode, tau, pp):
+        same = mode == pp["mode0"]
+        phase = jnp.where(same, pp["phase0"], pp["phase0"] + 1)
+        elapsed = jnp.where(same, pp["elapsed0"] + tau, tau)
+        return mpc.feedback(problem, pp["plan"], x, phase, elapsed)
+
+    return policy
+
+
+def _plant_segment(problem, replan_every, dt, state: PlantState, plan, plant_params):
+    pp = {"plan": plan, "mode0": state.mode, "phase0": state.phase, "elapsed0": state.elapsed}
+    push = plant_params["push"].at[:, 0].add(-state.t)  # the simulator's clock starts at the segment
+    length = replan_every * dt
+    sim = hp.simulate(segment_policy(problem), state.x, plant_params["robot"], length, dt, push,
+                      mode0=state.mode, policy_params=pp, max_events=8)
+    events = (sim.n_touchdowns + sim.n_hops).astype(jnp.int32)
+    times = jnp.concatenate([sim.touchdown_times, sim.liftoff_times])
+    last = jnp.max(jnp.where(jnp.isfinite(times), times, -jnp.inf))
+    elapsed = jnp.where(events > 0, length - last, state.elapsed + length)
+    fall_time = jnp.where(state.fallen, state.fall_time, state.t + sim.fall_time)
+    new = plant_state(sim.x[-1], sim.mode[-1], state.phase + events, elapsed, state.t + length,
+                      state.hops + sim.n_hops.astype(state.hops.dtype), state.fallen | sim.fallen, fall_time)
+    return new, mpc.Measurement(new.x, new.phase, new.elapsed), {"x": sim.x[1:], "mode": sim.mode[1:], "u": sim.u}
+
+
+@functools.cache
+def event_plant(problem: HybridProblem, replan_every: int, dt: float) -> Callable:
+    """The hopper as a plant of ``mpc.run`` (``mpc.segment``): each segment runs
+    ``replan_every`` steps of ``dt`` s of the event-based simulator under
+    :func:`segment_policy` of the plan, from a :class:`PlantState`; plant_params =
+    {"robot": HopperParams, "push": (P, 3) rows (t_start, duration, force) in absolute
+    time (s, s, N), :func:`padded_pushes`}. A segment returns (next PlantState,
+    ``mpc.Measurement``, logs {"x" (replan_every, 10), "mode", "u" (replan_every, 4)})."""
+    return functools.partial(_plant_segment, problem, int(replan_every), float(dt))
+
+
+#: The most pushes of one run on :func:`event_plant` (:func:`padded_pushes`).
+MAX_PUSHES = 4
+
+
+def padded_pushes(push: ArrayLike) -> Array:
+    """(MAX_PUSHES, 3) push rows (t_start, duration, force), ``push`` (P, 3) padded with
+    zero-force rows (one compiled segment for every number of pushes)."""
+    rows = np.zeros((MAX_PUSHES, 3))
+    rows[:len(push)] = np.asarray(push, float).reshape(-1, 3)
+    return jnp.asarray(rows)

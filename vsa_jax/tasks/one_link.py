@@ -23,6 +23,9 @@ Parameters pytree (all traced):
      "coupled":  1 to replace u3 by the command of b = 2 xi sqrt(k M) (R1 scheme (i)),
      "xi":       that scheme's damping ratio,
      "eps":      the control-cost weight of (3.18)}
+
+A reach has settled when the link stays near q* at rest for good (:func:`settling_time`,
+within :data:`SETTLING_POS_TOL` and :data:`SETTLING_VEL_TOL`).
 """
 
 from __future__ import annotations
@@ -53,6 +56,10 @@ U_LOWER = (-math.pi / 3, 0.0, 0.0)
 U_UPPER = (math.pi / 3, math.pi / 4, 1.0)
 INTEGRATORS = {"euler": euler, "rk4": rk4}
 R1_SCHEMES = ("fixed_xi", "fixed_b", "variable_b")
+#: The settling band: |q - q*| below this (rad) ...
+SETTLING_POS_TOL = 0.01
+#: ... and |q'| below this (rad/s).
+SETTLING_VEL_TOL = 0.02
 
 # The robot's parameter types sit in saved solutions' params: make them loadable.
 for _cls in (ol.OneLinkParams, MaccepaParams, DampingParams):
@@ -175,3 +182,35 @@ def actuator_profiles(x: ArrayLike, u: ArrayLike, prm: dict) -> tuple[Array, Arr
     k = jax.vmap(ol.joint_stiffness, in_axes=(0, 0, None))(x[:-1], ue, robot)
     xi = jax.vmap(ol.damping_ratio, in_axes=(0, 0, None))(x[:-1], ue, robot)
     return ue, b, k, xi
+
+
+def settling_time(t: ArrayLike, q: ArrayLike, qd: ArrayLike, q_target: float, pos_tol: float = SETTLING_POS_TOL,
+                  vel_tol: float = SETTLING_VEL_TOL) -> float:
+    """First time after which |q - q*| < pos_tol and |q'| < vel_tol for good.
+
+    The violation measure g = max(|q - q*| / pos_tol, |q'| / vel_tol) - 1 is sampled at
+    the times ``t``; the answer is where g crosses zero for the last time, linearly
+    interpolated between the last violating sample and the next one.
+
+    Args:
+        t: (N,) increasing times (s).
+        q: (N,) joint angle (rad).
+        qd: (N,) joint velocity (rad/s).
+        q_target: q* (rad).
+        pos_tol: the band's half-width in angle (rad).
+        vel_tol: the band's half-width in velocity (rad/s).
+
+    Returns:
+        The settling time in s; ``t[0]`` if the band is never left; ``inf`` if the last
+        sample still violates it (not settled within the record).
+    """
+    t, q, qd = (np.asarray(a, dtype=np.float64) for a in (t, q, qd))
+    g = np.maximum(np.abs(q - q_target) / pos_tol, np.abs(qd) / vel_tol) - 1.0
+    bad = np.flatnonzero(g >= 0.0)
+    if bad.size == 0:
+        return float(t[0])
+    i = bad[-1]
+    if i == t.size - 1:
+        return math.inf
+    frac = g[i] / (g[i] - g[i + 1])
+    return float(t[i] + frac * (t[i + 1] - t[i]))
