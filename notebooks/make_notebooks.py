@@ -761,7 +761,7 @@ N, T = 100, 2.0
 problem = reaching.reaching_problem(N, False)
 x0 = reaching.initial_state(False)
 u_init = jnp.tile(jnp.array([0.0, 0.3, 0.3]), (N, 1))
-options = vj.ILQROptions(max_iter=500, tol=1e-12)      # tight: gradients are as accurate as the solve
+options = vj.ILQROptions(max_iter=500, tol=1e-8)       # tight: gradients are as accurate as the solve
 
 eps_true = 1e-2
 demo = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=eps_true), T, options=options)
@@ -812,7 +812,7 @@ difference of re-solved problems."""),
 from vsa_jax.tasks import brachiation as bt
 
 swing, xs0, sparams = bt.single_swing(num_steps=100 if QUICK else 400)
-soptions = vj.ILQROptions(max_iter=500, tol=1e-12)
+soptions = vj.ILQROptions(max_iter=500, tol=1e-8)
 u_swing = jnp.zeros((swing.num_steps, 2))
 
 

@@ -7,13 +7,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsa_jax import HybridProblem, ILQROptions, Phase, Status, rollout, solve
+from vsa_jax import GradientCheck, HybridProblem, ILQROptions, Phase, Status, gradient_check, rollout, solve
+from vsa_jax.ilqr.adjoint import solution_vjp
+from vsa_jax.models import acrobot
+from vsa_jax.models import brachiation as br
 from vsa_jax.tasks import brachiation as bt
 
-TIGHT = ILQROptions(max_iter=1000, tol=1e-14)
+# The gradients are taken at the default tolerance; the finite differences they are
+# compared with re-solve to a tight one.
+DEFAULT = ILQROptions(max_iter=1000)
+TIGHT = ILQROptions(max_iter=2000, tol=1e-11)
 # Unregularised steps are exact Newton steps on an LQ problem: a few iterations (to settle
 # the active set) reach its optimum to rounding.
-EXACT = ILQROptions(max_iter=400, tol=1e-15, mu_init=0.0)
+EXACT = ILQROptions(max_iter=400, tol=1e-12, mu_init=0.0)
 
 # --------------------------------------------------------------------------------------
 # LQ problems: every parameter enters the dynamics, costs, via costs or transitions
@@ -153,15 +159,15 @@ def test_pendulum_swing_up_with_active_bounds_matches_finite_differences():
     x0, T = jnp.array([0.1, 0.0]), 3.0
     c = jnp.array([3.0, 0.1])
 
-    def loss(p, x0, T):
-        s = solve(problem, x0, jnp.zeros((N, 1)), p, T, options=TIGHT)
+    def loss(p, x0, T, options=DEFAULT):
+        s = solve(problem, x0, jnp.zeros((N, 1)), p, T, options=options)
         return jnp.sum((s.x[-1] - c) ** 2) + jnp.sum(s.u**2), s
 
     (_, sol), (g_p, g_x0, g_T) = jax.value_and_grad(lambda *a: loss(*a), argnums=(0, 1, 2), has_aux=True)(
         base, x0, T)
     assert int(sol.status) == Status.CONVERGED
     assert np.sum(np.abs(np.asarray(sol.u)) >= 4.0) > 5  # bounds are active
-    value = lambda *a: float(loss(*a)[0])  # noqa: E731
+    value = lambda *a: float(loss(*a, options=TIGHT)[0])  # noqa: E731
     for name in ("target", "mass"):
         fd = _central(lambda v: value({**base, name: v}, x0, T), base[name], 1e-5)
         _assert_rel(float(g_p[name]), fd)
@@ -173,30 +179,82 @@ def test_pendulum_swing_up_with_active_bounds_matches_finite_differences():
         _assert_rel(float(g_x0[i]), fd)
 
 
-def test_brachiation_swing_matches_finite_differences():
-    problem, x0, params = bt.single_swing(num_steps=60)
-    T = 0.8
+def _with_design(params, d_R, kappa):
+    robot = params["robot"][0]
+    robot = robot._replace(maccepa=robot.maccepa._replace(kappa_s=kappa))
+    return {**params, "robot": (robot,), "target": br.target(d_R)[None]}
+
+
+def test_brachiation_swing_gradients_in_the_bar_the_duration_and_the_spring_match_re_solves():
+    """The swing (box-bounded commands, on their bounds for part of the swing): dJ*/d(d_R,
+    T, kappa_s) and a trajectory loss at the default tolerance, against central
+    differences of tightly re-solved swings warm-started from the solution (so that they
+    stay on the same local minimum)."""
+    problem, x0, params = bt.single_swing(num_steps=100)
     u0 = jnp.tile(jnp.array([0.0, 0.3]), (problem.num_steps, 1))
-    options = TIGHT
-    c = jnp.zeros(8)
+    k0 = float(params["robot"][0].maccepa.kappa_s)
 
-    def with_design(mass, kappa):
-        robot = params["robot"][0]
-        robot = robot._replace(links=robot.links._replace(m=jnp.asarray(robot.links.m).at[0].set(mass)),
-                               maccepa=robot.maccepa._replace(kappa_s=kappa))
-        return {**params, "robot": (robot,)}
+    def loss(d_R, T, kappa, u_init=u0, options=DEFAULT):
+        s = solve(problem, x0, u_init, _with_design(params, d_R, kappa), T, options=options)
+        return s.cost + 0.1 * jnp.sum(s.x[-1, :2] ** 2), s
 
-    def loss(mass, kappa, T):
-        s = solve(problem, x0, u0, with_design(mass, kappa), T, options=options)
-        return jnp.sum((s.x[-1] - c) ** 2) + jnp.sum(s.u**2) + s.cost, s
-
-    m0, k0 = float(params["robot"][0].links.m[0]), float(params["robot"][0].maccepa.kappa_s)
-    (_, sol), grads = jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True)(m0, k0, T)
+    theta = (bt.SWING_D_R, 0.8, k0)
+    (_, sol), grads = jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True)(*theta)
     assert int(sol.status) == Status.CONVERGED
-    value = lambda *a: float(loss(*a)[0])  # noqa: E731
-    _assert_rel(float(grads[0]), _central(lambda v: value(v, k0, T), m0, 1e-5))
-    _assert_rel(float(grads[1]), _central(lambda v: value(m0, v, T), k0, 1e-3))
-    _assert_rel(float(grads[2]), _central(lambda v: value(m0, k0, v), T, 1e-6))
+    assert np.any(np.asarray(sol.u) >= np.asarray(problem.upper))  # bounds are active
+    value = lambda *a: float(loss(*a, u_init=sol.u, options=TIGHT)[0])  # noqa: E731
+    for i, h in enumerate((1e-5, 1e-6, 1e-3)):
+        fd = _central(lambda v: value(*(v if j == i else t for j, t in enumerate(theta))), theta[i], h)
+        _assert_rel(float(grads[i]), fd)
+
+
+def test_box_bounded_acrobot_gradient_in_the_start_state_matches_re_solves():
+    """The acrobot with |u| <= 5 N m, most controls on their bounds (N = 200): from the
+    unconstrained optimum clipped into the bounds it converges at the default tolerance,
+    and its implicit dJ*/dx0 matches central differences of tight re-solves."""
+    N, T = 200, 0.8
+    params = acrobot.default_params()
+    x0 = jnp.asarray(acrobot.X0)
+    free = solve(acrobot.problem(False, N), x0, jnp.zeros((N, 1)), params, T, options=DEFAULT)
+    start = jnp.clip(free.u, -acrobot.TORQUE_LIMIT, acrobot.TORQUE_LIMIT)
+    problem = acrobot.problem(True, N)
+    options = ILQROptions(max_iter=4000)
+
+    def cost(x0, u_init=start, options=options):
+        return solve(problem, x0, u_init, params, T, options=options).cost
+
+    sol = solve(problem, x0, start, params, T, options=options)
+    assert int(sol.status) == Status.CONVERGED
+    assert np.mean(np.abs(np.asarray(sol.u)) >= acrobot.TORQUE_LIMIT) > 0.3
+    g = jax.grad(cost)(x0)
+    tight = ILQROptions(max_iter=4000, tol=1e-10)
+    for i in range(4):
+        e = jnp.zeros(4).at[i].set(1.0)
+        fd = _central(lambda v: float(cost(x0 + v * e, sol.u, tight)), 0.0, 1e-6)
+        _assert_rel(float(g[i]), fd)
+
+
+def test_three_phase_task_gradients_in_the_durations_and_a_bar_match_re_solves():
+    """The swing-up and two swings (two handhold changes, their impact maps and via
+    costs): dJ*/dT_j and dJ*/d(position of the last bar) against re-solves."""
+    steps = (200, 60, 60)
+    task = bt.multiphase_swing_task(steps)
+    omega = bt.natural_frequency(task.params["robot"][0])
+    u1 = bt.pumping_starts(steps[0], float(task.durations[0]), omega, [0.6], [0.0])[0][1]
+    u0 = jnp.concatenate([jnp.asarray(u1), jnp.zeros((steps[1] + steps[2], 2))])
+
+    def cost(durations, bar, u_init=u0, options=DEFAULT):
+        params = {**task.params, "target": task.params["target"].at[2].set(br.target(bar))}
+        return solve(task.problem, task.x0, u_init, params, durations, options=options)
+
+    sol = cost(task.durations, bt.MULTI_BARS[2])
+    assert int(sol.status) == Status.CONVERGED
+    g_T, g_bar = jax.grad(lambda d, b: cost(d, b).cost, argnums=(0, 1))(task.durations, bt.MULTI_BARS[2])
+    value = lambda d, b: float(cost(d, b, sol.u, TIGHT).cost)  # noqa: E731
+    for j in range(3):
+        e = jnp.zeros(3).at[j].set(1.0)
+        _assert_rel(float(g_T[j]), _central(lambda v: value(task.durations + v * e, bt.MULTI_BARS[2]), 0.0, 1e-6))
+    _assert_rel(float(g_bar), _central(lambda v: value(task.durations, v), bt.MULTI_BARS[2], 1e-6))
 
 
 # --------------------------------------------------------------------------------------
@@ -220,7 +278,7 @@ def test_vjp_vmaps_over_a_batch_and_solve_runs_inside_jit():
     np.testing.assert_allclose(jax.jit(cost)(targets[0]), cost(targets[0]), rtol=1e-10)
 
 
-def test_non_converged_or_untracked_outputs_give_nan_not_a_wrong_number():
+def test_non_converged_or_untracked_outputs_give_nan_and_a_warning_not_a_wrong_number():
     problem = _pendulum(N=80)
     N = problem.num_steps
     x0 = jnp.array([0.1, 0.0])
@@ -229,10 +287,33 @@ def test_non_converged_or_untracked_outputs_give_nan_not_a_wrong_number():
     def cost(target, options):
         return solve(problem, x0, jnp.zeros((N, 1)), {**p, "target": target}, 3.0, options=options)
 
-    assert int(cost(jnp.pi, ILQROptions(max_iter=3)).status) == Status.MAX_ITER
-    assert np.isnan(jax.grad(lambda t: cost(t, ILQROptions(max_iter=3)).cost)(jnp.pi))
-    assert np.isnan(jax.grad(lambda t: jnp.sum(cost(t, TIGHT).gains))(jnp.pi))
-    assert np.isfinite(jax.grad(lambda t: cost(t, TIGHT).cost)(jnp.pi))
+    short = ILQROptions(max_iter=3)
+    assert int(cost(jnp.pi, short).status) == Status.MAX_ITER
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        assert np.isnan(jax.grad(lambda t: cost(t, short).cost)(jnp.pi))
+    with pytest.warns(RuntimeWarning, match="not differentiated"):
+        assert np.isnan(jax.grad(lambda t: jnp.sum(cost(t, DEFAULT).gains))(jnp.pi))
+    assert np.isfinite(jax.grad(lambda t: cost(t, DEFAULT).cost)(jnp.pi))
+    # The same reasons, outside jax.grad.
+    assert gradient_check(problem, cost(jnp.pi, short), x0, p, 3.0)[0] is GradientCheck.NOT_CONVERGED
+    assert gradient_check(problem, cost(jnp.pi, DEFAULT), x0, p, 3.0, options=DEFAULT)[0] is GradientCheck.OK
+
+
+def test_the_adjoint_verifies_stationarity_itself():
+    """A solution that claims to be converged but is not stationary (its controls moved
+    after the solve) gets no gradient: the adjoint recomputes the projected gradient."""
+    problem = _pendulum(N=80)
+    x0, p = jnp.array([0.1, 0.0]), {"target": jnp.pi, "mass": 1.0, "length": 1.0}
+    sol = solve(problem, x0, jnp.zeros((80, 1)), p, 3.0, options=DEFAULT)
+    assert int(sol.status) == Status.CONVERGED and float(sol.stationarity) <= DEFAULT.tol
+    u = jnp.clip(sol.u + 1e-3, -4.0, 4.0)
+    x, x_pre, J = rollout(problem, x0, u, p, jnp.array([3.0]))
+    moved = sol._replace(u=u, x=x, x_pre=x_pre, cost=J)
+    code, reason = gradient_check(problem, moved, x0, p, 3.0, options=DEFAULT)
+    assert code is GradientCheck.NOT_STATIONARY and "stationary" in reason
+    zero = jax.tree_util.tree_map(jnp.zeros_like, moved)
+    g = solution_vjp(problem, moved, x0, p, jnp.array([3.0]), zero._replace(cost=jnp.ones(())), options=DEFAULT)
+    assert all(np.all(np.isnan(np.asarray(leaf))) for leaf in jax.tree_util.tree_leaves(g))
 
 
 def test_traced_invalid_input_is_reported_and_concrete_one_raises_inside_jit():

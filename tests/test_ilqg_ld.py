@@ -141,7 +141,8 @@ def test_learned_dynamics_on_the_one_link_arm():
     true_params = {"robot": robot._replace(M=1.6 * robot.M), "target": jnp.asarray(0.6)}
     config = ONE_LINK.config(max_fields=16, field_buckets=False, n_random_features=15)
     options = ld.ILQGLDOptions(max_episodes=4, eps_T=0.0, pretrain_targets=2, pretrain_sequences=4,
-                               noise_scale=(0.1, 0.1, 0.1), ilqr=ilqr.ILQROptions(max_iter=60, tol=1e-6))
+                               noise_scale=(0.1, 0.1, 0.1),
+                               ilqr=ilqr.ILQROptions(max_iter=60, stall_tol=1e-6, stall_iterations=1))
     x0 = jnp.zeros(2)
     nominal = ld.analytic_solve(problem, ONE_LINK, config, x0, np.tile([0.6, 0.8, 0.3], (num_steps, 1)), params,
                                 T, options.ilqr)

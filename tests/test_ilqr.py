@@ -135,7 +135,7 @@ def test_box_constrained_lq(mode):
     u_free, J_free = _dense_lq(ph, term, steps, durations)
     assert np.max(np.abs(u_free)) > 1.5 * bound, "test problem must have active bounds"
     sol = solve(problem, term["x0"], np.zeros((sum(steps), N_U)), {}, durations,
-                options=ILQROptions(bounds=mode, max_iter=200, tol=1e-12))
+                options=ILQROptions(bounds=mode, max_iter=200, tol=1e-8))
     u = np.asarray(sol.u)
     assert np.all(u <= bound + 1e-12) and np.all(u >= -bound - 1e-12)
     assert np.isfinite(float(sol.cost))

@@ -147,7 +147,7 @@ def test_fully_held_scheme_solves_to_the_rollout_of_its_commands():
     for scheme in ("fixed_xi", "fixed_b"):
         prm = tasks.r1_params(scheme, u3=0.4)
         u = tasks.held_controls(N, tasks.U1_FIXED, tasks.U2_FIXED, 0.4 * (scheme == "fixed_b"))
-        sol = solve(task.problem, task.x0, u, prm, task.durations, options=ILQROptions(max_iter=40, tol=1e-7))
+        sol = solve(task.problem, task.x0, u, prm, task.durations, options=ILQROptions(max_iter=40))
         x, _, cost = rollout(task.problem, task.x0, u, prm, task.durations)
         np.testing.assert_array_equal(sol.u, u)
         np.testing.assert_allclose(sol.x, x, rtol=1e-14, atol=1e-15)

@@ -315,6 +315,9 @@ BAD_ILQR_OPTIONS = [
     (dict(tol="1e-7"), r"ILQROptions\.tol must be a real number"),
     (dict(tol=None), r"ILQROptions\.tol must be a real number"),
     (dict(tol=1e-7 + 0j), r"ILQROptions\.tol must be a real number"),
+    (dict(stall_tol=-1.0), r"ILQROptions\.stall_tol must lie in \[0, 1\)"),
+    (dict(stall_iterations=0), r"ILQROptions\.stall_iterations must be an int in \[1, 1000\]"),
+    (dict(stall_iterations=2.0), r"ILQROptions\.stall_iterations must be an int"),
     (dict(bounds="newton"), r"ILQROptions\.bounds must be a BoundsMode or one of 'box_qp', 'clamp'"),
     (dict(bounds=1), r"ILQROptions\.bounds must be a BoundsMode"),
     (dict(bounds=TimingMethod.NEWTON), r"ILQROptions\.bounds must be a BoundsMode"),
@@ -373,7 +376,8 @@ def test_ilqr_options_accept_enum_values_as_strings_and_keep_defaults():
     hash(opts)
     d = ILQROptions()
     assert (d.max_iter, d.tol, d.bounds, d.mu_init, d.mu_min, d.mu_max, d.mu_factor) == (
-        100, 1e-7, BoundsMode.BOX_QP, 1.0, 1e-6, 1e10, 1.6)
+        100, 1e-5, BoundsMode.BOX_QP, 1.0, 1e-6, 1e10, 1.6)
+    assert (d.stall_tol, d.stall_iterations) == (1e-13, 10)
     assert d.alphas == (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.01, 0.001)
     assert (d.accept_ratio, d.alpha_decrease, d.alpha_increase, d.qp_iterations) == (1e-4, 0.5, 0.01, 8)
 

@@ -27,6 +27,7 @@ from .envelope import envelope_derivatives  # noqa: E402
 from .ilqr import (  # noqa: E402
     GAP_TOL,
     BoundsMode,
+    GradientCheck,
     ILQROptions,
     Shooting,
     Solution,
@@ -37,13 +38,17 @@ from .ilqr import (  # noqa: E402
     closed_loop_rollout,
     compile_count,
     defects,
+    feedback_law,
+    gradient_check,
     line_search,
     linearize,
     lower_solve,
     policy,
     rollout,
     solve,
+    stationarity,
     status_name,
+    status_text,
     trajectory_cost,
 )
 from .integrators import RK4, Euler, SemiImplicitEuler, euler, rk4  # noqa: E402
@@ -62,12 +67,14 @@ from .timing import (  # noqa: E402
 )
 
 __all__ = [
-    "ArgumentTypeError", "BatchResult", "BatchStrategy", "BoundsMode", "Euler", "GAP_TOL", "HybridProblem",
+    "ArgumentTypeError", "BatchResult", "BatchStrategy", "BoundsMode", "Euler", "GAP_TOL", "GradientCheck",
+    "HybridProblem",
     "ILQROptions", "PeriodicGains", "Phase", "ProblemFunctionError", "RK4", "STOP_REASONS", "SemiImplicitEuler",
     "Shooting", "Solution", "Status", "StepIndexError", "TimingMethod", "TimingOptions", "TimingResult",
     "__version__", "backward_pass", "check_problem_functions", "closed_loop_rollout", "compile_count",
-    "defects", "duration_derivatives", "envelope_derivatives", "euler", "integrators", "io", "join_solutions",
+    "defects", "duration_derivatives", "envelope_derivatives", "euler", "feedback_law", "gradient_check", "integrators",
+    "io", "join_solutions",
     "line_search", "linearize", "lower_solve", "optimise_durations", "periodic_gains", "policy",
     "policy_cost", "random_initial_controls", "rk4", "rollout", "saltation_matrix", "single_phase_problem",
-    "solve", "solve_batch", "status_name", "time_grid", "trajectory_cost", "xla_tuning",
+    "solve", "solve_batch", "stationarity", "status_name", "status_text", "time_grid", "trajectory_cost", "xla_tuning",
 ]

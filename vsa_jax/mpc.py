@@ -104,7 +104,7 @@ class MPCOptions:
             position (p - phase_offset) mod period.
     """
 
-    ilqr: ILQROptions = ILQROptions(max_iter=10, tol=1e-6, mu_init=1e-2)
+    ilqr: ILQROptions = ILQROptions(max_iter=10, mu_init=1e-2)
     min_remaining: float = 0.01
     period: int | None = None
     phase_offset: int = 0

@@ -59,13 +59,11 @@ better one is kept), so that the reported final cost does not depend on the
 warm-started path: ``final.cost`` is the path's cost, ``final.cost_resolved`` the
 reported one.
 
-Solver tolerance: every solve uses ILQROptions(tol=1e-12). The envelope gradient is the
-derivative of J* only at the exact optimum; a solve stopped at a relative cost change
-of 1e-9 has J* to ~1e-10 but its gradient in B (the smallest component) only to ~1e-2
-relative against finite differences, and long chains of warm-started solves end a
-little less exact (~1e-3) than fresh ones, so the gradient check is made at a fresh
-solve. At 1e-12 and from scratch the implicit and finite-difference derivatives agree
-to ~1e-6.
+Solver tolerance: every solve runs to stationarity ``ILQROptions(tol=1e-7)`` (the
+projected gradient of J, relative to J, per unit of command). The envelope gradient is
+the derivative of J* only at a stationary point, and a solve that is not converged gives
+no gradient at all (NaN): such points are not used. The gradient check is made at a
+fresh solve.
 
 Reach range
 -----------
@@ -407,7 +405,7 @@ class CodesignSettings:
 
     num_steps: int = 400
     max_iter: int = 500
-    tol: float = 1e-12
+    tol: float = 1e-7
     design_iterations: int = 40
     lr_design: float = 0.05
     lr_T: float = 0.005

@@ -124,7 +124,7 @@ class HopperTimingSettings:
         max_outer: outer iterations on the durations.
         tol: the outer loop's tolerance on the duration step.
         ilqr_max_iter: iLQR iterations per inner solve.
-        ilqr_tol: iLQR's relative cost-change tolerance.
+        ilqr_tol: iLQR's stationarity tolerance (``ILQROptions.tol``).
         hessian: how the Newton curvature is taken ("autodiff", or "differences" of the gradient).
         max_step: the largest step on the log duration scale.
     """
@@ -132,7 +132,7 @@ class HopperTimingSettings:
     max_outer: int = 30
     tol: float = 1e-4
     ilqr_max_iter: int = 200
-    ilqr_tol: float = 1e-8
+    ilqr_tol: float = 1e-7
     hessian: str = "autodiff"
     max_step: float = 0.1
 
@@ -398,7 +398,7 @@ def settings(quick: bool, seed: int) -> HopperSettings:
         return HopperSettings()
     # Quick runs take the first Newton curvature from differences of the gradient: the
     # Hessian program through the cycle would be the largest compile of the run.
-    timing = HopperTimingSettings(max_outer=8, tol=1e-3, ilqr_max_iter=60, ilqr_tol=1e-6, hessian="differences")
+    timing = HopperTimingSettings(max_outer=8, tol=1e-3, ilqr_max_iter=60, ilqr_tol=1e-5, hessian="differences")
     return HopperSettings(quick=True, steps=(164, 32), max_hops=QUICK_MAX_HOPS, return_map_iterations=10,
                           timing=timing)
 

@@ -38,9 +38,13 @@ Method and assumptions
   robot's natural frequency (``tasks.brachiation.pumping_starts``, best kept), each swing
   from zeros / a u1 ramp from its start posture on the bars (above). All plans (analytic
   ones included: empty learners make the composite model the analytic one exactly) are
-  composite-problem solves with the sequential line search and tol 1e-5
-  (``ilqg_ld.ILQGLDOptions``): one compiled solver per problem, much faster than the
-  parallel line search, which evaluates the learner once per step size at every step.
+  composite-problem solves with the sequential line search that stop as soon as a step
+  lowers the cost by less than 1e-5 relative (``ILQROptions(stall_tol=1e-5,
+  stall_iterations=1)``, reported as ``STALLED`` unless stationary first): a plan on a
+  learned model is good to the model's accuracy long before it is stationary, and fully
+  optimising it exploits the model's errors. One compiled solver per problem, much faster
+  than the parallel line search, which evaluates the learner once per step size at every
+  step.
 - The mass bounds (R15) change only m1 (I1, lc1 nominal); the thesis states only masses.
 - Pre-training variants: the bar distance(s) jittered by N(0, 0.02^2) m; command noise
   std (0.15, 0.1) rad on smooth 10-knot profiles; every 2nd visited sample is used.
@@ -269,10 +273,11 @@ class _Setup(NamedTuple):
 
     @classmethod
     def of(cls, s: LearningSettings) -> _Setup:
-        # Sequential line search (the parallel one evaluates the learner 8x per step) and a
-        # looser tolerance: every plan is a composite-model solve.
-        opts = ILQROptions(max_iter=s.max_iter, parallel_line_search=False, tol=1e-5)
-        multi_opts = ILQROptions(max_iter=s.multi_max_iter, parallel_line_search=False, tol=1e-5)
+        # Sequential line search (the parallel one evaluates the learner 8x per step) and an
+        # early stop (module docstring): every plan is a composite-model solve.
+        early = {"parallel_line_search": False, "stall_tol": 1e-5, "stall_iterations": 1}
+        opts = ILQROptions(max_iter=s.max_iter, **early)
+        multi_opts = ILQROptions(max_iter=s.multi_max_iter, **early)
         learning = ld.ILQGLDOptions(max_episodes=s.max_episodes, pretrain_targets=s.pretrain_targets,
                                     pretrain_sequences=s.pretrain_sequences, ilqr=opts, seed=s.seed)
         # R13's joint re-optimisation: episodes without pre-training, the same stop rule.

@@ -129,7 +129,7 @@ class MPCSettings:
         hopper_replan_every: simulator steps (control periods) between the hopper's re-plans.
         swing_replan_every: control periods between the swing's re-plans.
         max_iter: iLQR iterations per re-plan.
-        tol: iLQR's relative cost-change tolerance.
+        tol: iLQR's stationarity tolerance (``ILQROptions.tol``) of every re-plan.
         mu_init: iLQR's initial regularisation.
         min_remaining: shortest phase duration a window keeps (s).
         swing_T: the swing's fixed duration (s).
@@ -148,7 +148,7 @@ class MPCSettings:
     hopper_replan_every: int = 10
     swing_replan_every: int = 4
     max_iter: int = 10
-    tol: float = 1e-6
+    tol: float = 1e-5
     mu_init: float = 1e-2
     min_remaining: float = 0.01
     swing_T: float = SWING_T

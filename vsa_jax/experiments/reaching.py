@@ -131,7 +131,7 @@ class ReachingSettings:
     Attributes:
         dt: the Euler step (s).
         max_iter: iLQR iterations per solve.
-        tol: iLQR's relative cost-change tolerance.
+        tol: iLQR's stationarity tolerance (``ILQROptions.tol``).
         grid: points of the constant-damping search's grid over u3 in [0, 1].
         golden_iters: golden-section steps after the grid.
         horizon: the task's duration T (s).
@@ -152,7 +152,7 @@ class ReachingSettings:
 
     dt: float = 0.002
     max_iter: int = 200
-    tol: float = 1e-9
+    tol: float = 1e-5
     grid: int = 6
     golden_iters: int = 12
     horizon: float = HORIZON
@@ -178,7 +178,7 @@ def settings(quick: bool, seed: int) -> ReachingSettings:
     """The full settings, or the quick ones (dt = 10 ms, a short search, no checks).
     ``seed`` is recorded only (deterministic)."""
     if quick:
-        return ReachingSettings(dt=0.01, max_iter=40, tol=1e-7, grid=3, golden_iters=2, run_checks=False,
+        return ReachingSettings(dt=0.01, max_iter=40, grid=3, golden_iters=2, run_checks=False,
                                 seed=seed)
     return ReachingSettings(seed=seed)
 

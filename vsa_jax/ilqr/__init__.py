@@ -23,6 +23,7 @@ The building blocks (``rollout``, ``closed_loop_rollout``, ``trajectory_cost``,
 their own.
 """
 
+from .adjoint import GradientCheck, gradient_check
 from .backward import backward_pass
 from .batch import BatchResult, BatchStrategy, solve_batch
 from .line_search import line_search
@@ -42,13 +43,14 @@ from .rollout import (
 )
 from .shooting import defects
 from .status import Status, status_name, status_text
+from .stopping import stationarity
 from .types import BackwardResult, Derivatives, History, LineSearchResult, Solution
 from .validation import check_problem_functions, validate_inputs
 
 __all__ = [
-    "GAP_TOL", "BackwardResult", "BatchResult", "BatchStrategy", "BoundsMode", "Derivatives", "History",
-    "ILQROptions", "LineSearchResult", "Shooting", "Solution", "Status", "StepIndexError", "backward_pass",
-    "check_problem_functions", "closed_loop_rollout", "compile_count", "defects", "feedback_law", "line_search",
-    "linearize", "lower_solve", "phase_dts", "phase_step", "policy", "rollout", "simulate", "solve", "solve_batch",
-    "status_name", "status_text", "trajectory_cost", "validate_inputs",
+    "BackwardResult", "BatchResult", "BatchStrategy", "BoundsMode", "Derivatives", "GAP_TOL", "GradientCheck",
+    "History", "ILQROptions", "LineSearchResult", "Shooting", "Solution", "Status", "StepIndexError", "backward_pass",
+    "check_problem_functions", "closed_loop_rollout", "compile_count", "defects", "feedback_law", "gradient_check",
+    "line_search", "linearize", "lower_solve", "phase_dts", "phase_step", "policy", "rollout", "simulate", "solve",
+    "solve_batch", "stationarity", "status_name", "status_text", "trajectory_cost", "validate_inputs",
 ]

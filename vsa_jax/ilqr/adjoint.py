@@ -17,9 +17,11 @@ the solution whose stage costs are the second derivatives of the Lagrangian
 maps add nu^+' Delta_j(x^-) to the via costs, whose linear terms are minus the
 cotangents of the trajectory, and whose bound controls are held at zero. It is solved by
 the solver's own Riccati recursion (:func:`vsa_jax.backward_pass` with ``exact``),
-phase by phase through the transitions, and one linear forward sweep gives
-w = H^-1 v, v being the gradient of the loss with respect to the controls through the
-rollout. With w, the whole product is the gradient with respect to theta of one scalar
+phase by phase through the transitions, and one linear forward sweep (the tangent of the
+solver's hybrid simulator along the adjoint feedback law) gives w = H^-1 v, v being the
+gradient of the loss with respect to the controls through the rollout. The costates come
+from the same recursion, as its first-order part with every control held. With w, the
+whole product is the gradient with respect to theta of one scalar
 
     Psi(theta) = <x_bar, x(u*, theta)> + <u_bar, u*> + c_bar J(u*, theta) - D_u J(u*, theta)[w]
 
@@ -28,11 +30,17 @@ the partial derivative at fixed u*). Cost: about one solver iteration (a lineari
 with second derivatives, one backward and one forward sweep, one differentiated
 rollout); memory does not depend on how many iterations the solve took.
 
-Honest answers: the product is NaN — never a silently wrong number — when the solve did
-not converge (``Solution.status`` is not ``CONVERGED``), when the Hessian on the free
-controls is not positive definite (not a strict local minimum), or when the loss depends
-on ``gains``, ``feedforward``, ``mu``, ``max_gap`` or ``history``, which are not
-differentiated. The initial guesses u_init, x_init and x_pre_init get zero cotangents: a
+Honest answers: the product is NaN — never a silently wrong number — unless the point is
+a verified strict local minimum. Before it returns a gradient the adjoint checks, at the
+solution, that the solve converged (``Solution.status`` is ``CONVERGED``), that the
+solution is stationary (its own costates give the projected gradient of
+:func:`vsa_jax.ilqr.stopping.stationarity`, which must be within ``ILQROptions.tol``),
+that the Hessian on the free controls is positive definite, that the adjoint solve is
+finite, and that the loss does not depend on ``gains``, ``feedforward``, ``mu``,
+``max_gap``, ``stationarity`` or ``history``, which are not differentiated. Where a check
+fails, the gradient is NaN and a ``RuntimeWarning`` names the reason
+(:class:`GradientCheck`); :func:`gradient_check` gives it for a solution outside
+``jax.grad``. The initial guesses u_init, x_init and x_pre_init get zero cotangents: a
 converged solution does not depend on them locally.
 
 Multiple shooting needs nothing else: a converged multiple-shooting solve is dynamically
@@ -45,6 +53,9 @@ returned.)
 
 from __future__ import annotations
 
+import enum
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -54,38 +65,57 @@ from ..problem import HybridProblem
 from .backward import backward_pass
 from .linearize import linearize
 from .options import ILQROptions
-from .rollout import phase_dts, phase_step, rollout
+from .rollout import feedback_law, phase_dts, phase_step, rollout, simulate
 from .status import Status
+from .stopping import stationarity
 from .types import Derivatives, Solution
 
-__all__ = ["active_bounds", "costates", "lagrangian_hessians", "solution_vjp"]
+__all__ = ["GradientCheck", "active_bounds", "costates", "gradient_check", "lagrangian_hessians", "solution_vjp",
+           "warn_if_undefined"]
+
+
+class GradientCheck(enum.IntEnum):
+    """Whether the implicit gradient of a solve is defined, and if not, why (module docstring)."""
+
+    OK = 0
+    NOT_CONVERGED = 1  # the solve's status is not CONVERGED
+    NOT_STATIONARY = 2  # the projected gradient at the solution exceeds ILQROptions.tol
+    NOT_A_STRICT_MINIMUM = 3  # the Hessian on the free controls is not positive definite
+    NON_FINITE = 4  # the adjoint solve gave non-finite values
+    UNTRACKED_OUTPUT = 5  # the loss depends on gains, feedforward, mu, max_gap, stationarity or history
+
+
+_REASONS = {
+    GradientCheck.OK: "the implicit gradient is defined",
+    GradientCheck.NOT_CONVERGED: "the solve did not converge (its status is not CONVERGED)",
+    GradientCheck.NOT_STATIONARY: "the solution is not stationary to ILQROptions.tol",
+    GradientCheck.NOT_A_STRICT_MINIMUM: "the Hessian of the cost on the free controls is not positive definite "
+                                        "(not a strict local minimum)",
+    GradientCheck.NON_FINITE: "the adjoint solve is not finite",
+    GradientCheck.UNTRACKED_OUTPUT: "the loss depends on gains, feedforward, mu, max_gap, stationarity or "
+                                    "history, which are not differentiated",
+}
 
 
 def costates(problem: HybridProblem, d: Derivatives) -> tuple[Array, Array]:
-    """dJ/dx along the trajectory for fixed controls.
+    """dJ/dx along the trajectory for fixed controls: the first-order part of the backward
+    recursion (:func:`~vsa_jax.ilqr.backward.backward_pass`) with every control held.
 
     Returns (nu_next (N, n), lam_plus (K, n)): ``nu_next[k]`` is the derivative with
     respect to the state that step k produces (the pre-transition state at the end of a
     phase) and ``lam_plus[j]`` the one with respect to the post-transition state that
     starts phase j + 1.
     """
-    n = problem.state_dim
-    lam = d.phi_x
-    nus, lam_plus = [], []
-    for j in reversed(range(problem.num_phases)):
-        if j < problem.num_phases - 1:
-            lam_plus.insert(0, lam)
-            lam = d.psi_x[j] + d.Gamma[j].T @ lam
-        sl = problem.phase_slice(j)
+    bw = _held(problem, d)
+    return bw.costates, bw.switch_costates
 
-        def body(lam_next, step):
-            A, lx = step
-            return lx + A.T @ lam_next, lam_next
 
-        lam, nu = jax.lax.scan(body, lam, (d.A[sl], d.lx[sl]), reverse=True)
-        nus.insert(0, nu)
-    stack = jnp.stack(lam_plus) if lam_plus else jnp.zeros((0, n), d.phi_x.dtype)
-    return jnp.concatenate(nus), stack
+def _held(problem: HybridProblem, d: Derivatives):
+    """The backward recursion with every control held (no step): costates and the exact
+    cost gradient dJ/du_k."""
+    zeros = jnp.zeros_like(d.lu)
+    return backward_pass(problem, d, zeros, zeros, jnp.zeros((), d.lu.dtype), ILQROptions(), exact=True,
+                         box=(zeros, zeros), costates=True)
 
 
 def lagrangian_hessians(problem: HybridProblem, x: Array, x_pre: Array, u: Array, params: PyTree, durations: Array,
@@ -120,23 +150,19 @@ def lagrangian_hessians(problem: HybridProblem, x: Array, x_pre: Array, u: Array
     return jnp.concatenate(lxx), jnp.concatenate(luu), jnp.concatenate(lux), stack
 
 
-def _linear_sweep(problem: HybridProblem, d: Derivatives, l, L):
-    """Controls of the linear closed loop du = l + L dx from dx_0 = 0 (the LQR's solution)."""
-    dx = jnp.zeros((problem.state_dim,), d.A.dtype)
-    dus = []
-    for j in range(problem.num_phases):
-        sl = problem.phase_slice(j)
+def _linear_response(problem: HybridProblem, solution: Solution, x0: Array, params: PyTree, durations: Array,
+                     l: Array, L: Array) -> Array:
+    """The controls of the linearised closed loop du = l + L dx from dx_0 = 0 (the adjoint
+    LQR's solution): the tangent, along alpha at 0, of the hybrid simulator under the
+    feedback law u* + alpha l + L (x - x*), unclipped."""
+    free = jnp.full(solution.u.shape[1:], jnp.inf, solution.u.dtype)
 
-        def body(dx, step):
-            A, B, lk, Lk = step
-            du = lk + Lk @ dx
-            return A @ dx + B @ du, du
+    def controls(alpha):
+        def law(k, x):
+            return feedback_law(solution.u[k], L[k], x, solution.x[k], -free, free, l[k], alpha)
+        return simulate(problem, x0, params, durations, law)[2]
 
-        dx, du = jax.lax.scan(body, dx, (d.A[sl], d.B[sl], l[sl], L[sl]))
-        dus.append(du)
-        if j < problem.num_phases - 1:
-            dx = d.Gamma[j] @ dx
-    return jnp.concatenate(dus)
+    return jax.jvp(controls, (jnp.zeros((), l.dtype),), (jnp.ones((), l.dtype),))[1]
 
 
 def active_bounds(problem: HybridProblem, u: ArrayLike) -> Array:
@@ -162,45 +188,93 @@ def _split_inexact(tree):
     return diff, rebuild, merge
 
 
-def solution_vjp(problem: HybridProblem, solution: Solution, x0: ArrayLike, params: PyTree, durations: Array,
-                 cotangent: Solution) -> tuple[Array, PyTree, Array]:
-    """Cotangents (x0_bar, params_bar, durations_bar) of the solution (module docstring)."""
-    x, x_pre, u = solution.x, solution.x_pre, solution.u
-    x_bar, x_pre_bar, u_bar, c_bar = cotangent.x, cotangent.x_pre, cotangent.u, cotangent.cost
+def _untracked(cotangent: Solution) -> Array:
+    """True if the cotangent is non-zero on a part of the result that is not differentiated."""
+    parts = [cotangent.gains, cotangent.feedforward, cotangent.mu, cotangent.max_gap, cotangent.stationarity,
+             *cotangent.history]
+    inexact = [t for t in parts if t is not None and jnp.issubdtype(jnp.result_type(t), jnp.inexact)]
+    return jnp.any(jnp.array([jnp.any(t != 0) for t in inexact]))
 
-    # The adjoint LQR about the solution.
-    d = linearize(problem, x, x_pre, u, params, durations)
-    nu_next, lam_plus = costates(problem, d)
-    lxx, luu, lux, psi_xx = lagrangian_hessians(problem, x, x_pre, u, params, durations, nu_next, lam_plus)
-    last = x_bar[-1]
-    adj = d._replace(lx=-x_bar[:-1], lu=-u_bar, lxx=lxx, luu=luu, lux=lux, psi_x=-x_pre_bar,
-                     psi_xx=psi_xx, phi_x=-last)
+
+def _check(solution: Solution, measure: Array, definite: Array, finite: Array, untracked: Array,
+           options: ILQROptions) -> Array:
+    """The :class:`GradientCheck` code (int32) of the checks, in the order of the enumeration."""
+    stationary = measure <= options.tol * (1.0 + 1e-6)
+    return jnp.select(
+        [solution.status != Status.CONVERGED, ~stationary, ~definite, ~finite, untracked],
+        [GradientCheck.NOT_CONVERGED, GradientCheck.NOT_STATIONARY, GradientCheck.NOT_A_STRICT_MINIMUM,
+         GradientCheck.NON_FINITE, GradientCheck.UNTRACKED_OUTPUT], GradientCheck.OK).astype(jnp.int32)
+
+
+def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, durations: Array,
+                 cotangent: Solution, d: Derivatives, held) -> tuple[Array, Array]:
+    """(w, definite): the solution w = H^-1 v of the adjoint problem (module docstring) and
+    whether its free-control Hessian is positive definite."""
+    x, x_pre, u = solution.x, solution.x_pre, solution.u
+    lxx, luu, lux, psi_xx = lagrangian_hessians(problem, x, x_pre, u, params, durations, held.costates,
+                                                held.switch_costates)
+    adj = d._replace(lx=-cotangent.x[:-1], lu=-cotangent.u, lxx=lxx, luu=luu, lux=lux, psi_x=-cotangent.x_pre,
+                     psi_xx=psi_xx, phi_x=-cotangent.x[-1])
     active = active_bounds(problem, u)
     box = (jnp.where(active, 0.0, -jnp.inf), jnp.where(active, 0.0, jnp.inf))
     zeros = jnp.zeros_like(u)
-    bw = backward_pass(problem, adj, u, zeros, jnp.zeros((), u.dtype), ILQROptions(),
-                            exact=True, box=box)
-    w = _linear_sweep(problem, d, bw.feedforward, bw.gains)
+    bw = backward_pass(problem, adj, u, zeros, jnp.zeros((), u.dtype), ILQROptions(), exact=True, box=box)
+    w = _linear_response(problem, solution, x[0], params, durations, bw.feedforward, bw.gains)
+    return w, bw.ok
 
+
+def _psi_gradient(problem: HybridProblem, solution: Solution, x0: Array, params: PyTree, durations: Array,
+                  cotangent: Solution, w: Array) -> tuple[Array, PyTree, Array]:
+    """The gradient of Psi (module docstring) with respect to (x0, params, durations)."""
     diff_params, rebuild, merge = _split_inexact(params)
 
     def psi(x0_, diff_params_, durations_):
-        p = merge(diff_params_)
-
         def run(u_):
-            return rollout(problem, x0_, u_, p, durations_)
+            return rollout(problem, x0_, u_, merge(diff_params_), durations_)
 
-        (xs, xps, cost), (_, _, dcost) = jax.jvp(run, (u,), (w,))
-        return (jnp.vdot(x_bar, xs) + jnp.vdot(x_pre_bar, xps) + c_bar * cost - dcost)
+        (xs, xps, cost), (_, _, dcost) = jax.jvp(run, (solution.u,), (w,))
+        return jnp.vdot(cotangent.x, xs) + jnp.vdot(cotangent.x_pre, xps) + cotangent.cost * cost - dcost
 
     g_x0, g_params, g_dur = jax.grad(psi, argnums=(0, 1, 2))(x0, diff_params, durations)
-    g_dur = g_dur + cotangent.durations
+    return g_x0, (g_params, rebuild), g_dur + cotangent.durations
 
-    # Only a converged, strict local minimum has these gradients; a loss that looks at
-    # the parts of the result that are not differentiated gets no number either.
-    untracked = [cotangent.gains, cotangent.feedforward, cotangent.mu, cotangent.max_gap, *cotangent.history]
-    clean = jnp.all(jnp.array([jnp.all(t == 0) for t in untracked
-                               if t is not None and jnp.issubdtype(jnp.result_type(t), jnp.inexact)]))
-    valid = (solution.status == Status.CONVERGED) & bw.ok & jnp.all(jnp.isfinite(w)) & clean
-    nan_unless = lambda a: jnp.where(valid, a, jnp.nan)  # noqa: E731
-    return (nan_unless(g_x0), rebuild([nan_unless(g) for g in g_params]), nan_unless(g_dur))
+
+def solution_vjp(problem: HybridProblem, solution: Solution, x0: ArrayLike, params: PyTree, durations: Array,
+                 cotangent: Solution, *, options: ILQROptions = ILQROptions(),
+                 with_check: bool = False) -> tuple:
+    """Cotangents (x0_bar, params_bar, durations_bar) of the solution (module docstring),
+    NaN unless every check holds; ``options`` are those of the solve (their ``tol`` is the
+    stationarity the solution must have). With ``with_check`` the :class:`GradientCheck`
+    code (an int32 array) is returned as a fourth entry."""
+    d = linearize(problem, solution.x, solution.x_pre, solution.u, params, durations)
+    held = _held(problem, d)
+    measure = stationarity(problem, solution.u, held.gradient, solution.cost)
+    w, definite = _adjoint_lqr(problem, solution, params, durations, cotangent, d, held)
+    g_x0, (g_params, rebuild), g_dur = _psi_gradient(problem, solution, x0, params, durations, cotangent, w)
+    code = _check(solution, measure, definite, jnp.all(jnp.isfinite(w)), _untracked(cotangent), options)
+    nan_unless = lambda a: jnp.where(code == GradientCheck.OK, a, jnp.nan)  # noqa: E731
+    out = (nan_unless(g_x0), rebuild([nan_unless(g) for g in g_params]), nan_unless(g_dur))
+    return (*out, code) if with_check else out
+
+
+def gradient_check(problem: HybridProblem, solution: Solution, x0: ArrayLike, params: PyTree, durations: ArrayLike,
+                   *, options: ILQROptions = ILQROptions()) -> tuple[GradientCheck, str]:
+    """Whether the implicit gradient of ``solution`` (a single solve of ``problem`` with
+    ``options``) is defined, and if not, why: (:class:`GradientCheck`, a sentence). The
+    checks are those the gradient itself makes (module docstring), for a loss on x, x_pre,
+    u and cost."""
+    durations = jnp.atleast_1d(jnp.asarray(durations, jnp.float64))
+    zero = jax.tree_util.tree_map(jnp.zeros_like, solution)
+    code = GradientCheck(int(solution_vjp(problem, solution, jnp.asarray(x0, jnp.float64), params, durations, zero,
+                                          options=options, with_check=True)[3]))
+    return code, _REASONS[code]
+
+
+def warn_if_undefined(code: Array) -> None:
+    """Host side of the gradient's report: a ``RuntimeWarning`` naming every reason in
+    ``code`` (an array of :class:`GradientCheck` codes) that is not ``OK``."""
+    bad = sorted({int(c) for c in np.ravel(np.asarray(code)) if int(c) != GradientCheck.OK})
+    if bad:
+        reasons = "; ".join(_REASONS[GradientCheck(c)] for c in bad)
+        warnings.warn(f"vsa_jax: the implicit gradient of a solve is NaN: {reasons} (vsa_jax.adjoint.gradient_check "
+                      "says why for a given solution)", RuntimeWarning, stacklevel=2)

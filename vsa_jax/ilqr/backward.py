@@ -9,6 +9,8 @@ Levenberg-Marquardt regularisation and the eigenvalue clamp (2.30), either as a 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,14 +71,36 @@ def _exact_step(H, g, G, lo, hi):
     return -H_inv @ g, -H_inv @ G, H
 
 
+def _packed(pieces: list) -> tuple[Array, Callable]:
+    """The per-step arrays ``pieces`` [(array (N, ...), shape), ...] as one (N, P) array
+    and the function that splits one row of it back into the pieces. Inside a scan every
+    separate array costs a slice (or an update) kernel per step, which on CPU costs more
+    than the arithmetic of small matrices, so the recursion reads and writes one row."""
+    N = pieces[0][0].shape[0]
+    packed = jnp.concatenate([a.reshape(N, -1) for a, _ in pieces], axis=1)
+    offsets = np.cumsum([0] + [int(np.prod(shape)) for _, shape in pieces])
+
+    def unpack(row):
+        return [row[offsets[i]:offsets[i + 1]].reshape(shape) for i, (_, shape) in enumerate(pieces)]
+
+    return packed, unpack
+
+
 def backward_pass(problem: HybridProblem, d: Derivatives, u: ArrayLike, l_warm: Array, mu: ArrayLike,
                   options: ILQROptions, *, exact: bool = False, box: tuple[Array, Array] | None = None,
-                  gaps: tuple[Array, Array] | None = None) -> BackwardResult:
+                  gaps: tuple[Array, Array] | None = None, costates: bool = False) -> BackwardResult:
     """Riccati recursion with box-constrained steps; the value function is
     v_k(dx) = 1/2 dx' S_k dx + dx' s_k, S_N = phi_xx, s_N = phi_x.
 
     Across the switch at the end of phase j (going backwards):
     S^- = psi_xx + Gamma' S^+ Gamma, s^- = psi_x + Gamma' s^+ (4.23)-(4.24).
+
+    Alongside runs the first-order part of the same recursion with the controls held
+    fixed, the costates lambda_k = dJ/dx_k: lambda_N = phi_x, lambda_k = lx_k +
+    A_k' lambda_{k+1}, lambda^- = psi_x + Gamma' lambda^+ at a switch. They give the exact
+    gradient of the cost with respect to every control, dJ/du_k = lu_k + B_k' lambda_{k+1}
+    (``BackwardResult.gradient``), which the stopping test and the adjoint use; with
+    ``costates`` the result also holds the costates themselves.
 
     ``box`` = (lower, upper), each (N, m), replaces the step bounds problem.lower - u and
     problem.upper - u. With ``exact`` the steps are neither regularised nor projected:
@@ -84,43 +108,28 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u: ArrayLike, l_warm: 
     others at zero (:func:`_exact_step`), as the adjoint problem needs.
 
     ``gaps`` = (f (N, n), t (K, n)), the defects of a multiple-shooting trajectory
-    (:func:`defects`), makes the linear model dx_{k+1} = A dx_k + B du_k + f_k and
-    dx^+ = Gamma dx^- + t: a full step closes them. The value at the next node is then
-    taken where the step lands, so s_{k+1} becomes s_{k+1} + S_{k+1} f_k in
+    (:func:`~vsa_jax.ilqr.shooting.defects`), makes the linear model dx_{k+1} = A dx_k +
+    B du_k + f_k and dx^+ = Gamma dx^- + t: a full step closes them. The value at the next
+    node is then taken where the step lands, so s_{k+1} becomes s_{k+1} + S_{k+1} f_k in
     g, s_k (and s^+ becomes s^+ + S^+ t at a switch), and the result carries the gap
     terms of the expected change (:class:`BackwardResult`). None (default): single
     shooting.
     """
     if box is None:
-        lower = jnp.asarray(problem.lower) - u
-        upper = jnp.asarray(problem.upper) - u
-    else:
-        lower, upper = box
+        box = (jnp.asarray(problem.lower) - u, jnp.asarray(problem.upper) - u)
     n, m = problem.state_dim, problem.control_dim
-    N = problem.num_steps
-    # All per-step inputs travel as one row of a packed (N, P) array and all outputs as
-    # one packed row: inside a scan every separate array costs a slice (or an update)
-    # kernel per step, which on CPU costs more than the arithmetic of small matrices.
     pieces = [(d.A, (n, n)), (d.B, (n, m)), (d.lx, (n,)), (d.lu, (m,)), (d.lxx, (n, n)),
-              (d.luu, (m, m)), (d.lux, (m, n)), (lower, (m,)), (upper, (m,)), (l_warm, (m,))]
+              (d.luu, (m, m)), (d.lux, (m, n)), (box[0], (m,)), (box[1], (m,)), (l_warm, (m,))]
     if gaps is not None:
-        f, t = gaps
-        pieces.append((f, (n,)))
-    packed = jnp.concatenate([a.reshape(N, -1) for a, _ in pieces], axis=1)
-    offsets = np.cumsum([0] + [int(np.prod(shape)) for _, shape in pieces])
-
-    def unpack(row):
-        return [row[offsets[i]:offsets[i + 1]].reshape(shape) for i, (_, shape) in enumerate(pieces)]
+        pieces.append((gaps[0], (n,)))
+    packed, unpack = _packed(pieces)
 
     def body(carry, row):
-        S, s = carry
-        if gaps is None:
-            A, B, lx, lu, lxx, luu, lux, lo, hi, lw = unpack(row)
-            s_next = s
-        else:
-            A, B, lx, lu, lxx, luu, lux, lo, hi, lw, fk = unpack(row)
-            Sf = S @ fk
-            s_next = s + Sf  # the value gradient where the step lands, f_k from x_{k+1}
+        S, s, lam = carry
+        A, B, lx, lu, lxx, luu, lux, lo, hi, lw, *fk = unpack(row)
+        # With gaps, the value gradient where the step lands: f_k from x_{k+1}.
+        Sf = S @ fk[0] if fk else None
+        s_next = s if not fk else s + Sf
         SA = S @ A
         SB = S @ B
         H = luu + B.T @ SB
@@ -133,34 +142,58 @@ def backward_pass(problem: HybridProblem, d: Derivatives, u: ArrayLike, l_warm: 
         LH = L.T @ H
         S_new = lxx + A.T @ SA + LH @ L + L.T @ G + G.T @ L
         s_new = lx + A.T @ s_next + LH @ l + L.T @ g + G.T @ l
-        S_new = 0.5 * (S_new + S_new.T)
-        gap_out = [] if gaps is None else [Sf, (s @ fk)[None], (0.5 * fk @ Sf)[None]]
-        out = jnp.concatenate([l, L.reshape(-1), *gap_out, (l @ g)[None], (0.5 * l @ (H_reg @ l))[None]])
-        return (S_new, s_new), out
+        gap_out = [] if not fk else [Sf, (s @ fk[0])[None], (0.5 * fk[0] @ Sf)[None]]
+        out = jnp.concatenate([l, L.reshape(-1), lu + B.T @ lam, *([lam] if costates else []), *gap_out,
+                               (l @ g)[None], (0.5 * l @ (H_reg @ l))[None]])
+        return (0.5 * (S_new + S_new.T), s_new, lx + A.T @ lam), out
 
-    S, s = d.phi_xx, d.phi_x
-    outs, switch = [], []
+    carry, switch, outs, lam_plus = (d.phi_xx, d.phi_x, d.phi_x), [], [], []
     for j in reversed(range(problem.num_phases)):
         if j < problem.num_phases - 1:
-            Gm = d.Gamma[j]
-            if gaps is not None:
-                St = S @ t[j]
-                switch.insert(0, (St, s @ t[j], 0.5 * t[j] @ St))
-                s = s + St
-            S = d.psi_xx[j] + Gm.T @ S @ Gm
-            s = d.psi_x[j] + Gm.T @ s
-        (S, s), out = jax.lax.scan(body, (S, s), packed[problem.phase_slice(j)], reverse=True)
+            carry, terms = _through_switch(d, j, carry, None if gaps is None else gaps[1][j])
+            switch.insert(0, terms)
+            lam_plus.insert(0, carry[3])
+            carry = carry[:3]
+        carry, out = jax.lax.scan(body, carry, packed[problem.phase_slice(j)], reverse=True)
         outs.insert(0, out)
-    out = jnp.concatenate(outs)
+    return _result(problem, jnp.concatenate(outs), carry, switch, lam_plus, costates, gaps is not None)
+
+
+def _through_switch(d: Derivatives, j: int, carry: tuple, t: Array | None) -> tuple[tuple, tuple | None]:
+    """(S, s, lambda) from after the switch at the end of phase j to before it (4.23)-(4.24),
+    returned with lambda^+ appended; with the transition defect ``t`` also its terms
+    (S^+ t, s^+' t, 1/2 t' S^+ t) of the expected change."""
+    S, s, lam = carry
+    Gm = d.Gamma[j]
+    terms = None
+    if t is not None:
+        St = S @ t
+        terms = (St, s @ t, 0.5 * t @ St)
+        s = s + St
+    return (d.psi_xx[j] + Gm.T @ S @ Gm, d.psi_x[j] + Gm.T @ s, d.psi_x[j] + Gm.T @ lam, lam), terms
+
+
+def _result(problem: HybridProblem, out: Array, carry: tuple, switch: list, lam_plus: list, costates: bool,
+            gapped: bool) -> BackwardResult:
+    """The :class:`BackwardResult` from the packed per-step outputs of the recursion."""
+    n, m, N = problem.state_dim, problem.control_dim, problem.num_steps
     l = out[:, :m]
     L = out[:, m:m + m * n].reshape(N, m, n)
-    dV1, dV2 = jnp.sum(out[:, -2]), jnp.sum(out[:, -1])
-    ok = jnp.all(jnp.isfinite(l)) & jnp.all(jnp.isfinite(L))
-    if gaps is None:
-        return BackwardResult(l, L, dV1, dV2, ok, S, s)
     o = m + m * n
-    zero = jnp.zeros((), out.dtype)
-    St = jnp.stack([a for a, _, _ in switch]) if switch else jnp.zeros((0, n), out.dtype)
-    gap1 = jnp.sum(out[:, o + n]) + sum((b for _, b, _ in switch), zero)
-    gap2 = jnp.sum(out[:, o + n + 1]) + sum((c for _, _, c in switch), zero)
-    return BackwardResult(l, L, dV1, dV2, ok, S, s, gap1=gap1, gap2=gap2, Sf=out[:, o:o + n], St=St)
+    gradient = out[:, o:o + m]
+    o += m
+    fields = {}
+    if costates:
+        fields["costates"] = out[:, o:o + n]
+        fields["switch_costates"] = jnp.stack(lam_plus) if lam_plus else jnp.zeros((0, n), out.dtype)
+        o += n
+    if gapped:
+        zero = jnp.zeros((), out.dtype)
+        fields.update(
+            Sf=out[:, o:o + n],
+            St=jnp.stack([a for a, _, _ in switch]) if switch else jnp.zeros((0, n), out.dtype),
+            gap1=jnp.sum(out[:, o + n]) + sum((b for _, b, _ in switch), zero),
+            gap2=jnp.sum(out[:, o + n + 1]) + sum((c for _, _, c in switch), zero))
+    ok = jnp.all(jnp.isfinite(l)) & jnp.all(jnp.isfinite(L))
+    return BackwardResult(l, L, jnp.sum(out[:, -2]), jnp.sum(out[:, -1]), ok, carry[0], carry[1],
+                          gradient=gradient, **fields)

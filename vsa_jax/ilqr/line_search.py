@@ -20,7 +20,7 @@ from .rollout import closed_loop_rollout, feedback_law, simulate
 from .shooting import max_gap as largest_gap
 from .types import BackwardResult, LineSearchResult
 
-__all__ = ["choose_step", "gapped_line_search", "line_search"]
+__all__ = ["choose_step", "gapped_line_search", "line_search", "sufficient_decrease"]
 
 
 def _sanitise(cost):
@@ -54,14 +54,24 @@ def line_search(problem: HybridProblem, x0: Array, x: Array, x_pre: Array, u: Ar
 
     def acceptable(alpha, c_new, _xn, _xpn):
         expected = -(alpha * bw.dV1 + alpha**2 * bw.dV2)
-        ratio = (cost - c_new) / jnp.where(expected > 0, expected, 1.0)
-        ok = jnp.where(expected > 0, ratio > options.accept_ratio, c_new < cost)
-        return ok & jnp.isfinite(c_new), expected
+        return sufficient_decrease(cost, c_new, expected, options), expected
 
     def cheapest(ok, cs):
         return jnp.argmin(jnp.where(ok, cs, jnp.inf))
 
     return choose_step(alphas, attempt, acceptable, cheapest, x, x_pre, u, cost, options)
+
+
+def sufficient_decrease(cost: Array, c_new: Array, expected: Array, options: ILQROptions) -> Array:
+    """Whether a step from ``cost`` to ``c_new`` with model reduction ``expected`` is
+    acceptable: a finite cost that falls by at least ``accept_ratio`` of the prediction
+    (sufficient decrease). Where the model promises less than the rounding of the cost
+    (``stall_tol`` relative) no decrease can be measured: the model is trusted and a step
+    that does not raise the cost beyond that rounding is taken."""
+    noise = options.stall_tol * jnp.abs(cost)
+    ratio = (cost - c_new) / jnp.where(expected > 0, expected, 1.0)
+    ok = jnp.where(expected > noise, ratio > options.accept_ratio, c_new <= cost + noise)
+    return ok & jnp.isfinite(c_new)
 
 
 def choose_step(alphas: Array, attempt: Callable, acceptable: Callable, best: Callable, x: Array, x_pre: Array,
@@ -139,12 +149,8 @@ def gapped_line_search(problem: HybridProblem, x0: Array, x: Array, x_pre: Array
         change = (alpha * (bw.dV1 + bw.gap1) + alpha**2 * bw.dV2 + (2.0 * alpha - alpha**2) * bw.gap2
                   - (1.0 - alpha) * nodes)
         expected = -change
-        actual = cost - c_new
-        ratio = actual / jnp.where(expected > 0, expected, 1.0)
-        decrease = ratio > options.accept_ratio
-        ok = jnp.where(expected > 0, decrease,
-                       jnp.where(feasible, c_new < cost, actual > options.gap_accept_ratio * expected))
-        return ok & jnp.isfinite(c_new), expected
+        closing = ~feasible & (expected <= 0) & (cost - c_new > options.gap_accept_ratio * expected)
+        return (sufficient_decrease(cost, c_new, expected, options) & (feasible | (expected > 0))) | closing, expected
 
     def best(ok, cs):  # the cheapest acceptable step once feasible, the longest before
         return jnp.where(feasible, jnp.argmin(jnp.where(ok, cs, jnp.inf)), jnp.argmax(ok))

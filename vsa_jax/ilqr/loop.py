@@ -1,10 +1,12 @@
 """The iLQR iterations: Algorithm 1 with the adaptive regularisation, one ``lax.while_loop``.
 
 Each iteration linearises about the current trajectory (:mod:`.linearize`), runs the
-backward pass (:mod:`.backward`), tests for convergence (:mod:`.stopping`) and, unless
-the solver stops, searches a step along the new feedback law (:mod:`.line_search`);
-:mod:`.regularisation` then updates mu. In multiple shooting the carry also holds the
-defects, which an accepted step alpha shrinks by the factor 1 - alpha.
+backward pass (:mod:`.backward`), tests the trajectory for stationarity (:mod:`.stopping`)
+and, unless it is stationary, searches a step along the new feedback law
+(:mod:`.line_search`); :mod:`.regularisation` then updates mu. Convergence is tested at
+the trajectory the iteration starts from, so a converged solve returns the gains of that
+trajectory. In multiple shooting the carry also holds the defects, which an accepted
+step alpha shrinks by the factor 1 - alpha.
 """
 
 from __future__ import annotations
@@ -24,11 +26,14 @@ from .regularisation import raise_mu, schedule_mu
 from .rollout import rollout, trajectory_cost
 from .shooting import end_states, gaps_of, max_gap
 from .status import Status
-from .stopping import stop_status
+from .stopping import stationarity, stop_status
 from .types import BackwardResult, History, LineSearchResult, Solution
 from .validation import inputs_valid
 
-__all__ = ["Carry", "iterate"]
+__all__ = ["STALL_FACTOR", "Carry", "iterate"]
+
+#: A stationarity measure below this fraction of the lowest one met before counts as progress.
+STALL_FACTOR = 0.999
 
 
 class Carry(NamedTuple):
@@ -46,6 +51,9 @@ class Carry(NamedTuple):
     status: jax.Array
     pending: jax.Array  # the stop status waiting for the gains at the final trajectory
     history: History
+    stall: jax.Array  # accepted steps since the last measurable progress
+    best: jax.Array  # the lowest stationarity measure met so far (feasible trajectories)
+    stationarity: jax.Array  # the measure at the current trajectory (NaN: not evaluated there)
     gaps: jax.Array | None = None  # multiple shooting: (N, n) step defects f_k
     t_gaps: jax.Array | None = None  # multiple shooting: (K, n) transition defects t_j
     max_gap: jax.Array | None = None  # multiple shooting: their largest entry (absolute)
@@ -84,7 +92,8 @@ def start(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array
         it=jnp.asarray(0), status=status0,
         pending=jnp.asarray(Status.RUNNING),
         history=History(nan, nan, nan, nan, nan, jnp.zeros((options.max_iter,), bool),
-                        max_gap=nan if multiple else None),
+                        max_gap=nan if multiple else None, stationarity=nan),
+        stall=jnp.asarray(0), best=jnp.asarray(jnp.inf, dtype), stationarity=jnp.asarray(jnp.nan, dtype),
         gaps=gaps, t_gaps=t_gaps, max_gap=None if gaps is None else max_gap(gaps, t_gaps),
     )
 
@@ -136,57 +145,69 @@ def iteration(problem: HybridProblem, options: ILQROptions, x0: Array, params: P
               c: Carry) -> Carry:
     """One iteration of the solver (module docstring)."""
     multiple = options.shooting is Shooting.MULTIPLE
-    dtype = x0.dtype
     c, bw = _backward(problem, options, c, params, durations)
     finishing = c.pending != Status.RUNNING
     safe, full_expected = _usable(bw, multiple)
     # Only a dynamically feasible trajectory can be a solution; before, every iteration
     # steps (closing defects may have to raise the cost). Single shooting always is.
     feasible = c.max_gap < GAP_TOL if multiple else jnp.asarray(True)
-    # Nothing left to gain: the full step promises less than tol relative.
-    stationary = feasible & bw.ok & (full_expected < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12))
-    # A finishing iteration only needs the gains at the final trajectory: skip the
-    # forward passes (a real branch, except under vmap where both sides run).
+    measure = stationarity(problem, c.u, bw.gradient, c.cost)
+    stationary = feasible & (measure <= options.tol)
     skip = finishing | stationary | ~bw.ok
-    no_step = LineSearchResult(c.x, c.x_pre, c.u, c.cost, jnp.zeros((), dtype), jnp.zeros((), dtype),
-                               jnp.asarray(False))
-    gaps = (c.gaps, c.t_gaps) if multiple else None
-    ls = jax.lax.cond(skip, lambda: no_step,
-                      lambda: line_search(problem, x0, c.x, c.x_pre, c.u, safe, c.cost, params, durations,
-                                          options, gaps=gaps, max_gap=c.max_gap))
+    ls = _step(problem, options, x0, params, durations, c, safe, skip)
     accepted = ls.accepted & ~skip
-    reduction = c.cost - ls.cost
-    good = stationary | (accepted & (ls.alpha >= options.alpha_decrease))
-    bad = ~accepted & ~stationary | (accepted & (ls.alpha <= options.alpha_increase))
+    reduction = jnp.where(accepted, c.cost - ls.cost, 0.0)
+    good = accepted & (ls.alpha >= options.alpha_decrease)
+    bad = (~accepted & ~stationary) | (accepted & (ls.alpha <= options.alpha_increase))
     new_mu, new_dmu = schedule_mu(c.mu, c.dmu, good, bad, options)
-    new_cost = jnp.where(accepted, ls.cost, c.cost)
-    small = reduction < options.tol * jnp.maximum(jnp.abs(c.cost), 1e-12)
-    # A small change counts only for a step from a feasible trajectory: closing the last
-    # defects may change the cost by little, or raise it.
-    converged = stationary | (accepted & small & feasible)
+    # Progress is a measurable fall of the cost or of the stationarity measure (slow,
+    # linear convergence lowers the measure long after the cost changes by less than its
+    # rounding). An accepted step that makes neither counts towards a stall, a rejected
+    # one does not (the regularisation rises instead). Closing defects may leave the cost
+    # where it is: only feasible iterations can stall.
+    improved = measure < STALL_FACTOR * c.best
+    tiny = accepted & (reduction < options.stall_tol * jnp.abs(c.cost))
+    stall = jnp.where(improved | (accepted & ~tiny) | ~feasible, 0, jnp.where(tiny, c.stall + 1, c.stall))
     it = c.it + 1
-    stop = stop_status(converged, accepted, new_mu, it, options)
+    stop = stop_status(stationary, accepted, stall >= options.stall_iterations, new_mu, it, options)
     # After an accepted step the gains of this iteration belong to the previous
-    # trajectory: defer the stop by one (gains-only) iteration if asked to.
+    # trajectory: defer the stop by one (gains-only) iteration if asked to; that
+    # iteration may still find the final trajectory stationary.
     defer = options.final_gains & accepted & (stop != Status.RUNNING)
-    status = jnp.where(finishing, c.pending, jnp.where(defer, Status.RUNNING, stop))
-    pending = jnp.where(defer, stop, c.pending)
+    status = jnp.where(finishing, jnp.where(stationary, Status.CONVERGED, c.pending),
+                       jnp.where(defer, Status.RUNNING, stop))
     new_gaps = new_t_gaps = new_max_gap = None
     if multiple:
         # The forward pass leaves (1 - alpha) of every defect; a full step none. (Scaling
         # by a positive number is monotonic in floating point: the largest entry scales.)
         shrink = jnp.where(accepted, 1.0 - ls.alpha, 1.0)
         new_gaps, new_t_gaps, new_max_gap = shrink * c.gaps, shrink * c.t_gaps, shrink * c.max_gap
+    new_cost = jnp.where(accepted, ls.cost, c.cost)
     history = _record(c, finishing, cost=new_cost, mu=c.mu, alpha=jnp.where(accepted, ls.alpha, jnp.nan),
-                      expected=jnp.where(stationary, full_expected, ls.expected),
-                      actual=jnp.where(stationary, 0.0, reduction), accepted=accepted, max_gap=new_max_gap)
+                      expected=jnp.where(skip, full_expected, ls.expected), actual=c.cost - ls.cost, accepted=accepted,
+                      max_gap=new_max_gap, stationarity=measure)
     pick = lambda new, old: jnp.where(accepted, new, old)  # noqa: E731
+    keep = lambda old, new: jnp.where(finishing, old, new)  # noqa: E731
     return Carry(
         u=pick(ls.u, c.u), x=pick(ls.x, c.x), x_pre=pick(ls.x_pre, c.x_pre), cost=new_cost,
         l=jnp.where(bw.ok, bw.feedforward, c.l), L=jnp.where(bw.ok, bw.gains, c.L),
-        mu=jnp.where(finishing, c.mu, new_mu), dmu=jnp.where(finishing, c.dmu, new_dmu),
-        it=jnp.where(finishing, c.it, it), status=status, pending=pending, history=history,
-        gaps=new_gaps, t_gaps=new_t_gaps, max_gap=new_max_gap)
+        mu=keep(c.mu, new_mu), dmu=keep(c.dmu, new_dmu), it=keep(c.it, it), status=status,
+        pending=jnp.where(defer, stop, c.pending), history=history, stall=stall,
+        best=jnp.where(feasible, jnp.minimum(c.best, measure), c.best),
+        stationarity=jnp.where(accepted, jnp.nan, measure), gaps=new_gaps, t_gaps=new_t_gaps,
+        max_gap=new_max_gap)
+
+
+def _step(problem: HybridProblem, options: ILQROptions, x0: Array, params: PyTree, durations: Array, c: Carry,
+          bw: BackwardResult, skip: Array) -> LineSearchResult:
+    """The line search along ``bw`` from the carry's trajectory, or no step if ``skip`` (a
+    real branch, except under vmap where both sides run)."""
+    zero = jnp.zeros((), x0.dtype)
+    no_step = LineSearchResult(c.x, c.x_pre, c.u, c.cost, zero, zero, jnp.asarray(False))
+    gaps = (c.gaps, c.t_gaps) if options.shooting is Shooting.MULTIPLE else None
+    return jax.lax.cond(skip, lambda: no_step,
+                        lambda: line_search(problem, x0, c.x, c.x_pre, c.u, bw, c.cost, params, durations,
+                                            options, gaps=gaps, max_gap=c.max_gap))
 
 
 def iterate(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array, params: PyTree,
@@ -202,4 +223,5 @@ def iterate(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Arr
         gap = jnp.zeros((), x0.dtype)
         history = c.history._replace(max_gap=jnp.where(jnp.arange(options.max_iter) < c.it, 0.0, jnp.nan))
     return Solution(u=c.u, x=c.x, x_pre=c.x_pre, gains=c.L, feedforward=c.l, cost=c.cost, status=c.status,
-                    iterations=c.it, mu=c.mu, durations=durations, history=history, max_gap=gap)
+                    iterations=c.it, mu=c.mu, durations=durations, history=history, max_gap=gap,
+                    stationarity=c.stationarity)

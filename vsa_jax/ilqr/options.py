@@ -50,9 +50,23 @@ class ILQROptions:
 
     Attributes:
         max_iter: iteration limit, an int in [1, 1e6].
-        tol: stop when an accepted step changes the cost by less than ``tol`` relative,
-            or when the expected reduction of a full step is below ``tol`` relative;
-            in [0, 1) (0: run until ``max_iter`` or the regularisation limit).
+        tol: the stationarity tolerance: the solve is ``CONVERGED`` when the projected
+            gradient of the cost with respect to the controls, in the relative units of
+            :func:`~vsa_jax.ilqr.stopping.stationarity`, is at most ``tol`` everywhere (and,
+            in multiple shooting, the defects are closed); in [0, 1) (0: never, run until
+            another stop). That measure is first order: it says how much the cost could
+            still fall, relative to |J|, if every control moved by one unit.
+        stall_tol, stall_iterations: ``STALLED`` after ``stall_iterations`` (an int in
+            [1, 1000]) accepted steps that each lowered the cost by less than
+            ``stall_tol`` relative (in [0, 1)) and did not lower the stationarity measure
+            below its lowest value so far, with no progress in between (rejected steps
+            do not count), while the trajectory is not stationary: by default, no
+            progress above the rounding of the cost. Where the model promises less than
+            ``stall_tol`` relative no decrease can be measured, and the line search takes
+            a step that does not raise the cost by more than that (the model is trusted
+            below the rounding). (``stall_tol=1e-7, stall_iterations=1`` stops after the first
+            step below 1e-7 relative: a cheap early stop for a rough solution, reported
+            as ``STALLED``.)
         bounds: :class:`BoundsMode`, or its value ``"box_qp"`` / ``"clamp"``.
         mu_init, mu_min, mu_max, mu_factor: Levenberg-Marquardt regularisation
             mu of (2.30) and its schedule (decrease on success, increase on failure;
@@ -78,8 +92,11 @@ class ILQROptions:
             lowers mu; one of at most ``alpha_increase`` raises it (between:
             unchanged). alpha_decrease in (0, 1], alpha_increase in [0, alpha_decrease).
         qp_iterations: active-set Newton iterations of the box QP (3+ controls), an int in [1, 1000].
-        final_gains: after convergence recompute the gains at the final trajectory, so
-            that the feedback law u_opt + L (x - x_opt) is expanded about x_opt itself.
+        final_gains: when the solve stops right after an accepted step (at ``MAX_ITER``
+            or ``STALLED``) recompute the gains at the final trajectory, so that the
+            feedback law u_opt + L (x - x_opt) is expanded about x_opt itself. (A
+            converged solve always has them: convergence is tested at the trajectory it
+            returns.)
         shooting: :class:`Shooting`, or its value ``"single"`` (default) / ``"multiple"``.
             Multiple shooting takes the node states as decision variables too, so that
             :func:`solve` can start from a state guess ``x_init`` (docs/concepts.md,
@@ -92,7 +109,9 @@ class ILQROptions:
     """
 
     max_iter: int = 100
-    tol: float = 1e-7
+    tol: float = 1e-5
+    stall_tol: float = 1e-13
+    stall_iterations: int = 10
     bounds: BoundsMode = BoundsMode.BOX_QP
     mu_init: float = 1.0
     mu_min: float = 1e-6
@@ -115,6 +134,8 @@ class ILQROptions:
         name = "ILQROptions."
         put("max_iter", option_int(name + "max_iter", self.max_iter, 1, MAX_ITER_LIMIT))
         put("tol", option_float(name + "tol", self.tol, 0.0, 1.0, hi_open=True))
+        put("stall_tol", option_float(name + "stall_tol", self.stall_tol, 0.0, 1.0, hi_open=True))
+        put("stall_iterations", option_int(name + "stall_iterations", self.stall_iterations, 1, 1000))
         put("bounds", option_enum(name + "bounds", self.bounds, BoundsMode))
         put("mu_init", option_float(name + "mu_init", self.mu_init, 0.0))
         put("mu_min", option_float(name + "mu_min", self.mu_min, 0.0))

@@ -20,7 +20,7 @@ from .. import compilation, xla_tuning
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..checks import ArgumentTypeError, is_traced
 from ..problem import HybridProblem, require_problem
-from .adjoint import solution_vjp
+from .adjoint import solution_vjp, warn_if_undefined
 from .loop import iterate
 from .options import ILQROptions, Shooting
 from .shooting import end_states
@@ -50,7 +50,9 @@ def _implicit_fwd(problem, options, x0, u_init, params, durations, x_init, x_pre
 
 def _implicit_bwd(problem, options, residuals, cotangent):
     sol, x0, params, durations, x_init, x_pre_init = residuals
-    x0_bar, params_bar, durations_bar = solution_vjp(problem, sol, x0, params, durations, cotangent)
+    x0_bar, params_bar, durations_bar, code = solution_vjp(problem, sol, x0, params, durations, cotangent,
+                                                           options=options, with_check=True)
+    jax.debug.callback(warn_if_undefined, code)
     # The initial guesses get zero cotangents: a converged solution does not depend on them locally.
     guess_bar = jax.tree_util.tree_map(jnp.zeros_like, (x_init, x_pre_init))
     return (x0_bar, jnp.zeros_like(sol.u), params_bar, durations_bar, *guess_bar)

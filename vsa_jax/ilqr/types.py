@@ -19,6 +19,7 @@ class History(NamedTuple):
     actual: jax.Array  # actual reduction
     accepted: jax.Array  # bool
     max_gap: jax.Array = 0.0  # largest defect after the iteration (0 in single shooting)
+    stationarity: jax.Array = float("nan")  # the stationarity measure at the iteration's start
 
 
 class Solution(NamedTuple):
@@ -32,6 +33,10 @@ class Solution(NamedTuple):
     largest defect |F(x_k, u_k) - x_{k+1}| or |Delta_j(x^-_j) - x^+_{j+1}| of the
     returned trajectory (any component; 0 in single shooting, where x is the rollout
     of u, and below :data:`GAP_TOL` whenever a multiple-shooting solve converged).
+    stationarity: the first-order optimality measure of the returned trajectory
+    (:func:`vsa_jax.ilqr.stopping.stationarity`; at most ``ILQROptions.tol`` when the
+    solve converged), NaN where it was not evaluated there (a solve that stopped right
+    after a step with ``final_gains=False``, or one that ran no iteration).
     """
 
     u: jax.Array
@@ -46,6 +51,7 @@ class Solution(NamedTuple):
     durations: jax.Array
     history: History
     max_gap: jax.Array = 0.0
+    stationarity: jax.Array = float("nan")
 
 
 class Derivatives(NamedTuple):
@@ -86,6 +92,9 @@ class BackwardResult(NamedTuple):
     gap2: jax.Array | None = None  # sum_k 1/2 f_k' S_{k+1} f_k + sum_j 1/2 t_j' S^+_j t_j
     Sf: jax.Array | None = None  # (N, n) S_{k+1} f_k, the value Hessian at the next node times the gap
     St: jax.Array | None = None  # (K, n) S^+_j t_j at every switch
+    gradient: jax.Array | None = None  # (N, m) dJ/du_k, the exact first-order gradient (fixed controls)
+    costates: jax.Array | None = None  # (N, n) dJ/dx at the state step k produces (x_pre at a phase end)
+    switch_costates: jax.Array | None = None  # (K, n) dJ/dx^+ at the post-transition states
 
 
 class LineSearchResult(NamedTuple):

@@ -245,7 +245,10 @@ class ILQGLDOptions:
         ilqr: options of the planning solves (static; the same in every episode, so no
             recompiles). The default uses the sequential line search: the parallel one
             vmaps the rollout over all step sizes, i.e. evaluates the learner's prediction 8
-            times per step, which makes every composite solve far slower.
+            times per step, which makes every composite solve far slower. It also stops a
+            plan once a step lowers the cost by less than 1e-5 relative (``stall_tol``,
+            ``stall_iterations=1``; status ``STALLED`` unless stationary first): on a
+            learned model a plan is as good as the model long before it is stationary.
         seed: seed of the pre-training targets and noise.
     """
 
@@ -257,7 +260,7 @@ class ILQGLDOptions:
     noise_scale: tuple = (0.15, 0.1)
     noise_knots: int = 10
     stride: int = 2
-    ilqr: ILQROptions = ILQROptions(max_iter=100, parallel_line_search=False, tol=1e-5)
+    ilqr: ILQROptions = ILQROptions(max_iter=100, parallel_line_search=False, stall_tol=1e-5, stall_iterations=1)
     seed: int = 0
 
 
