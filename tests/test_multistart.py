@@ -126,3 +126,78 @@ def test_solution_and_timing_result_round_trip_bit_identical(tmp_path):
     assert np.array_equal(back.durations, res.durations)
     assert np.array_equal(np.asarray(back.solution.gains), np.asarray(res.solution.gains))
     assert back.history["stopped"] == res.history["stopped"]
+
+
+# --------------------------------------------------------------------------------------
+# The batch is the single solve repeated: gradients, transformations, guesses
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("strategy", ["vmap", "map"])
+def test_gradient_through_a_batch_equals_the_members_gradients(strategy):
+    """jax.grad of a loss on every member of a batch (targets and durations batched) is
+    the gradient of the same loss summed over single solves, inside jax.jit too."""
+    targets = jnp.array([2.6, 3.0, 3.1])
+    durations = jnp.array([[2.0], [2.2], [2.4]])
+    u0 = np.zeros((3, 60, 1))
+    opts = ILQROptions(max_iter=200)
+
+    def batch_loss(t, d):
+        res = solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": t}, d, options=opts, batch_params=True,
+                          batch_durations=True, strategy=strategy)
+        return jnp.sum(res.solutions.cost) + jnp.sum(res.solutions.x[:, -1, 1] ** 2)
+
+    def single_loss(t, d):
+        return sum(solve(PROBLEM, jnp.zeros(2), u0[i], {"target": t[i]}, d[i], options=opts).cost
+                   + solve(PROBLEM, jnp.zeros(2), u0[i], {"target": t[i]}, d[i], options=opts).x[-1, 1] ** 2
+                   for i in range(3))
+
+    got = jax.grad(batch_loss, argnums=(0, 1))(targets, durations)
+    want = jax.grad(single_loss, argnums=(0, 1))(targets, durations)
+    for g, w in zip(got, want):
+        assert np.all(np.isfinite(np.asarray(g)))
+        np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-10)
+    jitted = jax.jit(jax.grad(batch_loss, argnums=(0, 1)))(targets, durations)
+    for g, w in zip(jitted, want):
+        np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-10)
+
+
+def test_batch_inside_jit_and_vmap_picks_the_best_by_the_one_rule():
+    params = {"target": jnp.asarray(np.pi)}
+    u0 = random_initial_controls(1, 3, PROBLEM, amplitude=2.0)
+    eager = solve_batch(PROBLEM, jnp.zeros(2), u0, params, 2.0, options=OPTIONS)
+    traced = jax.jit(lambda t: solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": t}, 2.0, options=OPTIONS))(np.pi)
+    assert int(traced.best_index) == eager.best_index
+    np.testing.assert_allclose(traced.best.u, eager.best.u, rtol=1e-12)
+    assert int(traced.status) == eager.status == int(eager.best.status)
+    costs = jax.vmap(lambda t: solve_batch(PROBLEM, jnp.zeros(2), u0, {"target": t}, 2.0,
+                                           options=OPTIONS).best.cost)(jnp.array([2.5, np.pi]))
+    assert float(costs[1]) == pytest.approx(float(eager.best.cost), rel=1e-10)
+
+
+def test_converged_members_win_over_cheaper_unconverged_ones():
+    from vsa_jax.ilqr.selection import best_index
+
+    assert int(best_index(np.array([1.0, 0.5, 2.0]), np.array([1, 2, 1]))) == 0  # 0.5 did not converge
+    assert int(best_index(np.array([1.0, 0.5]), np.array([2, 6]))) == 1  # none converged: the cheapest
+    assert int(best_index(np.array([np.nan, 0.5]), np.array([1, 4]))) == -1  # NaN cost, non-finite solve
+
+
+def test_a_batch_takes_state_guesses_and_warm_starts():
+    """Multiple shooting from one state guess per member, and a warm start from a previous
+    batch (which then converges at once)."""
+    ms = ILQROptions(max_iter=300, shooting="multiple")
+    guess = jnp.linspace(0.0, 1.0, 61)[:, None] * jnp.array([np.pi, 0.0])
+    x_init = jnp.stack([guess, 0.5 * guess])
+    params = {"target": jnp.asarray(np.pi)}
+    res = solve_batch(PROBLEM, jnp.zeros(2), None, params, 2.0, options=ms, x_init=x_init)
+    for i in range(2):
+        single = solve(PROBLEM, jnp.zeros(2), None, params, 2.0, options=ms, x_init=x_init[i])
+        np.testing.assert_allclose(take(res.solutions, i).u, single.u, rtol=1e-9, atol=1e-10)
+    again = solve_batch(PROBLEM, jnp.zeros(2), None, params, 2.0, options=ms, warm_start=res.solutions)
+    assert np.all(np.asarray(again.solutions.status) == 1)
+    assert np.all(np.asarray(again.solutions.iterations) <= 2)
+    with pytest.raises(ValueError, match="either u_init or warm_start"):
+        solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), params, 2.0, options=ms, warm_start=res.solutions)
+    with pytest.raises(ValueError, match=r"x_init must have shape \(61, 2\)"):
+        solve_batch(PROBLEM, jnp.zeros(2), None, params, 2.0, options=ms, x_init=x_init[:, :10])

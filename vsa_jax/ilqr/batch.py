@@ -35,29 +35,37 @@ waiting). Each process builds its own members from its copy of the inputs, solve
 its devices, and the results are gathered so that every process returns the same full
 :class:`BatchResult`, equal to a one-process run (mapped members bit for bit). The inputs
 are checked to agree across processes (a hash of them is compared) before solving.
+
+A batch is the single solve repeated: every member runs the program of :func:`~vsa_jax.solve`
+(with its implicit gradient), so :func:`solve_batch` composes with ``jax.jit``,
+``jax.grad`` and ``jax.vmap`` like ``solve``: the gradient of a loss on the batch is the
+sum of the members' implicit gradients. Each member may start from its own state guess
+(multiple shooting) or warm start. The XLA:CPU compiler options of :mod:`vsa_jax.xla_tuning`
+apply at the top level only; inside a caller's transformation the batch runs without them.
+The best member is chosen by the library's one rule (:mod:`.selection`).
 """
 
 from __future__ import annotations
 
 import enum
-import hashlib
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, PartitionSpec
 
 from .. import compilation, xla_tuning
-from ..arraytypes import ArrayLike, PyTree
+from ..arraytypes import Array, ArrayLike, PyTree
 from ..checks import ArgumentTypeError, option_enum, real_array
 from ..problem import HybridProblem
-from .loop import iterate
-from .options import ILQROptions
+from .options import ILQROptions, Shooting
+from .program import implicit_solve, prepare_arguments, under_transformation
+from .selection import best_index as select_best
+from .sharding import check_same_inputs, gather, mesh_devices, pad, shard
 from .status import Status
 from .types import Solution
-from .validation import validate_inputs
 
 try:  # jax >= 0.6
     from jax import shard_map as _shard_map
@@ -68,6 +76,7 @@ except ImportError:  # pragma: no cover - older jax
 
     _NO_REPLICATION_CHECK = {"check_rep": False}
 
+__all__ = ["SMALL_BATCH", "BatchResult", "BatchStrategy", "best_index", "resolve_strategy", "solve_batch", "take"]
 
 
 class BatchStrategy(enum.Enum):
@@ -80,57 +89,66 @@ class BatchStrategy(enum.Enum):
 
 class BatchResult(NamedTuple):
     """All solutions (a batched :class:`~vsa_jax.ilqr.Solution`), the index of the best
-    finite one (-1 if none) and that solution unbatched."""
+    one by the rule of :mod:`~vsa_jax.ilqr.selection` (-1 if none is usable), that solution
+    unbatched (None if none) and its status (the status of member 0 if none is usable).
+    Inside a caller's transformation ``best_index`` and ``status`` are traced arrays and
+    ``best`` is member ``max(best_index, 0)``."""
 
     solutions: Solution
-    best_index: int
+    best_index: int | Array
     best: Solution | None
+    status: int | Array = Status.RUNNING
 
 
-def _map_members(problem, options, axes, x0, u_init, params, durations):
+# The arguments of a member, in the order of the solver's programs.
+_ARGS = ("x0", "u_init", "params", "durations", "x_init", "x_pre_init")
+
+
+def _members(problem, options, axes, args):
     """The members one after another (``lax.map``), each with its own solver loop."""
-    args = [x0, u_init, params, durations]
     batched = [i for i, ax in enumerate(axes) if ax is not None]
 
     def member(leaves):
         full = list(args)
         for i, leaf in zip(batched, leaves):
             full[i] = leaf
-        return iterate(problem, options, *full)
+        return implicit_solve(problem, options, *full)
 
     return jax.lax.map(member, [args[i] for i in batched])
 
 
-def _batched_solve(problem, options, axes, strategy, mesh, x0, u_init, params, durations):
+def _batched_solve(problem, options, axes, strategy, mesh, *args):
     """All members, vmapped or mapped; with a ``mesh`` the batch is split over its devices
     by ``shard_map``, so every device runs its own members independently (no collective
     inside the solver loop: with vmap each device stops when its own members have)."""
     if strategy is BatchStrategy.VMAP:
-        one = lambda *a: iterate(problem, options, *a)  # noqa: E731
-        run = lambda *a: jax.vmap(one, in_axes=axes)(*a)  # noqa: E731
+        run = lambda *a: jax.vmap(lambda *m: implicit_solve(problem, options, *m), in_axes=axes)(*a)  # noqa: E731
     else:
-        run = lambda *a: _map_members(problem, options, axes, *a)  # noqa: E731
+        run = lambda *a: _members(problem, options, axes, a)  # noqa: E731
     if mesh is None:
-        return run(x0, u_init, params, durations)
+        return run(*args)
     specs = tuple(PartitionSpec("batch") if ax is not None else PartitionSpec() for ax in axes)
     return _shard_map(run, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
-                      **_NO_REPLICATION_CHECK)(x0, u_init, params, durations)
+                      **_NO_REPLICATION_CHECK)(*args)
 
 
-_batched_solve_jit = jax.jit(compilation.counted("solve_batch")(_batched_solve), static_argnums=(0, 1, 2, 3, 4))
+_STATIC = (0, 1, 2, 3, 4)
+_counted = compilation.counted("solve_batch")(_batched_solve)
+_batched_solve_jit = jax.jit(_counted, static_argnums=_STATIC)
 # Small vmapped batches: the scan bodies stay under the single-kernel loop threshold (see
 # ``xla_tuning.SMALL_LOOP_BYTES``) and, like a single solve, are compiled without YNNPACK
 # fusions; large ones keep XLA's per-op kernels over the batch axis (what an accelerator
 # runs well; on CPU they are slower than mapping, module docstring). Mapped members always
 # run the single-solve program, so they are compiled like one.
 SMALL_BATCH = 8
-_single_like_batched_solve_jit = jax.jit(compilation.counted("solve_batch")(_batched_solve),
-                                         static_argnums=(0, 1, 2, 3, 4),
-                                         **xla_tuning.jit_kwargs())
+_single_like_batched_solve_jit = jax.jit(_counted, static_argnums=_STATIC, **xla_tuning.jit_kwargs())
 
 
-def _batched_jit(batch: int, strategy: BatchStrategy):
-    """The compiled batched solver used for a batch of this size and (resolved) strategy."""
+def _program(batch: int, strategy: BatchStrategy, traced: bool):
+    """The batched program for a batch of this size and (resolved) strategy; inside a
+    caller's transformation the one without compiler options (legal at the top only)."""
+    if traced:
+        return _batched_solve_jit
     if strategy is BatchStrategy.MAP or batch <= SMALL_BATCH:
         return _single_like_batched_solve_jit
     return _batched_solve_jit
@@ -146,106 +164,98 @@ def resolve_strategy(strategy: BatchStrategy | str, devices: Sequence[jax.Device
 
 
 def best_index(solutions: Solution) -> int:
-    """Index of the lowest finite cost whose solve did not fail (-1 if none)."""
-    cost = np.asarray(solutions.cost, dtype=np.float64)
-    status = np.asarray(solutions.status)
-    ok = np.isfinite(cost) & (status != Status.NON_FINITE) & (status != Status.INVALID_INPUT)
-    if not ok.any():
-        return -1
-    return int(np.argmin(np.where(ok, cost, np.inf)))
+    """Index of the best member of a (concrete) batch of solutions by the rule of
+    :mod:`~vsa_jax.ilqr.selection` (-1 if none is usable)."""
+    return int(select_best(np.asarray(solutions.cost, np.float64), np.asarray(solutions.status)))
 
 
-def take(solutions: Solution, i: int) -> Solution:
+def take(solutions: Solution, i: int | Array) -> Solution:
     """Member i of a batched solution."""
     return jax.tree_util.tree_map(lambda a: a[i], solutions)
 
 
-def _shard(tree, batched: bool, mesh):
-    """Place ``tree`` on the mesh, split along the batch axis or replicated. Over several
-    processes every process builds its own devices' pieces from its (identical) copy."""
-    sharding = NamedSharding(mesh, PartitionSpec("batch") if batched else PartitionSpec())
-    if sharding.is_fully_addressable:
-        return jax.device_put(tree, sharding)
-
-    def put(leaf):
-        host = np.asarray(leaf)
-        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
-
-    return jax.tree_util.tree_map(put, tree)
-
-
-def _pad(tree, batched: bool, pad: int):
-    """Append ``pad`` copies of member 0 to a batched tree (unbatched trees unchanged)."""
-    if not batched or pad == 0:
-        return tree
-    return jax.tree_util.tree_map(
-        lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]), tree)
+def _batch_size(u_init, warm_start) -> tuple[int, Array | None]:
+    """(B, the initial controls as an array or None) from ``u_init`` or a batched warm start."""
+    if warm_start is not None:
+        if not isinstance(warm_start, Solution):
+            raise ArgumentTypeError(f"warm_start must be a batched Solution (or None), got {type(warm_start).__name__}")
+        if u_init is not None:
+            raise ValueError("give either u_init or warm_start, not both")
+        u = real_array(warm_start.u, "warm_start.u")[0]
+        name = "warm_start.u"
+    elif u_init is None:
+        raise ArgumentTypeError("u_init must be a (B, N, m) array of initial control sequences, got None")
+    else:
+        u, name = real_array(u_init, "u_init")[0], "u_init"
+    if u.ndim != 3:
+        raise ValueError(f"{name} must have shape (B, N, m), got {u.shape}")
+    if u.shape[0] < 1:
+        raise ValueError(f"{name} must hold at least one initial control sequence")
+    return u.shape[0], u
 
 
-def _mesh_devices(devices) -> list:
-    """The devices in mesh order: by process, then id, so that each process's members
-    form one contiguous block of the batch."""
-    return sorted(devices, key=lambda d: (d.process_index, d.id))
+def _check_batched(name: str, tree: PyTree, B: int) -> None:
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if np.ndim(leaf) < 1 or np.shape(leaf)[0] != B:
+            raise ValueError(f"{name} is batched, so {'every leaf needs' if name == 'params' else 'it needs'} a "
+                             f"leading axis B = {B}; got {'a leaf of ' if name == 'params' else ''}shape "
+                             f"{np.shape(leaf)}")
 
 
-def _pack(mesh, leaves):
-    """The batched ``leaves`` as one (B, bytes) uint8 array, replicated over ``mesh``: one
-    all-gather moves every result (per-leaf gathers cost a collective each)."""
-    rows = []
-    for a in leaves:
-        a = a.reshape(a.shape[0], -1)
-        a = a.astype(jnp.uint8) if a.dtype == jnp.bool_ else jax.lax.bitcast_convert_type(a, jnp.uint8)
-        rows.append(a.reshape(a.shape[0], -1))
-    return jax.lax.with_sharding_constraint(jnp.concatenate(rows, axis=1), NamedSharding(mesh, PartitionSpec()))
+def _prepare_members(problem: HybridProblem, options: ILQROptions, B: int, args: dict, batched: dict) -> dict:
+    """Every member's arguments checked (and cleaned) as by :func:`~vsa_jax.solve`, before
+    anything compiles; returns the arguments, batched along axis 0 where ``batched``."""
+    for name in ("x0", "params", "durations", "x_init", "x_pre_init"):
+        if batched[name] and args[name] is not None:
+            _check_batched(name, args[name], B)
+    member = lambda name, i: (jax.tree_util.tree_map(lambda a: a[i], args[name])  # noqa: E731
+                              if batched[name] and args[name] is not None else args[name])
+    cleaned = [prepare_arguments(problem, member("x0", i), member("u_init", i), member("params", i),
+                                 member("durations", i), options, None, member("x_init", i), member("x_pre_init", i))
+               for i in range(B)]
+    out = {}
+    for k, name in enumerate(_ARGS):
+        if name == "params" or cleaned[0][k] is None:
+            out[name] = args[name] if name == "params" else None
+        elif batched[name]:
+            out[name] = jnp.stack([c[k] for c in cleaned])
+        else:
+            out[name] = cleaned[0][k]
+    return out
 
 
-_pack_jit = jax.jit(_pack, static_argnums=0)
+def _place(args: dict, batched: dict, devices: list, B: int) -> tuple[dict, Mesh | None]:
+    """The arguments placed on ``devices`` (padded and sharded over a mesh when there are
+    several, or several processes); returns them and the mesh (None on one device)."""
+    local = all(d.process_index == jax.process_index() for d in devices)
+    if not local:
+        processes = {d.process_index for d in devices}
+        if processes != set(range(jax.process_count())):
+            raise ValueError("devices spanning several processes must include devices of every process "
+                             f"(got processes {sorted(processes)} of {jax.process_count()})")
+        check_same_inputs(*(args[n] for n in _ARGS), np.asarray([batched[n] for n in _ARGS]))
+    if not local or (len(devices) > 1 and B > 1):
+        count = -B % len(devices)
+        mesh = Mesh(np.asarray(mesh_devices(devices)), ("batch",))
+        return {n: shard(pad(args[n], batched[n], count), batched[n], mesh) for n in _ARGS}, mesh
+    if devices[0] != jax.local_devices()[0]:  # one chosen device
+        return jax.device_put(args, devices[0]), None
+    return args, None
 
 
-def _gather(sols: Solution, mesh) -> Solution:
-    """A batch sharded over several processes, whole on every process (the same bits)."""
-    leaves, treedef = jax.tree_util.tree_flatten(sols)
-    packed = np.asarray(_pack_jit(mesh, leaves).addressable_data(0))
-    out, start = [], 0
-    for a in leaves:
-        dtype = np.dtype(a.dtype)
-        width = int(np.prod(a.shape[1:], dtype=np.int64)) * (1 if dtype == np.bool_ else dtype.itemsize)
-        chunk = np.ascontiguousarray(packed[:, start:start + width])
-        start += width
-        host = chunk.astype(np.bool_) if dtype == np.bool_ else chunk.view(dtype)
-        out.append(jnp.asarray(host.reshape(a.shape)))
-    return jax.tree_util.tree_unflatten(treedef, out)
-
-
-def _check_same_inputs(*trees) -> None:
-    """Every process must pass the same inputs: compare a hash of them across processes."""
-    from jax.experimental import multihost_utils
-
-    h = hashlib.sha256()
-    for leaf in jax.tree_util.tree_leaves(trees):
-        arr = np.ascontiguousarray(np.asarray(leaf))
-        h.update(f"{arr.dtype.str}{arr.shape}".encode())
-        h.update(arr.tobytes())
-    mine = np.frombuffer(h.digest()[:8], dtype=np.uint32)
-    every = np.asarray(multihost_utils.process_allgather(mine))
-    differ = [p for p in range(every.shape[0]) if not np.array_equal(every[p], every[0])]
-    if differ:
-        raise ValueError("solve_batch over several processes needs the same inputs (x0, u_init, params, "
-                         f"durations and the batch flags) in every process; processes {differ} passed "
-                         "different ones than process 0")
-
-
-def solve_batch(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree, durations: ArrayLike,
-                *, options: ILQROptions = ILQROptions(), batch_x0: bool = False,
+def solve_batch(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, params: PyTree,
+                durations: ArrayLike, *, options: ILQROptions = ILQROptions(), batch_x0: bool = False,
                 batch_params: bool = False, batch_durations: bool = False,
-                devices: Sequence[jax.Device] | None = None,
-                strategy: BatchStrategy | str = BatchStrategy.AUTO) -> BatchResult:
+                devices: Sequence[jax.Device] | None = None, strategy: BatchStrategy | str = BatchStrategy.AUTO,
+                x_init: ArrayLike | None = None, x_pre_init: ArrayLike | None = None,
+                warm_start: Solution | None = None) -> BatchResult:
     """Solve a batch of problems in one compiled call.
 
     Args:
         problem: the static task structure.
         x0: (n,) or, with ``batch_x0``, (B, n).
-        u_init: (B, N, m) initial control sequences (always batched).
+        u_init: (B, N, m) initial control sequences (always batched); None with
+            ``warm_start`` or ``x_init``.
         params: parameter pytree; with ``batch_params`` every leaf has a leading B axis.
         durations: (K+1,) or, with ``batch_durations``, (B, K+1).
         options: solver options shared by all members.
@@ -257,6 +267,17 @@ def solve_batch(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params
             process runs on one device).
         strategy: a :class:`BatchStrategy` or its value, ``"auto"``, ``"vmap"`` or ``"map"``
             (module docstring).
+        x_init, x_pre_init: multiple shooting only: (B, N+1, n) and (B, K, n) state
+            guesses, one per member, as for :func:`~vsa_jax.solve`.
+        warm_start: a batched :class:`~vsa_jax.ilqr.Solution` of this problem (e.g. a
+            previous ``BatchResult.solutions``) whose controls (and, in multiple shooting,
+            states) start the members; instead of ``u_init``.
+
+    Every member is checked as :func:`~vsa_jax.solve` checks its arguments (errors name
+    the argument), and solved by the same program, with the same implicit gradient:
+    ``jax.grad`` of a loss on the batch equals the sum of the members' gradients, and
+    ``solve_batch`` may run inside ``jax.jit``/``jax.vmap``/``jax.grad`` (on the devices
+    of one process).
 
     Several processes: every process passes the same full arguments (not its own slice)
     and all processes call ``solve_batch`` the same number of times in the same order;
@@ -267,75 +288,46 @@ def solve_batch(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params
     Returns:
         :class:`BatchResult`, the same in every process.
     """
-    if devices is None:
-        devices = jax.devices() if jax.process_count() > 1 else jax.local_devices()
-    devices = list(devices)
+    devices = list(devices if devices is not None else
+                   (jax.devices() if jax.process_count() > 1 else jax.local_devices()))
     if not devices:
         raise ValueError("devices must name at least one device")
     strategy = resolve_strategy(strategy, devices)
-    if u_init is None:
-        raise ArgumentTypeError("u_init must be a (B, N, m) array of initial control sequences, got None")
-    u_init = real_array(u_init, "u_init")[0]  # refuses strings, complex numbers, bools
-    if u_init.ndim != 3:
-        raise ValueError(f"u_init must have shape (B, N, m), got {u_init.shape}")
-    B = u_init.shape[0]
-    if B < 1:
-        raise ValueError("u_init must hold at least one initial control sequence")
-
-    def member(tree, batched, i):
-        return jax.tree_util.tree_map(lambda a: a[i], tree) if batched else tree
-
-    # Validate every member up front (cheap, before compiling), reusing the single-solve checks.
-    x0 = jnp.asarray(x0, jnp.float64)
-    durations = jnp.asarray(durations, jnp.float64)
-    for name, arr, batched in (("x0", x0, batch_x0), ("durations", durations, batch_durations)):
-        if batched and (arr.ndim < 1 or arr.shape[0] != B):
-            raise ValueError(f"{name} is batched, so its leading axis must be B = {B}, got {arr.shape}")
-    if batch_params:
-        for leaf in jax.tree_util.tree_leaves(params):
-            if np.ndim(leaf) < 1 or np.shape(leaf)[0] != B:
-                raise ValueError(f"params is batched, so every leaf needs a leading axis B = {B}; "
-                                 f"got a leaf of shape {np.shape(leaf)}")
-    cleaned_u = []
-    for i in range(B):
-        xi, ui, di = validate_inputs(problem, member(x0, batch_x0, i), u_init[i],
-                                     member(params, batch_params, i), member(durations, batch_durations, i))
-        cleaned_u.append(ui)
-    u_init = jnp.stack(cleaned_u)
-    if not batch_x0:
-        x0 = xi
-    if not batch_durations:
-        durations = di
-    elif durations.ndim == 1:
-        durations = durations[:, None]
-
-    axes = (0 if batch_x0 else None, 0, 0 if batch_params else None, 0 if batch_durations else None)
-    mesh = None
+    if warm_start is not None and (x_init is not None or x_pre_init is not None):
+        raise ValueError("give either warm_start or x_init / x_pre_init, not both")
+    if warm_start is None and u_init is None and x_init is not None:
+        x_guess = real_array(x_init, "x_init")[0]
+        u_init = jnp.zeros((x_guess.shape[0], problem.num_steps, problem.control_dim))
+    B, u = _batch_size(u_init, warm_start)
+    if warm_start is not None and options.shooting is Shooting.MULTIPLE:
+        x_init, x_pre_init = warm_start.x, warm_start.x_pre
+    args = {"x0": x0, "u_init": u, "params": params, "durations": durations, "x_init": x_init,
+            "x_pre_init": x_pre_init}
+    batched = {"x0": batch_x0, "u_init": True, "params": batch_params, "durations": batch_durations,
+               "x_init": True, "x_pre_init": True}
+    traced = under_transformation(args)
+    args = _prepare_members(problem, options, B, args, batched)
     local = all(d.process_index == jax.process_index() for d in devices)
-    if not local:
-        processes = {d.process_index for d in devices}
-        if processes != set(range(jax.process_count())):
-            raise ValueError("devices spanning several processes must include devices of every process "
-                             f"(got processes {sorted(processes)} of {jax.process_count()})")
-        _check_same_inputs(x0, u_init, params, durations, np.asarray([batch_x0, batch_params, batch_durations]))
-    if not local or (len(devices) > 1 and B > 1):
-        pad = -B % len(devices)
-        x0 = _pad(x0, batch_x0, pad)
-        u_init = _pad(u_init, True, pad)
-        params = _pad(params, batch_params, pad)
-        durations = _pad(durations, batch_durations, pad)
-        mesh = Mesh(np.asarray(_mesh_devices(devices)), ("batch",))
-        x0 = _shard(x0, batch_x0, mesh)
-        u_init = _shard(u_init, True, mesh)
-        params = _shard(params, batch_params, mesh)
-        durations = _shard(durations, batch_durations, mesh)
-    elif devices[0] != jax.local_devices()[0]:  # one chosen device
-        x0, u_init, params, durations = jax.device_put((x0, u_init, params, durations), devices[0])
+    if traced and not local:
+        raise ArgumentTypeError("solve_batch over several processes needs concrete inputs: call it outside "
+                                "jit/vmap/grad, or pass devices=jax.local_devices()")
+    placed, mesh = _place(args, batched, devices, B)
+    axes = tuple(0 if batched[n] and args[n] is not None else None for n in _ARGS)
     # The program is chosen by the caller's B (not the padded one), as a one-device run would.
-    sols = _batched_jit(B, strategy)(problem, options, axes, strategy, mesh, x0, u_init, params, durations)
+    sols = _program(B, strategy, traced)(problem, options, axes, strategy, mesh, *(placed[n] for n in _ARGS))
     if not local:  # every process gets the whole batch
-        sols = _gather(sols, mesh)
+        sols = gather(sols, mesh)
     if sols.u.shape[0] != B:
         sols = jax.tree_util.tree_map(lambda a: a[:B], sols)
+    return _result(sols, traced)
+
+
+def _result(sols: Solution, traced: bool) -> BatchResult:
+    """The :class:`BatchResult` of the solved batch (traced or concrete)."""
+    if traced:
+        i = select_best(sols.cost, sols.status)
+        best = take(sols, jnp.maximum(i, 0))
+        return BatchResult(sols, i, best, best.status)
     i = best_index(sols)
-    return BatchResult(sols, i, take(sols, i) if i >= 0 else None)
+    best = take(sols, i) if i >= 0 else None
+    return BatchResult(sols, i, best, int(best.status if best is not None else sols.status[0]))
