@@ -1,5 +1,6 @@
 """solve_batch over several processes (jax.distributed, gloo collectives on 127.0.0.1)."""
 
+import os
 import time
 
 import jax
@@ -63,8 +64,8 @@ def test_two_processes_return_the_single_process_batch():
 
 
 def test_initialize_is_a_no_op_for_one_process(monkeypatch):
-    for var in distributed._SLURM_VARS + ("OMPI_COMM_WORLD_SIZE",):
-        monkeypatch.delenv(var, raising=False)
+    for var in [v for v in os.environ if v.startswith(("SLURM_", "OMPI_"))]:  # no cluster launcher
+        monkeypatch.delenv(var)
     assert distributed.initialize() is False
     assert distributed.initialize(num_processes=1) is False
     monkeypatch.setenv("SLURM_JOB_ID", "1")

@@ -23,7 +23,7 @@ from vsa_jax.tasks import brachiation as bt
 
 QUICK = learning.settings(True, 0)
 N = QUICK.swing_steps
-SETUP = learning._Setup.of(QUICK)
+SETUP = learning.LearningSetup.of(QUICK)
 CONFIG = SETUP.config
 
 
@@ -42,7 +42,7 @@ def swing_run():
     nominal = ld.analytic_solve(problem, learning.BRACHIATION, CONFIG, swing.x0, bt.swing_starts(N, 0, 0)[1][1],
                                 swing.params, T, SETUP.ilqr)
     true_params = dict(swing.params, robot=bt.robots_for_phases(1, learning.true_robot_kappa(500.0)))
-    task = learning._learning_task(problem, swing.x0, swing.params, true_params, T, nominal.u)
+    task = learning.learning_task(problem, swing.x0, swing.params, true_params, T, nominal.u)
     # eps_T = 0: run every episode (the plan misses by less than 0.04 m already).
     options = ld.ILQGLDOptions(max_episodes=3, eps_T=0.0, pretrain_targets=1,
                                pretrain_sequences=QUICK.pretrain_sequences, ilqr=SETUP.ilqr)

@@ -6,7 +6,9 @@
   floor or below.
 * No private name (``_name``, dunders excepted) of a ``vsa_jax`` module is used by a module
   outside its subpackage: neither ``from .mod import _name`` nor ``mod._name``. Applies to
-  the package, ``benchmarks/*.py`` and the Python blocks of README.md.
+  the package, ``benchmarks/*.py``, ``tests/*.py`` and the Python blocks of README.md
+  (tests test the public API; a test may use the ``_`` helpers of another test module,
+  ``from test_ilqr import _lq_case``, which are not ``vsa_jax``'s).
 * No JAX internals: no ``jax._src``, no private attribute of a JAX object
   (``jitted._cache_size()``). Applies to the same files.
 
@@ -115,8 +117,8 @@ def _readme_source() -> Source:
 @functools.cache
 def _all_sources() -> tuple[tuple[Source, ...], tuple[Source, ...], tuple[str, ...]]:
     package, problems = _package_sources()
-    others = [Source(str(p.relative_to(ROOT)), ast.parse(p.read_text(encoding="utf-8"), str(p)))
-              for p in sorted((ROOT / "benchmarks").glob("*.py"))]
+    paths = sorted((ROOT / "benchmarks").glob("*.py")) + sorted((ROOT / "tests").rglob("*.py"))
+    others = [Source(str(p.relative_to(ROOT)), ast.parse(p.read_text(encoding="utf-8"), str(p))) for p in paths]
     return tuple(package), tuple(others + [_readme_source()]), tuple(problems)
 
 
@@ -538,6 +540,23 @@ def test_private_names_stay_inside_their_subpackage():
         "vsa_jax/adjoint.py:6 _helper of vsa_jax.ilqr.core", "vsa_jax/experiments/x.py:1 _impl of vsa_jax.ilqr",
         "vsa_jax/experiments/x.py:2 _impl of vsa_jax.ilqr",
     ])
+
+
+def test_files_outside_the_package_use_only_its_public_names():
+    package = {"vsa_jax/__init__.py": "", "vsa_jax/mpc.py": "_zero = 1\n", "vsa_jax/learning/__init__.py": "",
+               "vsa_jax/learning/lr.py": "_jit = 1\n"}
+    sources = []
+    for label, text in package.items():
+        parts = label[:-3].split("/")
+        is_package = parts[-1] == "__init__"
+        sources.append(Source(label, ast.parse(text), ".".join(parts[:-1] if is_package else parts), is_package))
+    test = Source("tests/test_x.py", ast.parse(
+        "from test_ilqr import _lq_case\nimport finite_differences as fd\nfd._step\n"
+        "from vsa_jax import mpc\nfrom vsa_jax.learning import lr\nmpc._zero\nlr._jit\nmpc.feedback\n"
+        "from vsa_jax.mpc import _zero\n"))
+    analysis = analyse([test], *_names(sources))
+    lines = sorted(int(m.split(":")[1]) for m in analysis.private)
+    assert lines == [6, 7, 9]  # vsa_jax's private names; another test module's helpers are allowed
 
 
 def test_jax_internals_are_found():

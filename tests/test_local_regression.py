@@ -229,12 +229,15 @@ def test_update_and_predict_do_not_recompile_on_new_data(trained):
     state = lr.update(state, z[:250], target(z[:250]), CONFIG)
     lr.predict_with_jacobian(state, z_test[:5], CONFIG)
     lr.predict(state, z_test[:5], CONFIG)
-    sizes = [f._cache_size() for f in (lr._update_jit, lr._predict_jit, lr._predict_with_jacobian_jit)]
+    before = lr.compile_count()
     for i in range(3):
         state = lr.update(state, z[250 * i : 250 * (i + 1)] * 0.9, target(z[250 * i : 250 * (i + 1)]), CONFIG)
         lr.predict_with_jacobian(state, z_test[5 * i : 5 * (i + 1)], CONFIG)
         lr.predict(state, z_test[5 * i : 5 * (i + 1)], CONFIG)
-    assert [f._cache_size() for f in (lr._update_jit, lr._predict_jit, lr._predict_with_jacobian_jit)] == sizes
+    assert lr.compile_count() == before
+    # the counter sees the learner's programs: a new batch shape builds one
+    lr.predict(state, z_test[:7], CONFIG)
+    assert lr.compile_count() == before + 1
 
 
 def test_donating_update_gives_the_same_state(trained):

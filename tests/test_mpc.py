@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsa_jax import HybridProblem, ILQROptions, Phase, compile_count, mpc, rollout
+from vsa_jax import HybridProblem, ILQROptions, Phase, Status, compile_count, mpc, rollout
 from vsa_jax.experiments import mpc as mx
 
 N = 40
@@ -240,7 +240,7 @@ def test_run_writes_the_result_file_and_figures(tmp_path, monkeypatch):
     (hop_rows, hop), (swing_rows, swing) = _fake_rows_and_data(s)
     monkeypatch.setattr(mx, "warm_up_hopper", lambda s: None)
     monkeypatch.setattr(mx, "prepare_hopper", lambda s, before_gains=None: SimpleNamespace(
-        nominal=SimpleNamespace(cost=1.69), gains=SimpleNamespace(converged=True)))
+        nominal=SimpleNamespace(cost=1.69), gains=SimpleNamespace(converged=True, status=Status.CONVERGED)))
     monkeypatch.setattr(mx, "prepare_swing", lambda s: SimpleNamespace(nominal=SimpleNamespace(cost=2.96)))
     monkeypatch.setattr(mx, "run_hopper", lambda s, setup, say=None: (hop_rows, hop))
     monkeypatch.setattr(mx, "run_swing", lambda s, setup, say=None: (swing_rows, swing))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from vsa_jax import orbit
+from vsa_jax.ilqr import Status
 from vsa_jax.problem import HybridProblem, Phase
 
 G, E = 9.81, 0.8  # gravity, restitution of the ball
@@ -82,7 +83,7 @@ def test_periodic_gains_of_a_linear_cycle_are_the_infinite_horizon_lqr():
     problem = HybridProblem((phase,), lambda x, p: jnp.zeros(()), 2, 1)
     plan = _Plan(jnp.zeros((N, 1)), jnp.zeros((N + 1, 2)), jnp.zeros((0, 2)), jnp.array([T]))
     res = orbit.periodic_gains(problem, plan, {}, (None,), None, tol=1e-12, max_cycles=500)
-    assert bool(res.converged)
+    assert bool(res.converged) and int(res.status) == Status.CONVERGED and float(res.residual) <= 1e-12
 
     # independent: value iteration of the DARE (the 1/2 x'Sx convention: S = 2 P_cost)
     A, B = np.eye(2) + dt * Ac, dt * Bc
@@ -95,6 +96,33 @@ def test_periodic_gains_of_a_linear_cycle_are_the_infinite_horizon_lqr():
     # stationary gains at every step of the cycle, u = -K x
     np.testing.assert_allclose(np.asarray(res.gains), np.broadcast_to(-K, (N, 1, 2)), rtol=1e-6)
     assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1.0
+
+
+def _scalar_cycle(a, b, N=20, T=1.0):
+    """x' = a x + b u (Euler steps), cost (x^2 + u^2) dt, no terminal cost: one phase."""
+    phase = Phase(lambda x, u, p: a * x + b * u, N, lambda x, u, p: x @ x + u @ u)
+    problem = HybridProblem((phase,), lambda x, p: jnp.zeros(()), 1, 1)
+    return problem, _Plan(jnp.zeros((N, 1)), jnp.zeros((N + 1, 1)), jnp.zeros((0, 1)), jnp.array([T]))
+
+
+def test_periodic_gains_status_says_why_the_iteration_stopped():
+    problem, plan = _scalar_cycle(-1.0, 1.0)
+    done = orbit.periodic_gains(problem, plan, {}, (None,), tol=1e-12, max_cycles=500)
+    assert int(done.status) == Status.CONVERGED and bool(done.converged)
+    assert 1 < int(done.cycles) < 500
+
+    # the same fixed point, with too few backward passes to reach it
+    short = orbit.periodic_gains(problem, plan, {}, (None,), tol=1e-12, max_cycles=2)
+    assert int(short.status) == Status.MAX_ITER and not bool(short.converged)
+    assert int(short.cycles) == 2 and float(short.residual) > 1e-12
+
+    # an unstable state the control cannot reach (b = 0): S0 grows by (1 + a dt)^(2N) per
+    # cycle and overflows, an orbit the linearisation cannot stabilise
+    problem, plan = _scalar_cycle(50.0, 0.0)
+    diverged = orbit.periodic_gains(problem, plan, {}, (None,), tol=1e-12, max_cycles=200)
+    assert int(diverged.status) == Status.NON_FINITE and not bool(diverged.converged)
+    assert int(diverged.cycles) < 200
+    assert diverged.status.dtype == jnp.int32
 
 
 def test_periodic_gains_reject_bad_input_naming_the_argument():

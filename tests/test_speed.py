@@ -37,7 +37,7 @@ def test_time_problem_reports_the_solve_and_the_time_to_a_reference_cost():
                                      options, bounded=True, repeats=1, batch_sizes=(1,),
                                      reference={"iterations": 1, "cost": 0.0})
     assert "iterations" not in unreachable["to_reference"]
-    assert speed._reference_cell(unreachable["to_reference"]).startswith("not reached")
+    assert speed.reference_cell(unreachable["to_reference"]).startswith("not reached")
 
 
 def test_rows_say_their_shooting_and_time_a_multiple_shooting_solve_from_a_state_guess():

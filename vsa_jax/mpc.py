@@ -74,7 +74,7 @@ import numpy as np
 from . import compilation, xla_tuning
 from .arraytypes import Array, ArrayLike, PyTree
 from .checks import ArgumentTypeError, describe, is_int, option_float, option_int
-from .ilqr import ILQROptions, closed_loop_rollout, solve
+from .ilqr import ILQROptions, closed_loop_rollout, feedback_law, phase_step, solve, transition_of
 from .ilqr.shooting import next_nodes
 from .problem import HybridProblem, Phase
 
@@ -410,13 +410,14 @@ def feedback(problem: HybridProblem, plan: Plan, x: ArrayLike, phase: ArrayLike,
 
     k the plan step of (phase, elapsed) (:func:`plan_step`), x_ref the plan's state
     interpolated linearly within that step (a plan step may span several control
-    periods), clipped to the problem's bounds. Pure and jittable.
+    periods), clipped to the problem's bounds (``vsa_jax.ilqr.feedback_law``). Pure and
+    jittable.
     """
     plan = _as_plan(plan)
     k, frac = plan_step(problem, plan, phase, elapsed)
     x_ref = plan.x[k] + frac * (_end_of_step(problem, plan.x, plan.x_pre, k) - plan.x[k])
-    u = plan.u[k] + plan.gains[k] @ (x - x_ref)
-    return jnp.clip(u, jnp.asarray(problem.lower)[k], jnp.asarray(problem.upper)[k])
+    return feedback_law(plan.u[k], plan.gains[k], x, x_ref, jnp.asarray(problem.lower)[k],
+                        jnp.asarray(problem.upper)[k])
 
 
 # --------------------------------------------------------------------------------------
@@ -598,14 +599,15 @@ def _time_based_segment(problem: HybridProblem, num_steps: int, dt: float, state
     prm, switch_at = plant_params["params"], plant_params["durations"]
 
     def stepper(phase):
-        def step(x, u):
-            return problem.integrator(phase.dynamics, x, u, dt, prm), phase.running_cost(x, u, prm)
-        return step
+        step = phase_step(problem, phase)
+
+        def plant_step(x, u):
+            return step(x, u, dt, prm), phase.running_cost(x, u, prm)
+        return plant_step
 
     def mapper(phase):
-        def transition(x):
-            return x if phase.transition is None else phase.transition(x, prm)
-        return transition
+        transition = transition_of(phase)
+        return lambda x: transition(x, prm)
 
     steppers = [stepper(ph) for ph in problem.phases]
     transitions = [mapper(ph) for ph in problem.phases[:-1]]

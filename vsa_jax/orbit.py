@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .arraytypes import Array, ArrayLike, PyTree
-from .ilqr import ILQROptions, Solution, backward_pass, linearize
+from .ilqr import ILQROptions, Solution, Status, backward_pass, linearize
 from .problem import HybridProblem
 
 
@@ -83,7 +83,11 @@ class PeriodicGains(NamedTuple):
             the cycle's closing event).
         cycles: backward passes run.
         residual: relative change of S0 in the last one (converged when <= tol).
-        converged: residual <= tol and everything finite.
+        converged: residual <= tol and everything finite (status == CONVERGED).
+        status: () int32 ``vsa_jax.ilqr.Status`` code: ``CONVERGED`` when the fixed
+            point of S0 was reached to ``tol``, ``NON_FINITE`` when S0 or the gains are not
+            finite (the iteration diverged), ``MAX_ITER`` when ``max_cycles`` backward
+            passes ran out first.
     """
 
     gains: jax.Array
@@ -92,6 +96,7 @@ class PeriodicGains(NamedTuple):
     cycles: jax.Array
     residual: jax.Array
     converged: jax.Array
+    status: jax.Array
 
 
 def _event_matrix(phase_before, phase_after, transition, guard, x_minus, u_minus, u_plus,
@@ -136,7 +141,7 @@ def periodic_gains(problem: HybridProblem, solution: Solution, params: PyTree, g
 
     Returns:
         ``PeriodicGains``. Diverging S0 (an orbit the linearisation cannot stabilise)
-        shows as converged False.
+        shows as status ``NON_FINITE`` (converged False).
     """
     if len(guards) != problem.num_phases:
         raise ValueError(f"guards must have one entry per phase end ({problem.num_phases}), got {len(guards)}")
@@ -195,8 +200,10 @@ def _periodic_gains_impl(problem, guards, cycle_map, clock_reset, options, max_c
     init = (jnp.asarray(0), jnp.zeros((n, n), u.dtype), jnp.asarray(jnp.inf, u.dtype),
             jnp.zeros((N, m, n), u.dtype))
     k, S0, res, gains = jax.lax.while_loop(cond, body, init)
-    ok = (res <= tol) & jnp.all(jnp.isfinite(gains)) & jnp.all(jnp.isfinite(S0))
-    return PeriodicGains(gains, S0, salt, k, res, ok)
+    finite = jnp.isfinite(res) & jnp.all(jnp.isfinite(gains)) & jnp.all(jnp.isfinite(S0))
+    ok = (res <= tol) & finite
+    status = jnp.where(~finite, Status.NON_FINITE, jnp.where(ok, Status.CONVERGED, Status.MAX_ITER))
+    return PeriodicGains(gains, S0, salt, k, res, ok, status.astype(jnp.int32))
 
 
 _periodic_gains = jax.jit(_periodic_gains_impl, static_argnums=(0, 1, 2, 3, 4, 5))

@@ -106,6 +106,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from ..arraytypes import ArrayLike
 from ..ilqr import ILQROptions
 from ..joining import join_solutions
 from ..learning import ilqg_ld as ld
@@ -262,8 +263,10 @@ def settings(quick: bool, seed: int) -> LearningSettings:
     return LearningSettings(seed=seed)
 
 
-class _Setup(NamedTuple):
-    """What every learning run of one experiment run shares."""
+class LearningSetup(NamedTuple):
+    """What every learning run of one experiment run shares (:meth:`of` its settings): the
+    learner's config, the solver options of a plan, Algorithm 3's options for the
+    one-phase runs and for R13's joint re-optimisation, and the seed."""
 
     config: lr.LocalRegressionConfig
     ilqr: ILQROptions
@@ -272,7 +275,8 @@ class _Setup(NamedTuple):
     seed: int
 
     @classmethod
-    def of(cls, s: LearningSettings) -> _Setup:
+    def of(cls, s: LearningSettings) -> LearningSetup:
+        """The setup of an experiment run with settings ``s``."""
         # Sequential line search (the parallel one evaluates the learner 8x per step) and an
         # early stop (module docstring): every plan is a composite-model solve.
         early = {"parallel_line_search": False, "stall_tol": 1e-5, "stall_iterations": 1}
@@ -293,9 +297,13 @@ class _Setup(NamedTuple):
         return ld.with_learners(params, ld.empty_learners(problem, self.config))
 
 
-def _learning_task(problem, x0, params, true_params, durations, u_init) -> ld.LearningTask:
-    """A one-phase task; its task error is the gripper miss (m), its pre-training variants
-    move the bar by N(0, TARGET_JITTER_M^2)."""
+def learning_task(problem: HybridProblem, x0: ArrayLike, params: dict, true_params: dict, durations: ArrayLike,
+                  u_init: ArrayLike) -> ld.LearningTask:
+    """The ``ld.LearningTask`` of a one-phase brachiation problem: the analytic model
+    ``params`` and the true plant ``true_params`` from x0 over the fixed ``durations``,
+    warm-started from the analytic plan u_init, with the ``BRACHIATION`` residual; its task
+    error is the gripper miss (m), its pre-training variants move the bar by
+    N(0, TARGET_JITTER_M^2)."""
     return ld.LearningTask(problem, BRACHIATION, x0, params, true_params, durations, u_init, bt.miss_distance,
                            jitter_targets(TARGET_JITTER_M))
 
@@ -307,7 +315,7 @@ class Learned(NamedTuple):
     result: ld.LearningResult
 
 
-def _learn(key: str, task: ld.LearningTask, setup: _Setup, write, timings: dict) -> Learned:
+def _learn(key: str, task: ld.LearningTask, setup: LearningSetup, write, timings: dict) -> Learned:
     t0 = time.perf_counter()
     res = ld.learn(task, setup.config, setup.learning)
     timings[key] = time.perf_counter() - t0
@@ -315,7 +323,7 @@ def _learn(key: str, task: ld.LearningTask, setup: _Setup, write, timings: dict)
     return Learned(task, res)
 
 
-def single_swing_runs(s: LearningSettings, setup: _Setup, compiled, write, timings: dict) -> dict:
+def single_swing_runs(s: LearningSettings, setup: LearningSetup, compiled, write, timings: dict) -> dict:
     """R14, R15: the single swing learned with a wrong spring constant and wrong masses
     (once ``compiled``, the Futures of its programs, are done)."""
     N = s.swing_steps
@@ -330,7 +338,7 @@ def single_swing_runs(s: LearningSettings, setup: _Setup, compiled, write, timin
     for key, robot in (("kappa", true_robot_kappa()), ("minus_0.2kg", true_robot_mass(-0.2)),
                        ("plus_0.3kg", true_robot_mass(0.3))):
         true_params = dict(params, robot=bt.robots_for_phases(1, robot))
-        runs[key] = _learn(key, _learning_task(problem, x0, params, true_params, T, nominal.u), setup,
+        runs[key] = _learn(key, learning_task(problem, x0, params, true_params, T, nominal.u), setup,
                            write, timings)
     return runs
 
@@ -373,7 +381,7 @@ def _phase_start(s: LearningSettings, multi: MultiTask, j: int, seed: int):
     return br.start_state(bt.MULTI_BARS[j - 1], pj["robot"][0]), bt.swing_starts(steps[j], 0, seed)
 
 
-def phase_runs(s: LearningSettings, multi: MultiTask, setup: _Setup, compiled, write, timings: dict):
+def phase_runs(s: LearningSettings, multi: MultiTask, setup: LearningSetup, compiled, write, timings: dict):
     """R12: each phase of the multi-phase task learned on its own (once ``compiled`` are
     done). Returns (runs, per-phase {"analytic_model_miss_m", "start_state"})."""
     runs, info = {}, []
@@ -385,7 +393,7 @@ def phase_runs(s: LearningSettings, multi: MultiTask, setup: _Setup, compiled, w
         sol, _ = bt.best_of(setup.composite(problem), x_start, starts, setup.analytic(pj, problem), Tj, setup.ilqr)
         info.append({"analytic_model_miss_m": float(bt.miss_distance(problem, sol, pj)[-1]),
                      "start_state": np.asarray(x_start)})
-        task = _learning_task(problem, x_start, pj, phase_params(multi.true_params, j), Tj, sol.u)
+        task = learning_task(problem, x_start, pj, phase_params(multi.true_params, j), Tj, sol.u)
         runs[f"mass_{j}"] = _learn(f"mass_{j}", task, setup, write, timings)
     return runs, info
 
@@ -401,7 +409,7 @@ def _sequential_phase(j, problem, run, x_start, multi, setup):
     return bt.best_of(setup.composite(problem), x_start, starts, ld.with_learners(pj, run.learner), Tj, setup.ilqr)
 
 
-def sequential_learned(multi: MultiTask, phase_results, setup: _Setup) -> dict:
+def sequential_learned(multi: MultiTask, phase_results, setup: LearningSetup) -> dict:
     """R13's reference: the individually learned phase solutions executed in sequence on the
     true plant, each phase planned (with its own learned model, no further learning) from the
     state where the previous phase really ended, after the handhold change (R8's sequential
@@ -444,7 +452,7 @@ def _execute_multi(multi: MultiTask, plan) -> Executed:
     return Executed(x, x_pre, u, float(cost))
 
 
-def joint_runs(s: LearningSettings, multi: MultiTask, phase_results, setup: _Setup, progress, compiled) -> dict:
+def joint_runs(s: LearningSettings, multi: MultiTask, phase_results, setup: LearningSetup, progress, compiled) -> dict:
     """R13's joint re-optimisation: iLQG-LD episodes on the whole multi-phase task (no
     pre-training), warm started from the joined individual plans, the learners continuing
     from the per-phase ones (or the unified one) and training on the multi-phase task's own
@@ -467,7 +475,7 @@ def joint_runs(s: LearningSettings, multi: MultiTask, phase_results, setup: _Set
     return {"oracle": oracle, "learned": joint, "unified": uni, "unified_fields": unified.n_fields}
 
 
-def multiphase_runs(s: LearningSettings, multi: MultiTask, phase_results, setup: _Setup, progress, timings: dict,
+def multiphase_runs(s: LearningSettings, multi: MultiTask, phase_results, setup: LearningSetup, progress, timings: dict,
                     compiled) -> dict:
     """R13: the two references (sequence, chained plans), which need the one-phase programs
     only, then the joint re-optimisations (once ``compiled``, the multi-phase programs)."""
@@ -487,16 +495,16 @@ def multiphase_runs(s: LearningSettings, multi: MultiTask, phase_results, setup:
     return {**joint, "chained": chained, "sequence": sequence, "sequential": seq, "individual": individual}
 
 
-def _compile_ahead(s: LearningSettings, multi: MultiTask, setup: _Setup, pool) -> dict:
+def _compile_ahead(s: LearningSettings, multi: MultiTask, setup: LearningSetup, pool) -> dict:
     """Every program of the learning runs, compiled in ``pool``'s threads, in parallel with
     each other and with the runs: steps -> Futures, per one-phase step count and for the
     multi-phase task (both learner layouts: per-phase and unified)."""
     ahead = {}
     for n in dict.fromkeys([s.swing_steps, *multi.steps]):
         problem = task_problem((n,))
-        shapes = _learning_task(problem, multi.x0, phase_params(multi.params, 0),
-                                phase_params(multi.true_params, 0), jnp.array([SWING_T]),
-                                np.zeros((n, problem.control_dim)))
+        shapes = learning_task(problem, multi.x0, phase_params(multi.params, 0),
+                               phase_params(multi.true_params, 0), jnp.array([SWING_T]),
+                               np.zeros((n, problem.control_dim)))
         ahead[(n,)] = ld.compile_ahead(shapes, setup.config, setup.learning, executor=pool)
     ahead[multi.steps] = ld.compile_ahead(multi.learning_task(np.zeros((multi.problem.num_steps, 2))), setup.config,
                                           setup.multi_learning, shared=None, executor=pool)
@@ -512,7 +520,7 @@ def _wait(futures) -> None:
 def _compute(s: LearningSettings, progress) -> framework.ExperimentResult:
     from ..plotting import learning as plots
 
-    setup, timings = _Setup.of(s), {}
+    setup, timings = LearningSetup.of(s), {}
     multi = MultiTask.of(s.multi_steps)
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="compile") as pool:
         ahead = _compile_ahead(s, multi, setup, pool)
@@ -584,7 +592,7 @@ def _multiphase_summary(r13: dict, multi: MultiTask) -> dict:
             **{f"{k}_status": int(p.status) for k, p in plans.items()}}
 
 
-def _summary(runs: dict, phase_info: list, r13: dict, multi: MultiTask, setup: _Setup) -> dict:
+def _summary(runs: dict, phase_info: list, r13: dict, multi: MultiTask, setup: LearningSetup) -> dict:
     res = {k: r.result for k, r in runs.items()}
     bounds = {k: _run_summary(res[k], f"first swing, m1 {k}") for k in ("minus_0.2kg", "plus_0.3kg")}
     for k, b in bounds.items():

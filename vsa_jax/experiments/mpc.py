@@ -92,7 +92,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import mpc
-from ..ilqr import ILQROptions, Status
+from ..ilqr import ILQROptions, Status, status_name
 from ..models import brachiation as br
 from ..models import hopper as hp
 from ..problem import HybridProblem
@@ -525,8 +525,8 @@ def compute(s: MPCSettings, progress) -> framework.ExperimentResult:
     with progress.stage("nominal plans (compiles the hopper's and the swing's programs)"):
         hop_setup, swing_setup = _prepare(s)
     t_prepare = time.perf_counter() - t_start
-    progress.write(f"hopper nominal cycle J = {float(hop_setup.nominal.cost):.4f}, periodic gains converged: "
-                   f"{bool(hop_setup.gains.converged)}; swing nominal J = {float(swing_setup.nominal.cost):.4f}")
+    progress.write(f"hopper nominal cycle J = {float(hop_setup.nominal.cost):.4f}, periodic gains: "
+                   f"{status_name(hop_setup.gains.status)}; swing nominal J = {float(swing_setup.nominal.cost):.4f}")
     t0 = time.perf_counter()
     with progress.stage("hopper under 400 N pushes: periodic gains, one-cycle iLQR gains, MPC"):
         hop_rows, hop = run_hopper(s, hop_setup, say=progress.write)

@@ -181,7 +181,10 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
     }
 
 
-def _reference_cell(ref) -> str:
+def reference_cell(ref: dict) -> str:
+    """The table cell of a row's ``to_reference`` record (:func:`time_problem`):
+    "iterations / seconds (J reference cost in its iterations)", "not reached (J ...)" when
+    no iterate got as low as the reference, "-" without a reference."""
     if not ref:
         return "-"
     if "iterations" not in ref:
@@ -280,7 +283,7 @@ def _table_row(row: dict) -> tuple:
     return (row["name"], row["shooting"], row["N"], row["iterations"], row["cost"], row["compile_s"], row["solve_s"],
             row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"], row["forward_ms"], row["vjp_ms"],
             f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"],
-            _reference_cell(row["to_reference"]))
+            reference_cell(row["to_reference"]))
 
 
 HEADER = ("problem", "shooting", "N", "iterations", "cost", "compile (s)", "solve (s)", "per iteration (ms)",

@@ -40,6 +40,7 @@ from .rollout import (
     rollout,
     simulate,
     trajectory_cost,
+    transition_of,
 )
 from .shooting import defects
 from .status import Status, status_name, status_text
@@ -52,5 +53,5 @@ __all__ = [
     "History", "ILQROptions", "LineSearchResult", "Shooting", "Solution", "Status", "StepIndexError", "backward_pass",
     "check_problem_functions", "closed_loop_rollout", "compile_count", "defects", "feedback_law", "gradient_check",
     "line_search", "linearize", "lower_solve", "phase_dts", "phase_step", "policy", "rollout", "simulate", "solve",
-    "solve_batch", "stationarity", "status_name", "status_text", "trajectory_cost", "validate_inputs",
+    "solve_batch", "stationarity", "status_name", "status_text", "trajectory_cost", "transition_of", "validate_inputs",
 ]

@@ -28,7 +28,7 @@ from .types import Solution
 from .validation import check_trajectory_args
 
 __all__ = ["StepIndexError", "closed_loop_rollout", "feedback_law", "phase_dts", "phase_step", "policy", "rollout",
-           "simulate", "trajectory_cost"]
+           "simulate", "trajectory_cost", "transition_of"]
 
 
 def phase_dts(problem: HybridProblem, durations: Array) -> Array:
@@ -45,6 +45,16 @@ def phase_step(problem: HybridProblem, phase: Phase) -> Callable[[Array, Array, 
         return integrator(phase.dynamics, x, u, dt, params)
 
     return step
+
+
+def _identity(x: Array, params: PyTree) -> Array:
+    return x
+
+
+def transition_of(phase: Phase) -> Callable[[Array, PyTree], Array]:
+    """The transition map x^+ = Delta_j(x^-) at the end of ``phase``: ``transition(x, params)``,
+    the phase's own map, the identity where it has none (``Phase.transition`` is None)."""
+    return _identity if phase.transition is None else phase.transition
 
 
 def feedback_law(u_bar: ArrayLike, gains: ArrayLike, x: ArrayLike, x_bar: ArrayLike, lower: ArrayLike,
@@ -99,7 +109,7 @@ def simulate(problem: HybridProblem, x0: Array, params: PyTree, durations: Array
             if phase.via_cost is not None:
                 cost = cost + phase.via_cost(x_end, params)
             x_pres.append(x_end)
-            x_start = x_end if phase.transition is None else phase.transition(x_end, params)
+            x_start = transition_of(phase)(x_end, params)
             if defects is not None:
                 x_start = x_start - defects[2] * defects[1][j]
         else:

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..problem import HybridProblem
-from .rollout import phase_dts, phase_step
+from .rollout import phase_dts, phase_step, transition_of
 from .validation import check_trajectory_args
 
 __all__ = ["defects", "end_states", "gaps_of", "max_gap", "next_nodes", "post_nodes"]
@@ -52,7 +52,7 @@ def gaps_of(problem: HybridProblem, x: Array, x_pre: Array, u: Array, params: Py
     gaps = jnp.concatenate(images) - next_nodes(problem, x, x_pre)
     t_gaps = []
     for j, phase in enumerate(problem.phases[:-1]):
-        t_gaps.append(x_pre[j] if phase.transition is None else phase.transition(x_pre[j], params))
+        t_gaps.append(transition_of(phase)(x_pre[j], params))
     n = problem.state_dim
     transition_gaps = (jnp.stack(t_gaps) - post_nodes(problem, x) if t_gaps
                        else jnp.zeros((0, n), x.dtype))

@@ -105,7 +105,7 @@ import numpy as np
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from .. import io
+from .. import compilation, io
 from ..arraytypes import Array, ArrayLike
 
 _FORMAT_VERSION = 1  # of the learner metadata in a saved file
@@ -606,8 +606,10 @@ def _update(state, z, y, config):
     )
 
 
-_update_jit = jax.jit(_update, static_argnames="config")
-_update_donating_jit = jax.jit(_update, static_argnames="config", donate_argnums=0)
+_COMPILE_GROUP = "learner"
+_update_counted = compilation.counted(_COMPILE_GROUP)(_update)
+_update_jit = jax.jit(_update_counted, static_argnames="config")
+_update_donating_jit = jax.jit(_update_counted, static_argnames="config", donate_argnums=0)
 
 
 def _as_float64(x, name):
@@ -681,11 +683,13 @@ def _predict_one(state, z, config):
 
 
 @functools.partial(jax.jit, static_argnames="config")
+@compilation.counted(_COMPILE_GROUP)
 def _predict_jit(state, z, config):
     return jax.vmap(_predict_one, in_axes=(None, 0, None))(state, z, config)
 
 
 @functools.partial(jax.jit, static_argnames="config")
+@compilation.counted(_COMPILE_GROUP)
 def _predict_with_jacobian_jit(state, z, config):
     def value_and_jac(z):
         return _predict_one(state, z, config), jax.jacfwd(_predict_one, argnums=1)(state, z, config)
@@ -722,6 +726,13 @@ def predict_with_jacobian(state: LocalRegressionState, z: ArrayLike,
     z, single = _inputs(z, config)
     y_hat, jac = _predict_with_jacobian_jit(state, z, config)
     return (y_hat[0], jac[0]) if single else (y_hat, jac)
+
+
+def compile_count() -> int:
+    """How many programs of the learner (:func:`update`, :func:`predict`,
+    :func:`predict_with_jacobian`; one per config and batch shape) this process has built:
+    compare it before and after a call to see whether the call compiled anything."""
+    return compilation.compile_count(_COMPILE_GROUP)
 
 
 def lower_update(config: LocalRegressionConfig, batch: int) -> jax.stages.Lowered:

@@ -57,7 +57,7 @@ import numpy as np
 
 from .. import io, mpc, orbit
 from ..arraytypes import Array, ArrayLike
-from ..ilqr import ILQROptions, Solution
+from ..ilqr import ILQROptions, Solution, feedback_law
 from ..integrators import rk4
 from ..models import hopper as hp
 from ..problem import HybridProblem, Phase
@@ -281,17 +281,18 @@ def controller_params(u_flight: ArrayLike, x_flight: ArrayLike, L_flight: ArrayL
 
 def _part_control(part, x, tau):
     """The part's law at step floor(tau / dt), clipped to the part (a longer phase holds
-    its last reference and gain until the event)."""
+    its last reference and gain until the event): ``vsa_jax.ilqr.feedback_law`` without
+    bounds (the simulator clips the command to the robot's)."""
     n = part["u"].shape[0]
     k = jnp.clip(jnp.floor(tau / part["dt"]).astype(jnp.int32), 0, n - 1)
-    return part["u"][k] + part["L"][k] @ (x - part["x"][k])
+    return feedback_law(part["u"][k], part["L"][k], x, part["x"][k], -jnp.inf, jnp.inf)
 
 
 def phase_indexed_policy(x: ArrayLike, mode: ArrayLike, tau: ArrayLike, policy_params: dict) -> Array:
     """The execution rule of every controller (``EXECUTION_RULE``): u = u_opt[k] + L[k]
     (x - x_opt[k]) with the plan's part of the simulator's mode and k = floor(tau /
     dt_part), tau the time since the last event, clipped to the part (a static function
-    for ``hopper.simulate``)."""
+    for ``hopper.simulate``, which clips u to the robot's bounds)."""
     u_f = _part_control(policy_params["flight"], x, tau)
     u_s = _part_control(policy_params["stance"], x, tau)
     return jnp.where(mode == hp.FLIGHT, u_f, u_s)
