@@ -43,6 +43,7 @@ from vsa_jax.io import write_text  # noqa: E402
 from vsa_jax.learning import ilqg_ld as ld  # noqa: E402
 from vsa_jax.multistart import smooth_noise  # noqa: E402
 from vsa_jax.tasks import brachiation as bt  # noqa: E402
+from vsa_jax.tasks import brachiation_learning as bl  # noqa: E402
 
 N = 500
 BARS = (0.40, 0.43, 0.46, 0.49, 0.52)
@@ -56,7 +57,7 @@ def collect(seed=0, train_per_bar=TRAIN_PER_BAR):
     rng = np.random.default_rng(seed)
     problem, x0, _ = bt.single_swing(N)
     T = jnp.array([learning.SWING_T])
-    true_robot = learning.true_robot_mass()
+    true_robot = bl.true_robot_mass()
     train, test = [], []
     u_init = np.zeros((N, 2))
     u_init[:, 0] = np.linspace(-np.pi / 2, np.pi / 2, N)
@@ -68,7 +69,7 @@ def collect(seed=0, train_per_bar=TRAIN_PER_BAR):
         noise = np.stack([smooth_noise(rng, N, 10, (0.15, 0.1)) for _ in range(train_per_bar + TEST_PER_BAR)])
         xs, _, us, _ = ld.execute_noisy(problem, x0, sol.u, sol.x, sol.gains, jnp.asarray(noise), true_params, T)
         for i, (x, u) in enumerate(zip(xs, us)):
-            z, y, _ = ld.training_samples(problem, learning.BRACHIATION, x, u, params, true_params)
+            z, y, _ = ld.training_samples(problem, bl.BRACHIATION, x, u, params, true_params)
             (train if i < train_per_bar else test).append((np.asarray(z), np.asarray(y)))
     order = rng.permutation(len(train))
     train = [train[i] for i in order]
@@ -89,7 +90,7 @@ def main(argv=None):
     train, z_test, y_test = collect(train_per_bar=5 if args.quick else TRAIN_PER_BAR)
     collect_s = time.perf_counter() - t0
     batches = [tuple(jax.device_put(a) for a in b) for b in train][: checkpoints[-1] // N]
-    config = learning.learner_config()
+    config = bl.learner_config()
     state, rows, compile_s = timed_streams(config, [z for z, _ in batches], [y for _, y in batches], z_test,
                                            y_test, checkpoints, repeats)
     head = f"{'samples':>7} | {'fields':>6} | {'nMSE':>9} | {'q1 nMSE':>9} {'q2 nMSE':>9} | {'update/s':>10} | {'pred+jac/s':>10}"
@@ -101,7 +102,7 @@ def main(argv=None):
     print(f"data collection {collect_s:.1f} s; compile: update {compile_s['update_s']:.1f} s, "
           f"predict+jacobian {compile_s['predict_jac_s']:.1f} s; dropped allocations {int(state.n_dropped_allocations)}")
     result = dict(benchmark="bench_learner_brachiation", data=dict(bars=BARS, steps=N, T=learning.SWING_T,
-                  true_plant=learning.TABLE_6_1, train_samples=len(train) * N, test_samples=int(len(z_test)),
+                  true_plant=bl.TABLE_6_1, train_samples=len(train) * N, test_samples=int(len(z_test)),
                   y_std=np.std(y_test, axis=0).tolist()),
                   batch_size=N, repeats=repeats, load_average=os.getloadavg(), config=json.loads(config.to_json()),
                   rows=rows, compile_s=compile_s,

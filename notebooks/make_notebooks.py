@@ -544,7 +544,7 @@ model, executes the feedback law on the true plant, trains the learner on the vi
 Durations stay fixed at the thesis' optimal swing time during learning. In quick mode the swing
 is short (N = 100), there is no pre-training and only two episodes."""),
     ("code", r'''
-from vsa_jax.experiments.learning import BRACHIATION, jitter_targets, learner_config, true_robot_kappa
+from vsa_jax.tasks.brachiation_learning import BRACHIATION, jitter_targets, learner_config, true_robot_kappa
 from vsa_jax.learning import ilqg_ld as ld
 from vsa_jax.tasks import brachiation as bt
 

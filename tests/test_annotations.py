@@ -19,7 +19,8 @@ MODULES = [
     "vsa_jax.xla_tuning", "vsa_jax.checks", "vsa_jax.compilation",
     "vsa_jax.tasks.brachiation", "vsa_jax.tasks.hopper", "vsa_jax.tasks.one_link", "vsa_jax.models.brachiation",
     "vsa_jax.models.hopper", "vsa_jax.models.one_link", "vsa_jax.models.acrobot", "vsa_jax.learning.local_regression",
-    "vsa_jax.learning.ilqg_ld", "vsa_jax.experiments.framework", "vsa_jax.experiments.common",
+    "vsa_jax.learning.ilqg_ld", "vsa_jax.learning.learner_state", "vsa_jax.tasks.brachiation_learning",
+    "vsa_jax.experiments.framework", "vsa_jax.experiments.common",
 ] + [f"vsa_jax.ilqr.{m.name}" for m in pkgutil.iter_modules(importlib.import_module("vsa_jax.ilqr").__path__)]
 
 

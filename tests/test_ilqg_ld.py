@@ -20,6 +20,7 @@ from vsa_jax.learning import ilqg_ld as ld
 from vsa_jax.learning import local_regression as lr
 from vsa_jax.models import one_link as ol
 from vsa_jax.tasks import brachiation as bt
+from vsa_jax.tasks import brachiation_learning as bl
 
 QUICK = learning.settings(True, 0)
 N = QUICK.swing_steps
@@ -39,9 +40,9 @@ def swing_run():
     problem = learning.task_problem((N,))
     swing = bt.swing_task(N)
     T = jnp.array([learning.SWING_T])
-    nominal = ld.analytic_solve(problem, learning.BRACHIATION, CONFIG, swing.x0, bt.swing_starts(N, 0, 0)[1][1],
+    nominal = ld.analytic_solve(problem, bl.BRACHIATION, CONFIG, swing.x0, bt.swing_starts(N, 0, 0)[1][1],
                                 swing.params, T, SETUP.ilqr)
-    true_params = dict(swing.params, robot=bt.robots_for_phases(1, learning.true_robot_kappa(500.0)))
+    true_params = dict(swing.params, robot=bt.robots_for_phases(1, bl.true_robot_kappa(500.0)))
     task = learning.learning_task(problem, swing.x0, swing.params, true_params, T, nominal.u)
     # eps_T = 0: run every episode (the plan misses by less than 0.04 m already).
     options = ld.ILQGLDOptions(max_episodes=3, eps_T=0.0, pretrain_targets=1,
@@ -170,9 +171,9 @@ def test_learned_dynamics_on_the_one_link_arm():
 def test_residual_checks_its_dimensions():
     problem = _reach_problem(10)
     with pytest.raises(ValueError, match="n_in=10, n_out=2; the residual needs n_in=5, n_out=1"):
-        ld.composite_problem(problem, ONE_LINK, learning.BRACHIATION.config())
+        ld.composite_problem(problem, ONE_LINK, bl.BRACHIATION.config())
     with pytest.raises(ValueError, match="out of range"):
-        ld.composite_problem(problem, learning.BRACHIATION, learning.BRACHIATION.config())
+        ld.composite_problem(problem, bl.BRACHIATION, bl.BRACHIATION.config())
     with pytest.raises(ValueError, match="norm_in must hold 5"):
         ld.Residual(state_rows=(1,), state_inputs=(0, 1), control_inputs=(0, 1, 2), norm_in=(1.0,))
     with pytest.raises(ValueError, match="distinct"):

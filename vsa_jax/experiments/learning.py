@@ -20,9 +20,7 @@
 
 Method and assumptions
 ----------------------
-- The learned residual (``BRACHIATION``, a :class:`vsa_jax.learning.ilqg_ld.Residual`): the
-  joint accelerations q'' (rows 2, 3 of x'), predicted from z = [q, q', qm, qm', u] (all
-  of x and u) with the thesis' LWPR input normalisation; the plant is ``params["robot"]``.
+- The learned residual, the learner and the true robots: :mod:`vsa_jax.tasks.brachiation_learning`.
 - Durations are fixed during learning at the thesis' temporally optimised values (single
   swing T = 0.806 s, R3; multi-phase 5.259, 0.774, 0.802 s, R7), as the thesis fixes the
   temporal parameters in its learning experiments; no temporal optimisation here.
@@ -38,13 +36,11 @@ Method and assumptions
   robot's natural frequency (``tasks.brachiation.pumping_starts``, best kept), each swing
   from zeros / a u1 ramp from its start posture on the bars (above). All plans (analytic
   ones included: empty learners make the composite model the analytic one exactly) are
-  composite-problem solves with the sequential line search that stop as soon as a step
-  lowers the cost by less than 1e-5 relative (``ILQROptions(stall_tol=1e-5,
-  stall_iterations=1)``, reported as ``STALLED`` unless stationary first): a plan on a
-  learned model is good to the model's accuracy long before it is stationary, and fully
-  optimising it exploits the model's errors. One compiled solver per problem, much faster
-  than the parallel line search, which evaluates the learner once per step size at every
-  step.
+  composite-problem solves with the sequential line search (the parallel one evaluates the
+  learner once per step size at every step) that stop once a step lowers the cost by less
+  than 1e-5 relative (``STALLED`` unless stationary first): a plan on a learned model is
+  good to the model's accuracy long before it is stationary, and fully optimising it
+  exploits the model's errors.
 - The mass bounds (R15) change only m1 (I1, lc1 nominal); the thesis states only masses.
 - Pre-training variants: the bar distance(s) jittered by N(0, 0.02^2) m; command noise
   std (0.15, 0.1) rad on smooth 10-knot profiles; every 2nd visited sample is used.
@@ -80,8 +76,7 @@ Method and assumptions
   experiment) still misses by more than 0.1 m, as does the analytic model's plan executed
   on the true plant. The joint re-optimisation avoids both: it plans the swing-up's end
   for the swings and keeps learning along the executed task.
-- Learner: ``BRACHIATION.config`` (LocalRegressionConfig defaults, thesis norm_in), static
-  across all runs, one (empty) state per learning run.
+- One learner configuration for all runs, one (empty) state per learning run.
 - Saved solutions (``learning_solutions.npz``): every executed feedback law, as executed
   on the true plant: the commands it applied and the true plant's params, so that each
   replays open loop on the analytic problem with those params to the true-plant cost the
@@ -114,6 +109,16 @@ from ..learning import local_regression as lr
 from ..models import brachiation as br
 from ..problem import HybridProblem
 from ..tasks import brachiation as bt
+from ..tasks.brachiation_learning import (
+    BRACHIATION,
+    KAPPA_TRUE,
+    TABLE_6_1,
+    TARGET_JITTER_M,
+    jitter_targets,
+    learner_config,
+    true_robot_kappa,
+    true_robot_mass,
+)
 from . import framework
 
 NAME = "learning"
@@ -127,54 +132,14 @@ THESIS = {
 }
 SWING_T = 0.806
 MULTI_DURATIONS = (5.259, 0.774, 0.802)
-TABLE_6_1 = {"m1": 1.240, "I1": 0.0278, "lc1": 0.350}
-KAPPA_TRUE = 650.0
-TARGET_JITTER_M = 0.02
 PHASE_NAMES = ("swing-up", "swing 1", "swing 2")
 #: The task builder of every saved solution's problem (kwargs {"steps": [...]}).
 TASK = "vsa_jax.tasks.brachiation:multiphase_swing_task"
-
-#: The brachiator's learned residual: q'' (rows 2, 3 of x') from z = [q, q', qm, qm', u],
-#: with the thesis' LWPR input normalisation (ch. 6); the plant is params["robot"].
-BRACHIATION = ld.Residual(state_rows=(2, 3), state_inputs=tuple(range(8)), control_inputs=(0, 1),
-                          norm_in=(1.0, 1.0, 5.0, 5.0, 1.0, 1.0, 10.0, 10.0, 1.0, 1.0), plant_keys=("robot",))
-
-
-def learner_config(max_fields: int = 64, seed: int = 0, field_buckets: bool = True) -> lr.LocalRegressionConfig:
-    """The learner of every run: 10 inputs, 2 outputs, thesis norm_in, otherwise the defaults."""
-    return BRACHIATION.config(max_fields=max_fields, seed=seed, field_buckets=field_buckets)
-
-
 def task_problem(steps) -> HybridProblem:
     """The problem of ``TASK`` with these steps (one object per structure, so one compiled
     solver): one step count = the one-phase structure of every single-phase run, three =
     the multi-phase task (4.46)."""
     return bt.task_problem(steps, swing_up_first=True, time_cost=True)
-
-
-def true_robot_mass(dm: float | None = None) -> br.BrachiationParams:
-    """Table 6.1's link 1 (dm None), or link-1 mass shifted by dm kg (I1, lc1 nominal)."""
-    p = br.BrachiationParams()
-    m, inertia, lc = (np.array(a, dtype=float) for a in (p.links.m, p.links.I, p.links.lc))
-    if dm is None:
-        m[0], inertia[0], lc[0] = TABLE_6_1["m1"], TABLE_6_1["I1"], TABLE_6_1["lc1"]
-    else:
-        m[0] += dm
-    return p._replace(links=p.links._replace(m=m, I=inertia, lc=lc))
-
-
-def true_robot_kappa(kappa: float = KAPPA_TRUE) -> br.BrachiationParams:
-    """The robot with the MACCEPA spring constant kappa_s = kappa (N/m) (R14: 650 instead of 771)."""
-    p = br.BrachiationParams()
-    return p._replace(maccepa=p.maccepa._replace(kappa_s=kappa))
-
-
-def jitter_targets(spread: float):
-    """perturb for ilqg_ld: every bar distance moved by N(0, spread^2) m."""
-    def perturb(params, rng):
-        d = rng.normal(0.0, spread, params["target"].shape[0])
-        return dict(params, target=params["target"].at[:, 0].add(jnp.asarray(d)))
-    return perturb
 
 
 def phase_params(params: dict, j: int) -> dict:
