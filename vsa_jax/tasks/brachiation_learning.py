@@ -11,6 +11,8 @@ the true robots the plans meet.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -57,7 +59,7 @@ def true_robot_kappa(kappa: float = KAPPA_TRUE) -> br.BrachiationParams:
     return p._replace(maccepa=p.maccepa._replace(kappa_s=kappa))
 
 
-def jitter_targets(spread: float):
+def jitter_targets(spread: float) -> Callable[[dict, np.random.Generator], dict]:
     """perturb for ilqg_ld: every bar distance moved by N(0, spread^2) m."""
     def perturb(params, rng):
         d = rng.normal(0.0, spread, params["target"].shape[0])
