@@ -16,7 +16,7 @@ MODULES = [
     "vsa_jax.ilqr", "vsa_jax.problem", "vsa_jax.timing", "vsa_jax.multistart", "vsa_jax.mpc",
     "vsa_jax.adjoint", "vsa_jax.envelope", "vsa_jax.joining", "vsa_jax.io", "vsa_jax.integrators",
     "vsa_jax.orbit", "vsa_jax.boxqp", "vsa_jax.smallmat", "vsa_jax.actuators", "vsa_jax.distributed",
-    "vsa_jax.xla_tuning", "vsa_jax.checks", "vsa_jax.compilation",
+    "vsa_jax.xla_tuning", "vsa_jax.checks", "vsa_jax.compilation", "vsa_jax.outer",
     "vsa_jax.tasks.brachiation", "vsa_jax.tasks.hopper", "vsa_jax.tasks.one_link", "vsa_jax.models.brachiation",
     "vsa_jax.models.hopper", "vsa_jax.models.one_link", "vsa_jax.models.acrobot", "vsa_jax.learning.local_regression",
     "vsa_jax.learning.ilqg_ld", "vsa_jax.learning.learner_state", "vsa_jax.tasks.brachiation_learning",

@@ -204,3 +204,35 @@ def test_clamp_under_vmap(m):
     batch = np.stack([random_symmetric(rng, m) for _ in range(9)])
     got = np.asarray(jax.jit(jax.vmap(clamp_eigenvalues))(jnp.asarray(batch)))
     np.testing.assert_allclose(got, np.stack([clamp_reference(h) for h in batch]), rtol=1e-10, atol=1e-12)
+
+
+def floor_reference(h, floor):
+    w, v = np.linalg.eigh(0.5 * (h + h.T))
+    return (v * np.maximum(w, floor * np.max(np.abs(w)))) @ v.T
+
+
+@pytest.mark.parametrize("m", SIZES)
+@pytest.mark.parametrize("floor", [1e-6, 0.1])
+def test_clamp_with_a_relative_floor_on_numpy_and_jax_matrices(m, floor):
+    """floor > 0: eigenvalues at least floor times the largest magnitude (positive
+    definite, condition number at most 1 / floor); a NumPy matrix is accepted as it is."""
+    rng = np.random.default_rng(700 + m)
+    for scale in (1e-3, 1.0, 1e3):
+        h = random_symmetric(rng, m, scale)
+        want = floor_reference(h, floor)
+        np.testing.assert_allclose(np.asarray(clamp_eigenvalues(h, floor)), want, rtol=1e-10,
+                                   atol=1e-12 * scale * m)
+        got = np.asarray(jax.jit(lambda a: clamp_eigenvalues(a, floor))(jnp.asarray(h)))
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * scale * m)
+        w = np.linalg.eigvalsh(got)
+        assert np.min(w) >= floor * np.max(np.abs(w)) * (1 - 1e-9)
+    spd = random_spd(rng, m, cond=10.0)
+    np.testing.assert_allclose(np.asarray(clamp_eigenvalues(spd, floor)), spd, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(clamp_eigenvalues(np.zeros((m, m)), floor)), 0.0, atol=0.0)
+    np.testing.assert_allclose(np.asarray(clamp_eigenvalues(-2.0 * np.eye(m), floor)), 2.0 * floor * np.eye(m),
+                               rtol=1e-14)
+
+
+def test_clamp_floor_is_checked():
+    with pytest.raises(ValueError, match=r"floor must lie in \[0, 1\)"):
+        clamp_eigenvalues(np.eye(2), 1.0)

@@ -1,5 +1,7 @@
 """Temporal optimisation: autodiff duration derivatives and Algorithm 2."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,12 +9,15 @@ import optax
 import pytest
 
 from vsa_jax import (
+    STOP_REASONS,
     HybridProblem,
     ILQROptions,
     Phase,
+    Status,
     TimingMethod,
     TimingOptions,
     duration_derivatives,
+    io,
     optimise_durations,
     policy_cost,
     rk4,
@@ -38,6 +43,9 @@ def test_finds_the_natural_half_period(method):
         _oscillator_problem(), jnp.array([1.0, 0.0]), jnp.zeros((200, 1)), {"w": w}, 1.2,
         options=TimingOptions(method=method, optimizer=optax.adam(0.05), max_outer=40))
     assert res.converged
+    # Adam's fixed step size ends on "no_improvement": settled, but STALLED rather than CONVERGED.
+    assert res.history["stopped"] == ("tol" if method is TimingMethod.NEWTON else "no_improvement")
+    assert res.status == (Status.CONVERGED if method is TimingMethod.NEWTON else Status.STALLED)
     assert abs(res.durations[0] - np.pi / w) < 5e-3 * np.pi / w
     assert res.cost < 1e-5
     assert res.switching_times[-1] == pytest.approx(res.durations[0])
@@ -92,6 +100,9 @@ def test_multiphase_temporal_optimisation_lowers_the_cost_and_respects_bounds():
     assert np.all(res.durations >= lo - 1e-12) and np.all(res.durations <= hi + 1e-12)
     assert np.all(np.diff(res.history["cost"]) <= 1e-12)
     np.testing.assert_allclose(res.switching_times, np.cumsum(res.durations))
+    assert res.history["stopped"] in STOP_REASONS
+    expected = {"tol": res.solution.status, "no_improvement": Status.STALLED, "max_outer": Status.MAX_ITER}
+    assert res.status == expected[res.history["stopped"]]
 
 
 def test_fixed_phases_keep_their_duration():
@@ -128,3 +139,38 @@ def test_difference_hessian_matches_autodiff():
     assert np.all(np.isfinite(res.durations)) and res.cost <= float(sol.cost) + 1e-9
     with pytest.raises(ValueError, match="TimingOptions.hessian"):
         TimingOptions(hessian="exact")
+
+
+def test_stalled_inner_solves_count_like_unconverged_ones():
+    """Inner solves that never reach the (here unreachable) tolerance and stall: the
+    candidates are accepted like ones stopped at max_iter, so the durations still improve;
+    the result is settled but, its inner solve not converged, neither converged nor
+    CONVERGED."""
+    inner = ILQROptions(max_iter=50, tol=1e-14, stall_tol=1e-4, stall_iterations=1)
+    res = optimise_durations(_oscillator_problem(), jnp.array([1.0, 0.0]), jnp.zeros((200, 1)), {"w": 2.0}, 1.2,
+                             options=TimingOptions(max_outer=6, ilqr=inner))
+    assert set(res.history["inner_status"]) == {"stalled"}
+    tried = [c for its in res.history["candidates"] for c in its]
+    assert tried and all(c["status"] == "stalled" for c in tried) and any(c["accepted"] for c in tried)
+    assert res.cost < 1e-3 * res.history["cost"][0]
+    assert not res.converged and res.status != Status.CONVERGED
+
+
+def test_results_saved_before_the_status_field_load(tmp_path):
+    problem = _three_phase_problem()
+    res = optimise_durations(problem, jnp.array([0.2, 0.0]), jnp.zeros((75, 1)), {"k": 4.0}, [0.5, 0.4, 0.5],
+                             options=TimingOptions(max_outer=1, ilqr=ILQROptions(max_iter=20)))
+    assert res.status == Status.MAX_ITER and res.history["stopped"] == "max_outer"
+    path = io.save(tmp_path / "new.npz", res)
+    back, _ = io.load(path)
+    assert back.status == res.status and back.history["stopped"] == "max_outer"
+    # The same file as an older version wrote it, without the field.
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    key = next(k for k, v in arrays.items() if v.dtype == np.uint8)
+    header = json.loads(bytes(arrays[key]).decode())
+    del header["structure"]["fields"]["status"]
+    arrays[key] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(tmp_path / "old.npz", **arrays)
+    old, _ = io.load(tmp_path / "old.npz")
+    assert old.status is None and old.cost == res.cost and old.converged == res.converged

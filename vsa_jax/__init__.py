@@ -21,6 +21,7 @@ except PackageNotFoundError:  # running from a source tree without installation
 from . import (  # noqa: E402
     integrators,
     io,
+    outer,
     xla_tuning,
 )
 from .envelope import envelope_derivatives  # noqa: E402
@@ -73,7 +74,7 @@ __all__ = [
     "Shooting", "Solution", "Status", "StepIndexError", "TimingMethod", "TimingOptions", "TimingResult",
     "__version__", "backward_pass", "check_problem_functions", "closed_loop_rollout", "compile_count",
     "defects", "duration_derivatives", "envelope_derivatives", "euler", "feedback_law", "gradient_check", "integrators",
-    "io", "join_solutions",
+    "io", "join_solutions", "outer",
     "line_search", "linearize", "lower_solve", "optimise_durations", "periodic_gains", "policy",
     "policy_cost", "random_initial_controls", "rk4", "rollout", "saltation_matrix", "single_phase_problem",
     "solve", "solve_batch", "stationarity", "status_name", "status_text", "time_grid", "trajectory_cost", "xla_tuning",

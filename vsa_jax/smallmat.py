@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .arraytypes import Array
+from .arraytypes import Array, ArrayLike
 
 UNROLL_MAX = 4
 
@@ -43,26 +43,37 @@ def inverse_spd(H: Array) -> Array:
     return jnp.stack([jnp.stack(row) for row in e])
 
 
-def clamp_eigenvalues(H: Array) -> Array:
-    """V max(Lambda, 0) V' for symmetric H: the eigenvalue clamp of (2.30).
+def clamp_eigenvalues(H: ArrayLike, floor: float = 0.0) -> Array:
+    """V max(Lambda, floor max|Lambda|) V' for symmetric H: the eigenvalue clamp of (2.30).
 
+    With ``floor = 0`` (the backward pass) negative eigenvalues become zero: the nearest
+    positive semi-definite matrix. A ``floor`` in (0, 1) raises every eigenvalue to at
+    least that fraction of the largest magnitude, which makes H positive definite with a
+    condition number of at most 1 / floor (the curvature model of a Newton step on an
+    outer variable, :mod:`vsa_jax.outer`); a zero matrix stays zero. H may be a NumPy or
+    a JAX (m, m) matrix (only its symmetric part is used); the result is a JAX array.
     Closed form for m <= 2 (spectral projectors of a 2x2 matrix), ``eigh`` otherwise.
     """
+    if not 0.0 <= floor < 1.0:
+        raise ValueError(f"floor must lie in [0, 1), got {floor!r}")
+    H = jnp.asarray(H)
     m = H.shape[-1]
     if m == 1:
-        return jnp.maximum(H, 0.0)
+        return jnp.maximum(H, floor * jnp.abs(H)) if floor else jnp.maximum(H, 0.0)
     if m == 2:
         a, b, c = H[0, 0], 0.5 * (H[0, 1] + H[1, 0]), H[1, 1]
         mean = 0.5 * (a + c)
         radius = jnp.hypot(0.5 * (a - c), b)  # no under- or overflow of the squares
         lam1, lam2 = mean + radius, mean - radius
+        low = floor * (jnp.abs(mean) + radius) if floor else 0.0  # floor * max |lambda|
         eye = jnp.eye(2, dtype=H.dtype)
         sym = jnp.array([[a, b], [b, c]])
         # Projector onto the eigenvector of lam1: (H - lam2 I) / (lam1 - lam2).
         safe = jnp.where(radius > 0.0, 2.0 * radius, 1.0)
         p1 = (sym - lam2 * eye) / safe
         p2 = eye - p1
-        split = jnp.maximum(lam1, 0.0) * p1 + jnp.maximum(lam2, 0.0) * p2
-        return jnp.where(radius > 1e-300, split, jnp.maximum(mean, 0.0) * eye)
+        split = jnp.maximum(lam1, low) * p1 + jnp.maximum(lam2, low) * p2
+        return jnp.where(radius > 1e-300, split, jnp.maximum(mean, low) * eye)
     w, v = jnp.linalg.eigh(0.5 * (H + H.T))
-    return (v * jnp.maximum(w, 0.0)) @ v.T
+    low = floor * jnp.max(jnp.abs(w)) if floor else 0.0
+    return (v * jnp.maximum(w, low)) @ v.T

@@ -7,18 +7,18 @@ whole closed-loop rollout of the current feedback policy (u_bar, L, x_bar held f
 with JAX, through every ``lax.scan`` step and transition: by the envelope argument, at
 an iLQR fixed point this is the gradient of the optimal cost with respect to the scales.
 
-The outer loop (Algorithm 2) alternates iLQR to convergence with an update of beta —
-a safeguarded Newton step (default; curvature from d2J/dbeta2 at the first step, then
-secant-corrected), a plain gradient step, or any optax optimiser on the log-durations —
-with a backtracking check that the re-optimised cost went down, and keeps the durations
-inside user bounds.
+The outer loop (Algorithm 2) is :func:`vsa_jax.outer.minimise` on theta = log T, with
+dJ*/dtheta = -dJ/dbeta and d2J/dtheta2 = d2J/dbeta2 + diag(dJ/dbeta) at beta = 1. It
+alternates iLQR to convergence with an update of theta — a safeguarded Newton step
+(default; curvature from the policy Hessian at the first step, then secant-corrected),
+a plain gradient step, or any optax optimiser — with a backtracking check that the
+re-optimised cost went down, and keeps the durations inside user bounds.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
-import time
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -30,6 +30,7 @@ from . import envelope
 from .arraytypes import Array, ArrayLike, PyTree
 from .checks import ArgumentTypeError, is_traced, option_enum, option_float, option_int, real_array
 from .ilqr import ILQROptions, Solution, Status, closed_loop_rollout, solve, status_name
+from .outer import Evaluation, OuterMethod, OuterOptions, OuterResult, minimise
 from .problem import HybridProblem, require_problem
 
 
@@ -49,15 +50,16 @@ class TimingOptions:
     Attributes:
         max_outer: outer iterations (each one a full iLQR solve), an int in [1, 10000].
         method: :class:`TimingMethod`, or ``"newton"`` / ``"gradient"`` / ``"optax"``.
-        eta: gradient step size on beta (``GRADIENT``), per unit of dJ/dbeta; finite,
-            > 0.
+        eta: gradient step size on log T (``GRADIENT``), per unit of dJ/dlog T
+            (= -dJ/dbeta at beta = 1); finite, > 0.
         optimizer: an ``optax.GradientTransformation`` on log T (needed by ``OPTAX``;
             anything with callable ``init`` and ``update``), or None.
-        max_step: largest change of any beta_j in one update (a trust region: the
+        max_step: largest change of any log T_j in one update (a trust region: the
             expansion in beta is only local), in (0, 1) and larger than ``tol`` (a
             smaller one would make every step look settled).
-        tol: stop when every duration changes by less than ``tol`` relative, in [0, 1)
-            (0: stop only when no step lowers the cost, or at ``max_outer``).
+        tol: stop when a step changes every log T_j by less than ``tol`` (every
+            duration by about ``tol`` relative), in [0, 1) (0: stop only when no step
+            lowers the cost, or at ``max_outer``).
         backtracks: halvings of a step whose re-optimised cost is higher, an int in
             [0, 60].
         ilqr: :class:`~vsa_jax.ilqr.ILQROptions` of the inner solves.
@@ -106,7 +108,8 @@ class TimingOptions:
 
 
 STOP_REASONS = {
-    "tol": "an accepted step changed every duration by less than tol (relative)",
+    "tol": "an accepted step changed every log-duration by less than tol (every duration by about tol "
+           "relative), or the bounds left no step",
     "no_improvement": "no step along the update direction (with backtracking) lowered the "
                       "re-optimised cost: a local optimum to the resolution of the inner solver",
     "candidates_failed": "no candidate of the last update gave a usable inner solve (non-finite "
@@ -125,11 +128,19 @@ class TimingResult(NamedTuple):
     switching_times: (K+1,) cumulative T_0..T_f. cost: J. outer_iterations: count.
     converged: the durations settled (``history["stopped"]`` is ``"tol"``,
     ``"no_improvement"`` or ``"all_fixed"``) *and* the final inner solve's status is
-    ``CONVERGED``. history: dict of per-outer-iteration lists (durations, cost, grad,
-    inner iterations, inner status names, seconds, and the candidates tried: a list per
-    iteration of dicts with durations, cost, status and whether it was accepted), the
-    final inner ``"final_status"`` and ``"stopped"``, the reason it stopped (a key of
-    :data:`STOP_REASONS`, whose values explain them).
+    ``CONVERGED``. history: dict of per-outer-iteration lists (durations, cost, grad
+    dJ/dbeta, inner iterations, inner status names, seconds, and the candidates tried: a
+    list per iteration of dicts with durations, cost, status and whether it was
+    accepted), the final inner ``"final_status"`` and ``"stopped"``, the reason it
+    stopped (a key of :data:`STOP_REASONS`, whose values explain them). status: the outer
+    loop's :class:`~vsa_jax.ilqr.Status` code (a plain int, as saved files hold it):
+    ``CONVERGED`` for ``"tol"`` or ``"all_fixed"`` with a converged inner solve (the
+    inner solve's status where it did not converge), ``STALLED`` for
+    ``"no_improvement"`` (a settled local optimum to the resolution of the steps, so
+    ``converged`` may still be True), ``"candidates_failed"`` ``STALLED`` where a
+    candidate had a finite cost and ``NON_FINITE`` where none had, ``MAX_ITER`` for
+    ``"max_outer"``, ``NON_FINITE`` for ``"non_finite_derivatives"`` and
+    ``"non_finite_step"``; None in results saved before the field existed.
     """
 
     solution: Solution
@@ -139,6 +150,7 @@ class TimingResult(NamedTuple):
     outer_iterations: int
     converged: bool
     history: dict
+    status: int | None = None
 
 
 def _time_scaled(time_scale, params, durations):
@@ -178,27 +190,6 @@ def duration_derivatives(problem: HybridProblem, solution: Solution, x0: ArrayLi
                                          theta=jnp.ones_like(durations), hessian=hessian)
 
 
-def _positive_definite(H):
-    """H with its eigenvalues raised to at least a small fraction of the largest one."""
-    w, v = np.linalg.eigh(0.5 * (H + H.T))
-    scale = np.max(np.abs(w)) if np.any(w != 0) else 1.0
-    return (v * np.maximum(np.abs(w), 1e-6 * scale)) @ v.T
-
-
-def _bfgs_update(Bm, s, y):
-    """Secant update of the curvature model; skipped where it would lose definiteness."""
-    sy = float(s @ y)
-    if sy <= 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):
-        return Bm
-    Bs = Bm @ s
-    return Bm - np.outer(Bs, Bs) / float(s @ Bs) + np.outer(y, y) / sy
-
-
-def _limit(step, max_step):
-    size = np.max(np.abs(step)) if step.size else 0.0
-    return step * (max_step / size) if size > max_step else step
-
-
 def _durations_arg(value, K1: int, name: str, *, default=None, allow_inf: bool = False) -> np.ndarray:
     """A real (K+1,) array (a scalar is broadcast) without NaN, naming the argument."""
     if value is None:
@@ -214,47 +205,26 @@ def _durations_arg(value, K1: int, name: str, *, default=None, allow_inf: bool =
     return arr
 
 
-def _usable(cand: Solution, current_converged: bool) -> bool:
-    """A candidate inner solve can be compared: its cost is finite and it converged, or
-    the current solve did not converge either and the candidate stopped for a reason other
-    than a non-finite rollout or invalid input."""
-    status = int(cand.status)
-    if not np.isfinite(float(cand.cost)):
-        return False
-    if status == Status.CONVERGED:
-        return True
-    return not current_converged and status in (Status.MAX_ITER, Status.REGULARISATION_LIMIT)
+def _fixed_arg(fixed, K1: int) -> np.ndarray:
+    """The (K+1,) booleans of ``fixed`` (None: none fixed), naming the argument."""
+    if fixed is None:
+        return np.zeros(K1, bool)
+    try:
+        arr = np.asarray(fixed)
+    except (TypeError, ValueError) as err:
+        raise ArgumentTypeError(f"fixed must be booleans, one per phase: {err}") from None
+    if arr.dtype.kind in "iu" and np.all((arr == 0) | (arr == 1)):
+        arr = arr.astype(bool)
+    elif arr.dtype.kind != "b":
+        raise ArgumentTypeError(f"fixed must be booleans (or 0/1), one per phase, got {fixed!r}")
+    if arr.shape not in ((), (K1,)):
+        raise ValueError(f"fixed must have shape ({K1},), one per phase (or be a scalar), got {arr.shape}")
+    return np.broadcast_to(arr, (K1,)).copy()
 
 
-def optimise_durations(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree,
-                       durations: ArrayLike, *, duration_min: ArrayLike | None = None,
-                       duration_max: ArrayLike | None = None, options: TimingOptions = TimingOptions(),
-                       fixed: ArrayLike | None = None,
-                       progress: Callable[..., object] | None = None) -> TimingResult:
-    """Algorithm 2: alternate iLQR and duration updates until the durations settle.
-
-    Args:
-        problem, x0, u_init, params: as for :func:`vsa_jax.solve`.
-        durations: (K+1,) initial phase durations (positive, finite; clipped into the
-            bounds).
-        duration_min, duration_max: (K+1,) bounds or scalars (defaults 1e-3 s and +inf);
-            duration_min positive and finite, duration_max may be +inf.
-        options: :class:`TimingOptions`.
-        fixed: optional (K+1,) booleans (or a single one); True keeps that phase's
-            duration constant.
-        progress: optional callable ``progress(outer_iteration, durations, cost)``.
-
-    Which candidate durations are accepted: the re-optimised (inner iLQR) cost must be
-    finite and not higher than the current one, and the inner solve must have
-    converged — unless the current inner solve has not converged either, then one that
-    stopped at ``max_iter`` or the regularisation limit is accepted too (a lower cost is
-    progress, but never trades a converged solve for an unconverged one). A candidate
-    whose rollout the warm start cannot follow (non-finite) is warm-started from the
-    current controls instead.
-
-    ``converged`` in the result means the durations settled and the final inner solve
-    converged; ``history["stopped"]`` says why the loop ended (:data:`STOP_REASONS`).
-    """
+def _check_arguments(problem, x0, u_init, params, durations, duration_min, duration_max, options, fixed,
+                     progress) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(durations clipped into the bounds, duration_min, duration_max, fixed), checked."""
     require_problem(problem)
     if not isinstance(options, TimingOptions):
         raise ArgumentTypeError(f"options must be a TimingOptions, got {type(options).__name__}")
@@ -275,129 +245,123 @@ def optimise_durations(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike,
         raise ValueError(f"duration_min must be positive, got {lo.tolist()}")
     if np.any(lo > hi):
         raise ValueError(f"duration_min > duration_max: {lo.tolist()} > {hi.tolist()}")
-    if fixed is None:
-        free = np.ones(K1, bool)
-    else:
-        try:
-            fixed_arr = np.asarray(fixed)
-        except (TypeError, ValueError) as err:
-            raise ArgumentTypeError(f"fixed must be booleans, one per phase: {err}") from None
-        if fixed_arr.dtype.kind == "b":
-            pass
-        elif fixed_arr.dtype.kind in "iu" and np.all((fixed_arr == 0) | (fixed_arr == 1)):
-            fixed_arr = fixed_arr.astype(bool)
-        else:
-            raise ArgumentTypeError(f"fixed must be booleans (or 0/1), one per phase, got {fixed!r}")
-        if fixed_arr.shape not in ((), (K1,)):
-            raise ValueError(f"fixed must have shape ({K1},), one per phase (or be a scalar), "
-                             f"got {fixed_arr.shape}")
-        free = ~np.broadcast_to(fixed_arr, (K1,))
-    durations = np.clip(durations, lo, hi)
-    x0_arr = jnp.asarray(real_array(x0, "x0")[0])
+    return np.clip(durations, lo, hi), lo, hi, _fixed_arg(fixed, K1)
 
-    opt_state = None
-    if options.method is TimingMethod.OPTAX:
-        opt_state = options.optimizer.init(jnp.log(jnp.asarray(durations)))
-    hist = {"durations": [], "cost": [], "grad": [], "inner_iterations": [], "inner_status": [],
-            "seconds": [], "candidates": [], "stopped": "max_outer", "final_status": None}
-    t0 = time.perf_counter()
+
+#: The outer loop's reasons (:data:`vsa_jax.outer.REASONS`) as :data:`STOP_REASONS` keys.
+_STOPPED = {"settled": "tol", "fixed": "all_fixed", "max_iter": "max_outer"}
+_OUTER_METHOD = {TimingMethod.NEWTON: OuterMethod.NEWTON, TimingMethod.GRADIENT: OuterMethod.GRADIENT,
+                 TimingMethod.OPTAX: OuterMethod.OPTAX}
+
+
+class _Durations:
+    """J*(theta) of temporal optimisation, theta = log T: ``evaluate`` for
+    :func:`vsa_jax.outer.minimise`, and the first curvature of NEWTON."""
+
+    def __init__(self, problem, x0, params, durations, lo, hi, fixed, options: TimingOptions):
+        self.problem, self.x0, self.params, self.options = problem, x0, params, options
+        self.T0, self.lo, self.hi, self.fixed = durations, lo, hi, fixed
+
+    def durations(self, theta: np.ndarray) -> np.ndarray:
+        """T = exp(theta) inside the bounds; fixed phases keep their durations exactly."""
+        return np.where(self.fixed, self.T0, np.clip(np.exp(theta), self.lo, self.hi))
+
+    def evaluation(self, sol: Solution, durations: np.ndarray) -> Evaluation:
+        """J* of the inner solve ``sol`` and (when the loop asks for it) dJ*/dlog T =
+        -dJ/dbeta at beta = 1 (4.27)."""
+        def gradient():
+            _, g, _ = duration_derivatives(self.problem, sol, self.x0, self.params, durations, hessian=False)
+            return -np.asarray(g)
+
+        return Evaluation(float(sol.cost), gradient, None, sol, Status(int(sol.status)), durations)
+
+    def __call__(self, theta: np.ndarray, warm: Evaluation | None) -> Evaluation:
+        """The inner solve at T = exp(theta), warm started from the current policy executed
+        at the new time scale (its controls where that rollout leaves the finite numbers)."""
+        T = self.durations(theta)
+        u = warm.solution.u
+        _, _, u_warm, _ = closed_loop_rollout(self.problem, self.x0, u, warm.solution.x, warm.solution.gains,
+                                              self.params, jnp.asarray(T))
+        if not np.all(np.isfinite(np.asarray(u_warm))):
+            u_warm = u
+        sol = solve(self.problem, self.x0, u_warm, self.params, T, options=self.options.ilqr)
+        return self.evaluation(sol, T)
+
+    def hessian(self, ev: Evaluation) -> np.ndarray:
+        """d2J/dtheta2 = d2J/dbeta2 + diag(dJ/dbeta) at beta = 1, the policy's (4.28)."""
+        hessian = True if self.options.hessian == "autodiff" else "differences"
+        _, g, H = duration_derivatives(self.problem, ev.solution, self.x0, self.params, ev.data, hessian=hessian)
+        return np.asarray(H) + np.diag(np.asarray(g))
+
+
+def _outer_options(options: TimingOptions) -> OuterOptions:
+    return OuterOptions(method=_OUTER_METHOD[options.method], max_iter=options.max_outer, tol=options.tol,
+                        max_step=options.max_step, backtracks=options.backtracks, eta=options.eta,
+                        optimizer=options.optimizer)
+
+
+def _history(res: OuterResult, durations: Callable[[np.ndarray], np.ndarray]) -> dict:
+    """The outer loop's history in the units of the durations (dJ/dbeta = -dJ/dlog T)."""
+    h = res.history
+    return {"durations": [durations(t) for t in h["theta"]], "cost": list(h["cost"]),
+            "grad": [-g for g in h["gradient"]],
+            "inner_iterations": [int(e.solution.iterations) for e in h["iterates"]],
+            "inner_status": [status_name(s) for s in h["status"]], "seconds": list(h["seconds"]),
+            "candidates": [[{"durations": durations(c["theta"]), "cost": c["cost"], "status": status_name(c["status"]),
+                             "accepted": c["accepted"]} for c in tried] for tried in h["candidates"]],
+            "stopped": _STOPPED.get(res.reason, res.reason), "final_status": status_name(res.evaluation.status)}
+
+
+def optimise_durations(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree,
+                       durations: ArrayLike, *, duration_min: ArrayLike | None = None,
+                       duration_max: ArrayLike | None = None, options: TimingOptions = TimingOptions(),
+                       fixed: ArrayLike | None = None,
+                       progress: Callable[..., object] | None = None) -> TimingResult:
+    """Algorithm 2: alternate iLQR and duration updates until the durations settle.
+
+    The loop is :func:`vsa_jax.outer.minimise` on theta = log T with the envelope
+    gradient dJ*/dlog T = -dJ/dbeta of :func:`duration_derivatives`.
+
+    Args:
+        problem, x0, u_init, params: as for :func:`vsa_jax.solve`.
+        durations: (K+1,) initial phase durations (positive, finite; clipped into the
+            bounds).
+        duration_min, duration_max: (K+1,) bounds or scalars (defaults 1e-3 s and +inf);
+            duration_min positive and finite, duration_max may be +inf.
+        options: :class:`TimingOptions`.
+        fixed: optional (K+1,) booleans (or a single one); True keeps that phase's
+            duration constant.
+        progress: optional callable ``progress(outer_iteration, durations, cost)``.
+
+    Which candidate durations are accepted (:func:`vsa_jax.outer.acceptable`): the
+    re-optimised (inner iLQR) cost must be finite and not higher than the current one,
+    and the inner solve must have converged — unless the current inner solve has not
+    converged either, then one that stopped at ``max_iter``, the regularisation limit or
+    stalled is accepted too (a lower cost is progress, but never trades a converged solve
+    for an unconverged one). Each candidate's solve is warm started from the current
+    policy executed at the proposed time scale (from the current controls where that
+    rollout is not finite).
+
+    ``converged`` in the result means the durations settled and the final inner solve
+    converged; ``status`` is the outer loop's :class:`~vsa_jax.ilqr.Status`;
+    ``history["stopped"]`` says why the loop ended (:data:`STOP_REASONS`).
+    """
+    durations, lo, hi, fixed = _check_arguments(problem, x0, u_init, params, durations, duration_min, duration_max,
+                                                options, fixed, progress)
+    x0_arr = jnp.asarray(real_array(x0, "x0")[0])
     sol = solve(problem, x0, u_init, params, durations, options=options.ilqr)
     if int(sol.status) == Status.NON_FINITE:
         raise ValueError("the initial rollout (x0, u_init, params, durations) is not finite; "
                          "cannot optimise durations")
-    settled = False
-    curvature, prev = None, None
-    k = 0
-    for k in range(1, options.max_outer + 1):
-        hist["durations"].append(durations.copy())
-        hist["cost"].append(float(sol.cost))
-        hist["inner_iterations"].append(int(sol.iterations))
-        hist["inner_status"].append(status_name(sol.status))
-        if not np.any(free):
-            hist["grad"].append(np.zeros(K1))
-            hist["seconds"].append(time.perf_counter() - t0)
-            hist["candidates"].append([])
-            settled, hist["stopped"] = True, "all_fixed"
-            break
-        # The policy Hessian is only needed where there is no curvature model yet.
-        need_hessian = options.method is TimingMethod.NEWTON and curvature is None
-        hessian = need_hessian and (True if options.hessian == "autodiff" else "differences")
-        J, g, H = duration_derivatives(problem, sol, x0_arr, params, durations, hessian=hessian)
-        g = np.where(free, np.asarray(g), 0.0)
-        if H is not None:
-            H = np.where(np.outer(free, free), np.asarray(H), 0.0) + np.diag(~free)
-        hist["grad"].append(g.copy())
-        hist["seconds"].append(time.perf_counter() - t0)
-        hist["candidates"].append([])
-        if progress is not None:
-            progress(k, durations, float(sol.cost))
-        if not np.all(np.isfinite(g)) or (H is not None and not np.all(np.isfinite(H))):
-            hist["stopped"] = "non_finite_derivatives"
-            break
-        if options.method is TimingMethod.NEWTON:
-            # Newton on theta = log T: dJ/dtheta = -g and d2J/dtheta2 = H + diag(g) at beta = 1.
-            # The policy Hessian H over-estimates the curvature of the *optimal* cost (the
-            # policy is held fixed), so after the first step the curvature model is
-            # corrected by secant (BFGS) updates from successive envelope gradients.
-            grad_theta = -g
-            theta = np.log(durations)
-            if curvature is None:
-                curvature = _positive_definite(H + np.diag(g))
-            else:
-                curvature = _bfgs_update(curvature, theta - prev[0], grad_theta - prev[1])
-            prev = (theta, grad_theta)
-            step = _limit(-np.linalg.solve(curvature, grad_theta) * free, options.max_step)
-            proposal = np.exp(theta + step)
-        elif options.method is TimingMethod.GRADIENT:
-            step = _limit(-options.eta * g, options.max_step)
-            proposal = durations / (1.0 + step)
-        else:
-            # d J / d log T = -d J / d beta at beta = 1.
-            # optax mixes its int32 step count with floats: give it the default promotion
-            # rules even where the caller asked JAX for strict ones.
-            with jax.numpy_dtype_promotion("standard"):
-                updates, opt_state = options.optimizer.update(jnp.asarray(-g), opt_state)
-            proposal = np.exp(np.log(durations) + np.asarray(updates))
-        if not np.all(np.isfinite(proposal)):
-            hist["stopped"] = "non_finite_step"
-            break
-        proposal = np.where(free, np.clip(proposal, lo, hi), durations)
-        current_converged = int(sol.status) == Status.CONVERGED
-        accepted = usable_seen = False
-        for _ in range(options.backtracks + 1):
-            # Warm start: the current policy executed at the proposed time scale (the
-            # current controls where that rollout leaves the finite numbers).
-            _, _, u_warm, _ = closed_loop_rollout(problem, x0_arr, sol.u, sol.x, sol.gains, params,
-                                                  jnp.asarray(proposal))
-            if not np.all(np.isfinite(np.asarray(u_warm))):
-                u_warm = sol.u
-            cand = solve(problem, x0, u_warm, params, proposal, options=options.ilqr)
-            usable = _usable(cand, current_converged)
-            usable_seen |= usable
-            ok = usable and float(cand.cost) <= float(sol.cost)
-            hist["candidates"][-1].append({"durations": proposal.copy(), "cost": float(cand.cost),
-                                           "status": status_name(cand.status), "accepted": ok})
-            if ok:
-                accepted = True
-                break
-            proposal = np.where(free, 0.5 * (proposal + durations), durations)
-        change = np.max(np.abs(proposal - durations) / durations)
-        if not accepted:
-            # No step along the update direction lowers the re-optimised cost: a local
-            # optimum of the durations to the resolution of the inner solver — if any
-            # candidate could be compared at all.
-            if usable_seen:
-                settled, hist["stopped"] = True, "no_improvement"
-            else:
-                hist["stopped"] = "candidates_failed"
-            break
-        durations, sol = proposal, cand
-        if change < options.tol:
-            settled, hist["stopped"] = True, "tol"
-            break
-    else:
-        hist["stopped"] = "max_outer"
-    hist["final_status"] = status_name(sol.status)
-    converged = settled and int(sol.status) == Status.CONVERGED
-    return TimingResult(sol, durations, problem.switching_times(durations), float(sol.cost), k,
-                        converged, hist)
+    J = _Durations(problem, x0_arr, params, durations, lo, hi, fixed, options)
+    theta = np.log(durations)
+    lower, upper = np.where(fixed, theta, np.log(lo)), np.where(fixed, theta, np.log(hi))
+    report = None if progress is None else (lambda k, t, cost: progress(k, J.durations(t), cost))
+    res = minimise(J, theta, _outer_options(options), lower=lower, upper=upper, start=J.evaluation(sol, durations),
+                   hessian=J.hessian if options.method is TimingMethod.NEWTON else None, progress=report)
+    final = res.evaluation
+    hist = _history(res, J.durations)
+    settled = hist["stopped"] in ("tol", "no_improvement", "all_fixed")
+    converged = settled and final.status == Status.CONVERGED
+    return TimingResult(final.solution, final.data, problem.switching_times(final.data), float(final.cost),
+                        res.iterations, converged, hist, int(res.status))

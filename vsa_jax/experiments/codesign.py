@@ -47,7 +47,10 @@ curved in log T than in z) and projection onto the bounds after each step. Safeg
 a step is accepted only if its solve converged (the implicit gradient is NaN otherwise)
 and the optimal cost did not increase; otherwise the step is halved (``backtracks``
 times) and the optimisation stops if no halving is accepted. Every solve is warm started
-from the controls of the last accepted solution.
+from the controls of the last accepted solution. Both searches, this one and the 1-D
+secant in log T below, are the library's one outer loop (:func:`vsa_jax.outer.minimise`,
+``OPTAX`` and ``SECANT``), and every "best of several starts" follows
+:mod:`vsa_jax.ilqr.selection` (the lowest cost of the solves that did not fail).
 
 Schedule: (1) the thesis' design is solved from the swing's standard initial guesses
 (zeros, a u1 ramp) at T = 0.8 s, its swing time is optimised alone (1-D safeguarded
@@ -113,7 +116,9 @@ import optax
 
 from .. import xla_tuning
 from ..ilqr import ILQROptions, Solution, Status, solve
+from ..ilqr.selection import best_index
 from ..models import brachiation as br
+from ..outer import Evaluation, OuterMethod, OuterOptions, minimise
 from ..plotting import codesign as plots
 from ..plotting.brachiation import actuator_profiles
 from ..tasks import brachiation as bt
@@ -223,62 +228,43 @@ class _Evaluator:
                      float(aux["miss"]))
 
 
-def _better(a: Point | None, b: Point | None) -> Point | None:
-    """The lower-cost point, converged ones first."""
-    if a is None or b is None:
-        return a if b is None else b
-    if a.ok != b.ok:
-        return a if a.ok else b
-    return a if a.cost <= b.cost else b
+def _evaluation(p: Point, T_only: bool = False) -> Evaluation:
+    """A point as the outer loop's Evaluation of J*(z, log T) (or, ``T_only``, of J* in
+    log T alone), the Point itself as its data."""
+    gradient = p.g_log_T if T_only else np.append(p.g_z, p.g_log_T)
+    return Evaluation(p.cost, gradient, None, p.solution, Status(p.status), p)
 
 
 def best_start(ev: _Evaluator, z, log_T, guesses) -> Point:
-    """Solve from every initial control sequence and keep the best point."""
-    best = None
-    for u in guesses:
-        best = _better(best, ev(z, log_T, u))
-    return best
+    """Solve from every initial control sequence and keep the best point by the library's
+    best-start rule (:func:`vsa_jax.ilqr.selection.best_index`: the lowest finite cost of
+    the solves that did not fail; the first point if none is usable)."""
+    points = [ev(z, log_T, u) for u in guesses]
+    i = int(best_index(np.array([p.cost for p in points]), np.array([p.status for p in points], np.int32)))
+    return points[max(i, 0)]
 
 
 def minimise_T(ev: _Evaluator, p: Point, max_evals: int, max_step: float = 0.1,
                curvature: float = 1e3, tol: float = 1e-4) -> Point:
-    """Minimise J*(z, T) over log T alone by a safeguarded secant on dJ*/dlog T.
+    """Minimise J*(z, T) over log T alone: :func:`vsa_jax.outer.minimise` (``SECANT``), a
+    safeguarded secant on dJ*/dlog T in the bracket ``T_BOUNDS``.
 
     The first step uses ``curvature`` as a guess of d2J*/dlog T^2; later ones the secant
     of the two latest gradients, kept inside a sign-change bracket once there is one and
     clipped to ``max_step``. Only converged points are used; a step whose solve failed is
-    halved. Returns the lowest-cost converged point (``p`` if none is better)."""
+    halved. At most ``max_evals`` steps. Returns the last accepted point (``p`` if none
+    is better)."""
     if not p.ok:
         return p
-    cur, prev = p, None
-    lo, hi = np.log(T_BOUNDS[0]), np.log(T_BOUNDS[1])
-    for _ in range(max_evals):
-        g = cur.g_log_T
-        h = curvature
-        if prev is not None and prev.log_T != cur.log_T:
-            sec = (g - prev.g_log_T) / (cur.log_T - prev.log_T)
-            h = sec if sec > 0 else curvature
-        step = float(np.clip(-g / h, -max_step, max_step))
-        x = cur.log_T + step
-        if not lo < x < hi:  # outside the bracket: bisect towards its far end
-            x = 0.5 * (cur.log_T + (hi if step > 0 else lo))
-        if abs(x - cur.log_T) < tol:
-            break
-        new = ev(cur.z, x, cur.solution.u)
-        if not new.ok:
-            max_step = 0.5 * abs(x - cur.log_T)
-            continue
-        if np.sign(new.g_log_T) != np.sign(g):  # the minimum lies between them
-            lo, hi = min(x, cur.log_T), max(x, cur.log_T)
-        elif step > 0:
-            lo = max(lo, cur.log_T)
-        else:
-            hi = min(hi, cur.log_T)
-        if new.cost < cur.cost:
-            prev, cur = cur, new
-        else:
-            prev = new
-    return cur
+
+    def J(log_T: float, warm: Evaluation) -> Evaluation:
+        return _evaluation(ev(p.z, log_T, warm.solution.u), T_only=True)
+
+    options = OuterOptions(method=OuterMethod.SECANT, max_iter=max_evals, tol=tol, max_step=max_step,
+                           curvature=curvature)
+    res = minimise(J, p.log_T, options, lower=np.log(T_BOUNDS[0]), upper=np.log(T_BOUNDS[1]),
+                   start=_evaluation(p, T_only=True))
+    return res.evaluation.data
 
 
 def cost_terms(p: Point) -> dict:
@@ -298,42 +284,53 @@ def _row(iteration: int, p: Point, stage: str, backtracks: int = 0) -> dict:
             "stage": stage}
 
 
+def _split_adam(lr_design: float, lr_T: float, iterations: int):
+    """optax's Adam on theta = (z, log T), with a cosine-decayed step size per group (the
+    swing time a smaller one: J* is much more curved in log T than in z)."""
+    sched = lambda lr: optax.cosine_decay_schedule(lr, max(iterations, 1), alpha=0.1)  # noqa: E731
+    design, duration, k = optax.adam(sched(lr_design)), optax.adam(sched(lr_T)), len(DESIGN_NAMES)
+
+    def init(theta):
+        return design.init(theta[:k]), duration.init(theta[k])
+
+    @jax.jit
+    def update(grads, state, params=None):
+        u_design, s_design = design.update(grads[:k], state[0])
+        u_T, s_T = duration.update(grads[k], state[1])
+        return jnp.append(u_design, u_T), (s_design, s_T)
+
+    return optax.GradientTransformation(init, update)
+
+
+_PATH_STOPS = {"settled": "projected step below 1e-7", "max_iter": "iteration limit",
+               "non_finite_derivatives": "non-finite gradient", "non_finite_step": "non-finite step"}
+
+
 def codesign_path(ev: _Evaluator, start: Point, s: CodesignSettings, progress):
-    """Joint projected Adam on (z, log T) from ``start`` (see the module docstring).
+    """Joint projected Adam on theta = (z, log T) from ``start`` (see the module
+    docstring): :func:`vsa_jax.outer.minimise` (``OPTAX``) in the box of the design and
+    swing-time bounds, a step accepted by the outer loop's rule (converged, cost not
+    higher) or halved ``s.backtracks`` times.
 
     Returns (last accepted point, history rows, why it stopped)."""
-    z_lo, z_hi = np.log(BOUND_FACTORS[0]), np.log(BOUND_FACTORS[1])
-    t_lo, t_hi = np.log(T_BOUNDS[0]), np.log(T_BOUNDS[1])
-    n = s.design_iterations
-    sched = lambda lr: optax.cosine_decay_schedule(lr, max(n, 1), alpha=0.1)  # noqa: E731
-    opt = optax.multi_transform({"design": optax.adam(sched(s.lr_design)),
-                                 "log_T": optax.adam(sched(s.lr_T))},
-                                {"design": "design", "log_T": "log_T"})
-    state = opt.init({"design": jnp.asarray(start.z), "log_T": jnp.asarray(np.float64(start.log_T))})
-    update = jax.jit(opt.update)
-    cur, history, reason = start, [_row(0, start, "initial")], "iteration limit"
-    for k in progress.bar(range(1, n + 1), "Adam"):
-        grads = {"design": jnp.asarray(cur.g_z), "log_T": jnp.asarray(np.float64(cur.g_log_T))}
-        with jax.numpy_dtype_promotion("standard"):  # optax mixes its int32 step count with floats
-            upd, state = update(grads, state)
-        dz = np.clip(cur.z + np.asarray(upd["design"]), z_lo, z_hi) - cur.z
-        dT = float(np.clip(cur.log_T + float(upd["log_T"]), t_lo, t_hi)) - cur.log_T
-        if max(np.max(np.abs(dz)), abs(dT)) < 1e-7:
-            reason = "projected step below 1e-7"
-            break
-        new, halvings = None, 0
-        while new is None and halvings <= s.backtracks:
-            cand = ev(cur.z + dz, cur.log_T + dT, cur.solution.u)
-            if cand.ok and cand.cost <= cur.cost:
-                new = cand
-            else:
-                dz, dT, halvings = 0.5 * dz, 0.5 * dT, halvings + 1
-        if new is None:
-            reason = f"no acceptable step after {s.backtracks} halvings"
-            break
-        cur = new
-        history.append(_row(k, cur, "adam", halvings))
-    return cur, history, reason
+    k = len(DESIGN_NAMES)
+    lower = np.append(np.full(k, np.log(BOUND_FACTORS[0])), np.log(T_BOUNDS[0]))
+    upper = np.append(np.full(k, np.log(BOUND_FACTORS[1])), np.log(T_BOUNDS[1]))
+
+    def J(theta: np.ndarray, warm: Evaluation) -> Evaluation:
+        return _evaluation(ev(theta[:k], theta[k], warm.solution.u))
+
+    options = OuterOptions(method=OuterMethod.OPTAX, optimizer=_split_adam(s.lr_design, s.lr_T, s.design_iterations),
+                           max_iter=s.design_iterations, tol=1e-7, max_step=None, backtracks=s.backtracks)
+    res = minimise(J, np.append(start.z, start.log_T), options, lower=lower, upper=upper, start=_evaluation(start),
+                   progress=progress.callback("Adam", s.design_iterations))
+    history, iterates = [_row(0, start, "initial")], res.history["iterates"]
+    for i, tried in enumerate(res.history["candidates"], start=1):
+        if tried and tried[-1]["accepted"]:
+            point = iterates[i].data if i < len(iterates) else res.evaluation.data
+            history.append(_row(i, point, "adam", len(tried) - 1))
+    reason = _PATH_STOPS.get(res.reason, f"no acceptable step after {s.backtracks} halvings")
+    return res.evaluation.data, history, reason
 
 
 def gradient_check(ev: _Evaluator, p: Point, rel_step: float) -> list[dict]:

@@ -25,8 +25,10 @@ runs the whole experiment. With every command held (R1's schemes (i) and (ii)) n
 left to optimise: the solver stops at once and its solution is the rollout of the held
 commands, with zero feedback gains.
 
-Optimal constant damping: an outer bounded 1-D search (a grid over the whole range
-[0, 1] of u3, then golden-section refinement in the bracket of the best grid point). In
+Optimal constant damping: an outer bounded 1-D search, the library's outer loop
+(:func:`vsa_jax.outer.minimise`, ``GOLDEN``: a grid over the whole range [0, 1] of u3,
+then golden-section refinement in the bracket of the best grid point, the best solve by
+the best-start rule of :mod:`vsa_jax.ilqr.selection`). In
 R1 each evaluation is the rollout of the held commands (nothing else is free); in R2 it is
 a full iLQR solve of u1(t), u2(t) from the same initial guess, so J*(u3) is a well-defined
 function. We prefer this to a gradient step on the envelope gradient dJ*/du3 because
@@ -75,7 +77,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from collections.abc import Callable
 
@@ -84,9 +85,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..envelope import envelope_derivatives
-from ..ilqr import ILQROptions, rollout, solve, status_name
+from ..ilqr import ILQROptions, Solution, Status, rollout, solve, status_name
 from ..joining import time_grid
 from ..models import one_link as ol
+from ..outer import Evaluation, OuterMethod, OuterOptions, minimise
 from ..tasks import one_link as tasks
 from ..tasks.one_link import EPS, HORIZON, Q_TARGET, SLOW_SERVO_A, U1_FIXED, U2_FIXED, U_LOWER, U_UPPER
 from . import framework
@@ -188,48 +190,22 @@ def settings(quick: bool, seed: int) -> ReachingSettings:
 # --------------------------------------------------------------------------------------
 
 
-def golden_section(f: Callable[[float], float], lo: float, hi: float, grid: int, iters: int,
-                   progress: framework.Progress, desc: str = ""):
-    """Minimise f on [lo, hi]: a uniform grid of ``grid`` points, then ``iters``
-    golden-section steps in the bracket of the best grid point.
+def constant_damping_search(solve_at: Callable[[float], Solution], s: ReachingSettings,
+                            progress: framework.Progress, desc: str) -> tuple[Solution, float, int]:
+    """The optimal constant damping command u3 in [0, 1]: :func:`vsa_jax.outer.minimise`
+    (``GOLDEN``), a grid of ``s.grid`` points, then ``s.golden_iters`` golden-section steps
+    in the bracket of the best grid point; the best solve by the library's best-start rule
+    (:mod:`vsa_jax.ilqr.selection`). ``solve_at(u3)`` solves the scheme at u3.
 
-    Returns (x_best, f_best, evaluations [(x, f), ...])."""
-    xs = np.linspace(lo, hi, grid)
-    evals = [(float(x), float(f(x))) for x in progress.bar(xs, f"{desc} grid")]
-    i = int(np.argmin([v for _, v in evals]))
-    a, c = xs[max(i - 1, 0)], xs[min(i + 1, grid - 1)]
-    r = (math.sqrt(5.0) - 1.0) / 2.0
-    x1, x2 = c - r * (c - a), a + r * (c - a)
-    f1, f2 = f(x1), f(x2)
-    evals += [(x1, f1), (x2, f2)]
-    for _ in progress.bar(range(iters), f"{desc} golden"):
-        if f1 <= f2:  # the minimum lies in [a, x2]
-            c, x2, f2 = x2, x1, f1
-            x1 = c - r * (c - a)
-            f1 = f(x1)
-            evals.append((x1, f1))
-        else:  # in [x1, c]
-            a, x1, f1 = x1, x2, f2
-            x2 = a + r * (c - a)
-            f2 = f(x2)
-            evals.append((x2, f2))
-    x_best, f_best = min(evals, key=lambda e: e[1])
-    return float(x_best), float(f_best), evals
+    Returns (the best Solution, its u3, the number of solves)."""
 
+    def J(u3: float, warm: Evaluation | None) -> Evaluation:
+        sol = solve_at(u3)
+        return Evaluation(float(sol.cost), solution=sol, status=Status(int(sol.status)))
 
-class _Cheapest:
-    """Cost function of the constant-damping search that keeps the cheapest solution it
-    has seen and its u3 (so the optimum is not solved a second time)."""
-
-    def __init__(self, solve_at: Callable):
-        self.solve_at, self.best, self.u3, self.cost = solve_at, None, None, math.inf
-
-    def __call__(self, u3) -> float:
-        sol = self.solve_at(float(u3))
-        cost = float(sol.cost)
-        if cost < self.cost:
-            self.best, self.u3, self.cost = sol, float(u3), cost
-        return cost
+    res = minimise(J, options=OuterOptions(method=OuterMethod.GOLDEN, max_iter=s.golden_iters), lower=0.0,
+                   upper=1.0, grid=np.linspace(0.0, 1.0, s.grid), progress=progress.callback(desc))
+    return res.evaluation.solution, float(res.theta), res.history["evaluations"]
 
 
 def _with_damping_command(u3, params, durations):
@@ -292,13 +268,12 @@ def r1(s: ReachingSettings, robot: ol.OneLinkParams, progress: framework.Progres
     prm, sol = solve_scheme("fixed_xi", 0.0)
     out = {"fixed_xi": _record(kwargs, sol.x, sol.u, prm, sol.cost, T)}
 
-    cheapest = _Cheapest(lambda u3: solve_scheme("fixed_b", u3)[1])
-    _, _, evals = golden_section(cheapest, 0.0, 1.0, s.grid, s.golden_iters, progress, "R1 constant b")
-    sol, u3 = cheapest.best, cheapest.u3
+    sol, u3, evaluations = constant_damping_search(lambda u3: solve_scheme("fixed_b", u3)[1], s, progress,
+                                                   "R1 constant b")
     prm = tasks.r1_params("fixed_b", robot, u3)
     out["fixed_b"] = _record(kwargs, sol.x, sol.u, prm, sol.cost, T, {
         "u3": u3, "b_const": float(ol.damping_coefficient(u3, robot.damping)),
-        "dJ_du3": envelope_gradient(task.problem, sol, task.x0, prm, T), "evaluations": len(evals)})
+        "dJ_du3": envelope_gradient(task.problem, sol, task.x0, prm, T), "evaluations": evaluations})
 
     prm, sol = solve_scheme("variable_b", u3)
     out["variable_b"] = _record(kwargs, sol.x, sol.u, prm, sol.cost, T, _solver_stats(sol))
@@ -333,14 +308,12 @@ def r2(servo: bool, s: ReachingSettings, robot: ol.OneLinkParams, progress: fram
     robot = robot._replace(servo_a=s.servo_a)
     label = "slow" if servo else "fast"
 
-    cheapest = _Cheapest(lambda u3: solve_constant_damping(s, servo, robot, u3)[0])
-    _, _, evals = golden_section(cheapest, 0.0, 1.0, s.grid, s.golden_iters, progress,
-                                 f"R2 {label} constant b")
-    sol, u3 = cheapest.best, cheapest.u3
+    sol, u3, evaluations = constant_damping_search(lambda u3: solve_constant_damping(s, servo, robot, u3)[0], s,
+                                                   progress, f"R2 {label} constant b")
     prm = tasks.r2_params(robot, u3)
     out = {"fixed_b": _record(kwargs, sol.x, sol.u, prm, sol.cost, T, {
         "u3": u3, "b_const": float(ol.damping_coefficient(u3, robot.damping)),
-        "dJ_du3": envelope_gradient(task.problem, sol, task.x0, prm, T), "evaluations": len(evals),
+        "dJ_du3": envelope_gradient(task.problem, sol, task.x0, prm, T), "evaluations": evaluations,
         **_solver_stats(sol)})}
 
     prm = tasks.r2_params(robot)

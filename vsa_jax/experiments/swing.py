@@ -24,13 +24,15 @@ Method and assumptions
   function on the bounded interval [0, pi/2]. It can have several local minima, so a
   coarse grid brackets the best c (each grid point: temporal optimisation, warm
   started from its left neighbour, the R3 optimum and zeros, then again from its right
-  neighbour, keeping the best); then a few safeguarded Newton steps refine it. The
-  Newton step uses the envelope argument: at a fixed point of iLQR and of the duration
-  loop, dJ*/dc equals the partial derivative of the closed-loop policy cost with
-  respect to params["u2"] (autodiff through the rollout, policy held fixed). The
-  policy cost's second derivative bounds J*''(c) from above (J_policy(c) >= J*(c) with
-  equality at the expansion point), so the Newton step is conservative; it is clamped
-  to the grid bracket and accepted only if the re-optimised cost decreases.
+  neighbour, keeping the best); then a few safeguarded secant steps refine it inside the
+  bracket of the best grid point (the outer loop :func:`vsa_jax.outer.minimise`,
+  ``SECANT``). The steps use the envelope argument: at a fixed point of iLQR and of the
+  duration loop, dJ*/dc equals the partial derivative of the closed-loop policy cost
+  with respect to params["u2"] (autodiff through the rollout, policy held fixed). The
+  first curvature is the policy cost's second derivative, which bounds J*''(c) from
+  above (J_policy(c) >= J*(c) with equality at the expansion point), so the first step
+  is conservative; later ones take the secant of the envelope gradients. A step is kept
+  only if the re-optimised cost does not increase.
 - Sweep (R6): each fixed T is solved from the R3 optimum's commands (the policy is
   step-indexed, so they time-scale) and from the best multi-start guess; the lower
   cost is kept.
@@ -69,7 +71,7 @@ class SwingSettings:
         num_random_starts: smooth random initial command sequences besides zeros and the u1 ramp.
         max_outer: outer iterations of the temporal optimisation (Algorithm 2).
         c_grid: the constant pre-tension commands c (rad) of R4's coarse grid.
-        newton_steps: envelope-gradient Newton steps in c after the grid (R4).
+        newton_steps: envelope-gradient (secant) steps in c after the grid (R4).
         sweep_T: the fixed swing times of R6 (s).
         T_init: the swing time the multi-start is solved at and the temporal optimisation starts from (s).
         seed: seed of the random initial command sequences.
@@ -99,7 +101,7 @@ class SwingSettings:
     integrator: str = dataclasses.field(default="euler", init=False)
     T_bounds: tuple[float, float] = dataclasses.field(default=T_BOUNDS, init=False)
     timing_method: str = dataclasses.field(default=TimingMethod.NEWTON.value, init=False)
-    fixed_stiffness_search: str = dataclasses.field(default="c grid + envelope-gradient Newton", init=False)
+    fixed_stiffness_search: str = dataclasses.field(default="c grid + envelope-gradient secant steps", init=False)
 
     def __post_init__(self) -> None:
         names = tuple(n for n, _ in swing_starts(self.num_steps, self.num_random_starts, self.seed))
@@ -155,7 +157,7 @@ def variable_stiffness(s: SwingSettings, sw: bt.SwingStudy, progress):
 
 
 def fixed_stiffness(s: SwingSettings, sw: bt.SwingStudy, u_inits, T0: float, progress):
-    """R4: the constant pre-tension c, u1 and T optimised jointly (grid, then Newton in c).
+    """R4: the constant pre-tension c, u1 and T optimised jointly (grid, then secant steps in c).
 
     Returns (best {"c", "T", "cost", "result"}, the grid's table, the params at c)."""
     problem = swing_problem(sw.num_steps, hold_u2=True)

@@ -1,10 +1,12 @@
 """The one rule that picks the best of several solves (multi-start, batches, searches).
 
-A converged solve beats one that is not, whatever their costs: an unconverged iterate is
-not a solution (its cost may be lower only because it is not feasible in its own
-tolerances, and it has no gradient). Among the converged ones, and when none converged
-among the others, the lowest cost wins. A solve that failed (``NON_FINITE``,
-``INVALID_INPUT``) or whose cost is not finite is never picked. Ties go to the first.
+The lowest finite cost wins. A solve that failed (``NON_FINITE``, ``INVALID_INPUT``) or
+whose cost is not finite is never picked, whatever its cost; among equal costs a
+converged solve beats one that is not, then the first wins. An unconverged iterate
+(``MAX_ITER``, ``STALLED``) counts by its cost: the iterations only ever lower the cost,
+so a cheaper unconverged iterate is on its way to a cheaper local minimum than a
+converged but costlier one, and is the better start to continue from (a caller that
+needs a gradient, which only a converged solve has, continues it).
 """
 
 from __future__ import annotations
@@ -27,9 +29,10 @@ def best_index(cost: ArrayLike, status: ArrayLike) -> Array:
     cost = jnp.asarray(cost)
     status = jnp.asarray(status)
     usable = jnp.isfinite(cost) & (status != Status.NON_FINITE) & (status != Status.INVALID_INPUT)
-    converged = usable & (status == Status.CONVERGED)
-    pool = jnp.where(jnp.any(converged), converged, usable)
-    best = jnp.argmin(jnp.where(pool, cost, jnp.inf)).astype(jnp.int32)
+    lowest = jnp.min(jnp.where(usable, cost, jnp.inf))
+    at_lowest = usable & (cost == lowest)
+    converged = at_lowest & (status == Status.CONVERGED)
+    best = jnp.argmax(jnp.where(jnp.any(converged), converged, at_lowest)).astype(jnp.int32)
     return jnp.where(jnp.any(usable), best, jnp.int32(-1))
 
 

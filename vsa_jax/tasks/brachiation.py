@@ -25,6 +25,7 @@ pre-tension search (:func:`optimise_pretension`), and :func:`miss_distance`.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import NamedTuple
 
@@ -36,9 +37,11 @@ from .. import io
 from ..actuators import MaccepaParams
 from ..arraytypes import Array, ArrayLike, ProgressReporter, PyTree
 from ..envelope import envelope_derivatives
-from ..ilqr import ILQROptions, Solution, solve
+from ..ilqr import ILQROptions, Solution, Status, solve
+from ..ilqr.selection import best_solution
 from ..models import brachiation as br
 from ..multistart import smooth_noise
+from ..outer import Evaluation, OuterMethod, OuterOptions, minimise
 from ..problem import HybridProblem, Phase
 from ..timing import TimingOptions, TimingResult, optimise_durations
 from . import Task
@@ -298,22 +301,22 @@ def _counted(items, progress, desc: str):
 def best_of(problem: HybridProblem, x0: ArrayLike, starts: Iterable[tuple[str, ArrayLike]], params: PyTree,
             durations: ArrayLike, options: ILQROptions, desc: str = "starts",
             progress: ProgressReporter | None = None) -> tuple[Solution | None, list[dict]]:
-    """Solve from every (name, u_init) and keep the lowest finite cost.
+    """Solve from every (name, u_init) and keep the best by the library's best-start rule
+    (:func:`vsa_jax.ilqr.selection.best_solution`: the lowest finite cost of the solves that
+    did not fail; None if none is usable).
 
     The starts are solved one after another by :func:`vsa_jax.solve`, which runs the one
     compiled program every other solve of this problem uses (a batched solve would compile
     a program per batch size, more than the few starts of a swing save). ``progress``: a
     :class:`~vsa_jax.arraytypes.ProgressReporter` such as the experiments' ``Progress``
     (or None). Returns (best Solution, list of {"start", "cost", "iterations", "status"})."""
-    best, table = None, []
+    solutions, table = [], []
     for name, u in _counted(starts, progress, desc):
         sol = solve(problem, x0, u, params, durations, options=options)
-        c = float(sol.cost)
-        table.append({"start": name, "cost": c, "iterations": int(sol.iterations),
+        solutions.append(sol)
+        table.append({"start": name, "cost": float(sol.cost), "iterations": int(sol.iterations),
                       "status": int(sol.status)})
-        if np.isfinite(c) and (best is None or c < float(best.cost)):
-            best = sol
-    return best, table
+    return best_solution(solutions)[1], table
 
 
 def _with_pretension(c, params, durations):
@@ -330,28 +333,37 @@ def optimise_at(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params
                               progress=None if progress is None else progress.callback("outer iterations"))
 
 
+#: Where the pre-tension refinement stops: a step of c below this (rad).
+PRETENSION_TOL = 1e-4
+
+
 def optimise_pretension(problem: HybridProblem, x0: ArrayLike, params: dict, u_inits: Sequence[ArrayLike], T0: float,
                         timing: TimingOptions, c_grid: Iterable[float], newton_steps: int = 3,
                         progress: ProgressReporter | None = None) -> tuple[dict, list[dict]]:
     """Jointly optimise (u1, T, c) of a hold_u2 swing (R4).
 
     J*(c) = min over (u1, T) is a 1-D function on [0, pi/2] with possibly several local
-    minima: a coarse grid brackets the best c (each point: temporal optimisation warm
-    started from its left neighbour and ``u_inits``, then again from its right neighbour,
-    keeping the better), then safeguarded Newton steps refine it with dJ*/dc from the
-    envelope theorem (:mod:`vsa_jax.envelope`: the policy cost's derivative in params["u2"]),
-    clamped to the bracket and accepted only if the re-optimised cost decreases.
+    minima: :func:`vsa_jax.outer.minimise` (``SECANT``) brackets the best c on a coarse
+    grid (each point: temporal optimisation warm started from its left neighbour, then
+    again from its right neighbour, keeping the better by the best-start rule), then
+    refines it by ``newton_steps`` safeguarded steps on dJ*/dc from the envelope theorem
+    (:mod:`vsa_jax.envelope`: the policy cost's derivative in params["u2"]); the first
+    step's curvature is the policy cost's second derivative (an upper bound of J*''(c),
+    so the step is conservative), later ones the secant of the gradients. Steps stay in
+    the bracket and are accepted by the outer loop's rule (:func:`vsa_jax.outer.acceptable`).
 
-    u_inits: command sequences tried at the first grid point (later points warm start
-    from the previous point's solution as well). Returns (best dict, grid table).
+    Every evaluation at c first solves at the warm start's T (T0 without one) from the
+    warm start's controls and ``u_inits`` (the best kept), then optimises T from there.
+    Returns (best {"c", "T", "cost", "result"}, the grid's table of {"c", "T", "cost"}).
     """
-    grid = _pretension_grid(problem, x0, params, u_inits, T0, timing, c_grid, progress)
-    i = int(np.argmin([g["cost"] for g in grid]))
-    # The bracket around the best grid point (the command bounds at the grid's ends).
-    lo = grid[i - 1]["c"] if i > 0 else float(br.U_MIN[1])
-    hi = grid[i + 1]["c"] if i + 1 < len(grid) else float(br.U_MAX[1])
-    best = _newton_in_pretension(problem, x0, params, dict(grid[i]), (lo, hi), timing, newton_steps)
-    return best, [{k: v for k, v in g.items() if k != "result"} for g in grid]
+    J = functools.partial(_pretension_evaluation, problem, jnp.asarray(x0), params, list(u_inits), T0, timing)
+    options = OuterOptions(method=OuterMethod.SECANT, max_iter=newton_steps, tol=PRETENSION_TOL, max_step=None,
+                           sweep_back=True)
+    res = minimise(J, options=options, lower=float(br.U_MIN[1]), upper=float(br.U_MAX[1]),
+                   grid=[float(c) for c in c_grid],
+                   progress=None if progress is None else progress.callback("pre-tension evaluations"))
+    return _grid_point(res.evaluation), [{k: v for k, v in _grid_point(e).items() if k != "result"}
+                                         for e in res.history["grid"]]
 
 
 def at_pretension(params: dict, c: ArrayLike) -> dict:
@@ -360,53 +372,31 @@ def at_pretension(params: dict, c: ArrayLike) -> dict:
     return dict(params, u2=jnp.asarray(c, jnp.float64))
 
 
-def _grid_point(c: float, res) -> dict:
-    return {"c": float(c), "T": float(res.durations[0]), "cost": res.cost, "result": res}
+def _grid_point(e: Evaluation) -> dict:
+    res = e.data
+    return {"c": float(e.theta), "T": float(res.durations[0]), "cost": res.cost, "result": res}
 
 
-def _pretension_grid(problem, x0, params, u_inits, T0, timing: TimingOptions, c_grid, progress) -> list:
-    """Each c of the grid temporally optimised, warm started from its left neighbour (and
-    ``u_inits``), then from its right neighbour, keeping the better."""
-    grid, prev = [], None
-    for c in _counted(list(c_grid), progress, "pretension grid"):
-        p = at_pretension(params, c)
-        cands = list(u_inits) if prev is None else [prev.solution.u] + list(u_inits)
-        T_start = T0 if prev is None else float(prev.durations[0])
-        sol0, _ = best_of(problem, x0, [(str(i), u) for i, u in enumerate(cands)], p,
-                          jnp.array([T_start]), timing.ilqr)
-        prev = optimise_at(problem, x0, sol0.u, p, T_start, timing)
-        grid.append(_grid_point(c, prev))
-    # Backward pass: a forward warm start alone can leave the low-c end in a poor local minimum.
-    for i in range(len(grid) - 2, -1, -1):
-        right = grid[i + 1]["result"]
-        res = optimise_at(problem, x0, right.solution.u, at_pretension(params, grid[i]["c"]),
-                          float(right.durations[0]), timing)
-        if res.cost < grid[i]["cost"]:
-            grid[i] = _grid_point(grid[i]["c"], res)
-    return grid
+def _pretension_evaluation(problem, x0, params, u_inits, T0, timing: TimingOptions, c: float,
+                           warm: Evaluation | None) -> Evaluation:
+    """J*(c) = min over (u1, T), with dJ*/dc and the policy's d2J/dc2 (envelope theorem,
+    computed when asked for): the best of the warm start's controls and ``u_inits`` at the
+    warm start's T, then temporal optimisation from it."""
+    p = at_pretension(params, c)
+    starts = list(u_inits) if warm is None else [warm.data.solution.u] + list(u_inits)
+    T = T0 if warm is None else float(warm.data.durations[0])
+    sol0, _ = best_of(problem, x0, [(str(i), u) for i, u in enumerate(starts)], p, jnp.array([T]), timing.ilqr)
+    if sol0 is None:
+        return Evaluation(math.nan, status=Status.NON_FINITE)
+    res = optimise_at(problem, x0, sol0.u, p, T, timing)
 
+    @functools.cache
+    def derivatives():  # computed only where the refinement needs them
+        return envelope_derivatives(problem, res.solution, x0, p, jnp.asarray(res.durations), vary=_with_pretension,
+                                    theta=p["u2"])
 
-def _newton_in_pretension(problem, x0, params, best: dict, bracket, timing: TimingOptions, steps: int) -> dict:
-    """Safeguarded Newton steps on c from the grid point ``best``: the envelope derivatives
-    of the policy cost in c, the step clamped to ``bracket``, kept only if the re-optimised
-    cost is lower."""
-    lo, hi = bracket
-    for _ in range(steps):
-        res = best["result"]
-        p = at_pretension(params, best["c"])
-        _, g, h = (float(a) for a in envelope_derivatives(
-            problem, res.solution, jnp.asarray(x0), p, jnp.asarray(res.durations), vary=_with_pretension,
-            theta=p["u2"]))
-        step = -g / h if h > 0 else -np.sign(g) * 0.25 * (hi - lo)
-        c_new = float(np.clip(best["c"] + step, lo, hi))
-        if abs(c_new - best["c"]) < 1e-4:
-            break
-        cand = optimise_at(problem, x0, res.solution.u, at_pretension(params, c_new),
-                           float(res.durations[0]), timing)
-        if not cand.cost < best["cost"]:
-            break
-        best = _grid_point(c_new, cand)
-    return best
+    return Evaluation(res.cost, lambda: float(derivatives()[1]), lambda: float(derivatives()[2]), res.solution,
+                      Status(res.status), res)
 
 
 def reach_interval(rows: Iterable[Mapping[str, float]], d0: float,
