@@ -741,8 +741,8 @@ DIFFERENTIABLE = header(
 — with respect to the parameters, the initial state and the phase durations is one call. The
 derivative is that of the **converged** solution (the implicit function theorem at the optimum:
 one adjoint LQR about the solution, about the cost of one solver iteration), not of the
-iterations that found it. A solve that did not converge gives NaN gradients, never a silently
-wrong number.
+iterations that found it. A solve that did not converge (that is not stationary to its
+tolerance) gives NaN gradients and a warning saying why, never a silently wrong number.
 
 Two uses: recovering a cost weight from a demonstration (inverse optimal control), and the
 MACCEPA co-design of `vsa-bench codesign` in short.""") + [
@@ -761,7 +761,7 @@ N, T = 100, 2.0
 problem = reaching.reaching_problem(N, False)
 x0 = reaching.initial_state(False)
 u_init = jnp.tile(jnp.array([0.0, 0.3, 0.3]), (N, 1))
-options = vj.ILQROptions(max_iter=500, tol=1e-8)       # tight: gradients are as accurate as the solve
+options = vj.ILQROptions(max_iter=500)      # converged = stationary to tol 1e-5: gradients to about 1e-4
 
 eps_true = 1e-2
 demo = vj.solve(problem, x0, u_init, reaching.reaching_params(eps=eps_true), T, options=options)
@@ -812,7 +812,7 @@ difference of re-solved problems."""),
 from vsa_jax.tasks import brachiation as bt
 
 swing, xs0, sparams = bt.single_swing(num_steps=100 if QUICK else 400)
-soptions = vj.ILQROptions(max_iter=500, tol=1e-8)
+soptions = vj.ILQROptions(max_iter=500, tol=1e-8)       # more digits for the comparison below
 u_swing = jnp.zeros((swing.num_steps, 2))
 
 
