@@ -369,7 +369,7 @@ ax.legend()
 ax.grid(alpha=0.3)
 '''),
     ("md", """The same runs with the thesis' settings, tables and figures:
-`vsa-bench swing` and `vsa-bench multiphase` (see the README)."""),
+`vsa-bench swing` and `vsa-bench multiphase` (their numbers: docs/results.md)."""),
 ]
 
 # --------------------------------------------------------------------------------------
