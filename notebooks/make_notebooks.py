@@ -544,9 +544,9 @@ model, executes the feedback law on the true plant, trains the learner on the vi
 Durations stay fixed at the thesis' optimal swing time during learning. In quick mode the swing
 is short (N = 100), there is no pre-training and only two episodes."""),
     ("code", r'''
-from vsa_jax.tasks.brachiation_learning import BRACHIATION, jitter_targets, learner_config, true_robot_kappa
 from vsa_jax.learning import ilqg_ld as ld
 from vsa_jax.tasks import brachiation as bt
+from vsa_jax.tasks.brachiation_learning import BRACHIATION, jitter_targets, learner_config, true_robot_kappa
 
 N = 100 if QUICK else 400
 problem, x0, params = bt.single_swing(N)

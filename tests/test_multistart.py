@@ -175,11 +175,11 @@ def test_batch_inside_jit_and_vmap_picks_the_best_by_the_one_rule():
     assert float(costs[1]) == pytest.approx(float(eager.best.cost), rel=1e-10)
 
 
-def test_the_best_member_is_the_cheapest_that_did_not_fail():
+def test_converged_members_win_over_cheaper_unconverged_ones():
     from vsa_jax.ilqr.selection import best_index
 
-    assert int(best_index(np.array([1.0, 0.5, 2.0]), np.array([1, 2, 1]))) == 1  # cheaper, not converged yet
-    assert int(best_index(np.array([0.5, 0.5]), np.array([2, 1]))) == 1  # a tie: the converged one
+    assert int(best_index(np.array([1.0, 0.5, 2.0]), np.array([1, 2, 1]))) == 0  # 0.5 did not converge
+    assert int(best_index(np.array([1.0, 0.5]), np.array([2, 6]))) == 1  # none converged: the cheapest
     assert int(best_index(np.array([0.1, 0.5]), np.array([5, 6]))) == 1  # an invalid input never wins
     assert int(best_index(np.array([np.nan, 0.5]), np.array([1, 4]))) == -1  # NaN cost, non-finite solve
 

@@ -50,7 +50,7 @@ times) and the optimisation stops if no halving is accepted. Every solve is warm
 from the controls of the last accepted solution. Both searches, this one and the 1-D
 secant in log T below, are the library's one outer loop (:func:`vsa_jax.outer.minimise`,
 ``OPTAX`` and ``SECANT``), and every "best of several starts" follows
-:mod:`vsa_jax.ilqr.selection` (the lowest cost of the solves that did not fail).
+:mod:`vsa_jax.ilqr.selection` (converged first, then the lowest cost).
 
 Schedule: (1) the thesis' design is solved from the swing's standard initial guesses
 (zeros, a u1 ramp) at T = 0.8 s, its swing time is optimised alone (1-D safeguarded
@@ -237,8 +237,8 @@ def _evaluation(p: Point, T_only: bool = False) -> Evaluation:
 
 def best_start(ev: _Evaluator, z, log_T, guesses) -> Point:
     """Solve from every initial control sequence and keep the best point by the library's
-    best-start rule (:func:`vsa_jax.ilqr.selection.best_index`: the lowest finite cost of
-    the solves that did not fail; the first point if none is usable)."""
+    best-start rule (:func:`vsa_jax.ilqr.selection.best_index`: converged first, then the
+    lowest finite cost; the first point if none is usable)."""
     points = [ev(z, log_T, u) for u in guesses]
     i = int(best_index(np.array([p.cost for p in points]), np.array([p.status for p in points], np.int32)))
     return points[max(i, 0)]
@@ -380,7 +380,7 @@ class CodesignSettings:
     Attributes:
         num_steps: Euler steps N of the swing.
         max_iter: iLQR iterations per solve.
-        tol: iLQR's relative cost-change tolerance (module docstring: solver tolerance).
+        tol: iLQR's stationarity tolerance (``ILQROptions.tol``; module docstring: solver tolerance).
         design_iterations: Adam steps on (z, log T).
         lr_design: Adam's initial step size on the log design z.
         lr_T: Adam's initial step size on log T.

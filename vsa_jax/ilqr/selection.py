@@ -1,12 +1,12 @@
 """The one rule that picks the best of several solves (multi-start, batches, searches).
 
-The lowest finite cost wins. A solve that failed (``NON_FINITE``, ``INVALID_INPUT``) or
-whose cost is not finite is never picked, whatever its cost; among equal costs a
-converged solve beats one that is not, then the first wins. An unconverged iterate
-(``MAX_ITER``, ``STALLED``) counts by its cost: the iterations only ever lower the cost,
-so a cheaper unconverged iterate is on its way to a cheaper local minimum than a
-converged but costlier one, and is the better start to continue from (a caller that
-needs a gradient, which only a converged solve has, continues it).
+A converged solve beats one that is not, whatever their costs; among the converged ones,
+or when none converged, the lowest finite cost wins; a solve that failed
+(``NON_FINITE``, ``INVALID_INPUT``) or whose cost is not finite is never picked. Ties go
+to the first. This is the rule by which the outer loop (:mod:`vsa_jax.outer`) accepts a
+candidate as well: a converged solve is a solution of its problem, with an implicit
+gradient; an unconverged iterate is neither, and a lower cost of one says only that it
+stopped somewhere else (raise ``max_iter`` to let it converge).
 """
 
 from __future__ import annotations
@@ -29,10 +29,9 @@ def best_index(cost: ArrayLike, status: ArrayLike) -> Array:
     cost = jnp.asarray(cost)
     status = jnp.asarray(status)
     usable = jnp.isfinite(cost) & (status != Status.NON_FINITE) & (status != Status.INVALID_INPUT)
-    lowest = jnp.min(jnp.where(usable, cost, jnp.inf))
-    at_lowest = usable & (cost == lowest)
-    converged = at_lowest & (status == Status.CONVERGED)
-    best = jnp.argmax(jnp.where(jnp.any(converged), converged, at_lowest)).astype(jnp.int32)
+    converged = usable & (status == Status.CONVERGED)
+    pool = jnp.where(jnp.any(converged), converged, usable)
+    best = jnp.argmin(jnp.where(pool, cost, jnp.inf)).astype(jnp.int32)
     return jnp.where(jnp.any(usable), best, jnp.int32(-1))
 
 

@@ -302,8 +302,8 @@ def best_of(problem: HybridProblem, x0: ArrayLike, starts: Iterable[tuple[str, A
             durations: ArrayLike, options: ILQROptions, desc: str = "starts",
             progress: ProgressReporter | None = None) -> tuple[Solution | None, list[dict]]:
     """Solve from every (name, u_init) and keep the best by the library's best-start rule
-    (:func:`vsa_jax.ilqr.selection.best_solution`: the lowest finite cost of the solves that
-    did not fail; None if none is usable).
+    (:func:`vsa_jax.ilqr.selection.best_solution`: converged first, then the lowest finite
+    cost; None if no solve is usable).
 
     The starts are solved one after another by :func:`vsa_jax.solve`, which runs the one
     compiled program every other solve of this problem uses (a batched solve would compile
