@@ -62,7 +62,7 @@ better one is kept), so that the reported final cost does not depend on the
 warm-started path: ``final.cost`` is the path's cost, ``final.cost_resolved`` the
 reported one.
 
-Solver tolerance: every solve runs to stationarity ``ILQROptions(tol=1e-7)`` (the
+Solver tolerance: every solve runs to stationarity ``ILQROptions(tol=1e-6)`` (the
 projected gradient of J, relative to J, per unit of command). The envelope gradient is
 the derivative of J* only at a stationary point, and a solve that is not converged gives
 no gradient at all (NaN): such points are not used. The gradient check is made at a
@@ -402,7 +402,7 @@ class CodesignSettings:
 
     num_steps: int = 400
     max_iter: int = 500
-    tol: float = 1e-7
+    tol: float = 1e-6
     design_iterations: int = 40
     lr_design: float = 0.05
     lr_T: float = 0.005
