@@ -19,13 +19,16 @@ stance T_f - T1) are optimised by Algorithm 2.
   reported (:func:`vsa_jax.tasks.hopper.return_map_multipliers`).
 
 Why these stiffness weights (``tasks.hopper.R_DIAG``, one choice for all controllers):
-lighter weights on the stiffness commands, e.g. (1e-4, 1e-8), make the stance plan's leg
-stiffness bang-bang between its bounds (and the hip stiffness sit on its lower bound),
-and the periodic-gain controller then falls after the -250 N push. Heavier ones, e.g.
-(1e-2, 1e-6), survive the pushes but pin the hip stiffness at its lower bound throughout
-(no hip impedance modulation left) and stretch the stance well beyond the thesis' timing.
-With (1e-3, 1e-7) the leg stiffness stays inside its bounds except at the ends of the
-stance, the cycle timing is close to the thesis' and the controller survives both pushes.
+in diagnostic runs outside this experiment (``hopper.json`` holds only the chosen weights'
+results), lighter weights on the stiffness commands, e.g. (1e-4, 1e-8), made the stance
+plan's leg stiffness bang-bang between its bounds (and the hip stiffness sit on its lower
+bound), and the periodic-gain controller then fell after the -250 N push. Heavier ones,
+e.g. (1e-2, 1e-6), survived the pushes but pinned the hip stiffness at its lower bound
+throughout (no hip impedance modulation left) and stretched the stance well beyond the
+thesis' timing. With (1e-3, 1e-7) the leg stiffness is on its lower bound only at the two
+ends of the stance (21 % of its steps; the hip stiffness is on its lower bound for the
+whole stance and 56 % of the flight, ``commands_on_bounds``), the cycle timing is close to
+the thesis' and the controller survives both pushes.
 
 Assumptions
 -----------
@@ -47,12 +50,14 @@ Assumptions
   repeats. The gains used are the fixed point of the backward pass around the repeated
   cycle, with the saltation matrices of touch-down and lift-off for the execution rule's
   clock reset (``vsa_jax.orbit.periodic_gains``). Evidence (``vsa-bench hopper``, the
-  diagnostic runs): with the one-cycle gains the joint controller falls within a few hops
-  (the closed-loop return map has no fixed point to be found), with the periodic gains the
-  return map's multipliers lie well inside the unit circle and the robot hops on, through
-  both pushes. Re-indexing the flight by a predicted time to touch-down, or the stance by
-  the leg's compression phase, would be inconsistent with the saltation linearisation
-  (whose clock restarts at the event), and such rules also recover worse from the pushes.
+  diagnostic runs ``*_one_cycle_gains``): with the periodic gains the return map's largest
+  multiplier is 0.14 and the robot hops on, through both pushes; with the one-cycle gains
+  the joint controller hops on as well (100 hops, pushed and unpushed), but its return
+  map contracts less (largest multiplier 0.37), and in ``vsa-bench mpc``'s 400 N pushes
+  the one-cycle gains fall after every single push. Re-indexing the flight by a predicted
+  time to touch-down, or the stance by the leg's compression phase, would be inconsistent
+  with the saltation linearisation (whose clock restarts at the event), and such rules
+  also recover worse from the pushes.
 - R10 with a free flight time (each phase optimised alone, its duration free) does not
   give the thesis' near-joint cost: the flight alone sees only its touch-down cost and
   effort, which keep falling as the flight gets longer, and from that later, lower

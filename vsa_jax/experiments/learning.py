@@ -65,17 +65,21 @@ Method and assumptions
   the posture and motor state the previous phase leaves), is kept as
   ``sum_individual_from_rest_cost``; the from-rest plans chained unchanged (no re-plan) as
   ``sequential_chained_cost``.
-- R13 gap to the thesis: the ordering learned < unified < individual phases in sequence
-  is the thesis' (35.13 < 37.25 < 44.45), but the sequential baseline costs far more than
-  the thesis' 1.27x. The swing-up ends with the motors moving (the handhold change zeroes
-  only the joint velocities), far from the rest start (qm = (-pi/2, 0), qm' = 0) on which
-  swing 1's model was learned. From that state swing 1's learned plan predicts a low cost
-  but misses the bar widely on the true plant: the model, used without further learning,
-  is wrong off its training data. The state itself is hard, too: true-plant iLQR for
-  swing 1 from that start (a diagnostic, same options and warm starts, not part of the
-  experiment) still misses by more than 0.1 m, as does the analytic model's plan executed
-  on the true plant. The joint re-optimisation avoids both: it plans the swing-up's end
-  for the swings and keeps learning along the executed task.
+- R13 gap to the thesis: both joint re-optimisations are far cheaper than the individual
+  phases in sequence, as in the thesis, but the full run has the unified model slightly
+  ahead of the per-phase ones (unified 58.94 < per-phase 60.45 < in sequence 5426; thesis:
+  per-phase 35.13 < unified 37.25 < in sequence 44.45; the true plant's multi-phase optimum
+  is 57.37), and the sequential baseline costs far more than the thesis' 1.27x (about
+  90x). The swing-up ends with the motors moving (the handhold
+  change zeroes only the joint velocities; motor velocities up to 11.6 rad/s), far from
+  the rest start (qm = (-pi/2, 0), qm' = 0) on which swing 1's model was learned. From that
+  state swing 1's learned plan predicts a low cost (6.26) but misses the bar widely on the
+  true plant (cost 3293, a 0.57 m miss): the model, used without further learning, is
+  wrong off its training data. Whether the state is also hard for a planner with the true
+  model was checked by a diagnostic outside the experiment (true-plant iLQR for swing 1
+  from that start); learning.json does not hold it. The joint re-optimisation avoids the
+  problem: it plans the swing-up's end for the swings and keeps learning along the
+  executed task.
 - One learner configuration for all runs, one (empty) state per learning run.
 - Saved solutions (``learning_solutions.npz``): every executed feedback law, as executed
   on the true plant: the commands it applied and the true plant's params, so that each

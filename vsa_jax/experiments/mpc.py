@@ -24,9 +24,9 @@ costs (5.9)-(5.11); as a periodic task (period 2: flight, stance) the window sta
 the phase the robot is in: in flight it plans the rest of the flight and the stance, in
 stance the rest of the stance (the done flight drops out), each up to the next lift-off.
 A window that ends at the next lift-off is myopic: it would buy a low periodicity cost
-at that lift-off with a state that ruins the next cycle (after a 400 N push the body
-angle then drifts further every hop until the robot falls; the full run shows it as
-``mpc_without_cost_to_go``). Its terminal cost therefore adds
+at that lift-off with a state that ruins the next cycle (the full run's
+``mpc_without_cost_to_go`` falls after 5 of its 9 pushed runs, the MPC with the term
+after 1). Its terminal cost therefore adds
 the value of the cycles after it, the quadratic cost-to-go 1/2 dx' Xi' S0 Xi dx of the
 periodic Riccati solution (``PeriodicGains.S0``, Xi the saltation matrix of the lift-off,
 dx the deviation from the nominal end of the cycle): the MPC's window is one cycle, its
@@ -39,12 +39,13 @@ All three start from one nominal plan: the cycle at R9's optimal durations (T1 =
 T_f - T1 = 0.090 s, the temporal optimum of ``vsa-bench hopper``) on the MPC's grid of
 41 flight steps (10 ms) and 18 stance steps (5 ms), solved by repeating the MPC's own
 solve from the lift-off state until it converges (no further solver program is
-compiled). R11 runs its controllers on a grid of about 1 ms; on a 2.5 ms grid
-(164 + 32 steps) the periodic-gain controller survived fewer of these pushes than on
-this one, not more. Hops = lift-offs before a fall (``models.hopper.FallLimits``) or the
-end of the run (a robot about to fall may bounce several short hops first); success = no
-fall during the run; recovered = success and the mean forward speed of the last three
-cycles within 10 % of the nominal cycle's.
+compiled). R11 runs its controllers on a grid of about 1 ms; in a diagnostic run on a
+2.5 ms grid (164 + 32 steps; not part of this experiment, mpc.json does not hold it) the
+periodic-gain controller survived fewer of these pushes than on this one, not more.
+Hops = lift-offs before a fall (``models.hopper.FallLimits``) or the end of the run (a
+robot about to fall may bounce several short hops first); success = no fall during the
+run; recovered = success and the mean forward speed of the last three cycles within 10 %
+of the nominal cycle's.
 
 Swing
 -----

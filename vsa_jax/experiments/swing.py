@@ -12,10 +12,10 @@ Method and assumptions
 - Discretisation: explicit Euler, N = 400 steps (dt ~ 2 ms at T ~ 0.8 s).
 - Start state: ``models.brachiation.start_state``: at rest, elbow below the
   bars, motors at qm = [clip(q2(0)), 0] (u1 saturated at -pi/2), zero motor velocity.
-- Multi-start: iLQR is local (from u = hold-start-motor it stalls at J ~ 7.3), so the
-  fixed-T solve at the initial T = 0.8 s is started from several command sequences —
-  all zeros, a linear ramp of u1 across its range (the elbow swings from the rear to
-  the front bar), and smooth random perturbations of zeros (seeded NumPy RNG, knots
+- Multi-start: iLQR is local (one start can end in a worse local minimum than another),
+  so the fixed-T solve at the initial T = 0.8 s is started from several command
+  sequences — all zeros, a linear ramp of u1 across its range (the elbow swings from the
+  rear to the front bar), and smooth random perturbations of zeros (seeded NumPy RNG, knots
   linearly interpolated) — and the best converged solution starts the temporal
   optimisation. The count is in the settings' ``starts``. The starts are solved one after
   another with the solver program that the temporal optimisation needs anyway
