@@ -200,10 +200,13 @@ def _check(solution: Solution, measure: Array, definite: Array, finite: Array, u
            options: ILQROptions) -> Array:
     """The :class:`GradientCheck` code (int32) of the checks, in the order of the enumeration."""
     stationary = measure <= options.tol * (1.0 + 1e-6)
+    # Plain int32 codes: an IntEnum is not a weakly typed scalar to every JAX version.
+    code = lambda c: jnp.int32(int(c))  # noqa: E731
     return jnp.select(
-        [solution.status != Status.CONVERGED, ~stationary, ~definite, ~finite, untracked],
-        [GradientCheck.NOT_CONVERGED, GradientCheck.NOT_STATIONARY, GradientCheck.NOT_A_STRICT_MINIMUM,
-         GradientCheck.NON_FINITE, GradientCheck.UNTRACKED_OUTPUT], GradientCheck.OK).astype(jnp.int32)
+        [solution.status != int(Status.CONVERGED), ~stationary, ~definite, ~finite, untracked],
+        [code(GradientCheck.NOT_CONVERGED), code(GradientCheck.NOT_STATIONARY),
+         code(GradientCheck.NOT_A_STRICT_MINIMUM), code(GradientCheck.NON_FINITE),
+         code(GradientCheck.UNTRACKED_OUTPUT)], code(GradientCheck.OK))
 
 
 def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, durations: Array,
@@ -252,7 +255,7 @@ def solution_vjp(problem: HybridProblem, solution: Solution, x0: ArrayLike, para
     w, definite = _adjoint_lqr(problem, solution, params, durations, cotangent, d, held)
     g_x0, (g_params, rebuild), g_dur = _psi_gradient(problem, solution, x0, params, durations, cotangent, w)
     code = _check(solution, measure, definite, jnp.all(jnp.isfinite(w)), _untracked(cotangent), options)
-    nan_unless = lambda a: jnp.where(code == GradientCheck.OK, a, jnp.nan)  # noqa: E731
+    nan_unless = lambda a: jnp.where(code == jnp.int32(int(GradientCheck.OK)), a, jnp.nan)  # noqa: E731
     out = (nan_unless(g_x0), rebuild([nan_unless(g) for g in g_params]), nan_unless(g_dur))
     return (*out, code) if with_check else out
 

@@ -28,8 +28,8 @@ def best_index(cost: ArrayLike, status: ArrayLike) -> Array:
     usable. ``cost`` and ``status`` have shape (B,); traceable (an int32 array)."""
     cost = jnp.asarray(cost)
     status = jnp.asarray(status)
-    usable = jnp.isfinite(cost) & (status != Status.NON_FINITE) & (status != Status.INVALID_INPUT)
-    converged = usable & (status == Status.CONVERGED)
+    usable = jnp.isfinite(cost) & (status != int(Status.NON_FINITE)) & (status != int(Status.INVALID_INPUT))
+    converged = usable & (status == int(Status.CONVERGED))
     pool = jnp.where(jnp.any(converged), converged, usable)
     best = jnp.argmin(jnp.where(pool, cost, jnp.inf)).astype(jnp.int32)
     return jnp.where(jnp.any(usable), best, jnp.int32(-1))
