@@ -17,6 +17,7 @@ nav:
   - Models: models.md
   - Experiments: experiments.md
   - Results: results.md
+  - Constraints: constraints.md
   - Receding-horizon control: mpc.md
   - Adding a robot: adding_a_robot.md
   - Differentiating through the solver: differentiating.md

@@ -30,6 +30,7 @@ from .ilqr import (  # noqa: E402
     BoundsMode,
     GradientCheck,
     ILQROptions,
+    Multipliers,
     Shooting,
     Solution,
     Status,
@@ -69,13 +70,12 @@ from .timing import (  # noqa: E402
 
 __all__ = [
     "ArgumentTypeError", "BatchResult", "BatchStrategy", "BoundsMode", "Euler", "GAP_TOL", "GradientCheck",
-    "HybridProblem",
-    "ILQROptions", "PeriodicGains", "Phase", "ProblemFunctionError", "RK4", "STOP_REASONS", "SemiImplicitEuler",
-    "Shooting", "Solution", "Status", "StepIndexError", "TimingMethod", "TimingOptions", "TimingResult",
-    "__version__", "backward_pass", "check_problem_functions", "closed_loop_rollout", "compile_count",
-    "defects", "duration_derivatives", "envelope_derivatives", "euler", "feedback_law", "gradient_check", "integrators",
-    "io", "join_solutions", "outer",
-    "line_search", "linearize", "lower_solve", "optimise_durations", "periodic_gains", "policy",
-    "policy_cost", "random_initial_controls", "rk4", "rollout", "saltation_matrix", "single_phase_problem",
-    "solve", "solve_batch", "stationarity", "status_name", "status_text", "time_grid", "trajectory_cost", "xla_tuning",
+    "HybridProblem", "ILQROptions", "Multipliers", "PeriodicGains", "Phase", "ProblemFunctionError", "RK4",
+    "STOP_REASONS", "SemiImplicitEuler", "Shooting", "Solution", "Status", "StepIndexError", "TimingMethod",
+    "TimingOptions", "TimingResult", "__version__", "backward_pass", "check_problem_functions",
+    "closed_loop_rollout", "compile_count", "defects", "duration_derivatives", "envelope_derivatives", "euler",
+    "feedback_law", "gradient_check", "integrators", "io", "join_solutions", "outer", "line_search", "linearize",
+    "lower_solve", "optimise_durations", "periodic_gains", "policy", "policy_cost", "random_initial_controls",
+    "rk4", "rollout", "saltation_matrix", "single_phase_problem", "solve", "solve_batch", "stationarity",
+    "status_name", "status_text", "time_grid", "trajectory_cost", "xla_tuning"
 ]

@@ -120,10 +120,10 @@ def register(cls: _NamedTupleClass) -> _NamedTupleClass:
 
 def _known():
     # Imported lazily so that this module has no import cycle with the solver.
-    from .ilqr import History, Solution
+    from .ilqr import History, Multipliers, Solution
     from .timing import TimingResult
 
-    for cls in (Solution, History, TimingResult):
+    for cls in (Solution, History, Multipliers, TimingResult):
         register(cls)
 
 

@@ -32,8 +32,12 @@ from .arraytypes import ArrayLike
 from .checks import ArgumentTypeError, ProblemFunctionError, describe, is_int
 from .integrators import euler
 
-__all__ = ["ArgumentTypeError", "HybridProblem", "Phase", "ProblemFunctionError", "require_problem",
-           "single_phase_problem", "time_grid"]
+__all__ = ["CONSTRAINT_FIELDS", "ArgumentTypeError", "HybridProblem", "Phase", "ProblemFunctionError",
+           "require_problem", "single_phase_problem", "time_grid"]
+
+
+#: The constraint functions a :class:`Phase` may have (each optional).
+CONSTRAINT_FIELDS = ("equality", "inequality", "via_equality", "via_inequality")
 
 
 def _check_callable(value, name: str, optional: bool = False) -> None:
@@ -82,6 +86,13 @@ class Phase:
         transition: ``Delta(x_minus, params) -> x_plus`` at the end of the phase; None
             means identity (continuous state across the switch).
         name: for reports.
+        equality: ``h(x, u, params) -> (q,)``, path equality constraints h = 0 imposed at
+            every step k of the phase on (x_k, u_k) (:mod:`vsa_jax.ilqr.constraints`).
+        inequality: ``g(x, u, params) -> (r,)``, path inequality constraints g <= 0 at
+            every step of the phase.
+        via_equality, via_inequality: ``(x_minus, params) -> (q,)``, constraints on the
+            state at the end of the phase, where ``via_cost`` sits (the pre-transition
+            state x^-_j; for the last phase the final state).
 
     The arguments are checked here (types) and in :class:`HybridProblem` (bounds against
     the control dimension); the shapes and dtypes the functions return are checked once
@@ -99,12 +110,18 @@ class Phase:
     via_cost: Callable | None = None
     transition: Callable | None = None
     name: str = ""
+    equality: Callable | None = None
+    inequality: Callable | None = None
+    via_equality: Callable | None = None
+    via_inequality: Callable | None = None
 
     def __post_init__(self):
         _check_callable(self.dynamics, "Phase.dynamics")
         _check_callable(self.running_cost, "Phase.running_cost")
         _check_callable(self.via_cost, "Phase.via_cost", optional=True)
         _check_callable(self.transition, "Phase.transition", optional=True)
+        for field in CONSTRAINT_FIELDS:
+            _check_callable(getattr(self, field), f"Phase.{field}", optional=True)
         if not is_int(self.num_steps):
             raise ArgumentTypeError(
                 f"Phase.num_steps must be a positive int, got {describe(self.num_steps)}")
@@ -128,6 +145,8 @@ class HybridProblem:
             w_T * T_1 on a swing-up), durations of shape (K+1,).
         integrator: a hashable ``step(f, x, u, dt, params)`` from
             :mod:`vsa_jax.integrators`; explicit Euler (2.17) by default.
+        terminal_equality, terminal_inequality: ``(x_final, params) -> (q,)``, constraints
+            h = 0 and g <= 0 on the final state x_N.
 
     Errors name the offending argument, for phases with their index
     (``phases[1].u_min``).
@@ -139,6 +158,8 @@ class HybridProblem:
     control_dim: int
     duration_cost: Callable | None = None
     integrator: Callable = euler
+    terminal_equality: Callable | None = None
+    terminal_inequality: Callable | None = None
 
     def __post_init__(self):
         if isinstance(self.phases, Phase):
@@ -155,7 +176,7 @@ class HybridProblem:
                 raise ArgumentTypeError(f"phases[{j}] is not a Phase, got {type(ph).__name__}")
             for field in ("dynamics", "running_cost"):
                 _check_callable(getattr(ph, field), f"phases[{j}].{field}")
-            for field in ("via_cost", "transition"):
+            for field in ("via_cost", "transition", *CONSTRAINT_FIELDS):
                 _check_callable(getattr(ph, field), f"phases[{j}].{field}", optional=True)
         if phases[-1].transition is not None:
             raise ValueError(f"phases[{len(phases) - 1}].transition must be None: the last phase "
@@ -164,6 +185,8 @@ class HybridProblem:
         _check_callable(self.terminal_cost, "terminal_cost")
         _check_callable(self.duration_cost, "duration_cost", optional=True)
         _check_callable(self.integrator, "integrator")
+        _check_callable(self.terminal_equality, "terminal_equality", optional=True)
+        _check_callable(self.terminal_inequality, "terminal_inequality", optional=True)
         for name in ("state_dim", "control_dim"):
             v = getattr(self, name)
             if not is_int(v):
@@ -192,6 +215,12 @@ class HybridProblem:
             upper.append(np.broadcast_to(hi, (ph.num_steps, m)))
         object.__setattr__(self, "_lower", np.concatenate(lower))
         object.__setattr__(self, "_upper", np.concatenate(upper))
+
+    @property
+    def constrained(self) -> bool:
+        """Whether any phase or the final state has a constraint (beyond the box on u)."""
+        return (self.terminal_equality is not None or self.terminal_inequality is not None
+                or any(getattr(ph, f) is not None for ph in self.phases for f in CONSTRAINT_FIELDS))
 
     # --- static layout -----------------------------------------------------------------
     @property

@@ -13,7 +13,10 @@ One module per stage of the pipeline, in the order a solve runs through them:
 - :mod:`.line_search` — the forward pass over step sizes;
 - :mod:`.regularisation` — the Levenberg-Marquardt schedule of mu;
 - :mod:`.stopping` — when to stop, with which status;
+- :mod:`.constraints` — path, via and terminal constraints, :class:`Multipliers` and the
+  augmented-Lagrangian terms;
 - :mod:`.loop` — the iterations (Algorithm 1) in one ``lax.while_loop``;
+- :mod:`.augmented_lagrangian` — the outer loop that solves constrained problems with them;
 - :mod:`.adjoint` — implicit gradients of a converged solve;
 - :mod:`.program` — the compiled programs, :func:`solve` and :func:`lower_solve`;
 - :mod:`.batch` — :func:`solve_batch`, many solves in one program.
@@ -26,6 +29,7 @@ their own.
 from .adjoint import GradientCheck, gradient_check
 from .backward import backward_pass
 from .batch import BatchResult, BatchStrategy, solve_batch
+from .constraints import Multipliers, constraint_values, max_violation
 from .line_search import line_search
 from .linearize import linearize
 from .options import GAP_TOL, BoundsMode, ILQROptions, Shooting
@@ -50,8 +54,9 @@ from .validation import check_problem_functions, validate_inputs
 
 __all__ = [
     "BackwardResult", "BatchResult", "BatchStrategy", "BoundsMode", "Derivatives", "GAP_TOL", "GradientCheck",
-    "History", "ILQROptions", "LineSearchResult", "Shooting", "Solution", "Status", "StepIndexError", "backward_pass",
-    "check_problem_functions", "closed_loop_rollout", "compile_count", "defects", "feedback_law", "gradient_check",
-    "line_search", "linearize", "lower_solve", "phase_dts", "phase_step", "policy", "rollout", "simulate", "solve",
-    "solve_batch", "stationarity", "status_name", "status_text", "trajectory_cost", "transition_of", "validate_inputs",
+    "History", "ILQROptions", "LineSearchResult", "Multipliers", "Shooting", "Solution", "Status", "StepIndexError",
+    "backward_pass", "check_problem_functions", "closed_loop_rollout", "compile_count", "constraint_values",
+    "defects", "feedback_law", "gradient_check", "line_search", "linearize", "lower_solve", "max_violation",
+    "phase_dts", "phase_step", "policy", "rollout", "simulate", "solve", "solve_batch", "stationarity",
+    "status_name", "status_text", "trajectory_cost", "transition_of", "validate_inputs"
 ]

@@ -55,6 +55,8 @@ from __future__ import annotations
 
 import enum
 import warnings
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -63,6 +65,7 @@ import numpy as np
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..problem import HybridProblem
 from .backward import backward_pass
+from .constraints import Multipliers, Penalty, constraint_values, max_violation, node_penalty, path_penalty
 from .linearize import linearize
 from .options import ILQROptions
 from .rollout import feedback_law, phase_dts, phase_step, rollout, simulate
@@ -83,6 +86,8 @@ class GradientCheck(enum.IntEnum):
     NOT_A_STRICT_MINIMUM = 3  # the Hessian on the free controls is not positive definite
     NON_FINITE = 4  # the adjoint solve gave non-finite values
     UNTRACKED_OUTPUT = 5  # the loss depends on gains, feedforward, mu, max_gap, stationarity or history
+    WEAKLY_ACTIVE = 6  # an inequality constraint on its boundary with a zero multiplier
+    DEGENERATE_ACTIVE_SET = 7  # the KKT system of the held constraints could not be solved
 
 
 _REASONS = {
@@ -92,9 +97,26 @@ _REASONS = {
     GradientCheck.NOT_A_STRICT_MINIMUM: "the Hessian of the cost on the free controls is not positive definite "
                                         "(not a strict local minimum)",
     GradientCheck.NON_FINITE: "the adjoint solve is not finite",
-    GradientCheck.UNTRACKED_OUTPUT: "the loss depends on gains, feedforward, mu, max_gap, stationarity or "
-                                    "history, which are not differentiated",
+    GradientCheck.UNTRACKED_OUTPUT: "the loss depends on gains, feedforward, mu, max_gap, stationarity, "
+                                    "history, constraint_violation or multipliers, which are not differentiated",
+    GradientCheck.WEAKLY_ACTIVE: "an inequality constraint is weakly active (on its boundary with a zero "
+                                 "multiplier): the solution is not differentiable there",
+    GradientCheck.DEGENERATE_ACTIVE_SET: "the KKT system of the active constraints could not be solved (dependent "
+                                         "or redundant active constraints)",
 }
+
+#: The penalty of the adjoint's augmented KKT system; the solution does not depend on it
+#: (a larger one needs fewer multiplier updates and conditions the recursion worse).
+ADJOINT_PENALTY = 1e4
+#: The augmented Lagrangian's first derivatives at this penalty are the Lagrangian's.
+FIRST_ORDER_PENALTY = 1e-12
+#: Multiplier updates of the adjoint's KKT solve, and its tolerance (relative).
+KKT_ITERATIONS = 100
+KKT_TOL = 1e-10
+#: An inequality multiplier at most this fraction of the largest one counts as zero, and a
+#: constraint within WEAK_MARGIN * constraint_tol of its boundary counts as on it.
+MULTIPLIER_FLOOR = 1e-8
+WEAK_MARGIN = 10.0
 
 
 def costates(problem: HybridProblem, d: Derivatives) -> tuple[Array, Array]:
@@ -119,9 +141,11 @@ def _held(problem: HybridProblem, d: Derivatives):
 
 
 def lagrangian_hessians(problem: HybridProblem, x: Array, x_pre: Array, u: Array, params: PyTree, durations: Array,
-                        nu_next: Array, lam_plus: Array) -> tuple[Array, Array, Array, Array]:
+                        nu_next: Array, lam_plus: Array,
+                        penalty: Penalty | None = None) -> tuple[Array, Array, Array, Array]:
     """Second derivatives of the Lagrangian: per step (lxx, luu, lux), per switch the via
-    cost's Hessian plus the transition's curvature weighted by lam_plus."""
+    cost's Hessian plus the transition's curvature weighted by lam_plus; with ``penalty``
+    the augmented-Lagrangian terms of the constraints are added."""
     n = problem.state_dim
     dts = phase_dts(problem, durations)
     lxx, luu, lux, psi_xx = [], [], [], []
@@ -129,20 +153,27 @@ def lagrangian_hessians(problem: HybridProblem, x: Array, x_pre: Array, u: Array
         sl = problem.phase_slice(j)
         step = phase_step(problem, phase)
 
-        def stage(xu, nu, dt=dts[j], phase=phase, step=step):
+        def stage(xu, nu, lam, mu, dt=dts[j], phase=phase, step=step, j=j):
             xk, uk = xu[:n], xu[n:]
-            return phase.running_cost(xk, uk, params) * dt + nu @ step(xk, uk, dt, params)
+            c = phase.running_cost(xk, uk, params) * dt + nu @ step(xk, uk, dt, params)
+            if penalty is not None:
+                c = c + path_penalty(problem, j, xk, uk, params, lam, mu, penalty.rho)
+            return c
 
         xu = jnp.concatenate([x[sl], u[sl]], axis=1)
-        hess = jax.vmap(jax.hessian(stage))(xu, nu_next[sl])
+        mults = (None, None) if penalty is None else (penalty.multipliers.equality[j],
+                                                      penalty.multipliers.inequality[j])
+        hess = jax.vmap(jax.hessian(stage))(xu, nu_next[sl], *mults)
         lxx.append(hess[:, :n, :n])
         luu.append(hess[:, n:, n:])
         lux.append(hess[:, n:, :n])
         if j < problem.num_phases - 1:
-            def switch(xm, lam, phase=phase):
+            def switch(xm, lam, phase=phase, j=j):
                 c = jnp.zeros((), xm.dtype) if phase.via_cost is None else phase.via_cost(xm, params)
                 if phase.transition is not None:
                     c = c + lam @ phase.transition(xm, params)
+                if penalty is not None:
+                    c = c + node_penalty(problem, j, xm, params, penalty)
                 return c
 
             psi_xx.append(jax.hessian(switch)(x_pre[j], lam_plus[j]))
@@ -151,18 +182,18 @@ def lagrangian_hessians(problem: HybridProblem, x: Array, x_pre: Array, u: Array
 
 
 def _linear_response(problem: HybridProblem, solution: Solution, x0: Array, params: PyTree, durations: Array,
-                     l: Array, L: Array) -> Array:
-    """The controls of the linearised closed loop du = l + L dx from dx_0 = 0 (the adjoint
-    LQR's solution): the tangent, along alpha at 0, of the hybrid simulator under the
-    feedback law u* + alpha l + L (x - x*), unclipped."""
+                     l: Array, L: Array) -> tuple[Array, Array, Array]:
+    """(dx, dx_pre, du) of the linearised closed loop du = l + L dx from dx_0 = 0 (the
+    adjoint LQR's solution): the tangent, along alpha at 0, of the hybrid simulator under
+    the feedback law u* + alpha l + L (x - x*), unclipped."""
     free = jnp.full(solution.u.shape[1:], jnp.inf, solution.u.dtype)
 
-    def controls(alpha):
+    def trajectory(alpha):
         def law(k, x):
             return feedback_law(solution.u[k], L[k], x, solution.x[k], -free, free, l[k], alpha)
-        return simulate(problem, x0, params, durations, law)[2]
+        return simulate(problem, x0, params, durations, law)[:3]
 
-    return jax.jvp(controls, (jnp.zeros((), l.dtype),), (jnp.ones((), l.dtype),))[1]
+    return jax.jvp(trajectory, (jnp.zeros((), l.dtype),), (jnp.ones((), l.dtype),))[1]
 
 
 def active_bounds(problem: HybridProblem, u: ArrayLike) -> Array:
@@ -191,52 +222,122 @@ def _split_inexact(tree):
 def _untracked(cotangent: Solution) -> Array:
     """True if the cotangent is non-zero on a part of the result that is not differentiated."""
     parts = [cotangent.gains, cotangent.feedforward, cotangent.mu, cotangent.max_gap, cotangent.stationarity,
-             *cotangent.history]
+             cotangent.constraint_violation, *cotangent.history,
+             *jax.tree_util.tree_leaves(cotangent.multipliers)]
     inexact = [t for t in parts if t is not None and jnp.issubdtype(jnp.result_type(t), jnp.inexact)]
     return jnp.any(jnp.array([jnp.any(t != 0) for t in inexact]))
 
 
-def _check(solution: Solution, measure: Array, definite: Array, finite: Array, untracked: Array,
-           options: ILQROptions) -> Array:
+def _check(solution: Solution, measure: Array, definite: Array, finite: Array, untracked: Array, weak: Array,
+           solved: Array, options: ILQROptions) -> Array:
     """The :class:`GradientCheck` code (int32) of the checks, in the order of the enumeration."""
     stationary = measure <= options.tol * (1.0 + 1e-6)
     # Plain int32 codes: an IntEnum is not a weakly typed scalar to every JAX version.
     code = lambda c: jnp.int32(int(c))  # noqa: E731
     return jnp.select(
-        [solution.status != int(Status.CONVERGED), ~stationary, ~definite, ~finite, untracked],
+        [solution.status != int(Status.CONVERGED), ~stationary, ~definite, ~finite, untracked, weak, ~solved],
         [code(GradientCheck.NOT_CONVERGED), code(GradientCheck.NOT_STATIONARY),
          code(GradientCheck.NOT_A_STRICT_MINIMUM), code(GradientCheck.NON_FINITE),
-         code(GradientCheck.UNTRACKED_OUTPUT)], code(GradientCheck.OK))
+         code(GradientCheck.UNTRACKED_OUTPUT), code(GradientCheck.WEAKLY_ACTIVE),
+         code(GradientCheck.DEGENERATE_ACTIVE_SET)], code(GradientCheck.OK))
+
+
+class _Active(NamedTuple):
+    """The constraints of a converged solve that its adjoint holds: the equalities and the
+    inequalities with a positive multiplier."""
+
+    values: Callable  # (x, x_pre, u) -> the held constraint values (zero where not held), as Multipliers
+    weak: Array  # an inequality on its boundary with a zero multiplier (no derivative)
+
+
+def _active(problem: HybridProblem, solution: Solution, params: PyTree, options: ILQROptions) -> _Active:
+    """The held constraints (the active set from the multipliers) and the weak-activity test."""
+    values = constraint_values(problem, solution.x, solution.x_pre, solution.u, params)
+    mults = solution.multipliers
+    scale = max_violation(jax.tree_util.tree_map(jnp.abs, mults)) + 1.0
+    held = jax.tree_util.tree_map(lambda mu: mu > MULTIPLIER_FLOOR * scale, mults)
+    eq_fields = ("equality", "via_equality", "terminal_equality")
+    held = held._replace(**{f: jax.tree_util.tree_map(jnp.ones_like, getattr(mults, f)) for f in eq_fields})
+    weak = [jnp.any((g > -WEAK_MARGIN * options.constraint_tol) & (mu <= MULTIPLIER_FLOOR * scale))
+            for f in ("inequality", "via_inequality", "terminal_inequality")
+            for g, mu in zip(jax.tree_util.tree_leaves(getattr(values, f)),
+                             jax.tree_util.tree_leaves(getattr(mults, f)))]
+
+    def held_values(x, x_pre, u):
+        vals = constraint_values(problem, x, x_pre, u, params)
+        return jax.tree_util.tree_map(lambda v, h: jnp.where(h, v, 0.0), vals, held)
+
+    return _Active(held_values, jnp.any(jnp.array(weak)) if weak else jnp.asarray(False))
+
+
+def _tree_dot(a, b) -> Array:
+    return sum((jnp.vdot(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))),
+               jnp.zeros(()))
 
 
 def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, durations: Array,
-                 cotangent: Solution, d: Derivatives, held) -> tuple[Array, Array]:
-    """(w, definite): the solution w = H^-1 v of the adjoint problem (module docstring) and
-    whether its free-control Hessian is positive definite."""
+                 cotangent: Solution, d: Derivatives, held, active: _Active | None) -> tuple:
+    """(w, nu, definite, solved): the solution of the adjoint problem (module docstring):
+    w = H^-1 v, or with constraints the KKT system [H C'; C 0] [w; nu] = [v; 0] of the
+    held ones, solved by multiplier updates nu += rho C w on LQR problems whose Hessian is
+    that of the augmented Lagrangian (its solution does not depend on rho); whether its
+    free-control Hessian is positive definite and whether the KKT iterations converged."""
     x, x_pre, u = solution.x, solution.x_pre, solution.u
+    penalty = None if active is None else Penalty(solution.multipliers, jnp.asarray(ADJOINT_PENALTY, u.dtype))
     lxx, luu, lux, psi_xx = lagrangian_hessians(problem, x, x_pre, u, params, durations, held.costates,
-                                                held.switch_costates)
-    adj = d._replace(lx=-cotangent.x[:-1], lu=-cotangent.u, lxx=lxx, luu=luu, lux=lux, psi_x=-cotangent.x_pre,
-                     psi_xx=psi_xx, phi_x=-cotangent.x[-1])
-    active = active_bounds(problem, u)
-    box = (jnp.where(active, 0.0, -jnp.inf), jnp.where(active, 0.0, jnp.inf))
+                                                held.switch_costates, penalty)
+    base = d._replace(lx=-cotangent.x[:-1], lu=-cotangent.u, lxx=lxx, luu=luu, lux=lux, psi_x=-cotangent.x_pre,
+                      psi_xx=psi_xx, phi_x=-cotangent.x[-1])
+    active_u = active_bounds(problem, u)
+    box = (jnp.where(active_u, 0.0, -jnp.inf), jnp.where(active_u, 0.0, jnp.inf))
     zeros = jnp.zeros_like(u)
-    bw = backward_pass(problem, adj, u, zeros, jnp.zeros((), u.dtype), ILQROptions(), exact=True, box=box)
-    w = _linear_response(problem, solution, x[0], params, durations, bw.feedforward, bw.gains)
-    return w, bw.ok
+
+    def lqr(gx, gxp, gu):
+        adj = base._replace(lx=base.lx + gx[:-1], lu=base.lu + gu, psi_x=base.psi_x + gxp, phi_x=base.phi_x + gx[-1])
+        bw = backward_pass(problem, adj, u, zeros, jnp.zeros((), u.dtype), ILQROptions(), exact=True, box=box)
+        return _linear_response(problem, solution, x[0], params, durations, bw.feedforward, bw.gains), bw.ok
+
+    if active is None:
+        delta, ok = lqr(jnp.zeros_like(x), jnp.zeros_like(x_pre), zeros)
+        return delta[2], None, ok, jnp.asarray(True)
+    C = lambda delta: jax.jvp(active.values, (x, x_pre, u), delta)[1]  # noqa: E731
+    C_T = jax.grad(lambda x_, xp_, u_, nu: _tree_dot(nu, active.values(x_, xp_, u_)), argnums=(0, 1, 2))
+    nu0 = jax.tree_util.tree_map(jnp.zeros_like, solution.multipliers)
+    delta0, ok0 = lqr(jnp.zeros_like(x), jnp.zeros_like(x_pre), zeros)
+    r0 = C(delta0)
+    tol = KKT_TOL * (max_violation(jax.tree_util.tree_map(jnp.abs, r0)) + jnp.max(jnp.abs(delta0[2])))
+
+    def body(state):
+        nu, _, _, r, i = state
+        nu = jax.tree_util.tree_map(lambda a, b: a + ADJOINT_PENALTY * b, nu, r)
+        delta, ok = lqr(*C_T(x, x_pre, u, nu))
+        return nu, delta, ok, C(delta), i + 1
+
+    def cond(state):
+        residual = max_violation(jax.tree_util.tree_map(jnp.abs, state[3]))
+        return (residual > tol) & (state[4] < KKT_ITERATIONS) & state[2]
+
+    nu, delta, ok, r, _ = jax.lax.while_loop(cond, body, (nu0, delta0, ok0, r0, jnp.asarray(0)))
+    solved = max_violation(jax.tree_util.tree_map(jnp.abs, r)) <= tol
+    return delta[2], nu, ok, solved
 
 
 def _psi_gradient(problem: HybridProblem, solution: Solution, x0: Array, params: PyTree, durations: Array,
-                  cotangent: Solution, w: Array) -> tuple[Array, PyTree, Array]:
+                  cotangent: Solution, w: Array, nu: Multipliers | None) -> tuple[Array, PyTree, Array]:
     """The gradient of Psi (module docstring) with respect to (x0, params, durations)."""
     diff_params, rebuild, merge = _split_inexact(params)
 
     def psi(x0_, diff_params_, durations_):
         def run(u_):
-            return rollout(problem, x0_, u_, merge(diff_params_), durations_)
+            p = merge(diff_params_)
+            xs, xps, cost = rollout(problem, x0_, u_, p, durations_)
+            if nu is None:
+                return xs, xps, cost, jnp.zeros((), cost.dtype)
+            values = constraint_values(problem, xs, xps, u_, p)
+            return xs, xps, cost + _tree_dot(solution.multipliers, values), _tree_dot(nu, values)
 
-        (xs, xps, cost), (_, _, dcost) = jax.jvp(run, (solution.u,), (w,))
-        return jnp.vdot(cotangent.x, xs) + jnp.vdot(cotangent.x_pre, xps) + cotangent.cost * cost - dcost
+        (xs, xps, lag, held), (_, _, dlag, _) = jax.jvp(run, (solution.u,), (w,))
+        return jnp.vdot(cotangent.x, xs) + jnp.vdot(cotangent.x_pre, xps) + cotangent.cost * lag - dlag - held
 
     g_x0, g_params, g_dur = jax.grad(psi, argnums=(0, 1, 2))(x0, diff_params, durations)
     return g_x0, (g_params, rebuild), g_dur + cotangent.durations
@@ -249,12 +350,22 @@ def solution_vjp(problem: HybridProblem, solution: Solution, x0: ArrayLike, para
     NaN unless every check holds; ``options`` are those of the solve (their ``tol`` is the
     stationarity the solution must have). With ``with_check`` the :class:`GradientCheck`
     code (an int32 array) is returned as a fourth entry."""
-    d = linearize(problem, solution.x, solution.x_pre, solution.u, params, durations)
+    active = _active(problem, solution, params, options) if problem.constrained else None
+    # With constraints the first-order parts are the Lagrangian's at the solution's
+    # multipliers: the augmented Lagrangian at a vanishing penalty.
+    first = None if active is None else Penalty(solution.multipliers, jnp.asarray(FIRST_ORDER_PENALTY))
+    d = linearize(problem, solution.x, solution.x_pre, solution.u, params, durations, first)
     held = _held(problem, d)
     measure = stationarity(problem, solution.u, held.gradient, solution.cost)
-    w, definite = _adjoint_lqr(problem, solution, params, durations, cotangent, d, held)
-    g_x0, (g_params, rebuild), g_dur = _psi_gradient(problem, solution, x0, params, durations, cotangent, w)
-    code = _check(solution, measure, definite, jnp.all(jnp.isfinite(w)), _untracked(cotangent), options)
+    if active is not None:  # the terminal Hessian of the adjoint's augmented Lagrangian
+        hess = linearize(problem, solution.x, solution.x_pre, solution.u, params, durations,
+                         Penalty(solution.multipliers, jnp.asarray(ADJOINT_PENALTY)))
+        d = d._replace(phi_xx=hess.phi_xx)
+    w, nu, definite, solved = _adjoint_lqr(problem, solution, params, durations, cotangent, d, held, active)
+    g_x0, (g_params, rebuild), g_dur = _psi_gradient(problem, solution, x0, params, durations, cotangent, w, nu)
+    weak = jnp.asarray(False) if active is None else active.weak
+    code = _check(solution, measure, definite, jnp.all(jnp.isfinite(w)), _untracked(cotangent), weak, solved,
+                  options)
     nan_unless = lambda a: jnp.where(code == jnp.int32(int(GradientCheck.OK)), a, jnp.nan)  # noqa: E731
     out = (nan_unless(g_x0), rebuild([nan_unless(g) for g in g_params]), nan_unless(g_dur))
     return (*out, code) if with_check else out

@@ -15,8 +15,9 @@ import jax.numpy as jnp
 
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..problem import HybridProblem
+from .constraints import Penalty
 from .options import GAP_TOL, ILQROptions
-from .rollout import closed_loop_rollout, feedback_law, simulate
+from .rollout import feedback_law, simulate
 from .shooting import max_gap as largest_gap
 from .types import BackwardResult, LineSearchResult
 
@@ -29,7 +30,8 @@ def _sanitise(cost):
 
 def line_search(problem: HybridProblem, x0: Array, x: Array, x_pre: Array, u: Array, bw: BackwardResult,
                 cost: Array, params: PyTree, durations: Array, options: ILQROptions, *,
-                gaps: tuple[Array, Array] | None = None, max_gap: ArrayLike | None = None) -> LineSearchResult:
+                gaps: tuple[Array, Array] | None = None, max_gap: ArrayLike | None = None,
+                penalty: Penalty | None = None) -> LineSearchResult:
     """Forward passes u = u_bar + alpha l + L (x - x_bar) for the alphas of ``options``.
 
     A step is acceptable when its rollout is finite and the actual reduction is at least
@@ -37,16 +39,20 @@ def line_search(problem: HybridProblem, x0: Array, x: Array, x_pre: Array, u: Ar
 
     With ``gaps`` (the defects (f, t) the backward pass ``bw`` was computed with) this is
     the multiple-shooting forward pass of :func:`_gapped_line_search` (``max_gap``, the
-    largest of them, may be given to save computing it).
+    largest of them, may be given to save computing it). With ``penalty`` the costs are
+    the augmented Lagrangian of the constraints.
     """
     if gaps is not None:
         return gapped_line_search(problem, x0, x, x_pre, u, bw, cost, params, durations, options, gaps,
-                                   max_gap)
+                                   max_gap, penalty)
     alphas = jnp.asarray(options.alphas, dtype=x.dtype)
+    lower, upper = jnp.asarray(problem.lower), jnp.asarray(problem.upper)
 
     def attempt(alpha):
-        xn, xpn, un, cn = closed_loop_rollout(problem, x0, u, x, bw.gains, params, durations,
-                                              feedforward=bw.feedforward, alpha=alpha)
+        def law(k, xk):
+            return feedback_law(u[k], bw.gains[k], xk, x[k], lower[k], upper[k], bw.feedforward[k], alpha)
+
+        xn, xpn, un, cn = simulate(problem, x0, params, durations, law, penalty=penalty)
         # A rollout that leaves the finite numbers anywhere is rejected, even where the
         # cost happens not to look at the offending component.
         finite = jnp.all(jnp.isfinite(xn)) & jnp.all(jnp.isfinite(xpn))
@@ -105,7 +111,8 @@ def choose_step(alphas: Array, attempt: Callable, acceptable: Callable, best: Ca
 
 def gapped_line_search(problem: HybridProblem, x0: Array, x: Array, x_pre: Array, u: Array, bw: BackwardResult,
                        cost: Array, params: PyTree, durations: Array, options: ILQROptions,
-                       gaps: tuple[Array, Array], max_gap: ArrayLike | None = None) -> LineSearchResult:
+                       gaps: tuple[Array, Array], max_gap: ArrayLike | None = None,
+                       penalty: Penalty | None = None) -> LineSearchResult:
     """The forward pass of multiple shooting (FDDP): for each alpha
 
         u_k = clip(u_bar_k + alpha l_k + L_k (x_k - x_bar_k)),
@@ -140,7 +147,7 @@ def gapped_line_search(problem: HybridProblem, x0: Array, x: Array, x_pre: Array
 
     def attempt(alpha):
         xn, xpn, un, cn = simulate(problem, x0, params, durations, lambda k, xk: law(k, xk, alpha),
-                               defects=(f, t, 1.0 - alpha))
+                                   defects=(f, t, 1.0 - alpha), penalty=penalty)
         finite = jnp.all(jnp.isfinite(xn)) & jnp.all(jnp.isfinite(xpn))
         return xn, xpn, un, jnp.where(finite, _sanitise(cn), jnp.inf)
 

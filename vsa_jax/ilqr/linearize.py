@@ -14,6 +14,7 @@ import jax.numpy as jnp
 
 from ..arraytypes import ArrayLike, PyTree
 from ..problem import HybridProblem
+from .constraints import Penalty, node_penalty, path_penalty
 from .rollout import phase_dts, phase_step
 from .types import Derivatives
 from .validation import check_trajectory_args
@@ -23,9 +24,10 @@ __all__ = ["linearize"]
 
 @functools.partial(jax.jit, static_argnums=0)
 def linearize(problem: HybridProblem, x: ArrayLike, x_pre: ArrayLike, u: ArrayLike, params: PyTree,
-              durations: ArrayLike) -> Derivatives:
+              durations: ArrayLike, penalty: Penalty | None = None) -> Derivatives:
     """Jacobians of the discrete dynamics and derivatives of the costs along (x, u); shapes
-    are checked while tracing, as for :func:`rollout`."""
+    are checked while tracing, as for :func:`rollout`. With ``penalty`` the costs include
+    the augmented-Lagrangian terms of the constraints (:mod:`.constraints`)."""
     check_trajectory_args(problem, params, x=x, x_pre=x_pre, u=u, durations=durations)
     n = problem.state_dim
     dts = phase_dts(problem, durations)
@@ -38,12 +40,17 @@ def linearize(problem: HybridProblem, x: ArrayLike, x_pre: ArrayLike, u: ArrayLi
         jac = jax.jacfwd(step, argnums=(0, 1))
         A, B = jax.vmap(jac, in_axes=(0, 0, None, None))(x[sl], u[sl], dts[j], params)
 
-        def stage(xu, phase=phase):
-            return phase.running_cost(xu[:n], xu[n:], params)
+        def stage(xu, lam, mu, phase=phase, dt=dts[j], j=j):
+            c = phase.running_cost(xu[:n], xu[n:], params) * dt
+            if penalty is not None:
+                c = c + path_penalty(problem, j, xu[:n], xu[n:], params, lam, mu, penalty.rho)
+            return c
 
         xu = jnp.concatenate([x[sl], u[sl]], axis=1)
-        grad = jax.vmap(jax.grad(stage))(xu) * dts[j]
-        hess = jax.vmap(jax.hessian(stage))(xu) * dts[j]
+        mults = (None, None) if penalty is None else (penalty.multipliers.equality[j],
+                                                      penalty.multipliers.inequality[j])
+        grad = jax.vmap(jax.grad(stage))(xu, *mults)
+        hess = jax.vmap(jax.hessian(stage))(xu, *mults)
         parts["A"].append(A)
         parts["B"].append(B)
         parts["lx"].append(grad[:, :n])
@@ -57,14 +64,19 @@ def linearize(problem: HybridProblem, x: ArrayLike, x_pre: ArrayLike, u: ArrayLi
                 gammas.append(jnp.eye(n, dtype=x.dtype))
             else:
                 gammas.append(jax.jacfwd(phase.transition)(xm, params))
-            via = phase.via_cost or zero_cost
-            psi_x.append(jax.grad(via)(xm, params))
-            psi_xx.append(jax.hessian(via)(xm, params))
-    last = problem.phases[-1]
+            def via(xm_, j=j, phase=phase):
+                c = (phase.via_cost or zero_cost)(xm_, params)
+                return c if penalty is None else c + node_penalty(problem, j, xm_, params, penalty)
+
+            psi_x.append(jax.grad(via)(xm))
+            psi_xx.append(jax.hessian(via)(xm))
+    last, K = problem.phases[-1], problem.num_phases - 1
 
     def end_cost(xf):
         c = problem.terminal_cost(xf, params)
-        return c if last.via_cost is None else c + last.via_cost(xf, params)
+        if last.via_cost is not None:
+            c = c + last.via_cost(xf, params)
+        return c if penalty is None else c + node_penalty(problem, K, xf, params, penalty, terminal=True)
 
     stack = lambda seq, shape: jnp.stack(seq) if seq else jnp.zeros((0,) + shape, x.dtype)  # noqa: E731
     return Derivatives(

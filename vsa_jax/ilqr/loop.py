@@ -19,18 +19,19 @@ import jax.numpy as jnp
 from ..arraytypes import Array, PyTree
 from ..problem import HybridProblem
 from .backward import backward_pass
+from .constraints import Multipliers, Penalty
 from .line_search import line_search
 from .linearize import linearize
 from .options import GAP_TOL, ILQROptions, Shooting
 from .regularisation import raise_mu, schedule_mu
-from .rollout import rollout, trajectory_cost
+from .rollout import node_cost, simulate
 from .shooting import end_states, gaps_of, max_gap
 from .status import Status
 from .stopping import stationarity, stop_status
 from .types import BackwardResult, History, LineSearchResult, Solution
 from .validation import inputs_valid
 
-__all__ = ["STALL_FACTOR", "Carry", "iterate"]
+__all__ = ["STALL_FACTOR", "Carry", "iterate", "iteration", "restart", "run", "solution_of", "start"]
 
 #: A stationarity measure below this fraction of the lowest one met before counts as progress.
 STALL_FACTOR = 0.999
@@ -60,7 +61,7 @@ class Carry(NamedTuple):
 
 
 def start(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array, params: PyTree, durations: Array,
-          x_init: Array | None = None, x_pre_init: Array | None = None) -> Carry:
+          x_init: Array | None = None, x_pre_init: Array | None = None, penalty: Penalty | None = None) -> Carry:
     """The carry before the first iteration: the initial trajectory (the rollout of
     ``u_init``, or in multiple shooting the state guess with its defects) and its status
     (``RUNNING``, or ``INVALID_INPUT`` / ``NON_FINITE``)."""
@@ -73,12 +74,12 @@ def start(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array
         x = jnp.concatenate([x0[None], x_init[1:]])
         x_pre = end_states(problem, x, u_init, params, durations) if x_pre_init is None else x_pre_init
         valid = valid & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(x_pre))
-        cost = trajectory_cost(problem, x, x_pre, u_init, params, durations)
+        cost = node_cost(problem, x, x_pre, u_init, params, durations, penalty)
         gaps, t_gaps = gaps_of(problem, x, x_pre, u_init, params, durations)
         # (x and x_pre are finite where valid: an invalid guess is INVALID_INPUT anyway)
         finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(gaps)) & jnp.all(jnp.isfinite(t_gaps))
     else:
-        x, x_pre, cost = rollout(problem, x0, u_init, params, durations)
+        x, x_pre, _, cost = simulate(problem, x0, params, durations, lambda k, _x: u_init[k], penalty=penalty)
         finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
         gaps = t_gaps = None
         if multiple:  # the rollout of the controls: no defects
@@ -99,9 +100,9 @@ def start(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array
 
 
 def _backward(problem: HybridProblem, options: ILQROptions, c: Carry, params: PyTree,
-              durations: Array) -> tuple[Carry, BackwardResult]:
+              durations: Array, penalty: Penalty | None) -> tuple[Carry, BackwardResult]:
     """Linearise about the carry's trajectory and run the backward pass."""
-    d = linearize(problem, c.x, c.x_pre, c.u, params, durations)
+    d = linearize(problem, c.x, c.x_pre, c.u, params, durations, penalty)
     gaps = (c.gaps, c.t_gaps) if options.shooting is Shooting.MULTIPLE else None
     bw = backward_pass(problem, d, c.u, c.l, c.mu, options, gaps=gaps)
     if gaps is None:
@@ -142,10 +143,11 @@ def _record(c: Carry, finishing: Array, **values) -> History:
 
 
 def iteration(problem: HybridProblem, options: ILQROptions, x0: Array, params: PyTree, durations: Array,
-              c: Carry) -> Carry:
-    """One iteration of the solver (module docstring)."""
+              c: Carry, penalty: Penalty | None = None) -> Carry:
+    """One iteration of the solver (module docstring); with ``penalty`` on the augmented
+    Lagrangian of the constraints."""
     multiple = options.shooting is Shooting.MULTIPLE
-    c, bw = _backward(problem, options, c, params, durations)
+    c, bw = _backward(problem, options, c, params, durations, penalty)
     finishing = c.pending != Status.RUNNING
     safe, full_expected = _usable(bw, multiple)
     # Only a dynamically feasible trajectory can be a solution; before, every iteration
@@ -154,7 +156,7 @@ def iteration(problem: HybridProblem, options: ILQROptions, x0: Array, params: P
     measure = stationarity(problem, c.u, bw.gradient, c.cost)
     stationary = feasible & (measure <= options.tol)
     skip = finishing | stationary | ~bw.ok
-    ls = _step(problem, options, x0, params, durations, c, safe, skip)
+    ls = _step(problem, options, x0, params, durations, c, safe, skip, penalty)
     accepted = ls.accepted & ~skip
     reduction = jnp.where(accepted, c.cost - ls.cost, 0.0)
     good = accepted & (ls.alpha >= options.alpha_decrease)
@@ -199,7 +201,7 @@ def iteration(problem: HybridProblem, options: ILQROptions, x0: Array, params: P
 
 
 def _step(problem: HybridProblem, options: ILQROptions, x0: Array, params: PyTree, durations: Array, c: Carry,
-          bw: BackwardResult, skip: Array) -> LineSearchResult:
+          bw: BackwardResult, skip: Array, penalty: Penalty | None) -> LineSearchResult:
     """The line search along ``bw`` from the carry's trajectory, or no step if ``skip`` (a
     real branch, except under vmap where both sides run)."""
     zero = jnp.zeros((), x0.dtype)
@@ -207,7 +209,39 @@ def _step(problem: HybridProblem, options: ILQROptions, x0: Array, params: PyTre
     gaps = (c.gaps, c.t_gaps) if options.shooting is Shooting.MULTIPLE else None
     return jax.lax.cond(skip, lambda: no_step,
                         lambda: line_search(problem, x0, c.x, c.x_pre, c.u, bw, c.cost, params, durations,
-                                            options, gaps=gaps, max_gap=c.max_gap))
+                                            options, gaps=gaps, max_gap=c.max_gap, penalty=penalty))
+
+
+def run(problem: HybridProblem, options: ILQROptions, x0: Array, params: PyTree, durations: Array, c: Carry,
+        penalty: Penalty | None = None) -> Carry:
+    """Iterate from the carry until a stop status."""
+    return jax.lax.while_loop(lambda c: c.status == Status.RUNNING,
+                              lambda c: iteration(problem, options, x0, params, durations, c, penalty), c)
+
+
+def restart(problem: HybridProblem, c: Carry, params: PyTree, durations: Array, penalty: Penalty) -> Carry:
+    """The carry at the same trajectory, ready to iterate on a new augmented Lagrangian:
+    its cost re-evaluated with ``penalty``, running again, the stall record and the
+    stationarity measure cleared (the iteration count, the history and the defects go on)."""
+    cost = node_cost(problem, c.x, c.x_pre, c.u, params, durations, penalty)
+    return c._replace(cost=cost, status=jnp.asarray(Status.RUNNING, c.status.dtype),
+                      pending=jnp.asarray(Status.RUNNING, c.pending.dtype), stall=jnp.zeros_like(c.stall),
+                      best=jnp.full_like(c.best, jnp.inf), stationarity=jnp.full_like(c.stationarity, jnp.nan))
+
+
+def solution_of(options: ILQROptions, c: Carry, durations: Array, cost: Array | None = None,
+                **extra: Array | Multipliers | None) -> Solution:
+    """The :class:`Solution` of a final carry (``cost`` replaces the carry's, ``extra``
+    sets further fields)."""
+    dtype = c.x.dtype
+    if options.shooting is Shooting.MULTIPLE:
+        gap, history = c.max_gap, c.history
+    else:
+        gap = jnp.zeros((), dtype)
+        history = c.history._replace(max_gap=jnp.where(jnp.arange(options.max_iter) < c.it, 0.0, jnp.nan))
+    return Solution(u=c.u, x=c.x, x_pre=c.x_pre, gains=c.L, feedforward=c.l, cost=c.cost if cost is None else cost,
+                    status=c.status, iterations=c.it, mu=c.mu, durations=durations, history=history, max_gap=gap,
+                    stationarity=c.stationarity, **extra)
 
 
 def iterate(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array, params: PyTree,
@@ -215,13 +249,4 @@ def iterate(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Arr
     """Run the iterations from the initial guess until a stop status (traceable: this is
     the body of the solver's compiled programs)."""
     c = start(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
-    c = jax.lax.while_loop(lambda c: c.status == Status.RUNNING,
-                           lambda c: iteration(problem, options, x0, params, durations, c), c)
-    if options.shooting is Shooting.MULTIPLE:
-        gap, history = c.max_gap, c.history
-    else:
-        gap = jnp.zeros((), x0.dtype)
-        history = c.history._replace(max_gap=jnp.where(jnp.arange(options.max_iter) < c.it, 0.0, jnp.nan))
-    return Solution(u=c.u, x=c.x, x_pre=c.x_pre, gains=c.L, feedforward=c.l, cost=c.cost, status=c.status,
-                    iterations=c.it, mu=c.mu, durations=durations, history=history, max_gap=gap,
-                    stationarity=c.stationarity)
+    return solution_of(options, run(problem, options, x0, params, durations, c), durations)

@@ -106,6 +106,16 @@ class ILQROptions:
             when the actual increase is at most ``gap_accept_ratio`` times the predicted
             one (Crocoddyl's ``th_acceptNegStep``); finite, >= 1. Unused in single
             shooting and once the trajectory is feasible.
+        constraint_tol: problems with path, via or terminal constraints: the solve is
+            ``CONVERGED`` when, besides stationarity of the Lagrangian to ``tol``, every
+            constraint holds to ``constraint_tol`` (|h| and max(g, 0)) and complementarity
+            |min(mu, -g)| is at most ``constraint_tol`` too; in (0, 1).
+        penalty_init, penalty_factor, penalty_max: the augmented-Lagrangian penalty rho:
+            its first value (> 0), the factor (> 1) it grows by after a subproblem that
+            did not reduce the violation to a quarter, and its limit (>= penalty_init):
+            when rho would exceed it while the constraints are still violated the solve
+            ends ``INFEASIBLE`` with the least-violating trajectory it met. ``max_iter``
+            counts the iterations of all subproblems together.
     """
 
     max_iter: int = 100
@@ -126,6 +136,10 @@ class ILQROptions:
     final_gains: bool = True
     shooting: Shooting = Shooting.SINGLE
     gap_accept_ratio: float = 2.0
+    constraint_tol: float = 1e-8
+    penalty_init: float = 1.0
+    penalty_factor: float = 10.0
+    penalty_max: float = 1e10
 
     def __post_init__(self):
         def put(field, value):
@@ -161,6 +175,14 @@ class ILQROptions:
         put("shooting", option_enum(name + "shooting", self.shooting, Shooting))
         put("gap_accept_ratio", option_float(name + "gap_accept_ratio", self.gap_accept_ratio, 1.0))
         put("alphas", self._checked_alphas(self.alphas))
+        put("constraint_tol", option_float(name + "constraint_tol", self.constraint_tol, 0.0, 1.0, lo_open=True,
+                                           hi_open=True))
+        put("penalty_init", option_float(name + "penalty_init", self.penalty_init, 0.0, lo_open=True))
+        put("penalty_factor", option_float(name + "penalty_factor", self.penalty_factor, 1.0, lo_open=True))
+        put("penalty_max", option_float(name + "penalty_max", self.penalty_max, 0.0, lo_open=True))
+        if self.penalty_max < self.penalty_init:
+            raise ValueError(f"ILQROptions.penalty_max ({self.penalty_max:g}) must not be smaller than "
+                             f"ILQROptions.penalty_init ({self.penalty_init:g})")
 
     def _checked_alphas(self, alphas) -> tuple:
         name = "ILQROptions.alphas"

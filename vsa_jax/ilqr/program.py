@@ -21,30 +21,44 @@ from ..arraytypes import Array, ArrayLike, PyTree
 from ..checks import ArgumentTypeError, is_traced
 from ..problem import HybridProblem, require_problem
 from .adjoint import solution_vjp, warn_if_undefined
+from .augmented_lagrangian import iterate_constrained
 from .loop import iterate
 from .options import ILQROptions, Shooting
 from .shooting import end_states
 from .types import Solution
 from .validation import validate_inputs, validate_state_guess
 
-__all__ = ["compile_count", "implicit_solve", "lower_solve", "prepare_arguments", "solve", "under_transformation"]
+__all__ = ["compile_count", "implicit_solve", "lower_solve", "prepare_arguments", "solve", "solve_iterations",
+           "under_transformation"]
 
 _PROGRAMS = ("solve", "solve_batch")
-_solve_jit = jax.jit(compilation.counted("solve")(iterate), static_argnums=(0, 1), **xla_tuning.jit_kwargs())
+
+
+def solve_iterations(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array, params: PyTree,
+                     durations: Array, x_init: Array | None = None, x_pre_init: Array | None = None) -> Solution:
+    """The body of every solver program: the iLQR iterations (:func:`.loop.iterate`), or
+    for a problem with path, via or terminal constraints the augmented Lagrangian around
+    them (:func:`.augmented_lagrangian.iterate_constrained`)."""
+    method = iterate_constrained if problem.constrained else iterate
+    return method(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
+
+
+_solve_jit = jax.jit(compilation.counted("solve")(solve_iterations), static_argnums=(0, 1),
+                     **xla_tuning.jit_kwargs())
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
 def implicit_solve(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array, params: PyTree,
                    durations: Array, x_init: Array | None, x_pre_init: Array | None) -> Solution:
-    """The iterations (:func:`.loop.iterate`) whose reverse-mode derivative is the implicit
+    """The iterations (:func:`solve_iterations`) whose reverse-mode derivative is the implicit
     one of :mod:`.adjoint` (no differentiation through the iterations). A converged
     multiple-shooting solution is dynamically feasible, a point of the same kind as a
     single-shooting one, so the same adjoint applies to it."""
-    return iterate(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
+    return solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
 
 
 def _implicit_fwd(problem, options, x0, u_init, params, durations, x_init, x_pre_init):
-    sol = iterate(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
+    sol = solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
     return sol, (sol, x0, params, durations, x_init, x_pre_init)
 
 

@@ -24,11 +24,12 @@ import numpy as np
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..checks import ArgumentTypeError, describe, is_int, is_traced, real_array
 from ..problem import HybridProblem, Phase, require_problem
+from .constraints import Penalty, node_penalty, path_penalty
 from .types import Solution
 from .validation import check_trajectory_args
 
-__all__ = ["StepIndexError", "closed_loop_rollout", "feedback_law", "phase_dts", "phase_step", "policy", "rollout",
-           "simulate", "trajectory_cost", "transition_of"]
+__all__ = ["StepIndexError", "closed_loop_rollout", "feedback_law", "node_cost", "phase_dts", "phase_step", "policy",
+           "rollout", "simulate", "trajectory_cost", "transition_of"]
 
 
 def phase_dts(problem: HybridProblem, durations: Array) -> Array:
@@ -72,13 +73,16 @@ def feedback_law(u_bar: ArrayLike, gains: ArrayLike, x: ArrayLike, x_bar: ArrayL
 
 
 def simulate(problem: HybridProblem, x0: Array, params: PyTree, durations: Array, control_law: Callable,
-             defects: tuple[Array, Array, Array] | None = None) -> tuple[Array, Array, Array, Array]:
+             defects: tuple[Array, Array, Array] | None = None,
+             penalty: Penalty | None = None) -> tuple[Array, Array, Array, Array]:
     """The hybrid forward simulation (module docstring); ``control_law(k, x) -> u`` gives the
     control of global step k at state x.
 
     With ``defects`` = (d (N, n), d_t (K, n), c) every step lands at F(x_k, u_k) - c d_k
     and every switch at Delta_j(x^-_j) - c d_t[j] (the multiple-shooting forward pass,
-    which leaves these defects open, c a scalar); None is the plain rollout.
+    which leaves these defects open, c a scalar); None is the plain rollout. With
+    ``penalty`` the cost is the augmented Lagrangian of the problem's constraints
+    (:mod:`.constraints`) instead of J.
 
     Returns (x (N+1, n), x_pre (K, n), u (N, m), cost).
     """
@@ -86,35 +90,41 @@ def simulate(problem: HybridProblem, x0: Array, params: PyTree, durations: Array
     xs, us, x_pres = [], [], []
     cost = jnp.zeros((), x0.dtype)
     x_start = x0
+    last = problem.num_phases - 1
     for j, phase in enumerate(problem.phases):
         step = phase_step(problem, phase)
         dt = dts[j]
+        sl = problem.phase_slice(j)
         ks = problem.offsets[j] + jnp.arange(phase.num_steps)
+        d = None if defects is None else defects[0][sl]
+        mults = (None, None) if penalty is None else (penalty.multipliers.equality[j],
+                                                      penalty.multipliers.inequality[j])
 
-        def body(carry, inp, step=step, dt=dt, phase=phase):
-            k, d = (inp, None) if defects is None else inp
+        def body(carry, inp, step=step, dt=dt, phase=phase, j=j):
+            k, d_k, lam, mu = inp
             x, c = carry
             u = control_law(k, x)
             x_next = step(x, u, dt, params)
-            if d is not None:
-                x_next = x_next - defects[2] * d
-            return (x_next, c + phase.running_cost(x, u, params) * dt), (x, u)
+            if d_k is not None:
+                x_next = x_next - defects[2] * d_k
+            c = c + phase.running_cost(x, u, params) * dt
+            if penalty is not None:
+                c = c + path_penalty(problem, j, x, u, params, lam, mu, penalty.rho)
+            return (x_next, c), (x, u)
 
-        xs_in = ks if defects is None else (ks, defects[0][problem.phase_slice(j)])
-
-        (x_end, cost), (x_phase, u_phase) = jax.lax.scan(body, (x_start, cost), xs_in)
+        (x_end, cost), (x_phase, u_phase) = jax.lax.scan(body, (x_start, cost), (ks, d, *mults))
         xs.append(x_phase)
         us.append(u_phase)
-        if j < problem.num_phases - 1:
-            if phase.via_cost is not None:
-                cost = cost + phase.via_cost(x_end, params)
+        if phase.via_cost is not None:
+            cost = cost + phase.via_cost(x_end, params)
+        if penalty is not None:
+            cost = cost + node_penalty(problem, j, x_end, params, penalty, terminal=j == last)
+        if j < last:
             x_pres.append(x_end)
             x_start = transition_of(phase)(x_end, params)
             if defects is not None:
                 x_start = x_start - defects[2] * defects[1][j]
         else:
-            if phase.via_cost is not None:
-                cost = cost + phase.via_cost(x_end, params)
             cost = cost + problem.terminal_cost(x_end, params)
             xs.append(x_end[None])
     if problem.duration_cost is not None:
@@ -122,7 +132,6 @@ def simulate(problem: HybridProblem, x0: Array, params: PyTree, durations: Array
     n = x0.shape[0]
     x_pre = jnp.stack(x_pres) if x_pres else jnp.zeros((0, n), x0.dtype)
     return jnp.concatenate(xs), x_pre, jnp.concatenate(us), cost
-
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -168,15 +177,28 @@ def trajectory_cost(problem: HybridProblem, x: ArrayLike, x_pre: ArrayLike, u: A
     """The composite cost (4.9) of a given trajectory (no simulation); shapes are checked
     while tracing, as for :func:`rollout`."""
     check_trajectory_args(problem, params, x=x, x_pre=x_pre, u=u, durations=durations)
+    return node_cost(problem, x, x_pre, u, params, durations)
+
+
+def node_cost(problem: HybridProblem, x: Array, x_pre: Array, u: Array, params: PyTree, durations: Array,
+              penalty: Penalty | None = None) -> Array:
+    """The cost of :func:`trajectory_cost` without the argument checks; with ``penalty``
+    the augmented Lagrangian of the constraints (as in :func:`simulate`)."""
     dts = phase_dts(problem, durations)
     cost = jnp.zeros((), x.dtype)
+    last = problem.num_phases - 1
     for j, phase in enumerate(problem.phases):
         sl = problem.phase_slice(j)
         rates = jax.vmap(phase.running_cost, in_axes=(0, 0, None))(x[sl], u[sl], params)
         cost = cost + jnp.sum(rates) * dts[j]
-        x_end = x_pre[j] if j < problem.num_phases - 1 else x[-1]
+        x_end = x_pre[j] if j < last else x[-1]
         if phase.via_cost is not None:
             cost = cost + phase.via_cost(x_end, params)
+        if penalty is not None:
+            lam, mu = penalty.multipliers.equality[j], penalty.multipliers.inequality[j]
+            terms = jax.vmap(lambda xk, uk, lk, mk, j=j: path_penalty(problem, j, xk, uk, params, lk, mk,
+                                                                      penalty.rho))(x[sl], u[sl], lam, mu)
+            cost = cost + jnp.sum(terms) + node_penalty(problem, j, x_end, params, penalty, terminal=j == last)
     cost = cost + problem.terminal_cost(x[-1], params)
     if problem.duration_cost is not None:
         cost = cost + problem.duration_cost(durations, params)

@@ -35,6 +35,10 @@ class Status(enum.IntEnum):
       iteration and returns the inputs' rollout.
     - ``STALLED``: steps are still accepted but lower the cost by almost nothing, while the
       optimality conditions do not hold: slow progress, not a solution.
+    - ``INFEASIBLE``: a problem with path, via or terminal constraints whose constraints
+      could not be met: the augmented-Lagrangian penalty reached ``ILQROptions.penalty_max``
+      with a violation above ``constraint_tol``. The least-violating trajectory found is
+      returned.
     """
 
     RUNNING = 0
@@ -44,6 +48,7 @@ class Status(enum.IntEnum):
     NON_FINITE = 4
     INVALID_INPUT = 5
     STALLED = 6
+    INFEASIBLE = 7
 
 
 _TEXT = {
@@ -55,6 +60,8 @@ _TEXT = {
     Status.INVALID_INPUT: "an input is non-finite or a duration is not positive",
     Status.STALLED: "progress stalled (steps lower the cost by almost nothing) before the optimality "
                     "conditions held",
+    Status.INFEASIBLE: "the constraints could not be met (the penalty reached its limit); the least-violating "
+                       "trajectory found is returned",
 }
 
 

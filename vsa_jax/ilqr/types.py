@@ -6,6 +6,8 @@ from typing import NamedTuple
 
 import jax
 
+from .constraints import Multipliers
+
 __all__ = ["BackwardResult", "Derivatives", "History", "LineSearchResult", "Solution"]
 
 
@@ -37,6 +39,12 @@ class Solution(NamedTuple):
     (:func:`vsa_jax.ilqr.stopping.stationarity`; at most ``ILQROptions.tol`` when the
     solve converged), NaN where it was not evaluated there (a solve that stopped right
     after a step with ``final_gains=False``, or one that ran no iteration).
+    constraint_violation: the largest |h| and max(g, 0) of the problem's path, via and
+    terminal constraints along the returned trajectory (0 for a problem without them; at
+    most ``ILQROptions.constraint_tol`` when the solve converged). multipliers: the
+    :class:`~vsa_jax.ilqr.constraints.Multipliers` of those constraints (None without
+    them); for a converged solve the gradient of the Lagrangian J + sum lambda' h + sum
+    mu' g vanishes on the free controls.
     """
 
     u: jax.Array
@@ -52,6 +60,8 @@ class Solution(NamedTuple):
     history: History
     max_gap: jax.Array = 0.0
     stationarity: jax.Array = float("nan")
+    constraint_violation: jax.Array = 0.0
+    multipliers: Multipliers | None = None
 
 
 class Derivatives(NamedTuple):

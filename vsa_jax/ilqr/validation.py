@@ -48,7 +48,14 @@ def _struct_text(struct) -> str:
     return f"{struct.dtype}[{', '.join(str(d) for d in struct.shape)}]"
 
 
-def _check_output(name: str, out, expected: tuple) -> None:
+def _check_output(name: str, out, expected: tuple | None) -> None:
+    """``out`` (a ShapeDtypeStruct) must be a real floating-point array of shape
+    ``expected``; None: a constraint function's (q,) vector, any q >= 1."""
+    if expected is None:
+        if isinstance(out, jax.ShapeDtypeStruct) and (len(out.shape) != 1 or out.shape[0] < 1):
+            raise ProblemFunctionError(f"{name} returned shape {tuple(out.shape)}, expected a vector (q,) with q >= 1 "
+                                       "(one entry per constraint; wrap a single one as jnp.array([...]))")
+        expected = tuple(getattr(out, "shape", (1,)))
     want = "a scalar ()" if expected == () else f"an array of shape {expected}"
     if out is None:
         raise ProblemFunctionError(f"{name} returned None, expected {want}")
@@ -90,7 +97,8 @@ def check_problem_functions(problem: HybridProblem, params: PyTree) -> None:
     """Trace every function of ``problem`` once on abstract inputs and check what it returns.
 
     Dynamics, transitions and the integrator must return a real floating-point (n,)
-    array, the running, via, terminal and duration costs a real floating-point scalar.
+    array, the running, via, terminal and duration costs a real floating-point scalar,
+    the constraint functions a real floating-point vector (q,), q >= 1.
     ``jax.eval_shape`` runs no computation, and the result is cached per problem and
     per tree structure, shapes and dtypes of ``params``, so repeated solves pay only a
     dictionary look-up. It works on traced ``params`` too (only shapes are used).
@@ -124,6 +132,16 @@ def check_problem_functions(problem: HybridProblem, params: PyTree) -> None:
             _trace_call(f"{at}.via_cost", phase.via_cost, (x, params), f"x: {xs} and params", ())
         if phase.transition is not None:
             _trace_call(f"{at}.transition", phase.transition, (x, params), f"x: {xs} and params", (n,))
+        for field in ("equality", "inequality"):
+            if getattr(phase, field) is not None:
+                _trace_call(f"{at}.{field}", getattr(phase, field), (x, u, params),
+                            f"x: {xs}, u: {us} and params", None)
+        for field in ("via_equality", "via_inequality"):
+            if getattr(phase, field) is not None:
+                _trace_call(f"{at}.{field}", getattr(phase, field), (x, params), f"x: {xs} and params", None)
+    for field in ("terminal_equality", "terminal_inequality"):
+        if getattr(problem, field) is not None:
+            _trace_call(field, getattr(problem, field), (x, params), f"x: {xs} and params", None)
     _trace_call("terminal_cost", problem.terminal_cost, (x, params), f"x: {xs} and params", ())
     if problem.duration_cost is not None:
         _trace_call("duration_cost", problem.duration_cost, (T, params), f"durations: {ts} and params", ())

@@ -1,0 +1,151 @@
+"""Path, via and terminal constraints: the augmented-Lagrangian solve and the implicit
+gradient through the active set, against central differences of re-solved problems."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsa_jax import HybridProblem, ILQROptions, Phase, Status, solve, solve_batch
+from vsa_jax.ilqr import GradientCheck, gradient_check
+
+OPTS = ILQROptions(max_iter=800, tol=1e-9, constraint_tol=1e-10)
+
+
+def _damped(x, u, p):
+    return jnp.array([x[1], u[0] - p["c"] * x[1]])
+
+
+# One phase: reach p["target"] exactly (terminal equality) with the speed limited to
+# p["vmax"] (a path inequality that is active on a stretch of the motion).
+REACH = HybridProblem(
+    (Phase(_damped, 60, lambda x, u, p: 1e-2 * u @ u + 0.1 * x[0] ** 2, -2.0, 2.0,
+           inequality=lambda x, u, p: jnp.array([x[1] - p["vmax"]])),),
+    lambda x, p: 0.0 * x[0], 2, 1, terminal_equality=lambda x, p: x - p["target"])
+REACH_P = {"target": jnp.array([1.0, 0.0]), "vmax": jnp.array(0.6), "c": jnp.array(0.3)}
+
+# Two phases with a non-identity transition: the state at the switch must sit on a bar
+# (via equality, the bar's position a parameter), its speed is limited there (via
+# inequality, inactive), the controls of the second phase are limited as path
+# inequalities (active), and the final position is fixed (terminal equality).
+SWITCH = HybridProblem(
+    (Phase(_damped, 40, lambda x, u, p: 1e-2 * u @ u + 0.1 * x[1] ** 2, -3.0, 3.0,
+           transition=lambda x, p: jnp.array([x[0] - p["bar"], -0.8 * x[1]]),
+           via_equality=lambda x, p: jnp.array([x[0] - p["bar"]]),
+           via_inequality=lambda x, p: jnp.array([x[1] - 0.4])),
+     Phase(_damped, 40, lambda x, u, p: 1e-2 * u @ u + 0.1 * x[1] ** 2, -3.0, 3.0,
+           inequality=lambda x, u, p: jnp.array([u[0] - 1.0, -u[0] - 1.0]))),
+    lambda x, p: 10.0 * x @ x, 2, 1, terminal_equality=lambda x, p: jnp.array([x[0] - 0.5]))
+SWITCH_P = {"bar": jnp.array(1.0), "c": jnp.array(0.3)}
+SWITCH_T = jnp.array([1.5, 1.2])
+
+
+def _loss(problem, options, params, durations):
+    sol = solve(problem, jnp.zeros(2), jnp.zeros((problem.num_steps, 1)), params, durations, options=options)
+    return sol.cost + 0.3 * jnp.sum(sol.x[problem.num_steps // 2] ** 2) + jnp.sum(sol.u[10])
+
+
+def _central(fun, value, h=1e-5):
+    """Central differences of fun at every entry of the array value."""
+    value = np.asarray(value, np.float64)
+    out = np.zeros(value.shape)
+    for i in np.ndindex(value.shape):
+        e = np.zeros(value.shape)
+        e[i] = h
+        out[i] = (float(fun(jnp.asarray(value + e))) - float(fun(jnp.asarray(value - e)))) / (2 * h)
+    return out
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_reach_converges_to_a_kkt_point(shooting):
+    opts = ILQROptions(max_iter=800, tol=1e-9, constraint_tol=1e-10, shooting=shooting)
+    sol = solve(REACH, jnp.zeros(2), jnp.zeros((60, 1)), REACH_P, 2.0, options=opts)
+    assert int(sol.status) == Status.CONVERGED
+    assert float(sol.constraint_violation) <= 1e-10
+    np.testing.assert_allclose(sol.x[-1], REACH_P["target"], atol=1e-10)
+    mu = sol.multipliers.inequality[0][:, 0]
+    speed = sol.x[:-1, 1]
+    assert int(jnp.sum(mu > 0)) > 5  # the limit is active on a stretch
+    assert float(jnp.max(speed)) <= 0.6 + 1e-10
+    assert float(jnp.max(jnp.abs(mu * (speed - 0.6)))) < 1e-9  # complementarity
+    assert bool(jnp.all(mu >= 0))
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_gradient_through_active_constraints_matches_central_differences(shooting):
+    """Parameters inside the constraints (target, vmax), in the dynamics (c) and the
+    duration: the implicit gradient equals central differences of re-solves."""
+    opts = ILQROptions(max_iter=800, tol=1e-9, constraint_tol=1e-10, shooting=shooting)
+    grad = jax.grad(lambda p, T: _loss(REACH, opts, p, T), argnums=(0, 1))(REACH_P, 2.0)
+    for key in REACH_P:
+        fd = _central(lambda v, key=key: _loss(REACH, opts, {**REACH_P, key: v}, 2.0), REACH_P[key])
+        np.testing.assert_allclose(grad[0][key], fd, rtol=1e-5, atol=1e-6, err_msg=key)
+    fd_T = _central(lambda T: _loss(REACH, opts, REACH_P, T), 2.0)
+    np.testing.assert_allclose(grad[1], fd_T, rtol=1e-5)
+
+
+def test_gradient_through_a_switch_with_via_and_terminal_constraints():
+    """Two phases with an impact map: the bar position enters the via equality and the
+    transition; the durations are differentiated too."""
+    sol = solve(SWITCH, jnp.zeros(2), jnp.zeros((80, 1)), SWITCH_P, SWITCH_T, options=OPTS)
+    assert int(sol.status) == Status.CONVERGED
+    np.testing.assert_allclose(sol.x_pre[0, 0], 1.0, atol=1e-10)
+    assert int(jnp.sum(sol.multipliers.inequality[1] > 0)) > 5
+    assert gradient_check(SWITCH, sol, jnp.zeros(2), SWITCH_P, SWITCH_T, options=OPTS)[0] == GradientCheck.OK
+    grad = jax.grad(lambda p, T: _loss(SWITCH, OPTS, p, T), argnums=(0, 1))(SWITCH_P, SWITCH_T)
+    fd_bar = _central(lambda v: _loss(SWITCH, OPTS, {**SWITCH_P, "bar": v}, SWITCH_T), SWITCH_P["bar"])
+    np.testing.assert_allclose(grad[0]["bar"], fd_bar, rtol=1e-5)
+    fd_T = _central(lambda T: _loss(SWITCH, OPTS, SWITCH_P, T), SWITCH_T)
+    np.testing.assert_allclose(grad[1], fd_T, rtol=1e-5)
+
+
+def test_weakly_active_constraint_gives_nan_with_its_reason():
+    """A speed limit exactly at the unconstrained optimum's peak speed is on its boundary
+    with a zero multiplier: the solution map has a kink there, the gradient is NaN."""
+    free = HybridProblem(REACH.phases[:0] + (Phase(_damped, 60, REACH.phases[0].running_cost, -2.0, 2.0),),
+                         REACH.terminal_cost, 2, 1, terminal_equality=REACH.terminal_equality)
+    peak = float(jnp.max(solve(free, jnp.zeros(2), jnp.zeros((60, 1)), REACH_P, 2.0, options=OPTS).x[:-1, 1]))
+    params = {**REACH_P, "vmax": jnp.array(peak)}
+    sol = solve(REACH, jnp.zeros(2), jnp.zeros((60, 1)), params, 2.0, options=OPTS)
+    assert int(sol.status) == Status.CONVERGED
+    code, reason = gradient_check(REACH, sol, jnp.zeros(2), params, 2.0, options=OPTS)
+    assert code == GradientCheck.WEAKLY_ACTIVE, reason
+    with pytest.warns(RuntimeWarning, match="weakly active"):
+        g = jax.grad(lambda p: _loss(REACH, OPTS, p, 2.0))(params)
+    assert np.isnan(float(g["vmax"]))
+
+
+def test_loss_on_multipliers_is_reported_untracked():
+    def loss(p):
+        sol = solve(REACH, jnp.zeros(2), jnp.zeros((60, 1)), p, 2.0, options=OPTS)
+        return jnp.sum(sol.multipliers.terminal_equality)
+
+    with pytest.warns(RuntimeWarning, match="multipliers"):
+        g = jax.grad(loss)(REACH_P)
+    assert np.isnan(float(g["c"]))
+
+
+def test_constrained_batch_equals_single_solves():
+    """solve_batch over targets: every member is the single solve, under vmap."""
+    targets = jnp.array([[1.0, 0.0], [0.8, 0.0], [0.9, 0.0]])
+    batched = {"target": targets, "vmax": jnp.full(3, 0.6), "c": jnp.full(3, 0.3)}
+    res = solve_batch(REACH, jnp.zeros(2), np.zeros((3, 60, 1)), batched, 2.0, options=OPTS, batch_params=True)
+    for i in range(3):
+        one = solve(REACH, jnp.zeros(2), jnp.zeros((60, 1)), {**REACH_P, "target": targets[i]}, 2.0, options=OPTS)
+        assert int(res.solutions.status[i]) == Status.CONVERGED
+        np.testing.assert_allclose(res.solutions.u[i], one.u, atol=1e-8)
+        np.testing.assert_allclose(res.solutions.multipliers.terminal_equality[i], one.multipliers.terminal_equality,
+                                   rtol=1e-6, atol=1e-9)
+
+
+def test_infeasible_constraints_end_infeasible_with_the_least_violating_trajectory():
+    """x_N = 1 and x_N <= 0.5 cannot both hold."""
+    prob = HybridProblem(REACH.phases, REACH.terminal_cost, 2, 1,
+                         terminal_equality=lambda x, p: jnp.array([x[0] - 1.0]),
+                         terminal_inequality=lambda x, p: jnp.array([x[0] - 0.5]))
+    sol = solve(prob, jnp.zeros(2), jnp.zeros((60, 1)), REACH_P, 2.0,
+                options=ILQROptions(max_iter=2000, penalty_max=1e6))
+    assert int(sol.status) == Status.INFEASIBLE
+    assert np.all(np.isfinite(np.asarray(sol.x)))
+    # the least violation of the pair is 0.25 (x_N = 0.75)
+    np.testing.assert_allclose(float(sol.constraint_violation), 0.25, rtol=1e-3)
