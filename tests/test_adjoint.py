@@ -179,6 +179,30 @@ def test_pendulum_swing_up_with_active_bounds_matches_finite_differences():
         _assert_rel(float(g_x0[i]), fd)
 
 
+def test_pendulum_mostly_on_its_bounds_gradient_in_the_damping_is_exact():
+    """72 % of the controls on their bounds: the held set comes from the bound multipliers,
+    and dJ*/d(damping, mass, length, target) equals central differences of re-solves to 1e-5."""
+    def f(x, u, p):
+        return jnp.array([x[1], -9.81 / p["length"] * jnp.sin(x[0]) - p["b"] * x[1] + u[0] / p["mass"]])
+
+    N = 120
+    problem = HybridProblem((Phase(f, N, lambda x, u, p: 1e-2 * u @ u, -4.0, 4.0),),
+                            lambda x, p: 100 * ((x[0] - p["target"]) ** 2 + 0.1 * x[1] ** 2), 2, 1)
+    base = {"target": jnp.array(jnp.pi), "mass": jnp.array(1.0), "length": jnp.array(1.0), "b": jnp.array(0.1)}
+    x0, opts = jnp.array([0.1, 0.0]), ILQROptions(max_iter=5000, tol=1e-10)
+
+    def cost(p):
+        return solve(problem, x0, jnp.zeros((N, 1)), p, 3.0, options=opts).cost
+
+    sol = solve(problem, x0, jnp.zeros((N, 1)), base, 3.0, options=opts)
+    assert int(sol.status) == Status.CONVERGED
+    assert 0.6 < float(np.mean(np.abs(np.asarray(sol.u)) >= 4.0)) < 0.8
+    grad = jax.grad(cost)(base)
+    for name in base:
+        fd = _central(lambda v, name=name: float(cost({**base, name: v})), base[name], 1e-5)
+        _assert_rel(float(grad[name]), fd, rtol=1e-5)
+
+
 def _with_design(params, d_R, kappa):
     robot = params["robot"][0]
     robot = robot._replace(maccepa=robot.maccepa._replace(kappa_s=kappa))

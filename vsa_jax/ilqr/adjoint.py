@@ -43,6 +43,25 @@ fails, the gradient is NaN and a ``RuntimeWarning`` names the reason
 ``jax.grad``. The initial guesses u_init, x_init and x_pre_init get zero cotangents: a
 converged solution does not depend on them locally.
 
+Bounds and constraints. The held controls are those on a bound and those within ``tol``
+of one that the bound's multiplier (minus the gradient of the Lagrangian) pushes outward
+(:func:`active_bounds`). With path, via or terminal constraints (:mod:`.constraints`) the
+optimality conditions are the KKT conditions of the active set — every equality and the
+inequalities with a positive multiplier — and the adjoint problem becomes the KKT system
+
+    [H  C'] [w ]   [v]
+    [C  0 ] [nu] = [0]
+
+with H the Hessian of the Lagrangian J + lambda*' c (the multipliers of the solution) and
+C the Jacobian of the active constraints through the rollout. It is solved by multiplier
+updates nu <- nu + rho C w on adjoint LQR problems whose Hessian is that of the augmented
+Lagrangian H + rho C'C (the solution does not depend on rho = :data:`ADJOINT_PENALTY`),
+and Psi gains the constraint terms: c_bar (J + lambda*' c) - D_u (J + lambda*' c)[w] -
+nu' c, all at fixed u*, lambda* and nu — so dJ*/dtheta = dJ/dtheta + lambda*' dc/dtheta,
+the envelope theorem for the Lagrangian. An inequality on its boundary with a zero
+multiplier (``WEAKLY_ACTIVE``) or a KKT system the updates cannot solve
+(``DEGENERATE_ACTIVE_SET``: dependent active constraints) gives NaN.
+
 Multiple shooting needs nothing else: a converged multiple-shooting solve is dynamically
 feasible (its defects are below ``ilqr.GAP_TOL``, after the last full step exactly
 zero), so its states are the rollout of its controls and it satisfies the same
@@ -196,9 +215,27 @@ def _linear_response(problem: HybridProblem, solution: Solution, x0: Array, para
     return jax.jvp(trajectory, (jnp.zeros((), l.dtype),), (jnp.ones((), l.dtype),))[1]
 
 
-def active_bounds(problem: HybridProblem, u: ArrayLike) -> Array:
-    """Controls on a bound, (N, m) booleans (the solver puts them exactly on it)."""
-    return (u <= jnp.asarray(problem.lower)) | (u >= jnp.asarray(problem.upper))
+def active_bounds(problem: HybridProblem, u: ArrayLike, gradient: ArrayLike | None = None,
+                  margin: float = 0.0) -> Array:
+    """The controls the adjoint holds on a bound, (N, m) booleans.
+
+    Without ``gradient``: the controls exactly on a bound (where the solver puts them).
+    With ``gradient`` (dL/du at the solution) and ``margin`` (in control units) also those
+    within ``margin`` of a bound that the bound's multiplier pushes outward (more than
+    ``MULTIPLIER_FLOOR`` of the largest |gradient|): the stationarity measure cannot tell
+    them from controls on the bound, and holding them is what the optimality conditions
+    say. A control exactly on its bound with a zero multiplier stays held: the derivative
+    is the one-sided one in which it stays there (for a control that cannot change the
+    cost, such as a last-step command with no effect within the horizon, both sides agree).
+    """
+    lower, upper = jnp.asarray(problem.lower), jnp.asarray(problem.upper)
+    on = (u <= lower) | (u >= upper)
+    if gradient is None:
+        return on
+    floor = MULTIPLIER_FLOOR * jnp.max(jnp.abs(gradient), initial=0.0)
+    near_lower = (u - lower <= margin) & (gradient > floor)
+    near_upper = (upper - u <= margin) & (-gradient > floor)
+    return on | near_lower | near_upper
 
 
 def _split_inexact(tree):
@@ -276,19 +313,22 @@ def _tree_dot(a, b) -> Array:
 
 
 def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, durations: Array,
-                 cotangent: Solution, d: Derivatives, held, active: _Active | None) -> tuple:
-    """(w, nu, definite, solved): the solution of the adjoint problem (module docstring):
+                 cotangent: Solution, d: Derivatives, held, active: _Active | None, margin: float) -> tuple:
+    """(w, nu, definite, solved, weak): the solution of the adjoint problem (module docstring):
     w = H^-1 v, or with constraints the KKT system [H C'; C 0] [w; nu] = [v; 0] of the
     held ones, solved by multiplier updates nu += rho C w on LQR problems whose Hessian is
     that of the augmented Lagrangian (its solution does not depend on rho); whether its
-    free-control Hessian is positive definite and whether the KKT iterations converged."""
+    free-control Hessian is positive definite, whether the KKT iterations converged and
+    whether an inequality is weakly active. The held controls come from the bound
+    multipliers (:func:`active_bounds`, within ``margin`` of a bound), the held
+    constraints from theirs."""
     x, x_pre, u = solution.x, solution.x_pre, solution.u
     penalty = None if active is None else Penalty(solution.multipliers, jnp.asarray(ADJOINT_PENALTY, u.dtype))
     lxx, luu, lux, psi_xx = lagrangian_hessians(problem, x, x_pre, u, params, durations, held.costates,
                                                 held.switch_costates, penalty)
     base = d._replace(lx=-cotangent.x[:-1], lu=-cotangent.u, lxx=lxx, luu=luu, lux=lux, psi_x=-cotangent.x_pre,
                       psi_xx=psi_xx, phi_x=-cotangent.x[-1])
-    active_u = active_bounds(problem, u)
+    active_u = active_bounds(problem, u, held.gradient, margin)
     box = (jnp.where(active_u, 0.0, -jnp.inf), jnp.where(active_u, 0.0, jnp.inf))
     zeros = jnp.zeros_like(u)
 
@@ -299,7 +339,7 @@ def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, dur
 
     if active is None:
         delta, ok = lqr(jnp.zeros_like(x), jnp.zeros_like(x_pre), zeros)
-        return delta[2], None, ok, jnp.asarray(True)
+        return delta[2], None, ok, jnp.asarray(True), jnp.asarray(False)
     C = lambda delta: jax.jvp(active.values, (x, x_pre, u), delta)[1]  # noqa: E731
     C_T = jax.grad(lambda x_, xp_, u_, nu: _tree_dot(nu, active.values(x_, xp_, u_)), argnums=(0, 1, 2))
     nu0 = jax.tree_util.tree_map(jnp.zeros_like, solution.multipliers)
@@ -319,7 +359,7 @@ def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, dur
 
     nu, delta, ok, r, _ = jax.lax.while_loop(cond, body, (nu0, delta0, ok0, r0, jnp.asarray(0)))
     solved = max_violation(jax.tree_util.tree_map(jnp.abs, r)) <= tol
-    return delta[2], nu, ok, solved
+    return delta[2], nu, ok, solved, active.weak
 
 
 def _psi_gradient(problem: HybridProblem, solution: Solution, x0: Array, params: PyTree, durations: Array,
@@ -361,9 +401,10 @@ def solution_vjp(problem: HybridProblem, solution: Solution, x0: ArrayLike, para
         hess = linearize(problem, solution.x, solution.x_pre, solution.u, params, durations,
                          Penalty(solution.multipliers, jnp.asarray(ADJOINT_PENALTY)))
         d = d._replace(phi_xx=hess.phi_xx)
-    w, nu, definite, solved = _adjoint_lqr(problem, solution, params, durations, cotangent, d, held, active)
+    # A control within tol of a bound passes the stationarity test as if on it.
+    w, nu, definite, solved, weak = _adjoint_lqr(problem, solution, params, durations, cotangent, d, held, active,
+                                                 options.tol)
     g_x0, (g_params, rebuild), g_dur = _psi_gradient(problem, solution, x0, params, durations, cotangent, w, nu)
-    weak = jnp.asarray(False) if active is None else active.weak
     code = _check(solution, measure, definite, jnp.all(jnp.isfinite(w)), _untracked(cotangent), weak, solved,
                   options)
     nan_unless = lambda a: jnp.where(code == jnp.int32(int(GradientCheck.OK)), a, jnp.nan)  # noqa: E731

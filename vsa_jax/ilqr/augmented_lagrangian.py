@@ -11,8 +11,9 @@ at the previous subproblem's trajectory. Then
   the gradient of the Lagrangian equals the subproblem's gradient (so a stationary
   subproblem is a stationary Lagrangian);
 - rho grows by ``penalty_factor`` unless the violation fell to a quarter of the previous
-  one (the classical rule of the method of multipliers: the multipliers do the work while
-  they make progress, the penalty only where they do not).
+  one or is within ``constraint_tol`` (the classical rule of the method of multipliers:
+  the multipliers do the work while they make progress, the penalty only where they do
+  not).
 
 The solve is ``CONVERGED`` when the subproblem is stationary to ``tol`` (in multiple
 shooting also dynamically feasible), the violation is at most ``constraint_tol`` and
@@ -21,7 +22,9 @@ when rho would exceed ``penalty_max`` with the constraints still violated, retur
 least-violating trajectory met; an unconstrained stop of a subproblem other than a stall
 (``MAX_ITER`` for the iterations of all subproblems together, ``REGULARISATION_LIMIT``,
 ``NON_FINITE``, ``INVALID_INPUT``) ends the solve with that status. A stalled subproblem
-still updates the multipliers and goes on.
+still updates the multipliers and goes on while the constraints are violated; a stalled
+one whose constraints hold ends the solve ``STALLED`` (the outer loop has nothing left to
+change).
 """
 
 from __future__ import annotations
@@ -81,8 +84,14 @@ def _outer_step(problem: HybridProblem, options: ILQROptions, x0: Array, params:
     converged = c.status == code(Status.CONVERGED)
     kkt = converged & (violation <= options.constraint_tol) & (
         complementarity(values, multipliers) <= options.constraint_tol)
-    goes_on = converged | (c.status == code(Status.STALLED))
-    grow = violation > VIOLATION_DECREASE * s.violation
+    stalled = c.status == code(Status.STALLED)
+    feasible = violation <= options.constraint_tol
+    # A stalled subproblem goes on with updated multipliers, unless its constraints already
+    # hold: then nothing is left for the outer loop to change.
+    goes_on = converged | (stalled & ~feasible)
+    # A feasible trajectory needs no more penalty (its violation cannot keep falling by a
+    # factor once it is at the rounding of the constraint functions).
+    grow = ~feasible & (violation > VIOLATION_DECREASE * s.violation)
     rho = jnp.where(grow, s.penalty.rho * options.penalty_factor, s.penalty.rho)
     infeasible = grow & (rho > options.penalty_max)
     status = jnp.select([kkt, ~goes_on, infeasible], [code(Status.CONVERGED), c.status, code(Status.INFEASIBLE)],
