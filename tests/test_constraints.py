@@ -149,3 +149,16 @@ def test_infeasible_constraints_end_infeasible_with_the_least_violating_trajecto
     assert np.all(np.isfinite(np.asarray(sol.x)))
     # the least violation of the pair is 0.25 (x_N = 0.75)
     np.testing.assert_allclose(float(sol.constraint_violation), 0.25, rtol=1e-3)
+
+
+def test_warm_start_carries_the_multipliers_and_is_checked():
+    first = solve(REACH, jnp.zeros(2), jnp.zeros((60, 1)), REACH_P, 2.0, options=OPTS)
+    moved = {**REACH_P, "target": jnp.array([0.95, 0.0])}
+    cold = solve(REACH, jnp.zeros(2), jnp.zeros((60, 1)), moved, 2.0, options=OPTS)
+    warm = solve(REACH, jnp.zeros(2), None, moved, 2.0, options=OPTS, warm_start=first)
+    assert int(warm.status) == Status.CONVERGED
+    assert int(warm.iterations) < int(cold.iterations)
+    np.testing.assert_allclose(warm.u, cold.u, atol=1e-7)
+    foreign = first._replace(multipliers=first.multipliers._replace(terminal_equality=jnp.zeros(3)))
+    with pytest.raises(ValueError, match="warm_start.multipliers"):
+        solve(REACH, jnp.zeros(2), None, moved, 2.0, options=OPTS, warm_start=foreign)

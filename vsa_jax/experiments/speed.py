@@ -8,7 +8,10 @@ repeats after warm-up, ``block_until_ready``), iterations, time per iteration, t
 one linearisation / backward pass / forward pass with line search, batched multi-start
 throughput for B = 1, 8, 32, 128, and whether a new target or mass recompiled anything;
 for the acrobots also the iterations and time our solver needs to reach the cost at which
-Crocoddyl stops on the same problem (``CROCODDYL``).
+Crocoddyl stops on the same problem (``CROCODDYL``). Constrained rows (every row reports
+``constraint_violation``): the acrobot swing-up to the upright with a terminal equality
+and |u| <= 5 N m (N = 50, dt = 0.1 s) and the bounded acrobot with its box written as
+path inequalities (``acrobot-box-al``, augmented Lagrangian, next to the box-QP row).
 
 Every row says its ``shooting`` ("single" or "multiple", ``ILQROptions.shooting``) and
 ``start``. The acrobots and the multi-phase task have a row for each kind from the same
@@ -173,6 +176,7 @@ def time_problem(name, problem, x0, u0, params, durations, options, *, bounded, 
         "shooting": options.shooting.value, "start": start, "max_gap": float(sol.max_gap),
         "feasible_at": int(feasible[0]) + 1 if multiple and feasible.size else (0 if not multiple else None),
         "status": ilqr.status_name(sol.status), "stationarity": float(sol.stationarity),
+        "constraint_violation": float(sol.constraint_violation),
         "compile_s": compile_s, "solve_s": solve_s,
         "iterations": iterations, "per_iteration_ms": per_iteration_ms, **parts,
         "vjp_per_iteration": parts["vjp_ms"] / per_iteration_ms,
@@ -249,6 +253,22 @@ def _acrobot_cases(quick: bool) -> list:
     return cases
 
 
+def _constrained_cases(quick: bool) -> list:
+    """The constrained rows: the swing-up to the upright with a terminal equality and, in a
+    full run, the bounded acrobot with its box written as path inequalities."""
+    n = acrobot.SWING_UP_STEPS
+    prm = dict(acrobot.default_params(), goal=jnp.asarray(acrobot.UPRIGHT))
+    tilted = dict(prm, goal=prm["goal"] + jnp.array([0.1, 0.0, 0.0, 0.0]))
+    cases = [("acrobot-swingup", acrobot.swing_up_problem(n), acrobot.X0, jnp.zeros((n, 1)), prm, tilted,
+              n * acrobot.SWING_UP_DT, ILQROptions(max_iter=2000), True, {}, "controls u = 0")]
+    if not quick:
+        n, prm = acrobot.NUM_STEPS, acrobot.default_params()
+        heavier = dict(prm, target=prm["target"] + np.array([0.06, 0.1]))
+        cases.append(("acrobot-box-al", acrobot.box_constrained_problem(n), acrobot.X0, jnp.zeros((n, 1)), prm,
+                      heavier, n * acrobot.DT, ILQROptions(max_iter=1000), True, {}, "controls u = 0"))
+    return cases
+
+
 def _swing_cases(quick: bool) -> list:
     cases = []
     for n in ((100,) if quick else (400, 800)):
@@ -281,13 +301,15 @@ def _multiphase_cases() -> list:
 
 def _table_row(row: dict) -> tuple:
     b1, bl = row["batch"][0]["solves_per_s"], row["batch"][-1]
-    return (row["name"], row["shooting"], row["N"], row["iterations"], row["cost"], row["compile_s"], row["solve_s"],
+    return (row["name"], row["shooting"], row["N"], row["status"], row["iterations"], row["cost"],
+            row["constraint_violation"], row["compile_s"], row["solve_s"],
             row["per_iteration_ms"], row["linearize_ms"], row["backward_ms"], row["forward_ms"], row["vjp_ms"],
             f"{bl['solves_per_s'] / b1:.1f}x@B={bl['B']}", row["recompiled_on_new_target"],
             reference_cell(row["to_reference"]))
 
 
-HEADER = ("problem", "shooting", "N", "iterations", "cost", "compile (s)", "solve (s)", "per iteration (ms)",
+HEADER = ("problem", "shooting", "N", "status", "iterations", "cost", "violation", "compile (s)", "solve (s)",
+          "per iteration (ms)",
           "linearise (ms)", "backward (ms)", "forward (ms)", "gradient (ms)", "batch speed-up", "recompiled",
           "to Crocoddyl's J: iterations / s")
 REFERENCE = {"acrobot_box_target_solve_s": 0.5, "acrobot_target_ms_per_iteration": 2.5,
@@ -327,7 +349,8 @@ def settings(quick: bool, seed: int) -> SpeedSettings:
 
 
 def compute(s: SpeedSettings, progress) -> framework.ExperimentResult:
-    cases = _acrobot_cases(s.quick) + _swing_cases(s.quick) + ([] if s.quick else _multiphase_cases())
+    cases = (_acrobot_cases(s.quick) + _constrained_cases(s.quick) + _swing_cases(s.quick)
+             + ([] if s.quick else _multiphase_cases()))
     results = []
     for name, prob, x0, u0, prm, new, T, opts, bounded, guess, start in progress.bar(cases, "speed"):
         bs = tuple(b for b in s.batch_sizes if b <= 8 or not name.startswith("multiphase"))

@@ -22,6 +22,7 @@ from ..checks import ArgumentTypeError, is_traced
 from ..problem import HybridProblem, require_problem
 from .adjoint import solution_vjp, warn_if_undefined
 from .augmented_lagrangian import iterate_constrained
+from .constraints import Multipliers, zero_multipliers
 from .loop import iterate
 from .options import ILQROptions, Shooting
 from .shooting import end_states
@@ -29,18 +30,20 @@ from .types import Solution
 from .validation import validate_inputs, validate_state_guess
 
 __all__ = ["compile_count", "implicit_solve", "lower_solve", "prepare_arguments", "solve", "solve_iterations",
-           "under_transformation"]
+           "under_transformation", "warm_multipliers"]
 
 _PROGRAMS = ("solve", "solve_batch")
 
 
 def solve_iterations(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array, params: PyTree,
-                     durations: Array, x_init: Array | None = None, x_pre_init: Array | None = None) -> Solution:
+                     durations: Array, x_init: Array | None = None, x_pre_init: Array | None = None,
+                     multipliers: Multipliers | None = None) -> Solution:
     """The body of every solver program: the iLQR iterations (:func:`.loop.iterate`), or
     for a problem with path, via or terminal constraints the augmented Lagrangian around
-    them (:func:`.augmented_lagrangian.iterate_constrained`)."""
-    method = iterate_constrained if problem.constrained else iterate
-    return method(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
+    them (:func:`.augmented_lagrangian.iterate_constrained`, from ``multipliers`` if given)."""
+    if problem.constrained:
+        return iterate_constrained(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers)
+    return iterate(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
 
 
 _solve_jit = jax.jit(compilation.counted("solve")(solve_iterations), static_argnums=(0, 1),
@@ -49,26 +52,27 @@ _solve_jit = jax.jit(compilation.counted("solve")(solve_iterations), static_argn
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
 def implicit_solve(problem: HybridProblem, options: ILQROptions, x0: Array, u_init: Array, params: PyTree,
-                   durations: Array, x_init: Array | None, x_pre_init: Array | None) -> Solution:
+                   durations: Array, x_init: Array | None, x_pre_init: Array | None,
+                   multipliers: Multipliers | None = None) -> Solution:
     """The iterations (:func:`solve_iterations`) whose reverse-mode derivative is the implicit
     one of :mod:`.adjoint` (no differentiation through the iterations). A converged
     multiple-shooting solution is dynamically feasible, a point of the same kind as a
     single-shooting one, so the same adjoint applies to it."""
-    return solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
+    return solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers)
 
 
-def _implicit_fwd(problem, options, x0, u_init, params, durations, x_init, x_pre_init):
-    sol = solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init)
-    return sol, (sol, x0, params, durations, x_init, x_pre_init)
+def _implicit_fwd(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers=None):
+    sol = solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers)
+    return sol, (sol, x0, params, durations, x_init, x_pre_init, multipliers)
 
 
 def _implicit_bwd(problem, options, residuals, cotangent):
-    sol, x0, params, durations, x_init, x_pre_init = residuals
+    sol, x0, params, durations, x_init, x_pre_init, multipliers = residuals
     x0_bar, params_bar, durations_bar, code = solution_vjp(problem, sol, x0, params, durations, cotangent,
                                                            options=options, with_check=True)
     jax.debug.callback(warn_if_undefined, code)
     # The initial guesses get zero cotangents: a converged solution does not depend on them locally.
-    guess_bar = jax.tree_util.tree_map(jnp.zeros_like, (x_init, x_pre_init))
+    guess_bar = jax.tree_util.tree_map(jnp.zeros_like, (x_init, x_pre_init, multipliers))
     return (x0_bar, jnp.zeros_like(sol.u), params_bar, durations_bar, *guess_bar)
 
 
@@ -116,6 +120,24 @@ def prepare_arguments(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike |
     return x0, u_init, params, durations, x_init, x_pre_init
 
 
+def warm_multipliers(problem: HybridProblem, params: PyTree, warm_start: Solution | None) -> Multipliers | None:
+    """The multipliers a constrained solve starts from: those of ``warm_start`` (checked
+    against the problem's constraints: the same layout and shapes), or None (zeros)."""
+    if warm_start is None or not problem.constrained or warm_start.multipliers is None:
+        return None
+    want = zero_multipliers(problem, params)
+    got = warm_start.multipliers
+    if jax.tree_util.tree_structure(got) != jax.tree_util.tree_structure(want):
+        raise ValueError("warm_start.multipliers do not match this problem's constraints (a solution of another "
+                         "problem?)")
+    for path, a, b in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves(got),
+                          jax.tree_util.tree_leaves(want)):
+        if np.shape(a) != np.shape(b):
+            raise ValueError(f"warm_start.multipliers{jax.tree_util.keystr(path[0])} has shape {np.shape(a)}, "
+                             f"expected {np.shape(b)}")
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), got)
+
+
 def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, params: PyTree, durations: ArrayLike,
           *, options: ILQROptions = ILQROptions(), warm_start: Solution | None = None,
           x_init: ArrayLike | None = None, x_pre_init: ArrayLike | None = None) -> Solution:
@@ -131,7 +153,8 @@ def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, param
         durations: (K+1,) phase durations T_j in seconds (a scalar for one phase).
         options: :class:`ILQROptions`.
         warm_start: a previous :class:`Solution` of this problem whose controls start
-            this solve (in multiple shooting its states x and x_pre too).
+            this solve (in multiple shooting its states x and x_pre too; with constraints
+            its multipliers too).
         x_init: multiple shooting only (``ILQROptions(shooting="multiple")``; refused in
             single shooting): an (N+1, n) guess of the states x_k, with the layout of
             ``Solution.x`` (post-transition states at phase starts). ``x_init[0]`` is
@@ -174,6 +197,9 @@ def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, param
         1
     """
     args = prepare_arguments(problem, x0, u_init, params, durations, options, warm_start, x_init, x_pre_init)
+    multipliers = warm_multipliers(problem, args[2], warm_start)
+    if multipliers is not None:
+        args = (*args, multipliers)
     if under_transformation(args):
         try:
             return _solve_traced(problem, options, *args)
@@ -184,7 +210,7 @@ def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, param
                 "solve is differentiable in reverse mode only (jax.grad, jax.vjp, jax.jacrev), with "
                 "the implicit gradient at the solution; forward mode (jax.jvp, jax.jacfwd) is not "
                 "supported") from err
-    if args[4] is None:
+    if args[4] is None and multipliers is None:
         return _solve_jit(problem, options, *args[:4])
     return _solve_jit(problem, options, *args)
 

@@ -10,6 +10,11 @@ running cost 1e-4 u^2 (rate, integrated with dt), terminal cost
 1e4 |p_tip - p*|^2 + 10 |v_tip|^2 with p* = (-0.46, 0), initial guess u = 0; unconstrained
 or with |u| <= 5 N m.
 
+Two constrained variants: :func:`box_constrained_problem`, the bounded task with
+|u| <= 5 N m written as path inequalities (solved by the augmented Lagrangian instead of
+the box QP), and :func:`swing_up_problem`, the swing-up to the upright x_N = [pi, 0, 0, 0]
+as a terminal equality with |u| <= 5 N m on the box, N = 50 steps of dt = 0.1 s.
+
 Assumptions: none beyond the definition above (friction d = 0).
 """
 
@@ -59,3 +64,35 @@ def problem(bounded: bool, num_steps: int = NUM_STEPS) -> HybridProblem:
     lim = TORQUE_LIMIT if bounded else jnp.inf
     phase = Phase(dynamics, num_steps, _running, -lim, lim, name="acrobot")
     return HybridProblem((phase,), _terminal, 4, 1, integrator=SemiImplicitEuler((0, 1), (2, 3)))
+
+
+#: The upright state of the swing-up: both links pointing up, at rest.
+UPRIGHT = np.array([np.pi, 0.0, 0.0, 0.0])
+SWING_UP_STEPS = 50
+SWING_UP_DT = 0.1
+
+
+def _torque_limit(x, u, prm):
+    return jnp.array([u[0] - TORQUE_LIMIT, -u[0] - TORQUE_LIMIT])
+
+
+def box_constrained_problem(num_steps: int = NUM_STEPS) -> HybridProblem:
+    """The bounded task with |u| <= 5 N m as path inequalities g(x, u) <= 0 (no box)."""
+    phase = Phase(dynamics, num_steps, _running, name="acrobot", inequality=_torque_limit)
+    return HybridProblem((phase,), _terminal, 4, 1, integrator=SemiImplicitEuler((0, 1), (2, 3)))
+
+
+def _at_goal(x, prm):
+    return x - prm["goal"]
+
+
+def _no_terminal_cost(x, prm):
+    return 0.0 * x[0]
+
+
+def swing_up_problem(num_steps: int = SWING_UP_STEPS) -> HybridProblem:
+    """The swing-up: reach ``params["goal"]`` (e.g. :data:`UPRIGHT`) exactly at the end
+    (terminal equality), running cost 1e-4 u^2, |u| <= 5 N m on the box."""
+    phase = Phase(dynamics, num_steps, _running, -TORQUE_LIMIT, TORQUE_LIMIT, name="acrobot swing-up")
+    return HybridProblem((phase,), _no_terminal_cost, 4, 1, integrator=SemiImplicitEuler((0, 1), (2, 3)),
+                         terminal_equality=_at_goal)
