@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsa_jax import HybridProblem, ILQROptions, Phase, Status, solve, solve_batch
+from vsa_jax import HybridProblem, ILQROptions, Phase, Status, duration_derivatives, solve, solve_batch
 from vsa_jax.ilqr import GradientCheck, gradient_check
 
 OPTS = ILQROptions(max_iter=800, tol=1e-9, constraint_tol=1e-10)
@@ -162,3 +162,15 @@ def test_warm_start_carries_the_multipliers_and_is_checked():
     foreign = first._replace(multipliers=first.multipliers._replace(terminal_equality=jnp.zeros(3)))
     with pytest.raises(ValueError, match="warm_start.multipliers"):
         solve(REACH, jnp.zeros(2), None, moved, 2.0, options=OPTS, warm_start=foreign)
+
+
+def test_duration_envelope_of_a_constrained_solve_is_the_lagrangians():
+    """Temporal optimisation's envelope derivative dJ*/dbeta (policy cost with the
+    solution's multipliers) equals the implicit gradient through the constrained solve."""
+    sol = solve(SWITCH, jnp.zeros(2), jnp.zeros((80, 1)), SWITCH_P, SWITCH_T, options=OPTS)
+    J, g, _ = duration_derivatives(SWITCH, sol, jnp.zeros(2), SWITCH_P, SWITCH_T, hessian=False)
+    dJ_dT = jax.grad(lambda T: solve(SWITCH, jnp.zeros(2), jnp.zeros((80, 1)), SWITCH_P, T, options=OPTS).cost)(
+        SWITCH_T)
+    np.testing.assert_allclose(float(J), float(sol.cost), rtol=1e-9)
+    # durations T_j / beta_j: dJ/dbeta = -T dJ/dT
+    np.testing.assert_allclose(g, -SWITCH_T * dJ_dT, rtol=1e-6)

@@ -10,6 +10,11 @@ is at least the optimum, with equality at the expansion point), which makes a Ne
 on it conservative. Temporal optimisation (thesis (4.27)-(4.30)) is the case theta = the
 phase time scales; the swing's constant pre-tension and the reaching task's damping
 command use the same function.
+
+With path, via or terminal constraints the optimal cost is that of the Lagrangian: the
+policy cost is J + lambda*' c along the policy's rollout, with the solution's multipliers
+held (at a KKT point the active constraints hold and the inactive multipliers are zero, so
+it equals J*, and its derivative is dJ*/dtheta = dJ/dtheta + lambda*' dc/dtheta).
 """
 
 from __future__ import annotations
@@ -21,15 +26,20 @@ import jax
 import jax.numpy as jnp
 
 from .arraytypes import Array, ArrayLike, PyTree
-from .ilqr import Solution, closed_loop_rollout
+from .ilqr import Solution, closed_loop_rollout, constraint_values
 from .problem import HybridProblem
 
 
 def policy_cost(problem: HybridProblem, solution: Solution, x0: ArrayLike, params: PyTree,
                 durations: ArrayLike) -> Array:
     """Cost of running the time-indexed feedback policy of ``solution`` (controls, states
-    and gains held fixed) from ``x0`` with ``params`` and ``durations``."""
-    _, _, _, cost = closed_loop_rollout(problem, x0, solution.u, solution.x, solution.gains, params, durations)
+    and gains held fixed) from ``x0`` with ``params`` and ``durations`` (for a constrained
+    problem the Lagrangian, module docstring)."""
+    x, x_pre, u, cost = closed_loop_rollout(problem, x0, solution.u, solution.x, solution.gains, params, durations)
+    if problem.constrained and solution.multipliers is not None:
+        values = constraint_values(problem, x, x_pre, u, params)
+        cost = cost + sum((jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(solution.multipliers),
+                                                          jax.tree_util.tree_leaves(values))), jnp.zeros(()))
     return cost
 
 
