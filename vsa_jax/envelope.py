@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from .arraytypes import Array, ArrayLike, PyTree
 from .ilqr import Solution, closed_loop_rollout, constraint_values
+from .ilqr.constraints import pairing
 from .problem import HybridProblem
 
 
@@ -37,9 +38,7 @@ def policy_cost(problem: HybridProblem, solution: Solution, x0: ArrayLike, param
     problem the Lagrangian, module docstring)."""
     x, x_pre, u, cost = closed_loop_rollout(problem, x0, solution.u, solution.x, solution.gains, params, durations)
     if problem.constrained and solution.multipliers is not None:
-        values = constraint_values(problem, x, x_pre, u, params)
-        cost = cost + sum((jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(solution.multipliers),
-                                                          jax.tree_util.tree_leaves(values))), jnp.zeros(()))
+        cost = cost + pairing(solution.multipliers, constraint_values(problem, x, x_pre, u, params))
     return cost
 
 

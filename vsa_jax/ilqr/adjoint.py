@@ -84,7 +84,7 @@ import numpy as np
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..problem import HybridProblem
 from .backward import backward_pass
-from .constraints import Multipliers, Penalty, constraint_values, max_violation, node_penalty, path_penalty
+from .constraints import Multipliers, Penalty, constraint_values, largest, node_penalty, pairing, path_penalty
 from .linearize import linearize
 from .options import ILQROptions
 from .rollout import feedback_law, phase_dts, phase_step, rollout, simulate
@@ -291,7 +291,7 @@ def _active(problem: HybridProblem, solution: Solution, params: PyTree, options:
     """The held constraints (the active set from the multipliers) and the weak-activity test."""
     values = constraint_values(problem, solution.x, solution.x_pre, solution.u, params)
     mults = solution.multipliers
-    scale = max_violation(jax.tree_util.tree_map(jnp.abs, mults)) + 1.0
+    scale = largest(mults) + 1.0
     held = jax.tree_util.tree_map(lambda mu: mu > MULTIPLIER_FLOOR * scale, mults)
     eq_fields = ("equality", "via_equality", "terminal_equality")
     held = held._replace(**{f: jax.tree_util.tree_map(jnp.ones_like, getattr(mults, f)) for f in eq_fields})
@@ -305,11 +305,6 @@ def _active(problem: HybridProblem, solution: Solution, params: PyTree, options:
         return jax.tree_util.tree_map(lambda v, h: jnp.where(h, v, 0.0), vals, held)
 
     return _Active(held_values, jnp.any(jnp.array(weak)) if weak else jnp.asarray(False))
-
-
-def _tree_dot(a, b) -> Array:
-    return sum((jnp.vdot(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))),
-               jnp.zeros(()))
 
 
 def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, durations: Array,
@@ -341,11 +336,11 @@ def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, dur
         delta, ok = lqr(jnp.zeros_like(x), jnp.zeros_like(x_pre), zeros)
         return delta[2], None, ok, jnp.asarray(True), jnp.asarray(False)
     C = lambda delta: jax.jvp(active.values, (x, x_pre, u), delta)[1]  # noqa: E731
-    C_T = jax.grad(lambda x_, xp_, u_, nu: _tree_dot(nu, active.values(x_, xp_, u_)), argnums=(0, 1, 2))
+    C_T = jax.grad(lambda x_, xp_, u_, nu: pairing(nu, active.values(x_, xp_, u_)), argnums=(0, 1, 2))
     nu0 = jax.tree_util.tree_map(jnp.zeros_like, solution.multipliers)
     delta0, ok0 = lqr(jnp.zeros_like(x), jnp.zeros_like(x_pre), zeros)
     r0 = C(delta0)
-    tol = KKT_TOL * (max_violation(jax.tree_util.tree_map(jnp.abs, r0)) + jnp.max(jnp.abs(delta0[2])))
+    tol = KKT_TOL * (largest(r0) + jnp.max(jnp.abs(delta0[2])))
 
     def body(state):
         nu, _, _, r, i = state
@@ -354,11 +349,11 @@ def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, dur
         return nu, delta, ok, C(delta), i + 1
 
     def cond(state):
-        residual = max_violation(jax.tree_util.tree_map(jnp.abs, state[3]))
+        residual = largest(state[3])
         return (residual > tol) & (state[4] < KKT_ITERATIONS) & state[2]
 
     nu, delta, ok, r, _ = jax.lax.while_loop(cond, body, (nu0, delta0, ok0, r0, jnp.asarray(0)))
-    solved = max_violation(jax.tree_util.tree_map(jnp.abs, r)) <= tol
+    solved = largest(r) <= tol
     return delta[2], nu, ok, solved, active.weak
 
 
@@ -374,7 +369,7 @@ def _psi_gradient(problem: HybridProblem, solution: Solution, x0: Array, params:
             if nu is None:
                 return xs, xps, cost, jnp.zeros((), cost.dtype)
             values = constraint_values(problem, xs, xps, u_, p)
-            return xs, xps, cost + _tree_dot(solution.multipliers, values), _tree_dot(nu, values)
+            return xs, xps, cost + pairing(solution.multipliers, values), pairing(nu, values)
 
         (xs, xps, lag, held), (_, _, dlag, _) = jax.jvp(run, (solution.u,), (w,))
         return jnp.vdot(cotangent.x, xs) + jnp.vdot(cotangent.x_pre, xps) + cotangent.cost * lag - dlag - held

@@ -38,8 +38,8 @@ import jax.numpy as jnp
 from ..arraytypes import Array, PyTree
 from ..problem import HybridProblem
 
-__all__ = ["Multipliers", "Penalty", "complementarity", "constraint_values", "max_violation", "node_penalty",
-           "path_penalty", "update_multipliers", "zero_multipliers"]
+__all__ = ["Multipliers", "Penalty", "complementarity", "constraint_values", "largest", "max_violation",
+           "node_penalty", "pairing", "path_penalty", "update_multipliers", "zero_multipliers"]
 
 
 class Multipliers(NamedTuple):
@@ -157,6 +157,18 @@ def max_violation(values: Multipliers) -> Array:
     """The largest |h| and max(g, 0) (0 for a problem without constraints)."""
     eqs, ineqs = _kinds(values)
     parts = [jnp.max(jnp.abs(h), initial=0.0) for h in eqs] + [jnp.max(g, initial=0.0) for g in ineqs]
+    return jnp.max(jnp.stack(parts), initial=0.0) if parts else jnp.zeros(())
+
+
+def pairing(multipliers: Multipliers, values: Multipliers) -> Array:
+    """sum lambda' h + sum mu' g: the constraint part of the Lagrangian (a scalar)."""
+    return sum((jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(multipliers),
+                                              jax.tree_util.tree_leaves(values))), jnp.zeros(()))
+
+
+def largest(tree: Multipliers) -> Array:
+    """The largest absolute entry of a :class:`Multipliers`-shaped tree (0 if empty)."""
+    parts = [jnp.max(jnp.abs(a), initial=0.0) for a in jax.tree_util.tree_leaves(tree)]
     return jnp.max(jnp.stack(parts), initial=0.0) if parts else jnp.zeros(())
 
 
