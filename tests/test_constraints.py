@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsa_jax import HybridProblem, ILQROptions, Phase, Status, duration_derivatives, solve, solve_batch
+from vsa_jax import HybridProblem, ILQROptions, Phase, Status, duration_derivatives, mpc, solve, solve_batch
 from vsa_jax.ilqr import GradientCheck, gradient_check
 
 OPTS = ILQROptions(max_iter=800, tol=1e-9, constraint_tol=1e-10)
@@ -174,3 +174,17 @@ def test_duration_envelope_of_a_constrained_solve_is_the_lagrangians():
     np.testing.assert_allclose(float(J), float(sol.cost), rtol=1e-9)
     # durations T_j / beta_j: dJ/dbeta = -T dJ/dT
     np.testing.assert_allclose(g, -SWITCH_T * dJ_dT, rtol=1e-6)
+
+
+def test_receding_horizon_windows_keep_the_constraints():
+    """mpc.windowed carries every constraint: with every phase active it solves the task's
+    own problem; a done phase's constraints read zero."""
+    win = mpc.windowed(SWITCH)
+    full = solve(SWITCH, jnp.zeros(2), jnp.zeros((80, 1)), SWITCH_P, SWITCH_T, options=OPTS)
+    same = solve(win, jnp.zeros(2), jnp.zeros((80, 1)), mpc.window_params(SWITCH_P, jnp.ones(2)), SWITCH_T,
+                 options=OPTS)
+    np.testing.assert_allclose(same.u, full.u, atol=1e-12)
+    done = win.phases[0]
+    prm = mpc.window_params(SWITCH_P, jnp.array([0.0, 1.0]))
+    assert float(jnp.max(jnp.abs(done.via_equality(jnp.array([3.0, 1.0]), prm)))) == 0.0
+    assert win.terminal_equality(jnp.array([0.2, 0.0]), prm)[0] == pytest.approx(-0.3)

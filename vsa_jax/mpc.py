@@ -227,7 +227,17 @@ def _masked_phase(j: int, phase: Phase) -> Phase:
         def transition(x, prm):
             return jnp.where(prm["active"][j] > 0, phase.transition(x, prm["task"]), x)
 
-    return Phase(dynamics, phase.num_steps, running, phase.u_min, phase.u_max, via, transition, phase.name)
+    def masked(fn, path: bool):
+        # A done phase's constraints read zero: satisfied, with zero multipliers.
+        if fn is None:
+            return None
+        if path:
+            return lambda x, u, prm: prm["active"][j] * fn(x, u, prm["task"])
+        return lambda x, prm: prm["active"][j] * fn(x, prm["task"])
+
+    return Phase(dynamics, phase.num_steps, running, phase.u_min, phase.u_max, via, transition, phase.name,
+                 equality=masked(phase.equality, True), inequality=masked(phase.inequality, True),
+                 via_equality=masked(phase.via_equality, False), via_inequality=masked(phase.via_inequality, False))
 
 
 def windowed(problem: HybridProblem) -> HybridProblem:
@@ -235,7 +245,8 @@ def windowed(problem: HybridProblem) -> HybridProblem:
 
     Its parameters are ``{"task": params, "active": (K + 1,) mask}`` (:func:`window_params`).
     A phase with active = 0 is done: its dynamics are zero (the state passes through
-    unchanged), its via cost is zero and its transition is the identity; its running cost
+    unchanged), its via cost and its constraints are zero (satisfied, with zero
+    multipliers) and its transition is the identity; its running cost
     is kept but, at the duration :data:`DONE_DURATION`, costs nothing (and keeps the
     control Hessian of its steps positive). With every phase active it computes exactly
     what ``problem`` computes. Built once per problem (problems compare by identity, and the
@@ -253,9 +264,13 @@ def windowed(problem: HybridProblem) -> HybridProblem:
         def terminal(x, prm):
             return problem.terminal_cost(x, prm["task"])
 
+        def on_task(fn):
+            return None if fn is None else (lambda x, prm: fn(x, prm["task"]))
+
         win = HybridProblem(tuple(_masked_phase(j, ph) for j, ph in enumerate(problem.phases)), terminal,
                             problem.state_dim, problem.control_dim, duration_cost=duration_cost,
-                            integrator=problem.integrator)
+                            integrator=problem.integrator, terminal_equality=on_task(problem.terminal_equality),
+                            terminal_inequality=on_task(problem.terminal_inequality))
         _WINDOWS[problem] = win
     return win
 
