@@ -355,7 +355,7 @@ def _enumerate_active_sets(H, g, G, g0):
     for active in itertools.product((False, True), repeat=G.shape[0]):
         active = np.array(active, dtype=bool)
         E = G[active]
-        if np.linalg.matrix_rank(E) < E.shape[0]:
+        if E.shape[0] and np.linalg.matrix_rank(E) < E.shape[0]:
             continue  # rows that do not depend on u (the state at step 0) cannot be active
         u, lam = _kkt_solve(H, g, E, g0[active])
         mu = np.zeros(G.shape[0])
