@@ -833,6 +833,110 @@ print(f"J* = {float(optimal_cost(kappa, T_swing)):.4f}; dJ*/dkappa_s = {float(dJ
 ]
 
 
+
+# --------------------------------------------------------------------------------------
+# 07 constraints
+# --------------------------------------------------------------------------------------
+
+CONSTRAINTS = header(
+    "07 — Constraints: exact grasps, state limits, and gradients through active constraints",
+    """Besides the box on the controls, a phase can carry path constraints `h(x, u) = 0`,
+`g(x, u) <= 0` at every step, via constraints on the state that ends it, and the problem
+terminal constraints on the final state. The solver meets them exactly (to
+`ILQROptions.constraint_tol`) with an augmented Lagrangian around iLQR, reports their
+multipliers, and differentiates through the active ones: a parameter inside a constraint — a
+target, a speed limit, the position of the next bar — has an exact gradient.""") + [
+    ("md", """## A reach with a speed limit
+
+A damped double integrator must arrive at `target` at rest (a terminal equality) while its
+speed stays below `vmax` at every step (a path inequality). The multipliers of the speed limit
+are positive exactly where it is active."""),
+    ("code", r'''
+def damped(x, u, p):
+    return jnp.array([x[1], u[0] - 0.3 * x[1]])
+
+
+N, T = 60, 2.0
+reach = vj.HybridProblem(
+    (vj.Phase(damped, N, lambda x, u, p: 1e-2 * u @ u + 0.1 * x[0] ** 2, -2.0, 2.0,
+              inequality=lambda x, u, p: jnp.array([x[1] - p["vmax"]])),),
+    lambda x, p: 0.0 * x[0], 2, 1, terminal_equality=lambda x, p: x - p["target"])
+params = {"target": jnp.array([1.0, 0.0]), "vmax": jnp.asarray(0.6)}
+options = vj.ILQROptions(max_iter=800, tol=1e-9, constraint_tol=1e-10)
+sol = vj.solve(reach, jnp.zeros(2), jnp.zeros((N, 1)), params, T, options=options)
+print(vj.status_name(sol.status), f"after {int(sol.iterations)} iterations; violation "
+      f"{float(sol.constraint_violation):.1e}; x_N = {np.round(np.asarray(sol.x[-1]), 10)}")
+print("terminal multipliers:", np.asarray(sol.multipliers.terminal_equality))
+'''),
+    ("code", r'''
+t = np.linspace(0.0, T, N + 1)
+mu = np.asarray(sol.multipliers.inequality[0][:, 0])
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
+axes[0].plot(t, sol.x[:, 1], label="speed")
+axes[0].axhline(float(params["vmax"]), color="k", ls=":", label="limit vmax")
+axes[0].set(title="Speed under its limit", xlabel="time (s)", ylabel="x' (m/s)")
+axes[0].legend()
+axes[1].plot(t[:-1], mu, "C3")
+axes[1].set(title="Multiplier of the speed limit", xlabel="time (s)", ylabel="mu (per step)")
+fig.tight_layout()
+'''),
+    ("md", """## Gradients through the active constraints
+
+`jax.grad` of the optimal cost with respect to the target and the speed limit — parameters
+that only appear inside constraints — against central differences of re-solved problems.
+The envelope term is the Lagrangian's: `dJ*/dvmax` is minus the summed multipliers of the
+limit."""),
+    ("code", r'''
+def optimal_cost(p):
+    return vj.solve(reach, jnp.zeros(2), jnp.zeros((N, 1)), p, T, options=options).cost
+
+
+grad = jax.grad(optimal_cost)(params)
+h = 1e-5
+fd_vmax = (float(optimal_cost({**params, "vmax": params["vmax"] + h}))
+           - float(optimal_cost({**params, "vmax": params["vmax"] - h}))) / (2 * h)
+e = jnp.array([h, 0.0])
+fd_target = (float(optimal_cost({**params, "target": params["target"] + e}))
+             - float(optimal_cost({**params, "target": params["target"] - e}))) / (2 * h)
+print(f"dJ*/dvmax      = {float(grad['vmax']):.8f}  (central difference {fd_vmax:.8f}; -sum(mu) = {-mu.sum():.8f})")
+print(f"dJ*/dtarget[0] = {float(grad['target'][0]):.8f}  (central difference {fd_target:.8f})")
+'''),
+    ("md", """## The brachiation swing with an exact grasp
+
+The thesis' swing asks the gripper to reach the next bar through a weight on its position,
+and misses it by a few millimetres. `vsa_jax.tasks.grasp` builds the same swing with the
+grasp as a terminal equality (the position weight dropped). The gradient of the optimal cost
+with respect to the spring constant then flows through the active grasp constraint.
+`vsa-bench constraints` runs the full study (three phases, motor limits, co-design)."""),
+    ("code", r'''
+from vsa_jax.tasks import brachiation as bt
+from vsa_jax.tasks import grasp
+
+Ns = 100 if QUICK else 400
+penalty, exact = bt.swing_task(Ns), grasp.grasp_swing_task(Ns)
+soptions = vj.ILQROptions(max_iter=1000, penalty_init=2e4)   # the first subproblem is the penalty task
+for name, task in (("penalty", penalty), ("grasp equality", exact)):
+    s = vj.solve(task.problem, task.x0, jnp.zeros((Ns, 2)), task.params, task.durations, options=soptions)
+    miss = float(bt.miss_distance(task.problem, s, task.params)[0])
+    print(f"{name:15s} {vj.status_name(s.status):10s} {int(s.iterations):4d} iterations  J = {float(s.cost):.4f}  "
+          f"miss = {miss:.1e} m")
+'''),
+    ("code", r'''
+def grasped_cost(kappa_s):
+    robot = exact.params["robot"][0]
+    robot = robot._replace(maccepa=robot.maccepa._replace(kappa_s=kappa_s))
+    return vj.solve(exact.problem, exact.x0, jnp.zeros((Ns, 2)), {**exact.params, "robot": (robot,)},
+                    exact.durations, options=soptions).cost
+
+
+kappa = 771.0
+g = float(jax.grad(grasped_cost)(kappa))
+fd = (float(grasped_cost(kappa + 1.0)) - float(grasped_cost(kappa - 1.0))) / 2.0
+print(f"dJ*/dkappa_s through the grasp constraint: {g:.6g} per N/m (central difference {fd:.6g})")
+'''),
+]
+
+
 NOTEBOOKS = {
     "01_quickstart.ipynb": QUICKSTART,
     "02_brachiation.ipynb": BRACHIATION,
@@ -840,6 +944,7 @@ NOTEBOOKS = {
     "04_learned_dynamics.ipynb": LEARNING,
     "05_batch_multistart.ipynb": BATCH,
     "06_differentiable.ipynb": DIFFERENTIABLE,
+    "07_constraints.ipynb": CONSTRAINTS,
 }
 
 

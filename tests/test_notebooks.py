@@ -41,7 +41,7 @@ def images(cell) -> int:
 def test_all_notebooks_are_present():
     assert NOTEBOOKS == ["01_quickstart.ipynb", "02_brachiation.ipynb", "03_hopper.ipynb",
                          "04_learned_dynamics.ipynb", "05_batch_multistart.ipynb",
-                         "06_differentiable.ipynb"]
+                         "06_differentiable.ipynb", "07_constraints.ipynb"]
     assert sorted(mk.NOTEBOOKS) == NOTEBOOKS
 
 
