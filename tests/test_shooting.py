@@ -11,6 +11,7 @@ from test_ilqr import N_U, N_X, _dense_lq, _lq_case, _lq_data, _lq_problem
 from vsa_jax import HybridProblem, ILQROptions, Phase, Status, ilqr, solve, solve_batch, status_name
 from vsa_jax.ilqr import GAP_TOL, Shooting, defects
 from vsa_jax.models import acrobot
+from vsa_jax.models import brachiation as br
 from vsa_jax.tasks import brachiation as bt
 from vsa_jax.timing import TimingOptions, optimise_durations
 
@@ -259,3 +260,28 @@ def test_options_and_state_guess_are_validated_by_name():
                                       options=P_MS, x_init=guess, x_pre_init=jnp.zeros((0, 2))))(
         P_GUESS.at[3, 0].set(np.inf))
     assert int(bad.status) == Status.INVALID_INPUT and int(bad.iterations) == 0
+
+
+def test_short_accepted_steps_never_carry_mu_past_its_limit():
+    """Closing the defects of a poor state guess takes many short accepted steps, each of
+    which raises mu; mu stays at or below mu_max (it once compounded to inf) and the solve
+    goes on to converge."""
+    N = 200
+    task = bt.swing_task(N)
+
+    def end(x, p):
+        robot = p["robot"][0]
+        return (10.0 * jnp.sum(br.gripper_velocity(x, robot) ** 2)
+                + 0.5 * jnp.sum((br.gripper_position(x, robot) - p["target"][0, :2]) ** 2))
+
+    problem = HybridProblem(task.problem.phases, end, 8, 2)
+    mirror = br.start_state(0.46, task.params["robot"][0])
+    goal = jnp.zeros(8).at[0].set(-mirror[0]).at[1].set(-mirror[1]).at[4].set(-mirror[1])
+    lam = jnp.linspace(0.0, 1.0, N + 1)[:, None]
+    opts = ILQROptions(max_iter=1000, shooting="multiple")
+    sol = solve(problem, task.x0, jnp.zeros((N, 2)), task.params, jnp.array([0.81]), options=opts,
+                x_init=(1.0 - lam) * task.x0 + lam * goal)
+    k = int(sol.iterations)
+    assert np.all(np.asarray(sol.history.mu)[:k] <= opts.mu_max)
+    assert np.isfinite(float(sol.mu))
+    assert int(sol.status) == Status.CONVERGED

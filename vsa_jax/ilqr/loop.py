@@ -162,6 +162,9 @@ def iteration(problem: HybridProblem, options: ILQROptions, x0: Array, params: P
     good = accepted & (ls.alpha >= options.alpha_decrease)
     bad = (~accepted & ~stationary) | (accepted & (ls.alpha <= options.alpha_increase))
     new_mu, new_dmu = schedule_mu(c.mu, c.dmu, good, bad, options)
+    # Short accepted steps (multiple shooting closing its defects takes many) raise mu but
+    # must not carry it past mu_max: only a rejected step there ends the solve.
+    new_mu = jnp.where(accepted, jnp.minimum(new_mu, options.mu_max), new_mu)
     # Progress is a measurable fall of the cost or of the stationarity measure (slow,
     # linear convergence lowers the measure long after the cost changes by less than its
     # rounding). An accepted step that makes neither counts towards a stall, a rejected
