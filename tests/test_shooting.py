@@ -264,7 +264,7 @@ def test_options_and_state_guess_are_validated_by_name():
 
 def test_short_accepted_steps_never_carry_mu_past_its_limit():
     """Closing the defects of a poor state guess takes many short accepted steps, each of
-    which raises mu; mu stays at or below mu_max (it once compounded to inf) and the solve
+    which raises mu; mu stays at or below mu_max (never compounding to inf) and the solve
     goes on to converge."""
     N = 200
     task = bt.swing_task(N)
