@@ -332,13 +332,12 @@ def _adjoint_lqr(problem: HybridProblem, solution: Solution, params: PyTree, dur
         bw = backward_pass(problem, adj, u, zeros, jnp.zeros((), u.dtype), ILQROptions(), exact=True, box=box)
         return _linear_response(problem, solution, x[0], params, durations, bw.feedforward, bw.gains), bw.ok
 
+    delta0, ok0 = lqr(jnp.zeros_like(x), jnp.zeros_like(x_pre), zeros)
     if active is None:
-        delta, ok = lqr(jnp.zeros_like(x), jnp.zeros_like(x_pre), zeros)
-        return delta[2], None, ok, jnp.asarray(True), jnp.asarray(False)
+        return delta0[2], None, ok0, jnp.asarray(True), jnp.asarray(False)
     C = lambda delta: jax.jvp(active.values, (x, x_pre, u), delta)[1]  # noqa: E731
     C_T = jax.grad(lambda x_, xp_, u_, nu: pairing(nu, active.values(x_, xp_, u_)), argnums=(0, 1, 2))
     nu0 = jax.tree_util.tree_map(jnp.zeros_like, solution.multipliers)
-    delta0, ok0 = lqr(jnp.zeros_like(x), jnp.zeros_like(x_pre), zeros)
     r0 = C(delta0)
     tol = KKT_TOL * (largest(r0) + jnp.max(jnp.abs(delta0[2])))
 
