@@ -188,3 +188,52 @@ def test_receding_horizon_windows_keep_the_constraints():
     prm = mpc.window_params(SWITCH_P, jnp.array([0.0, 1.0]))
     assert float(jnp.max(jnp.abs(done.via_equality(jnp.array([3.0, 1.0]), prm)))) == 0.0
     assert win.terminal_equality(jnp.array([0.2, 0.0]), prm)[0] == pytest.approx(-0.3)
+
+
+def test_receding_horizon_replans_start_from_the_shifted_multipliers():
+    """A re-plan's augmented Lagrangian starts from the previous plan's multipliers shifted
+    with it in time: path rows by the step that covers the same time, via and terminal
+    multipliers of the same phase; done phases start at zero. From the shifted estimates a
+    re-plan needs a fraction of the iterations it needs from zero."""
+    opts = mpc.MPCOptions(ilqr=ILQROptions(max_iter=800, tol=1e-9, constraint_tol=1e-10, mu_init=1e-2))
+    ref = mpc.Reference(jnp.zeros((80, 1)), SWITCH_T)
+    plan = mpc.replan(SWITCH, mpc.start_plan(SWITCH, ref, options=opts), ref, mpc.Measurement(jnp.zeros(2), 0, 0.0),
+                      SWITCH_P, options=opts)
+    assert int(plan.status) == int(Status.CONVERGED)
+    old = plan.multipliers
+    assert float(jnp.max(old.inequality[1])) > 0 and float(jnp.abs(old.via_equality[0][0])) > 0
+    # 0.3 s into phase 1: its remaining 0.9 s in 40 steps; step k covers s = 0.3 + 0.0225 k
+    d, _ = mpc.phase_schedule(ref.durations, 1, 0.3, min_remaining=0.01)
+    new = mpc.shift_multipliers(SWITCH, plan, ref, 1, 0.3, 0, d, opts)
+    rows = np.floor((0.3 + 0.0225 * np.arange(40)) / 0.03 + 1e-6).astype(int)
+    np.testing.assert_array_equal(new.inequality[1], np.asarray(old.inequality[1])[rows])
+    np.testing.assert_array_equal(new.via_equality[0], 0.0)  # phase 0 is done
+    np.testing.assert_array_equal(new.terminal_equality, old.terminal_equality)
+    assert new.equality == (None, None) and new.via_inequality[1] is None
+    solves = mpc.replan_compile_count()
+    for phase, elapsed, k in [(0, 0.0, 0), (1, 0.3, 50)]:
+        meas = mpc.Measurement(plan.x[k], phase, elapsed)
+        shifted = mpc.replan(SWITCH, plan, ref, meas, SWITCH_P, options=opts)
+        zero = mpc.replan(SWITCH, plan._replace(multipliers=None), ref, meas, SWITCH_P, options=opts)
+        assert int(shifted.status) == int(zero.status) == int(Status.CONVERGED)
+        assert int(shifted.iterations) * 4 < int(zero.iterations)
+        np.testing.assert_allclose(shifted.u, zero.u, atol=1e-6)
+    assert mpc.replan_compile_count() == solves  # a start plan and a solved plan: one program
+
+
+def test_solve_starts_from_given_multipliers_and_names_wrong_ones():
+    x0, u0 = jnp.zeros(2), jnp.zeros((60, 1))
+    sol = solve(REACH, x0, u0, REACH_P, 2.0, options=OPTS)
+    again = solve(REACH, x0, u0, REACH_P, 2.0, options=OPTS, multipliers=sol.multipliers)
+    assert int(again.status) == int(Status.CONVERGED) and int(again.iterations) < int(sol.iterations)
+    np.testing.assert_allclose(again.u, sol.u, atol=1e-6)
+    other = solve(SWITCH, jnp.zeros(2), jnp.zeros((80, 1)), SWITCH_P, SWITCH_T, options=ILQROptions(max_iter=3))
+    with pytest.raises(ValueError, match="^multipliers do not match"):
+        solve(REACH, x0, u0, REACH_P, 2.0, multipliers=other.multipliers)
+    with pytest.raises(TypeError, match="^multipliers must be a Multipliers"):
+        solve(REACH, x0, u0, REACH_P, 2.0, multipliers={"lambda": 1.0})
+    with pytest.raises(ValueError, match="not both"):
+        solve(REACH, x0, u0, REACH_P, 2.0, warm_start=sol, multipliers=sol.multipliers)
+    bad = sol.multipliers._replace(terminal_equality=jnp.zeros(3))
+    with pytest.raises(ValueError, match=r"multipliers\.terminal_equality has shape \(3,\), expected \(2,\)"):
+        solve(REACH, x0, u0, REACH_P, 2.0, multipliers=bad)

@@ -38,7 +38,7 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
     ("problem", ("vsa_jax.problem",)),
     ("solver", ("vsa_jax.ilqr.*", "vsa_jax.adjoint")),
     ("solver clients", ("vsa_jax.envelope", "vsa_jax.timing", "vsa_jax.outer", "vsa_jax.multistart",
-                        "vsa_jax.distributed", "vsa_jax.orbit", "vsa_jax.mpc", "vsa_jax.joining", "vsa_jax.io")),
+                        "vsa_jax.distributed", "vsa_jax.orbit", "vsa_jax.mpc.*", "vsa_jax.joining", "vsa_jax.io")),
     ("models", ("vsa_jax.actuators", "vsa_jax.models.*")),
     ("tasks and learning", ("vsa_jax.tasks.*", "vsa_jax.learning.*")),
     ("plotting and experiments", ("vsa_jax.plotting.*", "vsa_jax.experiments.*")),

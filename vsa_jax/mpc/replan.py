@@ -1,0 +1,88 @@
+"""Re-planning: the plan that stands for "nothing solved yet" and one re-plan from a
+measurement (schedule, warm start, solve), one compiled program per problem and options."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import compilation, xla_tuning
+from ..arraytypes import ArrayLike, PyTree
+from ..checks import ArgumentTypeError, describe
+from ..ilqr import solve
+from ..ilqr.constraints import zero_multipliers
+from ..problem import HybridProblem
+from .types import Measurement, MPCOptions, Plan, Reference, as_measurement, as_plan, as_reference
+from .warm_start import shift_multipliers, warm_start
+from .window import phase_schedule, window_params, window_position, windowed
+
+__all__ = ["replan", "replan_compile_count", "start_plan", "with_multipliers"]
+
+
+def _start_plan(problem: HybridProblem, options: MPCOptions, reference: Reference, phase, elapsed) -> Plan:
+    n, m, N, K1 = problem.state_dim, problem.control_dim, problem.num_steps, problem.num_phases
+    current, origin = window_position(phase, K1, options)
+    durations, active = phase_schedule(reference.durations, current, elapsed, min_remaining=options.min_remaining)
+    return as_plan(Plan(u=reference.u, x=jnp.zeros((N + 1, n)), x_pre=jnp.zeros((K1 - 1, n)),
+                         gains=jnp.zeros((N, m, n)), durations=durations, active=active, current=current,
+                         elapsed=elapsed, origin=origin, cost=jnp.inf, status=0, iterations=0))
+
+
+_start_plan_jit = jax.jit(_start_plan, static_argnums=(0, 1))
+
+
+def start_plan(problem: HybridProblem, reference: Reference, phase: ArrayLike = 0, elapsed: ArrayLike = 0.0, *,
+               options: MPCOptions = MPCOptions()) -> Plan:
+    """A :class:`Plan` standing for "nothing solved yet" at (phase, elapsed): the
+    reference's controls on the nominal schedule, zero gains. Hand it to the first
+    :func:`replan`, whose warm start then is the reference."""
+    return _start_plan_jit(problem, options, as_reference(reference), jnp.asarray(phase, jnp.int32),
+                           jnp.asarray(elapsed, jnp.float64))
+
+
+def _replan(problem: HybridProblem, options: MPCOptions, plan: Plan, reference: Reference,
+            measurement: Measurement, params) -> Plan:
+    win = windowed(problem)
+    current, origin = window_position(measurement.phase, problem.num_phases, options)
+    elapsed = jnp.asarray(measurement.elapsed, jnp.float64)
+    durations, active = phase_schedule(reference.durations, current, elapsed, min_remaining=options.min_remaining)
+    u_init = warm_start(problem, plan, reference, measurement.x, params, current, elapsed, origin, durations,
+                        active, options)
+    multipliers = None
+    if problem.constrained:
+        multipliers = shift_multipliers(problem, plan, reference, current, elapsed, origin, durations, options)
+    sol = solve(win, measurement.x, u_init, window_params(params, active), durations, options=options.ilqr,
+                multipliers=multipliers)
+    return as_plan(Plan(u=sol.u, x=sol.x, x_pre=sol.x_pre, gains=sol.gains, durations=durations, active=active,
+                         current=current, elapsed=elapsed, origin=origin, cost=sol.cost, status=sol.status,
+                         iterations=sol.iterations, multipliers=sol.multipliers))
+
+
+_replan_jit = jax.jit(compilation.counted("mpc.replan")(_replan), static_argnums=(0, 1), **xla_tuning.jit_kwargs())
+
+
+def with_multipliers(problem: HybridProblem, plan: Plan, params: PyTree) -> Plan:
+    """``plan`` with zero multipliers where it has none (a plan of :func:`start_plan`, or
+    made by hand) and the problem has constraints: every plan of a problem then has the
+    same structure, so re-plans share one compiled program."""
+    if not problem.constrained or plan.multipliers is not None:
+        return plan
+    return plan._replace(multipliers=zero_multipliers(windowed(problem), window_params(params, plan.active)))
+
+
+def replan(problem: HybridProblem, plan: Plan, reference: Reference, measurement: Measurement, params: PyTree, *,
+           options: MPCOptions = MPCOptions()) -> Plan:
+    """One re-plan from the measured state: schedule the window (:func:`phase_schedule`),
+    warm-start it from ``plan`` shifted in time (:func:`warm_start`) and solve it
+    with the iteration budget ``options.ilqr.max_iter``. Jitted with ``problem`` and
+    ``options`` static; everything else is traced, so re-plans never recompile."""
+    if not isinstance(options, MPCOptions):
+        raise ArgumentTypeError(f"options must be an MPCOptions, got {describe(options)}")
+    plan = with_multipliers(problem, as_plan(plan), params)
+    return _replan_jit(problem, options, plan, as_reference(reference), as_measurement(measurement), params)
+
+
+def replan_compile_count() -> int:
+    """How many re-plan programs this process has compiled (one per problem, options
+    and argument shapes)."""
+    return compilation.compile_count("mpc.replan")
