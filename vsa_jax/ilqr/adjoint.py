@@ -88,7 +88,7 @@ from .constraints import Multipliers, Penalty, constraint_values, largest, node_
 from .linearize import linearize
 from .options import ILQROptions
 from .rollout import feedback_law, phase_dts, phase_step, rollout, simulate
-from .status import Status
+from .status import Status, code_of
 from .stopping import stationarity
 from .types import Derivatives, Solution
 
@@ -269,14 +269,12 @@ def _check(solution: Solution, measure: Array, definite: Array, finite: Array, u
            solved: Array, options: ILQROptions) -> Array:
     """The :class:`GradientCheck` code (int32) of the checks, in the order of the enumeration."""
     stationary = measure <= options.tol * (1.0 + 1e-6)
-    # Plain int32 codes: an IntEnum is not a weakly typed scalar to every JAX version.
-    code = lambda c: jnp.int32(int(c))  # noqa: E731
     return jnp.select(
         [solution.status != int(Status.CONVERGED), ~stationary, ~definite, ~finite, untracked, weak, ~solved],
-        [code(GradientCheck.NOT_CONVERGED), code(GradientCheck.NOT_STATIONARY),
-         code(GradientCheck.NOT_A_STRICT_MINIMUM), code(GradientCheck.NON_FINITE),
-         code(GradientCheck.UNTRACKED_OUTPUT), code(GradientCheck.WEAKLY_ACTIVE),
-         code(GradientCheck.DEGENERATE_ACTIVE_SET)], code(GradientCheck.OK))
+        [code_of(GradientCheck.NOT_CONVERGED), code_of(GradientCheck.NOT_STATIONARY),
+         code_of(GradientCheck.NOT_A_STRICT_MINIMUM), code_of(GradientCheck.NON_FINITE),
+         code_of(GradientCheck.UNTRACKED_OUTPUT), code_of(GradientCheck.WEAKLY_ACTIVE),
+         code_of(GradientCheck.DEGENERATE_ACTIVE_SET)], code_of(GradientCheck.OK))
 
 
 class _Active(NamedTuple):
@@ -401,7 +399,7 @@ def solution_vjp(problem: HybridProblem, solution: Solution, x0: ArrayLike, para
     g_x0, (g_params, rebuild), g_dur = _psi_gradient(problem, solution, x0, params, durations, cotangent, w, nu)
     code = _check(solution, measure, definite, jnp.all(jnp.isfinite(w)), _untracked(cotangent), weak, solved,
                   options)
-    nan_unless = lambda a: jnp.where(code == jnp.int32(int(GradientCheck.OK)), a, jnp.nan)  # noqa: E731
+    nan_unless = lambda a: jnp.where(code == code_of(GradientCheck.OK), a, jnp.nan)  # noqa: E731
     out = (nan_unless(g_x0), rebuild([nan_unless(g) for g in g_params]), nan_unless(g_dur))
     return (*out, code) if with_check else out
 

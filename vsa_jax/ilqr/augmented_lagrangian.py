@@ -48,7 +48,7 @@ from .constraints import (
 from .loop import Carry, restart, run, solution_of, start
 from .options import ILQROptions
 from .rollout import node_cost
-from .status import Status
+from .status import Status, code_of
 from .types import Solution
 
 __all__ = ["VIOLATION_DECREASE", "iterate_constrained"]
@@ -68,16 +68,11 @@ class _Outer(NamedTuple):
     best_multipliers: Multipliers
 
 
-def _code(status: Status, like: Array) -> Array:
-    """A status code in the dtype of the status array ``like`` (strict promotion)."""
-    return jnp.asarray(int(status), like.dtype)
-
-
 def _outer_step(problem: HybridProblem, options: ILQROptions, x0: Array, params: PyTree, durations: Array,
                 s: _Outer) -> _Outer:
     """One outer iteration (module docstring)."""
     c = run(problem, options, x0, params, durations, s.inner, s.penalty)
-    code = lambda status: _code(status, c.status)  # noqa: E731
+    code = lambda status: code_of(status, c.status)  # noqa: E731
     values = constraint_values(problem, c.x, c.x_pre, c.u, params)
     violation = max_violation(values)
     multipliers = update_multipliers(values, s.penalty)
@@ -119,13 +114,13 @@ def iterate_constrained(problem: HybridProblem, options: ILQROptions, x0: Array,
     c = start(problem, options, x0, u_init, params, durations, x_init, x_pre_init, penalty)
     violation = max_violation(constraint_values(problem, c.x, c.x_pre, c.u, params))
     # A start whose constraints cannot be evaluated is not finite.
-    bad_start = (c.status == _code(Status.RUNNING, c.status)) & ~jnp.isfinite(violation)
-    c = c._replace(status=jnp.where(bad_start, jnp.asarray(Status.NON_FINITE, c.status.dtype), c.status))
+    bad_start = (c.status == code_of(Status.RUNNING, c.status)) & ~jnp.isfinite(violation)
+    c = c._replace(status=jnp.where(bad_start, code_of(Status.NON_FINITE, c.status), c.status))
     s = _Outer(inner=c, penalty=penalty, violation=violation, multipliers=multipliers, status=c.status, best=c,
                best_violation=jnp.where(jnp.isfinite(violation), violation, jnp.inf), best_multipliers=multipliers)
-    s = jax.lax.while_loop(lambda s: s.status == _code(Status.RUNNING, s.status),
+    s = jax.lax.while_loop(lambda s: s.status == code_of(Status.RUNNING, s.status),
                            lambda s: _outer_step(problem, options, x0, params, durations, s), s)
-    infeasible = s.status == _code(Status.INFEASIBLE, s.status)
+    infeasible = s.status == code_of(Status.INFEASIBLE, s.status)
     pick = lambda best, last: jax.tree_util.tree_map(lambda a, b: jnp.where(infeasible, a, b), best, last)  # noqa: E731
     c = pick(s.best, s.inner)
     # (the iteration count and history are those of the whole solve)

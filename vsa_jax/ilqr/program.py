@@ -120,27 +120,33 @@ def prepare_arguments(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike |
     return x0, u_init, params, durations, x_init, x_pre_init
 
 
-def warm_multipliers(problem: HybridProblem, params: PyTree, warm_start: Solution | None) -> Multipliers | None:
-    """The multipliers a constrained solve starts from: those of ``warm_start`` (checked
-    against the problem's constraints: the same layout and shapes), or None (zeros)."""
-    if warm_start is None or not problem.constrained or warm_start.multipliers is None:
+def warm_multipliers(problem: HybridProblem, params: PyTree, warm_start: Solution | None,
+                     multipliers: Multipliers | None = None) -> Multipliers | None:
+    """The multipliers a constrained solve starts from: ``multipliers`` or those of
+    ``warm_start`` (checked against the problem's constraints: the same layout and shapes),
+    or None (zeros)."""
+    name = "multipliers"
+    if multipliers is None and warm_start is not None:
+        multipliers, name = warm_start.multipliers, "warm_start.multipliers"
+    elif multipliers is not None and warm_start is not None and warm_start.multipliers is not None:
+        raise ValueError("give either warm_start (with its multipliers) or multipliers, not both")
+    if multipliers is None or not problem.constrained:
         return None
+    if not isinstance(multipliers, Multipliers):
+        raise ArgumentTypeError(f"{name} must be a Multipliers (or None), got {type(multipliers).__name__}")
     want = zero_multipliers(problem, params)
-    got = warm_start.multipliers
-    if jax.tree_util.tree_structure(got) != jax.tree_util.tree_structure(want):
-        raise ValueError("warm_start.multipliers do not match this problem's constraints (a solution of another "
-                         "problem?)")
-    for path, a, b in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves(got),
-                          jax.tree_util.tree_leaves(want)):
+    if jax.tree_util.tree_structure(multipliers) != jax.tree_util.tree_structure(want):
+        raise ValueError(f"{name} do not match this problem's constraints (a solution of another problem?)")
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(multipliers), jax.tree_util.tree_leaves(want)):
         if np.shape(a) != np.shape(b):
-            raise ValueError(f"warm_start.multipliers{jax.tree_util.keystr(path[0])} has shape {np.shape(a)}, "
-                             f"expected {np.shape(b)}")
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), got)
+            raise ValueError(f"{name}{jax.tree_util.keystr(path)} has shape {np.shape(a)}, expected {np.shape(b)}")
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), multipliers)
 
 
 def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, params: PyTree, durations: ArrayLike,
           *, options: ILQROptions = ILQROptions(), warm_start: Solution | None = None,
-          x_init: ArrayLike | None = None, x_pre_init: ArrayLike | None = None) -> Solution:
+          x_init: ArrayLike | None = None, x_pre_init: ArrayLike | None = None,
+          multipliers: Multipliers | None = None) -> Solution:
     """Solve the hybrid optimal-control problem with iLQR.
 
     Args:
@@ -161,6 +167,10 @@ def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, param
             replaced by x0. Without it the states start as the rollout of ``u_init``.
         x_pre_init: with ``x_init``, a (K, n) guess of the pre-transition states; if None
             they are F_j(x_last, u_last), the last step of each phase taken from the guess.
+        multipliers: initial estimates of the constraints' multipliers
+            (:class:`~vsa_jax.Multipliers`, the layout of ``Solution.multipliers``; e.g.
+            shifted from a previous plan, as the MPC does); None: zeros, or those of
+            ``warm_start``. Ignored by a problem without constraints.
 
     Returns:
         :class:`Solution`. ``status`` says why it stopped; the returned iterate is always
@@ -197,7 +207,7 @@ def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, param
         1
     """
     args = prepare_arguments(problem, x0, u_init, params, durations, options, warm_start, x_init, x_pre_init)
-    multipliers = warm_multipliers(problem, args[2], warm_start)
+    multipliers = warm_multipliers(problem, args[2], warm_start, multipliers)
     if multipliers is not None:
         args = (*args, multipliers)
     if under_transformation(args):

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import enum
 
+import jax.numpy as jnp
+
 from ..arraytypes import Array
 
-__all__ = ["Status", "status_name", "status_text"]
+__all__ = ["Status", "code_of", "status_name", "status_text"]
 
 
 class Status(enum.IntEnum):
@@ -73,3 +75,10 @@ def status_name(code: int | Array) -> str:
 def status_text(code: int | Array) -> str:
     """A sentence saying what a status code means."""
     return _TEXT[Status(int(code))]
+
+
+def code_of(member: enum.IntEnum, like: Array | None = None) -> Array:
+    """A status (or any integer enumeration's) code as a JAX scalar of ``like``'s dtype
+    (int32 without it), for traced comparisons and selections: an ``IntEnum`` is not a
+    weakly typed scalar to every JAX version, and strict dtype promotion refuses the mix."""
+    return jnp.asarray(int(member), jnp.int32 if like is None else like.dtype)

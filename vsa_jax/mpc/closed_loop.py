@@ -13,12 +13,13 @@ import numpy as np
 
 from .. import xla_tuning
 from ..arraytypes import PyTree
-from ..checks import option_float, option_int
+from ..checks import ArgumentTypeError, describe, option_float, option_int
 from ..ilqr import phase_step, transition_of
 from ..problem import HybridProblem
 from .feedback import feedback
-from .replan import replan, start_plan
+from .replan import checked_replan, replan, start_plan
 from .types import INDEX_SLACK, Measurement, MPCOptions, MPCRun, Plan, Reference, TimedPlantState, as_plan
+from .validation import check_options, check_plant_state, check_problem
 
 __all__ = ["execute", "run", "segment", "time_based_plant"]
 
@@ -47,7 +48,7 @@ def execute(plant: Callable, plan: Plan, plant_state: PyTree, plant_params: PyTr
     Returns (final plant state, last measurement, stacked logs)."""
     logs = []
     meas = None
-    for _ in range(int(segments)):
+    for _ in range(option_int("segments", segments, 1)):
         plant_state, meas, log = segment(plant, plant_state, plan, plant_params)
         logs.append(log)
     return plant_state, meas, _stack(logs)
@@ -81,15 +82,30 @@ def run(problem: HybridProblem, reference: Reference, measurement: Measurement, 
     Both the re-plan and the segment are compiled before the timed loop starts (a
     re-plan of the first measurement, discarded), so ``replan_seconds`` holds no compile
     time.
+
+    Raises:
+        ValueError: naming the argument (:mod:`.validation`), before anything is compiled:
+            ``num_replans`` not a positive int, a ``plant`` or ``stop`` that is not
+            callable, ``options`` not an :class:`MPCOptions`, and every check of
+            :func:`replan` (the reference, the measurement, the plan).
     """
+    problem, options = check_problem(problem), check_options(options)
+    num_replans = option_int("num_replans", num_replans, 1)
+    if not callable(plant):
+        raise ArgumentTypeError(f"plant must be a function (plant_state, plan, plant_params) -> (plant_state, "
+                                f"measurement, log), got {describe(plant)}")
+    if stop is not None and not callable(stop):
+        raise ArgumentTypeError(f"stop must be a function of the plant state (or None), got {describe(stop)}")
+    check_plant_state(problem, plant_state)
     if plan is None:
         plan = start_plan(problem, reference, measurement.phase, measurement.elapsed, options=options)
+    # The first re-plan checks every argument; the timed ones re-plan from its outputs.
     jax.block_until_ready(replan(problem, plan, reference, measurement, params, options=options))
     logs, seconds, its, status, cost = [], [], [], [], []
     meas = measurement
-    for _ in range(int(num_replans)):
+    for _ in range(num_replans):
         t0 = time.perf_counter()
-        plan = jax.block_until_ready(replan(problem, plan, reference, meas, params, options=options))
+        plan = jax.block_until_ready(checked_replan(problem, options, plan, reference, meas, params))
         seconds.append(time.perf_counter() - t0)
         its.append(plan.iterations)
         status.append(plan.status)
@@ -105,6 +121,7 @@ def run(problem: HybridProblem, reference: Reference, measurement: Measurement, 
 
 def _time_based_segment(problem: HybridProblem, num_steps: int, dt: float, state: TimedPlantState, plan: Plan,
                         plant_params):
+    check_plant_state(problem, state)
     K = problem.num_phases - 1
     prm, switch_at = plant_params["params"], plant_params["durations"]
 
@@ -142,7 +159,6 @@ def _time_based_segment(problem: HybridProblem, num_steps: int, dt: float, state
     return TimedPlantState(x, phase, elapsed), Measurement(x, phase, elapsed), log
 
 
-@functools.cache
 def time_based_plant(problem: HybridProblem, replan_every: int, dt: float) -> Callable:
     """A plant for :func:`run` whose phases switch on the clock: ``replan_every`` control
     periods of ``dt`` s per segment (one re-plan per segment), each integrating the phase's dynamics with the problem's
@@ -153,7 +169,17 @@ def time_based_plant(problem: HybridProblem, replan_every: int, dt: float) -> Ca
     time is up); the state is a :class:`TimedPlantState`. The log holds per period the
     state after it, the control, the phase and the running-cost rate. Built once per
     (problem, replan_every, dt), so repeated calls share one compiled segment.
+
+    Raises:
+        ValueError: naming the argument: ``replan_every`` not a positive int, ``dt`` not a
+            concrete positive number (it is static: part of the compiled segment); the
+            plant, when called, for a state of the wrong size (``plant_state.x``).
     """
-    replan_every = option_int("replan_every", replan_every, 1)
-    dt = option_float("dt", dt, 0.0, lo_open=True)
+    check_problem(problem)
+    return _time_based_plant(problem, option_int("replan_every", replan_every, 1),
+                             option_float("dt", dt, 0.0, lo_open=True))
+
+
+@functools.cache
+def _time_based_plant(problem: HybridProblem, replan_every: int, dt: float) -> Callable:
     return functools.partial(_time_based_segment, problem, replan_every, dt)

@@ -8,15 +8,25 @@ import jax.numpy as jnp
 
 from .. import compilation, xla_tuning
 from ..arraytypes import ArrayLike, PyTree
-from ..checks import ArgumentTypeError, describe
-from ..ilqr import solve
+from ..ilqr import Status, solve
 from ..ilqr.constraints import zero_multipliers
+from ..ilqr.program import under_transformation
+from ..ilqr.status import code_of
 from ..problem import HybridProblem
 from .types import Measurement, MPCOptions, Plan, Reference, as_measurement, as_plan, as_reference
+from .validation import (
+    check_measurement,
+    check_options,
+    check_phase_time,
+    check_plan,
+    check_problem,
+    check_reference,
+    measurement_valid,
+)
 from .warm_start import shift_multipliers, warm_start
 from .window import phase_schedule, window_params, window_position, windowed
 
-__all__ = ["replan", "replan_compile_count", "start_plan", "with_multipliers"]
+__all__ = ["checked_replan", "replan", "replan_compile_count", "start_plan", "with_multipliers"]
 
 
 def _start_plan(problem: HybridProblem, options: MPCOptions, reference: Reference, phase, elapsed) -> Plan:
@@ -35,7 +45,16 @@ def start_plan(problem: HybridProblem, reference: Reference, phase: ArrayLike = 
                options: MPCOptions = MPCOptions()) -> Plan:
     """A :class:`Plan` standing for "nothing solved yet" at (phase, elapsed): the
     reference's controls on the nominal schedule, zero gains. Hand it to the first
-    :func:`replan`, whose warm start then is the reference."""
+    :func:`replan`, whose warm start then is the reference.
+
+    Raises:
+        ValueError: naming the argument (:mod:`.validation`): a reference that does not
+            cover the window or has non-positive durations, a phase out of range, a
+            negative time, wrong options.
+    """
+    problem, options = check_problem(problem), check_options(options)
+    check_reference(problem, reference)
+    check_phase_time(problem, options, phase, elapsed, "")
     return _start_plan_jit(problem, options, as_reference(reference), jnp.asarray(phase, jnp.int32),
                            jnp.asarray(elapsed, jnp.float64))
 
@@ -53,12 +72,18 @@ def _replan(problem: HybridProblem, options: MPCOptions, plan: Plan, reference: 
         multipliers = shift_multipliers(problem, plan, reference, current, elapsed, origin, durations, options)
     sol = solve(win, measurement.x, u_init, window_params(params, active), durations, options=options.ilqr,
                 multipliers=multipliers)
+    # Inputs known only at run time (inside a caller's jit) that fail the checks of
+    # .validation: the plan says so instead of standing as a plan of clamped inputs.
+    status = jnp.where(measurement_valid(problem, options, measurement, reference), sol.status,
+                       code_of(Status.INVALID_INPUT, sol.status))
     return as_plan(Plan(u=sol.u, x=sol.x, x_pre=sol.x_pre, gains=sol.gains, durations=durations, active=active,
-                         current=current, elapsed=elapsed, origin=origin, cost=sol.cost, status=sol.status,
+                         current=current, elapsed=elapsed, origin=origin, cost=sol.cost, status=status,
                          iterations=sol.iterations, multipliers=sol.multipliers))
 
 
 _replan_jit = jax.jit(compilation.counted("mpc.replan")(_replan), static_argnums=(0, 1), **xla_tuning.jit_kwargs())
+# Inside a caller's transformation: compiler options are for top-level programs only.
+_replan_traced = jax.jit(compilation.counted("mpc.replan")(_replan), static_argnums=(0, 1))
 
 
 def with_multipliers(problem: HybridProblem, plan: Plan, params: PyTree) -> Plan:
@@ -75,11 +100,31 @@ def replan(problem: HybridProblem, plan: Plan, reference: Reference, measurement
     """One re-plan from the measured state: schedule the window (:func:`phase_schedule`),
     warm-start it from ``plan`` shifted in time (:func:`warm_start`) and solve it
     with the iteration budget ``options.ilqr.max_iter``. Jitted with ``problem`` and
-    ``options`` static; everything else is traced, so re-plans never recompile."""
-    if not isinstance(options, MPCOptions):
-        raise ArgumentTypeError(f"options must be an MPCOptions, got {describe(options)}")
+    ``options`` static; everything else is traced, so re-plans never recompile.
+
+    Raises:
+        ValueError: naming the argument and its field (:mod:`.validation`), before
+            anything is compiled: a plan of another problem (its shapes), a reference that
+            does not cover the window, a measurement with a phase out of range, a negative
+            or non-finite time, a state of the wrong size, wrong options. Values traced by
+            a caller's ``jit`` that fail these checks give ``Status.INVALID_INPUT``.
+    """
+    problem, options = check_problem(problem), check_options(options)
+    check_plan(problem, plan)
+    check_reference(problem, reference)
+    check_measurement(problem, options, measurement)
+    return checked_replan(problem, options, plan, reference, measurement, params)
+
+
+def checked_replan(problem: HybridProblem, options: MPCOptions, plan: Plan, reference: Reference,
+                   measurement: Measurement, params: PyTree) -> Plan:
+    """The re-plan program of :func:`replan` on arguments it has checked (or that come
+    from checked ones: the closed loop checks its inputs once and then re-plans from its
+    own plans and the plant's measurements, whose values the program checks itself)."""
     plan = with_multipliers(problem, as_plan(plan), params)
-    return _replan_jit(problem, options, plan, as_reference(reference), as_measurement(measurement), params)
+    args = (plan, as_reference(reference), as_measurement(measurement), params)
+    program = _replan_traced if under_transformation(args) else _replan_jit
+    return program(problem, options, *args)
 
 
 def replan_compile_count() -> int:
