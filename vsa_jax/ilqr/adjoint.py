@@ -85,7 +85,7 @@ from ..arraytypes import Array, ArrayLike, PyTree
 from ..problem import HybridProblem
 from .backward import backward_pass
 from .constraints import Multipliers, Penalty, constraint_values, largest, node_penalty, pairing, path_penalty
-from .linearize import linearize
+from .linearize import end_lagrangian, linearize
 from .options import ILQROptions
 from .rollout import feedback_law, phase_dts, phase_step, rollout, simulate
 from .status import Status, code_of
@@ -390,9 +390,9 @@ def solution_vjp(problem: HybridProblem, solution: Solution, x0: ArrayLike, para
     held = _held(problem, d)
     measure = stationarity(problem, solution.u, held.gradient, solution.cost)
     if active is not None:  # the terminal Hessian of the adjoint's augmented Lagrangian
-        hess = linearize(problem, solution.x, solution.x_pre, solution.u, params, durations,
-                         Penalty(solution.multipliers, jnp.asarray(ADJOINT_PENALTY)))
-        d = d._replace(phi_xx=hess.phi_xx)
+        adjoint_penalty = Penalty(solution.multipliers, jnp.asarray(ADJOINT_PENALTY))
+        d = d._replace(phi_xx=jax.hessian(lambda xf: end_lagrangian(problem, xf, params, adjoint_penalty))(
+            solution.x[-1]))
     # A control within tol of a bound passes the stationarity test as if on it.
     w, nu, definite, solved, weak = _adjoint_lqr(problem, solution, params, durations, cotangent, d, held, active,
                                                  options.tol)

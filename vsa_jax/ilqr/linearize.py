@@ -12,14 +12,25 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ..arraytypes import ArrayLike, PyTree
+from ..arraytypes import Array, ArrayLike, PyTree
 from ..problem import HybridProblem
 from .constraints import Penalty, node_penalty, path_penalty
 from .rollout import phase_dts, phase_step
 from .types import Derivatives
 from .validation import check_trajectory_args
 
-__all__ = ["linearize"]
+__all__ = ["end_lagrangian", "linearize"]
+
+
+def end_lagrangian(problem: HybridProblem, xf: Array, params: PyTree, penalty: Penalty | None = None) -> Array:
+    """The cost on the final state: the terminal cost phi plus the last phase's via cost,
+    with ``penalty`` the augmented-Lagrangian terms of the last phase's via and the
+    terminal constraints."""
+    last, K = problem.phases[-1], problem.num_phases - 1
+    c = problem.terminal_cost(xf, params)
+    if last.via_cost is not None:
+        c = c + last.via_cost(xf, params)
+    return c if penalty is None else c + node_penalty(problem, K, xf, params, penalty, terminal=True)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -70,13 +81,8 @@ def linearize(problem: HybridProblem, x: ArrayLike, x_pre: ArrayLike, u: ArrayLi
 
             psi_x.append(jax.grad(via)(xm))
             psi_xx.append(jax.hessian(via)(xm))
-    last, K = problem.phases[-1], problem.num_phases - 1
-
     def end_cost(xf):
-        c = problem.terminal_cost(xf, params)
-        if last.via_cost is not None:
-            c = c + last.via_cost(xf, params)
-        return c if penalty is None else c + node_penalty(problem, K, xf, params, penalty, terminal=True)
+        return end_lagrangian(problem, xf, params, penalty)
 
     stack = lambda seq, shape: jnp.stack(seq) if seq else jnp.zeros((0,) + shape, x.dtype)  # noqa: E731
     return Derivatives(
