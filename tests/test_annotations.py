@@ -21,7 +21,8 @@ MODULES = [
     "vsa_jax.models.hopper", "vsa_jax.models.one_link", "vsa_jax.models.acrobot", "vsa_jax.learning.local_regression",
     "vsa_jax.learning.ilqg_ld", "vsa_jax.learning.learner_state", "vsa_jax.tasks.brachiation_learning",
     "vsa_jax.experiments.framework", "vsa_jax.experiments.common",
-] + [f"vsa_jax.ilqr.{m.name}" for m in pkgutil.iter_modules(importlib.import_module("vsa_jax.ilqr").__path__)]
+] + [f"vsa_jax.{package}.{m.name}" for package in ("ilqr", "mpc")
+     for m in pkgutil.iter_modules(importlib.import_module(f"vsa_jax.{package}").__path__)]
 
 
 def _function(obj):
@@ -71,7 +72,7 @@ FUNCTIONS = _public_functions()
 def test_functions_are_found():
     # Plain, jitted and cached functions and the exported ones are all collected.
     for name in ("vsa_jax.ilqr.program.solve", "vsa_jax.ilqr.rollout.rollout", "vsa_jax.ilqr.linearize.linearize",
-                 "vsa_jax.io.atomic_open", "vsa_jax.mpc.time_based_plant", "vsa_jax.joining.join_solutions",
+                 "vsa_jax.io.atomic_open", "vsa_jax.mpc.closed_loop.time_based_plant", "vsa_jax.joining.join_solutions",
                  "vsa_jax.problem.time_grid",
                  "vsa_jax.actuators.maccepa_torque", "vsa_jax.distributed.launch_local"):
         assert name in FUNCTIONS, name

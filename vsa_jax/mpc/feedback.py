@@ -14,8 +14,9 @@ from .types import INDEX_SLACK, Plan, as_plan
 __all__ = ["end_of_step", "feedback", "plan_step", "step_in_phase", "step_layout"]
 
 
-def step_layout(problem: HybridProblem):
-    # int32, the dtype of the phase and step indices they are compared with
+def step_layout(problem: HybridProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(steps per phase, first step of each phase, phase of each step, step within its
+    phase), int32: the dtype of the phase and step indices they are compared with."""
     steps = np.asarray(problem.steps, np.int32)
     offsets = np.asarray(problem.offsets, np.int32)
     phase_of_step = np.asarray(problem.phase_of_step, np.int32)
@@ -23,7 +24,7 @@ def step_layout(problem: HybridProblem):
     return steps, offsets, phase_of_step, local
 
 
-def step_in_phase(time_in_phase, duration, num_steps):
+def step_in_phase(time_in_phase: ArrayLike, duration: ArrayLike, num_steps: ArrayLike) -> tuple[Array, Array]:
     """(index, fraction): the step of a phase of ``num_steps`` steps over ``duration`` that
     contains ``time_in_phase``, clipped to the phase, and the fraction of it done."""
     duration = jnp.asarray(duration)
@@ -33,7 +34,7 @@ def step_in_phase(time_in_phase, duration, num_steps):
     return i.astype(jnp.int32), jnp.clip(q - i, 0.0, 1.0)
 
 
-def end_of_step(problem: HybridProblem, x, x_pre, k):
+def end_of_step(problem: HybridProblem, x: Array, x_pre: Array, k: ArrayLike) -> Array:
     """The state at the end of step k: x[k + 1], or x_pre[j] (before the transition) if k
     is the last step of a phase j < K; row k of ``vsa_jax.ilqr.shooting.next_nodes`` without building the
     others (this runs once per control period)."""
