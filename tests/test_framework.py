@@ -29,6 +29,8 @@ def pendulum(num_steps: int) -> Task:
     return Task(problem, jnp.zeros(2), {"target": jnp.asarray(1.0), "mass": jnp.asarray(1.0)}, jnp.array([1.0]))
 
 
+PENDULUM = fw.register_task(pendulum)
+
 THESIS = {"cost": 0.5}
 
 
@@ -55,7 +57,7 @@ def _compute(s, progress):
         params = dict(task.params, mass=jnp.asarray(mass))
         sol = solve(task.problem, task.x0, jnp.zeros((s.num_steps, 1)), params, task.durations,
                     options=ILQROptions(max_iter=50))
-        sols[f"mass_{mass:g}"] = fw.saved_solution(f"{__name__}:pendulum", {"num_steps": s.num_steps},
+        sols[f"mass_{mass:g}"] = fw.saved_solution(PENDULUM, {"num_steps": s.num_steps},
                                                    task.x0, sol, params)
         progress.write(f"mass {mass}: J = {float(sol.cost):.4f}")
     cost = sols["mass_1"].cost
@@ -144,8 +146,8 @@ def test_saved_solution_takes_a_solution_or_its_controls():
     task = pendulum(N)
     sol = solve(task.problem, task.x0, jnp.zeros((N, 1)), task.params, task.durations,
                 options=ILQROptions(max_iter=5))
-    saved = fw.saved_solution(f"{__name__}:pendulum", {"num_steps": N}, task.x0, sol, task.params)
-    assert saved.task == f"{__name__}:pendulum" and saved.task_kwargs == {"num_steps": N}
+    saved = fw.saved_solution(PENDULUM, {"num_steps": N}, task.x0, sol, task.params)
+    assert PENDULUM == f"{__name__}:pendulum" and saved.task == PENDULUM and saved.task_kwargs == {"num_steps": N}
     assert saved.u is sol.u and saved.x is sol.x and saved.cost == float(sol.cost)
     assert saved.durations.dtype == np.float64 and saved.durations.tolist() == np.asarray(sol.durations).tolist()
     # What was applied instead of the solution's own: controls, durations, cost and states as given.

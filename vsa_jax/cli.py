@@ -123,16 +123,14 @@ def _run_over_processes(module: str, out: Path, args) -> None:
 
 
 def _unwritable(out: Path) -> str | None:
-    """Why results cannot be written to ``out`` (None if they can): creates it and writes,
-    then removes, a probe file the way the experiments write, so that an unusable --out
-    fails before the run rather than after it."""
-    from .io import atomic_open
+    """Why results cannot be written to ``out`` (None if they can): the experiments' own
+    check (:func:`vsa_jax.experiments.common.check_writable`: create it, write and remove a
+    probe file the way results are written), so that an unusable --out fails before the
+    run rather than after it."""
+    from .experiments.common import check_writable
 
-    probe = out / ".vsa-bench-write-probe"
     try:
-        with atomic_open(probe, "wb") as f:
-            f.write(b"ok")
-        os.unlink(probe)
+        check_writable(out)
     except OSError as err:
         return f"cannot write results to --out {out}: {err.strerror or err}"
     return None

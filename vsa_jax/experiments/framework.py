@@ -18,14 +18,18 @@ included), the JSON file, one ``io.save`` file of solutions and arrays, the figu
 printed table.
 
 Every file is written atomically (through :mod:`vsa_jax.io` and
-:func:`vsa_jax.plotting.save_figure`), so an interrupted run leaves complete files only.
+:func:`vsa_jax.plotting.save_figure`), and a run's files are written as one set
+(:func:`~vsa_jax.experiments.common.write_result_set`) with one run id in the JSON and
+the solutions file, so an interrupted run leaves the previous complete set, and
+:func:`load_result` and :func:`replay` refuse files of two runs side by side. Replay rebuilds
+problems only with task builders of the project (:data:`PROJECT_TASKS`) or ones registered
+in code (:func:`register_task`): it never imports or calls a name read from a file.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
 import logging
 import os
 import sys
@@ -41,7 +45,19 @@ from .. import io
 from ..arraytypes import ArrayLike, PyTree
 from ..ilqr import Solution
 from ..problem import HybridProblem
-from .common import comparison_table, write_json
+from .common import (
+    ResultFileError,
+    check_solutions,
+    check_writable,
+    checked_tasks,
+    comparison_table,
+    new_run_id,
+    refuse_non_finite_solution,
+    reported_cost,
+    summary_of_the_same_run,
+    write_json,
+    write_result_set,
+)
 
 # --------------------------------------------------------------------------------------
 # What an experiment returns
@@ -70,8 +86,9 @@ class Quantity:
 class SavedSolution:
     """A solution saved so that it replays, as saved, to the cost the JSON reports.
 
-    task: ``"module:function"`` of the task builder that makes the problem (it returns a
-    :class:`vsa_jax.tasks.Task`, or a tuple whose first element is the problem), with the
+    task: the name of the task builder that makes the problem (it returns a
+    :class:`vsa_jax.tasks.Task`, or a tuple whose first element is the problem): one of
+    :data:`PROJECT_TASKS` or a name given to :func:`register_task`; with the
     JSON-serialisable ``task_kwargs``. x0, u, durations, params: exactly what was applied:
     ``rollout(problem, x0, u, params, durations)`` gives ``cost``. x: the states (saved for
     plotting and for checking the replay).
@@ -370,10 +387,63 @@ def saved_solution(task: str, task_kwargs: Mapping[str, Any], x0: ArrayLike, sol
                          float(cost), x)
 
 
-def build_task(task: str, kwargs: Mapping[str, Any]) -> HybridProblem:
-    """The problem of a saved solution: ``module:function(**kwargs)`` (or its first element)."""
-    module, _, function = task.partition(":")
-    built = getattr(importlib.import_module(module), function)(**dict(kwargs))
+#: The project's task builders, by the names its saved solutions give them. Replay
+#: rebuilds a problem only with one of these or with a builder given to :func:`register_task`.
+PROJECT_TASKS = ("vsa_jax.tasks.brachiation:swing_task", "vsa_jax.tasks.brachiation:multiphase_swing_task",
+                 "vsa_jax.tasks.grasp:grasp_swing_task", "vsa_jax.tasks.grasp:grasp_multiphase_task",
+                 "vsa_jax.tasks.hopper:cycle", "vsa_jax.tasks.one_link:reaching_task")
+_REGISTERED_TASKS: dict[str, Callable[..., Any]] = {}
+
+
+def register_task(builder: Callable[..., Any], name: str | None = None) -> str:
+    """Let saved solutions name ``builder``, a task builder of your own (see
+    :class:`SavedSolution`), so that :func:`replay` can rebuild their problems; returns the
+    name, ``"module:qualname"`` of the function unless ``name`` is given. Register in code,
+    before saving or replaying: replay finds builders only here and in :data:`PROJECT_TASKS`,
+    and never imports or calls a name it reads from a file. Registering the same builder
+    again is allowed; a name taken by another builder or by a project task is refused."""
+    if not callable(builder):
+        raise TypeError(f"register_task: builder must be callable, got {type(builder).__name__}")
+    if name is None:
+        name = f"{builder.__module__}:{builder.__qualname__}"
+    if type(name) is not str or not name:
+        raise TypeError(f"register_task: name must be a non-empty str, got {name!r}")
+    if name in PROJECT_TASKS:
+        raise ValueError(f"register_task: {name!r} is a task of the project; register yours under another name")
+    taken = _REGISTERED_TASKS.setdefault(name, builder)
+    if taken is not builder:
+        raise ValueError(f"register_task: {name!r} is already registered to {taken!r}")
+    return name
+
+
+def task_builder(name: str, where: str = "task") -> Callable[..., Any]:
+    """The builder named ``name`` (a project task or a registered one). An unknown name is
+    refused with :class:`ResultFileError` that starts with ``where`` (e.g. the file and the
+    solution that name it); nothing is imported or called for it."""
+    if type(name) is str and name in _REGISTERED_TASKS:
+        return _REGISTERED_TASKS[name]
+    if type(name) is str and name in PROJECT_TASKS:
+        module, _, function = name.partition(":")
+        return getattr(importlib.import_module(module), function)
+    raise ResultFileError(f"{where}: task builder {name!r} is not a task of the project "
+                          "(framework.PROJECT_TASKS) nor registered with framework.register_task; "
+                          "nothing was imported or run for it")
+
+
+def build_task(task: str, kwargs: Mapping[str, Any], where: str = "task") -> HybridProblem:
+    """The problem of a saved solution: the builder named ``task`` (:func:`task_builder`)
+    called with ``kwargs``, the problem of the Task it returns (or the first element).
+    Keyword arguments the builder does not take are refused (``ResultFileError`` starting
+    with ``where``) before it is called."""
+    import inspect
+
+    builder = task_builder(task, where)
+    try:
+        inspect.signature(builder).bind(**dict(kwargs))
+    except TypeError as err:
+        raise ResultFileError(f"{where}: task_kwargs {dict(kwargs)!r} do not fit task builder {task!r}: "
+                              f"{err}") from None
+    built = builder(**dict(kwargs))
     return getattr(built, "problem", None) or built[0]
 
 
@@ -381,8 +451,12 @@ def _solutions_file(out_dir: Path, name: str) -> Path:
     return Path(out_dir) / f"{name}_solutions.npz"
 
 
-def save_result(out_dir: Path, name: str, result: ExperimentResult) -> Path:
-    """One ``io.save`` file with every saved solution and array of ``result``."""
+def save_result(out_dir: Path, name: str, result: ExperimentResult, run_id: str | None = None) -> Path:
+    """One ``io.save`` file with every saved solution and array of ``result`` (and the
+    ``run_id`` its JSON holds). A solution whose task builder is not known
+    (:func:`task_builder`) is refused before anything is written: it could not replay."""
+    for key, s in result.solutions.items():
+        task_builder(s.task, f"{name}: solution {key!r}")
     solutions = {k: {"x0": np.asarray(s.x0), "u": np.asarray(s.u), "params": _numpy_tree(s.params),
                      "durations": np.atleast_1d(np.asarray(s.durations, np.float64)),
                      **({} if s.x is None else {"x": np.asarray(s.x)})}
@@ -391,7 +465,7 @@ def save_result(out_dir: Path, name: str, result: ExperimentResult) -> Path:
              for k, s in result.solutions.items()}
     arrays = {k: _numpy_tree(v) for k, v in result.arrays.items()}
     return io.save(_solutions_file(out_dir, name), {"solutions": solutions, "arrays": arrays},
-                   metadata={"experiment": name, "tasks": tasks})
+                   metadata={"experiment": name, "tasks": tasks, **({} if run_id is None else {"run_id": run_id})})
 
 
 def _numpy_tree(tree):
@@ -401,36 +475,61 @@ def _numpy_tree(tree):
                                   tree)
 
 
+def _load_set(out_dir: Path, name: str) -> tuple[dict, dict, dict]:
+    path = _solutions_file(out_dir, name)
+    meta = io.load_metadata(path)
+    tasks = checked_tasks(path, meta)
+    summary = summary_of_the_same_run(out_dir, name, path, meta)
+    # The project's task modules register the parameter types the file holds (robot
+    # parameters); a registered builder's module is imported already. Nothing else is imported.
+    for module in sorted({t["task"].partition(":")[0] for t in tasks.values() if t["task"] in PROJECT_TASKS}):
+        importlib.import_module(module)
+    contents, meta = io.load(path)
+    check_solutions(path, contents, tasks)
+    return contents, meta, summary
+
+
 def load_result(out_dir: str | os.PathLike, name: str) -> tuple[dict, dict]:
     """(contents, metadata) of ``NAME_solutions.npz``: ``contents["solutions"][key]`` has
-    x0, u, params, durations (and x); ``metadata["tasks"][key]`` the task and its cost."""
-    path = _solutions_file(Path(out_dir), name)
-    # The task modules register the parameter types the file holds (robot parameters).
-    for task in io.load_metadata(path).get("tasks", {}).values():
-        importlib.import_module(task["task"].partition(":")[0])
-    return io.load(path)
+    x0, u, params, durations (and x); ``metadata["tasks"][key]`` the task and its cost.
+
+    The file is checked against ``NAME.json`` beside it: :class:`ResultFileError`, naming
+    the file and the key, for a damaged or incomplete file, a missing or mistyped entry,
+    or files of two different runs (their run ids differ, or ``NAME.json`` is missing).
+    """
+    contents, meta, _ = _load_set(Path(out_dir), name)
+    return contents, meta
 
 
 def replay(out_dir: str | os.PathLike, name: str) -> dict[str, tuple[float, float]]:
     """Re-run every saved solution of experiment ``name`` open loop, as saved.
 
     Returns key -> (replayed cost, reported cost): the saved controls through
-    ``rollout(problem, x0, u, params, durations)`` of the problem rebuilt from the task
-    layer, next to the cost the experiment's JSON reports for it.
+    ``rollout(problem, x0, u, params, durations)`` of the problem rebuilt by its task builder
+    (:func:`task_builder`: a project task or a registered one), next to the cost the
+    experiment's JSON reports for it. Everything is checked before any builder is called:
+    the set (:func:`load_result`), every builder's name, the JSON's costs and that what is
+    applied is finite; :class:`ResultFileError` naming the file and the key otherwise.
     """
     import jax.numpy as jnp
 
     from ..ilqr import rollout
 
-    contents, meta = load_result(out_dir, name)
-    reported = json.loads((Path(out_dir) / f"{name}.json").read_text())["solutions"]
+    out_dir = Path(out_dir)
+    path, json_path = _solutions_file(out_dir, name), out_dir / f"{name}.json"
+    contents, meta, summary = _load_set(out_dir, name)
+    reported = {}
+    for key, sol in contents["solutions"].items():
+        task_builder(meta["tasks"][key]["task"], f"{path}: solution {key!r}")
+        reported[key] = reported_cost(json_path, summary, key)
+        refuse_non_finite_solution(path, key, sol)
     out = {}
     for key, sol in contents["solutions"].items():
         task = meta["tasks"][key]
-        problem = build_task(task["task"], task["task_kwargs"])
+        problem = build_task(task["task"], task["task_kwargs"], f"{path}: solution {key!r}")
         _, _, cost = rollout(problem, jnp.asarray(sol["x0"]), jnp.asarray(sol["u"]), sol["params"],
                              jnp.asarray(sol["durations"]))
-        out[key] = (float(cost), float(reported[key]["cost"]))
+        out[key] = (float(cost), reported[key])
     return out
 
 
@@ -453,14 +552,21 @@ def run(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = Fal
     """Run ``experiment`` and write its files to ``out_dir``; returns the JSON data.
 
     Files: ``NAME.json`` (the summary, ``"settings"`` with the wall and compile time,
-    ``"thesis"``, ``"comparison"`` rows and ``"solutions"``: key -> {"cost", "task"}),
-    ``NAME_solutions.npz`` (:func:`save_result`, read with :func:`load_result`) and the
-    figures (PNG). The comparison table is printed. ``"settings"`` holds the fields of
+    ``"thesis"``, ``"comparison"`` rows, ``"solutions"``: key -> {"cost", "task"},
+    ``"figures"`` and ``"run_id"``), ``NAME_solutions.npz`` (:func:`save_result`, with the
+    same run id, read with :func:`load_result`) and the figures (PNG), written as one set
+    (:func:`~vsa_jax.experiments.common.write_result_set`): an interrupted or failed write
+    leaves the previous set. ``out_dir`` is checked writable before anything is computed
+    (``OSError`` naming it). The comparison table is printed. ``"settings"`` holds the fields of
     the settings ``compute`` received (:func:`settings_dict`), then the result's
     ``records``, then ``quick`` and the times.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        check_writable(out_dir)
+    except OSError as err:
+        message = f"cannot write the results of {experiment.name!r} to {out_dir}: {err.strerror or err}"
+        raise (OSError(err.errno, message) if err.errno else OSError(message)) from err
     settings = experiment.settings(quick, seed)
     written = settings_dict(settings)
     t0 = time.perf_counter()
@@ -470,6 +576,7 @@ def run(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = Fal
         with progress.stage(experiment.name):
             result = experiment.compute(settings, progress)
         with progress.stage("saving results and figures"):
+            run_id = new_run_id()
             data = {**result.summary,
                     "settings": {**written, **result.records, "quick": quick,
                                  "wall_time_s": time.perf_counter() - t0,
@@ -477,12 +584,16 @@ def run(experiment: Experiment, out_dir: str | os.PathLike, *, quick: bool = Fal
                     "thesis": dict(experiment.thesis),
                     "comparison": [q.as_dict() for q in result.comparison],
                     "solutions": {k: {"cost": float(s.cost), "task": s.task}
-                                  for k, s in result.solutions.items()}}
-            save_result(out_dir, experiment.name, result)
-            for fname, draw in result.figures.items():
-                draw(out_dir / fname)
-            data["figures"] = sorted(result.figures)
-            write_json(out_dir, experiment.name, data)
+                                  for k, s in result.solutions.items()},
+                    "figures": sorted(result.figures), "run_id": run_id}
+
+            def write(folder: Path) -> None:
+                save_result(folder, experiment.name, result, run_id)
+                for fname, draw in result.figures.items():
+                    draw(folder / fname)
+                write_json(folder, experiment.name, data)
+
+            write_result_set(out_dir, experiment.name, write)
     print_comparison(data["comparison"])
     for table in result.tables:
         print(table)
