@@ -146,6 +146,41 @@ def test_a_real_sigint_exits_130_with_one_line(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+_INTERRUPTED_WITH_BACKGROUND_WORK = """
+import sys, threading, time, types
+from vsa_jax import cli
+
+def run(out_dir, quick=False, seed=0):
+    # Work that outlives the interruption, as XLA's threads do for an interrupted program.
+    threading.Thread(target=time.sleep, args=(120,), daemon=False).start()
+    print("running", flush=True)
+    time.sleep(60)
+
+sys.modules["_fake_slow"] = types.SimpleNamespace(run=run)
+cli.EXPERIMENTS["swing"] = cli.Entry("_fake_slow", "sleeps", "forever")
+sys.argv = ["vsa-bench", "swing", "--out", sys.argv[1]]
+sys.exit(cli.main())
+"""
+
+
+def test_the_command_exits_130_at_once_on_sigint_with_background_work_running(tmp_path):
+    """As the command (no argv), an interrupted run ends the process at once, without
+    the interpreter's shutdown, which would wait for (or tear down beneath) that work."""
+    env = {**os.environ, "VSA_JAX_CACHE": ""}
+    child = subprocess.Popen([sys.executable, "-c", _INTERRUPTED_WITH_BACKGROUND_WORK, str(tmp_path)], env=env,
+                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        assert child.stdout.readline().strip().startswith("== swing")
+        assert child.stdout.readline().strip() == "running"
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=30)
+    finally:
+        child.kill()
+        child.wait()
+    assert child.returncode == 130
+    assert one_line(err) == "vsa-bench: interrupted"
+
+
 def test_help_lists_every_experiment_with_its_run_time(capsys):
     with pytest.raises(SystemExit):
         cli.main(["--help"])

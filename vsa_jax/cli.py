@@ -12,13 +12,14 @@ Run times are for two CPU cores, the first run (later runs reuse compiled progra
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import math
 import os
 import sys
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, NoReturn
 
 
 class Entry(NamedTuple):
@@ -136,10 +137,28 @@ def _unwritable(out: Path) -> str | None:
     return None
 
 
+def _exit_at_once(status: int) -> NoReturn:
+    """End the process with ``status`` now: flush stdout and stderr, then ``os._exit``,
+    skipping the interpreter's shutdown. After Ctrl-C, native XLA threads may still be at
+    work for the interrupted run (JAX runs programs asynchronously, and compiles); a normal
+    shutdown tears the runtime down beneath them, which can end in a segmentation fault
+    after "interrupted" instead of exit 130. Nothing is lost: every result file is complete
+    (written atomically) and an interrupted run's partial result set is already removed."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(status)
+
+
 def main(argv=None) -> int:
     """Run ``vsa-bench``; returns the exit status: 0 done, 2 bad usage or an unwritable
-    --out (one line on stderr), 130 interrupted (Ctrl-C). Files are written atomically, so
-    an interruption leaves no partial result file behind."""
+    --out (one line on stderr), 130 interrupted (Ctrl-C). Files are written atomically and a
+    run's files as one set, so an interruption leaves no partial result file behind.
+
+    argv: the arguments; None (the ``vsa-bench`` command itself) reads ``sys.argv``, and
+    then an interruption ends the process at once with status 130 (:func:`_exit_at_once`)
+    instead of returning it.
+    """
     listing = [f"{name:12s} {e.description} ({e.run_time})" for name, e in EXPERIMENTS.items()]
     epilog = "experiments (run time):\n" + "\n".join(f"  {line}" for line in listing)
     parser = argparse.ArgumentParser(prog="vsa-bench", description=__doc__, epilog=epilog,
@@ -188,6 +207,8 @@ def main(argv=None) -> int:
             print(f"== {name} finished in {time.perf_counter() - t0:.1f} s; results in {out}/", flush=True)
     except KeyboardInterrupt:
         print("vsa-bench: interrupted", file=sys.stderr)
+        if argv is None:
+            _exit_at_once(130)
         return 130
     return 0
 
