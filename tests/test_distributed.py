@@ -97,11 +97,13 @@ def _fails_in_process_1():
 
 def test_launch_local_reports_the_failing_process_and_stops_the_others():
     t0 = time.monotonic()
-    with pytest.raises(RuntimeError, match=r"process 1 of 2 exited with 1(.|\n)*boom in process 1"):
+    with pytest.raises(RuntimeError, match=r"process 1 of 2 exited with code 1 (.|\n)*boom in process 1"):
         distributed.launch_local(2, _fails_in_process_1, timeout=100)
     assert time.monotonic() - t0 < 60
-    with pytest.raises(RuntimeError, match="ran past the timeout"):
+    with pytest.raises(distributed.ProcessGroupError,
+                       match=r"ran past the timeout of 3 s with processes \[0\] still running") as info:
         distributed.launch_local(1, "time:sleep", (60,), timeout=3)
+    assert (info.value.process, info.value.reason) == (None, "timeout")
 
 
 def test_launch_local_rejects_bad_targets():
