@@ -44,7 +44,7 @@ def test_an_exit_code_without_a_result_names_the_process_and_the_code():
     err, elapsed = _fault(2, 1, "exit 3")
     assert (err.process, err.reason, err.returncode) == (1, "exit code", 3)
     assert "process 1 of 2 exited with code 3 without a result" in str(err)
-    assert "process 0 stopped by the launcher" in str(err) or "process 0 exited" in str(err)
+    assert "process 0 was killed by the launcher" in str(err) or "process 0 exited" in str(err)
     assert elapsed < 40
 
 
@@ -67,7 +67,7 @@ def test_a_stopped_process_is_named_unresponsive_within_the_heartbeat_timeout():
     err, elapsed = _fault(2, 1, "SIGSTOP", timeout=math.inf, heartbeat_timeout=2.0)
     assert (err.process, err.reason, err.returncode) == (1, "unresponsive", None)
     assert "process 1 of 2 is unresponsive: no heartbeat for" in str(err)
-    assert "it is stopped, e.g. by SIGSTOP" in str(err) and "process 0 stopped by the launcher" in str(err)
+    assert "it is stopped, e.g. by SIGSTOP" in str(err) and "process 0 was killed by the launcher" in str(err)
     assert elapsed < 40
 
 

@@ -10,7 +10,8 @@ field such as ``ILQROptions.tol``, an argument such as ``x0``, a pytree path suc
   shape or dtype;
 - the option checkers :func:`option_float`, :func:`option_int`, :func:`option_bool` and
   :func:`option_enum` for the fields of frozen option dataclasses (static values);
-- :func:`real_array` and :func:`refuse_non_finite` for array arguments, concrete or traced.
+- :func:`real_array` and :func:`refuse_non_finite` for array arguments, concrete or traced;
+- :func:`str_mapping` for a mapping of str to str (environment variables).
 
 This module sits at the bottom of the package (it imports nothing from it) and starts no
 JAX computation.
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Mapping
 from typing import TypeVar
 
 import jax
@@ -31,6 +33,7 @@ _E = TypeVar("_E", bound=enum.Enum)
 __all__ = [
     "ArgumentTypeError", "ProblemFunctionError", "concrete_real", "describe", "is_int", "is_traced",
     "option_bool", "option_enum", "option_float", "option_int", "real_array", "refuse_non_finite",
+    "str_mapping",
 ]
 
 
@@ -160,3 +163,17 @@ def refuse_non_finite(name: str, arr: np.ndarray | None) -> None:
     if arr is not None and not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(np.atleast_1d(arr)))[0].tolist()
         raise ValueError(f"{name} contains non-finite values (first at index {tuple(bad)})")
+
+
+def str_mapping(name: str, value: object) -> dict[str, str]:
+    """``value`` as a dict of str to str (e.g. environment variables): a mapping whose keys
+    are non-empty and free of ``=`` and NUL, and whose values are free of NUL; the message
+    names the argument, or ``name[key]`` for a bad value."""
+    if not isinstance(value, Mapping):
+        raise ArgumentTypeError(f"{name} must be a mapping of str to str, got {describe(value)}")
+    for key, item in value.items():
+        if not isinstance(key, str) or not key or "=" in key or "\0" in key:
+            raise ArgumentTypeError(f"{name} keys must be non-empty str without '=' or NUL, got {describe(key)}")
+        if not isinstance(item, str) or "\0" in item:
+            raise ArgumentTypeError(f"{name}[{key!r}] must be a str without NUL, got {describe(item)}")
+    return dict(value)

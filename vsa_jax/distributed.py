@@ -47,7 +47,7 @@ from typing import IO, Any
 import jax
 import numpy as np
 
-from .checks import ArgumentTypeError, concrete_real, describe, is_int, option_float, option_int
+from .checks import ArgumentTypeError, concrete_real, describe, is_int, option_float, option_int, str_mapping
 from .io import atomic_open
 
 _SLURM_VARS = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
@@ -284,16 +284,7 @@ def _check_launch(num_processes, args, kwargs, devices_per_process, timeout, hea
     if not t > 0:  # also refuses NaN
         raise ValueError(f"timeout must be a positive number of seconds (math.inf: no limit), got {t!r}")
     option_float("heartbeat_timeout", heartbeat_timeout, 0.0, lo_open=True)
-    if env is None:
-        return t, {}
-    if not isinstance(env, Mapping):
-        raise ArgumentTypeError(f"env must be a mapping of str to str, got {describe(env)}")
-    for key, value in env.items():
-        if not isinstance(key, str) or not key or "=" in key or "\0" in key:
-            raise ArgumentTypeError(f"env keys must be non-empty str without '=' or NUL, got {describe(key)}")
-        if not isinstance(value, str) or "\0" in value:
-            raise ArgumentTypeError(f"env[{key!r}] must be a str without NUL, got {describe(value)}")
-    return t, dict(env)
+    return t, ({} if env is None else str_mapping("env", env))
 
 
 def launch_local(num_processes: int, target: Callable[..., Any] | str, args: Sequence[Any] = (),
@@ -323,9 +314,10 @@ def launch_local(num_processes: int, target: Callable[..., Any] | str, args: Seq
         timeout: seconds the whole group may run, a positive number (``math.inf``: no
             limit; a frozen process is still caught by its heartbeat).
         heartbeat_timeout: seconds without a heartbeat after which a process counts as
-            unresponsive, a positive finite number. A process's heartbeat thread needs
-            Python's GIL now and then; JAX releases it while it computes, compiles or
-            waits for the others.
+            unresponsive, a positive finite number. The heartbeat thread needs Python's
+            GIL now and then; JAX releases it while it runs compiled code and while it
+            waits for the other processes, but code that holds it longer than this
+            (a long call into a C extension) looks unresponsive.
 
     Raises:
         ProcessGroupError: (a ``RuntimeError``) a process failed, or the group ran past
@@ -445,7 +437,7 @@ def _fault_message(children: list[_Child], fault: tuple, stopped: list[int], tim
         others = []
         for c in children:
             if c.index != index:
-                fate = "stopped by the launcher" if c.index in stopped else (
+                fate = "was killed by the launcher" if c.index in stopped else (
                     "finished" if c.succeeded() else c.how_it_ended()[1])
                 others.append(f"process {c.index} {fate}")
         head = f"launch_local: process {index} of {n} {why}" + (f" ({'; '.join(others)})" if others else "")
