@@ -187,3 +187,16 @@ def test_help_lists_every_experiment_with_its_run_time(capsys):
     text = capsys.readouterr().out
     for name, entry in cli.EXPERIMENTS.items():
         assert f"{name} " in text and f"({entry.run_time})" in text
+
+
+def test_a_failed_worker_of_processes_is_named_in_one_line_with_exit_1(tmp_path, capsys, fake_runs, monkeypatch):
+    from vsa_jax import distributed
+
+    def failing(*args, **kwargs):
+        raise distributed.ProcessGroupError("process 1 of 2 exited with code 3 (process 0 was killed by the launcher)",
+                                            1, "exit code", 3)
+
+    monkeypatch.setattr(distributed, "launch_local", failing)
+    assert cli.main(["reach-range", "--quick", "--processes", "2", "--out", str(tmp_path)]) == 1
+    assert one_line(capsys.readouterr().err) == ("vsa-bench: process 1 of 2 exited with code 3 (process 0 was "
+                                                 "killed by the launcher)")

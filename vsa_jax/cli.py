@@ -111,14 +111,21 @@ def _run_in_process(module: str, out: str, quick: bool, seed: int) -> dict:
     return importlib.import_module(module).run(Path(out), quick=quick, seed=seed)
 
 
+class ProcessesFailed(RuntimeError):
+    """A ``--processes`` worker failed (its process, how, and the end of its output)."""
+
+
 def _run_over_processes(module: str, out: Path, args) -> None:
     """Run ``module`` in ``args.processes`` local processes and print its comparison table
     (the workers' own output is not shown; process 0 writes the files)."""
-    from .distributed import launch_local
+    from .distributed import ProcessGroupError, launch_local
     from .experiments.framework import print_comparison
 
-    data = launch_local(args.processes, "vsa_jax.cli:_run_in_process", (module, str(out), args.quick, args.seed),
-                        timeout=math.inf)[0]
+    try:
+        data = launch_local(args.processes, "vsa_jax.cli:_run_in_process", (module, str(out), args.quick, args.seed),
+                            timeout=math.inf)[0]
+    except ProcessGroupError as err:
+        raise ProcessesFailed(str(err)) from None
     print_comparison(data.get("comparison", []))
     print(f"{args.processes} processes, {data['settings']['wall_time_s']:.1f} s in the experiment", flush=True)
 
@@ -151,8 +158,9 @@ def _exit_at_once(status: int) -> NoReturn:
 
 
 def main(argv=None) -> int:
-    """Run ``vsa-bench``; returns the exit status: 0 done, 2 bad usage or an unwritable
-    --out (one line on stderr), 130 interrupted (Ctrl-C). Files are written atomically and a
+    """Run ``vsa-bench``; returns the exit status: 0 done, 1 a ``--processes`` worker failed
+    (which one and how, on stderr), 2 bad usage or an unwritable --out (one line on
+    stderr), 130 interrupted (Ctrl-C). Files are written atomically and a
     run's files as one set, so an interruption leaves no partial result file behind.
 
     argv: the arguments; None (the ``vsa-bench`` command itself) reads ``sys.argv``, and
@@ -205,6 +213,9 @@ def main(argv=None) -> int:
             else:
                 importlib.import_module(module).run(out, quick=args.quick, seed=args.seed)
             print(f"== {name} finished in {time.perf_counter() - t0:.1f} s; results in {out}/", flush=True)
+    except ProcessesFailed as err:
+        print(f"vsa-bench: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("vsa-bench: interrupted", file=sys.stderr)
         if argv is None:
