@@ -105,32 +105,38 @@ the robot, target and T it was solved with.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import xla_tuning
-from ..ilqr import ILQROptions, Solution, Status, solve
+from ..ilqr import ILQROptions
 from ..ilqr.selection import best_index
 from ..models import brachiation as br
 from ..outer import Evaluation, OuterMethod, OuterOptions, minimise
 from ..plotting import codesign as plots
-from ..plotting.brachiation import actuator_profiles
 from ..tasks import brachiation as bt
 from ..tasks.brachiation import T_BOUNDS, swing_starts
 from . import framework
 from .common import comparison_table
+from .design_gradient import (
+    BOUND_FACTORS,
+    DESIGN_NAMES,
+    DESIGN_UNITS,
+    Evaluator,
+    Point,
+    cost_and_gradient,
+    design_path,
+    evaluation,
+    gradient_check,
+    robot_with,
+    thesis_design,
+)
 from .framework import Quantity, SavedSolution
 
 NAME = "codesign"
-DESIGN_NAMES = ("kappa_s", "B", "C", "r_d")
-DESIGN_UNITS = ("N/m", "m", "m", "m")
-BOUND_FACTORS = (0.5, 2.0)
 CHECK_VARIABLE = "B"
 #: The thesis' MACCEPA (Table 4.1) and the optimal single swing it gives (4.4.1, R3).
 THESIS = {"design": {"kappa_s": 771.0, "B": 0.03, "C": 0.125, "r_d": 0.01},
@@ -138,104 +144,7 @@ THESIS = {"design": {"kappa_s": 771.0, "B": 0.03, "C": 0.125, "r_d": 0.01},
 TASK = "vsa_jax.tasks.brachiation:swing_task"
 
 
-def thesis_design() -> np.ndarray:
-    """The thesis' MACCEPA (Table 4.1) as a design vector aligned with DESIGN_NAMES."""
-    m = br.BrachiationParams().maccepa
-    return np.array([float(getattr(m, n)) for n in DESIGN_NAMES])
-
-
-def robot_with(design, robot: br.BrachiationParams | None = None) -> br.BrachiationParams:
-    """``robot`` (default: the thesis' robot) with its MACCEPA fields set from ``design``."""
-    robot = br.BrachiationParams() if robot is None else robot
-    mac = robot.maccepa._replace(**{n: design[i] for i, n in enumerate(DESIGN_NAMES)})
-    return robot._replace(maccepa=mac)
-
-
-def design_from_z(z) -> np.ndarray:
-    return thesis_design() * np.exp(np.asarray(z, float))
-
-
-@functools.cache
-def cost_and_gradient(num_steps: int, max_iter: int, tol: float):
-    """The experiment's one compiled program:
-
-        (z, log_T, u_init, target) -> ((J*, aux), (dJ*/dz, dJ*/dlog T))
-
-    z (4,) the log design relative to the thesis' one, log_T the log swing time,
-    u_init (N, 2) the initial controls, target (1, 4) the swing target. aux: the
-    Solution and the final gripper-to-bar distance "miss" (m)."""
-    problem, x0, params, _ = bt.swing_task(num_steps)
-    d0 = jnp.asarray(thesis_design())
-    options = ILQROptions(max_iter=max_iter, tol=tol)
-
-    def optimal_cost(z, log_T, u_init, target):
-        robot = robot_with(d0 * jnp.exp(z), params["robot"][0])
-        p = dict(params, robot=(robot,), target=target)
-        sol = solve(problem, x0, u_init, p, jnp.exp(log_T)[None], options=options)
-        miss = jnp.linalg.norm(br.gripper_position(sol.x[-1], robot) - target[0, :2])
-        return sol.cost, {"solution": sol, "miss": miss}
-
-    return jax.jit(jax.value_and_grad(optimal_cost, argnums=(0, 1), has_aux=True),
-                   **xla_tuning.jit_kwargs())
-
-
-class Point(NamedTuple):
-    """One evaluation of J*(z, T) with its gradient."""
-
-    z: np.ndarray
-    log_T: float
-    cost: float
-    g_z: np.ndarray
-    g_log_T: float
-    solution: Solution
-    status: int
-    miss: float
-
-    @property
-    def ok(self) -> bool:
-        return (self.status == Status.CONVERGED and np.isfinite(self.cost)
-                and bool(np.all(np.isfinite(self.g_z))) and np.isfinite(self.g_log_T))
-
-    @property
-    def T(self) -> float:
-        return float(np.exp(self.log_T))
-
-    @property
-    def design(self) -> np.ndarray:
-        return design_from_z(self.z)
-
-    @property
-    def profiles(self) -> dict:
-        """Elbow torque (N m), spring tension (N) and stiffness (N m/rad) along the states."""
-        return actuator_profiles(self.solution.x, robot_with(self.design))
-
-
-class _Evaluator:
-    """J* and its gradient at (z, log T) for one target, counting the solves."""
-
-    def __init__(self, program, target, counter: dict | None = None):
-        self.program, self.target = program, jnp.asarray(target)
-        self.counter = {"solves": 0} if counter is None else counter
-
-    def __call__(self, z, log_T, u_init) -> Point:
-        z = np.asarray(z, np.float64)
-        log_T = float(np.clip(log_T, np.log(T_BOUNDS[0]), np.log(T_BOUNDS[1])))
-        (cost, aux), (g_z, g_T) = self.program(jnp.asarray(z), jnp.asarray(np.float64(log_T)),
-                                               jnp.asarray(u_init, jnp.float64), self.target)
-        self.counter["solves"] += 1
-        sol = aux["solution"]
-        return Point(z, log_T, float(cost), np.asarray(g_z), float(g_T), sol, int(sol.status),
-                     float(aux["miss"]))
-
-
-def _evaluation(p: Point, T_only: bool = False) -> Evaluation:
-    """A point as the outer loop's Evaluation of J*(z, log T) (or, ``T_only``, of J* in
-    log T alone), the Point itself as its data."""
-    gradient = p.g_log_T if T_only else np.append(p.g_z, p.g_log_T)
-    return Evaluation(p.cost, gradient, None, p.solution, Status(p.status), p)
-
-
-def best_start(ev: _Evaluator, z, log_T, guesses) -> Point:
+def best_start(ev: Evaluator, z, log_T, guesses) -> Point:
     """Solve from every initial control sequence and keep the best point by the library's
     best-start rule (:func:`vsa_jax.ilqr.selection.best_index`: converged first, then the
     lowest finite cost; the first point if none is usable)."""
@@ -244,7 +153,7 @@ def best_start(ev: _Evaluator, z, log_T, guesses) -> Point:
     return points[max(i, 0)]
 
 
-def minimise_T(ev: _Evaluator, p: Point, max_evals: int, max_step: float = 0.1,
+def minimise_T(ev: Evaluator, p: Point, max_evals: int, max_step: float = 0.1,
                curvature: float = 1e3, tol: float = 1e-4) -> Point:
     """Minimise J*(z, T) over log T alone: :func:`vsa_jax.outer.minimise` (``SECANT``), a
     safeguarded secant on dJ*/dlog T in the bracket ``T_BOUNDS``.
@@ -258,12 +167,12 @@ def minimise_T(ev: _Evaluator, p: Point, max_evals: int, max_step: float = 0.1,
         return p
 
     def J(log_T: float, warm: Evaluation) -> Evaluation:
-        return _evaluation(ev(p.z, log_T, warm.solution.u), T_only=True)
+        return evaluation(ev(p.z, log_T, warm.solution.u), T_only=True)
 
     options = OuterOptions(method=OuterMethod.SECANT, max_iter=max_evals, tol=tol, max_step=max_step,
                            curvature=curvature)
     res = minimise(J, p.log_T, options, lower=np.log(T_BOUNDS[0]), upper=np.log(T_BOUNDS[1]),
-                   start=_evaluation(p, T_only=True))
+                   start=evaluation(p, T_only=True))
     return res.evaluation.data
 
 
@@ -306,24 +215,15 @@ _PATH_STOPS = {"settled": "projected step below 1e-7", "max_iter": "iteration li
                "non_finite_derivatives": "non-finite gradient", "non_finite_step": "non-finite step"}
 
 
-def codesign_path(ev: _Evaluator, start: Point, s: CodesignSettings, progress):
+def codesign_path(ev: Evaluator, start: Point, s: CodesignSettings, progress):
     """Joint projected Adam on theta = (z, log T) from ``start`` (see the module
-    docstring): :func:`vsa_jax.outer.minimise` (``OPTAX``) in the box of the design and
-    swing-time bounds, a step accepted by the outer loop's rule (converged, cost not
-    higher) or halved ``s.backtracks`` times.
+    docstring): :func:`~vsa_jax.experiments.design_gradient.design_path` in the box of
+    the design and swing-time bounds, a step accepted by the outer loop's rule
+    (converged, cost not higher) or halved ``s.backtracks`` times.
 
     Returns (last accepted point, history rows, why it stopped)."""
-    k = len(DESIGN_NAMES)
-    lower = np.append(np.full(k, np.log(BOUND_FACTORS[0])), np.log(T_BOUNDS[0]))
-    upper = np.append(np.full(k, np.log(BOUND_FACTORS[1])), np.log(T_BOUNDS[1]))
-
-    def J(theta: np.ndarray, warm: Evaluation) -> Evaluation:
-        return _evaluation(ev(theta[:k], theta[k], warm.solution.u))
-
-    options = OuterOptions(method=OuterMethod.OPTAX, optimizer=_split_adam(s.lr_design, s.lr_T, s.design_iterations),
-                           max_iter=s.design_iterations, tol=1e-7, max_step=None, backtracks=s.backtracks)
-    res = minimise(J, np.append(start.z, start.log_T), options, lower=lower, upper=upper, start=_evaluation(start),
-                   progress=progress.callback("Adam", s.design_iterations))
+    res = design_path(ev, start, _split_adam(s.lr_design, s.lr_T, s.design_iterations), s.design_iterations,
+                      s.backtracks, progress)
     history, iterates = [_row(0, start, "initial")], res.history["iterates"]
     for i, tried in enumerate(res.history["candidates"], start=1):
         if tried and tried[-1]["accepted"]:
@@ -333,28 +233,8 @@ def codesign_path(ev: _Evaluator, start: Point, s: CodesignSettings, progress):
     return res.evaluation.data, history, reason
 
 
-def gradient_check(ev: _Evaluator, p: Point, rel_step: float) -> list[dict]:
-    """Implicit dJ*/dd_i (physical units) vs central differences of re-solved J*."""
-    d0 = thesis_design()
-    out = []
-    for i, name in enumerate(DESIGN_NAMES):
-        d = p.design[i]
-        h = rel_step * d
-        costs = []
-        for sgn in (+1, -1):
-            z = p.z.copy()
-            z[i] = np.log((d + sgn * h) / d0[i])
-            q = ev(z, p.log_T, p.solution.u)
-            costs.append(q.cost if q.status == Status.CONVERGED else np.nan)
-        ad = float(p.g_z[i] / d)  # dJ/dz_i = d_i dJ/dd_i
-        fd = float((costs[0] - costs[1]) / (2.0 * h))
-        out.append({"variable": name, "unit": f"1/({DESIGN_UNITS[i]})", "ad": ad, "fd": fd,
-                    "rel_err": float(abs(ad - fd) / max(abs(fd), 1e-300)), "step": float(h)})
-    return out
-
-
-def range_sweep(program, z, log_T0: float, d_values, starts, s: CodesignSettings, progress, desc: str,
-                counter: dict | None = None) -> dict:
+def range_sweep(ev: Evaluator, z, log_T0: float, d_values, starts, s: CodesignSettings, progress,
+                desc: str) -> dict:
     """d_R -> Point at the per-target optimal T, marching outwards from the nominal bar
     (each target also warm started from its neighbour's solution and T)."""
     ds = sorted(d_values)
@@ -363,10 +243,10 @@ def range_sweep(program, z, log_T0: float, d_values, starts, s: CodesignSettings
     for chain, side in zip(chains, (f"d_R >= {bt.SWING_D_R} m", f"d_R < {bt.SWING_D_R} m")):
         prev = first
         for d in progress.bar(chain, f"{desc}, {side}"):
-            ev = _Evaluator(program, br.target(d)[None], counter)
+            ev_d = ev.at_target(br.target(d)[None])
             guesses = [u for _, u in starts] + ([] if prev is None else [prev.solution.u])
             log_T = log_T0 if prev is None else prev.log_T
-            p = minimise_T(ev, best_start(ev, z, log_T, guesses), s.T_evals)
+            p = minimise_T(ev_d, best_start(ev_d, z, log_T, guesses), s.T_evals)
             out[d] = p
             first = p if first is None else first
             prev = p if p.ok else prev
@@ -435,7 +315,7 @@ def settings(quick: bool, seed: int) -> CodesignSettings:
     return CodesignSettings(seed=seed)
 
 
-def thesis_design_point(ev: _Evaluator, s: CodesignSettings, guesses) -> tuple[Point, Point]:
+def thesis_design_point(ev: Evaluator, s: CodesignSettings, guesses) -> tuple[Point, Point]:
     """(1) The thesis' design at its optimal swing time, re-solved there from the guesses.
 
     Returns (that point, the end of the T search it was re-solved from)."""
@@ -448,7 +328,7 @@ def thesis_design_point(ev: _Evaluator, s: CodesignSettings, guesses) -> tuple[P
     return (initial if initial.ok else searched), searched  # keep the warm-started one if the fresh solve failed
 
 
-def optimise_design(ev: _Evaluator, initial: Point, s: CodesignSettings, guesses, progress):
+def optimise_design(ev: Evaluator, initial: Point, s: CodesignSettings, guesses, progress):
     """(2) joint design and T optimisation, (3) T polish, (4) re-solve from the guesses.
 
     Returns (end of the path, its re-solved point, history rows, why the path stopped)."""
@@ -559,9 +439,9 @@ def compute(s: CodesignSettings, progress) -> framework.ExperimentResult:
     """The schedule of the module docstring. The time to the thesis' design point and the
     run's solve count are its records (``first_point_s``, ``solves``)."""
     t_start = time.perf_counter()
-    program = cost_and_gradient(s.num_steps, s.max_iter, s.tol)
+    program = cost_and_gradient(bt.swing_task, ILQROptions(max_iter=s.max_iter, tol=s.tol), num_steps=s.num_steps)
     _, x0, params, _ = bt.swing_task(s.num_steps)
-    ev = _Evaluator(program, params["target"])
+    ev = Evaluator(program, {"target": params["target"]})
     starts = swing_starts(s.num_steps, s.num_random_starts, s.seed)
     guesses = [u for _, u in starts]
     with progress.stage("thesis' design at its optimal T"):
@@ -572,7 +452,7 @@ def compute(s: CodesignSettings, progress) -> framework.ExperimentResult:
     with progress.stage("co-design"):
         final, final_re, history, reason = optimise_design(ev, initial, s, guesses, progress)
     with progress.stage("reach range"):
-        rng = {key: range_sweep(program, p.z, p.log_T, s.range_d_R, starts, s, progress, label, ev.counter)
+        rng = {key: range_sweep(ev, p.z, p.log_T, s.range_d_R, starts, s, progress, label)
                for key, p, label in (("initial", initial, "thesis design"), ("final", final_re, "co-designed"))}
     records["solves"] = ev.counter["solves"]
     range_rows, range_summary = range_table(rng, s.range_d_R)

@@ -78,7 +78,6 @@ Method and choices
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 from typing import NamedTuple
 
@@ -87,18 +86,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import xla_tuning
 from ..ilqr import ILQROptions, Solution, Status, compile_count, constraint_values, solve, status_name
 from ..ilqr.selection import best_solution
 from ..models import brachiation as br
-from ..outer import Evaluation, OuterMethod, OuterOptions, minimise
 from ..plotting import brachiation as brachiation_plots
 from ..plotting import constraints as plots
 from ..problem import HybridProblem
 from ..tasks import Task
 from ..tasks import brachiation as bt
 from ..tasks.grasp import grasp_multiphase_task, grasp_swing_task, interpolated_states
-from . import codesign, framework, multiphase
+from . import design_gradient as dg
+from . import framework, multiphase
 from .common import comparison_table
 from .framework import Quantity, saved_solution
 
@@ -111,8 +109,7 @@ GRASP_TASKS = {"swing": "vsa_jax.tasks.grasp:grasp_swing_task",
                "multiphase": "vsa_jax.tasks.grasp:grasp_multiphase_task"}
 #: Misses the constrained plans must stay below (m).
 MISS_TOL = 1e-6
-GRADIENT_VARIABLES = (*codesign.DESIGN_NAMES, "T")
-GRADIENT_UNITS = (*codesign.DESIGN_UNITS, "s")
+GRADIENT_VARIABLES = (*dg.DESIGN_NAMES, "T")
 #: Scale of log T in the co-design's variable (the swing time moves 10 times less per step).
 LOG_T_SCALE = 10.0
 
@@ -443,105 +440,24 @@ def penalty_study(s: ConstraintsSettings, u_inits, guess, progress):
 # --------------------------------------------------------------------------------------
 
 
-@functools.cache
-def cost_and_gradient(num_steps: int, limits: bool, options: ILQROptions):
-    """One compiled program (z, log_T, u_init, params) -> ((J*, Solution), (dJ*/dz,
-    dJ*/dlog T)) of the grasp-constrained swing (with the motor limits in ``params`` if
-    ``limits``), z = log(design / thesis design) of the MACCEPA (``codesign.DESIGN_NAMES``):
-    ``jax.value_and_grad`` through :func:`vsa_jax.solve`, the implicit gradient at the KKT
-    point (NaN where it is not defined)."""
-    task = grasp_swing_task(num_steps, limits=limits)
-    d0 = jnp.asarray(codesign.thesis_design())
-
-    def optimal_cost(z, log_T, u_init, params):
-        robot = codesign.robot_with(d0 * jnp.exp(z), params["robot"][0])
-        sol = solve(task.problem, task.x0, u_init, dict(params, robot=(robot,)), jnp.exp(log_T)[None],
-                    options=options)
-        return sol.cost, sol
-
-    return jax.jit(jax.value_and_grad(optimal_cost, argnums=(0, 1), has_aux=True), **xla_tuning.jit_kwargs())
+def gradient_check(ev: dg.Evaluator, u_init, T: float, rel_step: float, variables=GRADIENT_VARIABLES) -> tuple:
+    """dJ*/dtheta at the thesis' design and ``T``, solved from ``u_init``, by the implicit
+    gradient against central differences of re-solved J*
+    (:func:`~vsa_jax.experiments.design_gradient.gradient_check`). Returns (the point,
+    its rows)."""
+    p = ev(np.zeros(len(dg.DESIGN_NAMES)), np.log(T), u_init)
+    return p, dg.gradient_check(ev, p, rel_step, variables)
 
 
-class _Point:
-    """J* and its gradient at (z, log T) of the constrained swing."""
-
-    def __init__(self, program, z, log_T, u_init, params):
-        self.z, self.log_T = np.asarray(z, np.float64), float(log_T)
-        (cost, sol), (g_z, g_T) = program(jnp.asarray(self.z), jnp.asarray(np.float64(log_T)),
-                                          jnp.asarray(u_init, jnp.float64), params)
-        self.cost, self.solution, self.status = float(cost), sol, Status(int(sol.status))
-        self.g_z, self.g_log_T = np.asarray(g_z, np.float64), float(g_T)
-
-    @property
-    def T(self) -> float:
-        return float(np.exp(self.log_T))
-
-    @property
-    def design(self) -> np.ndarray:
-        return codesign.design_from_z(self.z)
-
-    @property
-    def ok(self) -> bool:
-        return (self.status == Status.CONVERGED and bool(np.all(np.isfinite(self.g_z)))
-                and np.isfinite(self.g_log_T))
-
-
-def gradient_check(program, params, u_init, T: float, rel_step: float, variables=GRADIENT_VARIABLES) -> tuple:
-    """dJ*/dtheta at the thesis' design by the implicit gradient against central
-    differences of re-solved J* (warm started from the point's controls), theta in
-    physical units (N/m, m, s). Returns (the point, rows of {"variable", "unit", "ad",
-    "fd", "rel_err", "step"})."""
-    z0 = np.zeros(len(codesign.DESIGN_NAMES))
-    p = _Point(program, z0, np.log(T), u_init, params)
-    d0 = codesign.thesis_design()
-    out = []
-    for name in variables:
-        costs = []
-        if name == "T":
-            h = rel_step * T
-            for sgn in (1.0, -1.0):
-                q = _Point(program, z0, np.log(T + sgn * h), p.solution.u, params)
-                costs.append(q.cost if q.status == Status.CONVERGED else np.nan)
-            ad = p.g_log_T / T  # dJ/dlog T = T dJ/dT
-        else:
-            i = codesign.DESIGN_NAMES.index(name)
-            h = rel_step * d0[i]
-            for sgn in (1.0, -1.0):
-                z = z0.copy()
-                z[i] = np.log((d0[i] + sgn * h) / d0[i])
-                q = _Point(program, z, np.log(T), p.solution.u, params)
-                costs.append(q.cost if q.status == Status.CONVERGED else np.nan)
-            ad = p.g_z[i] / d0[i]  # dJ/dz_i = d_i dJ/dd_i
-        fd = (costs[0] - costs[1]) / (2.0 * h)
-        unit = GRADIENT_UNITS[GRADIENT_VARIABLES.index(name)]
-        out.append({"variable": name, "unit": f"1/({unit})", "ad": float(ad), "fd": float(fd),
-                    "rel_err": float(abs(ad - fd) / max(abs(fd), 1e-300)), "step": float(h)})
-    return p, out
-
-
-def constrained_codesign(program, params, start: _Point, s: ConstraintsSettings, progress):
-    """Projected Adam on theta = (z, 10 log T) of the grasp-constrained J* (the library's
-    outer loop, ``OPTAX``; a step is accepted if its solve converged and J* did not rise,
-    else halved), z within the co-design's bounds and T within ``tasks.brachiation.T_BOUNDS``.
+def constrained_codesign(ev: dg.Evaluator, start: dg.Point, s: ConstraintsSettings, progress):
+    """Projected Adam on theta = (z, 10 log T) of the grasp-constrained J*
+    (:func:`~vsa_jax.experiments.design_gradient.design_path`; a step is accepted if its
+    solve converged and J* did not rise, else halved), z within the co-design's bounds and
+    T within ``tasks.brachiation.T_BOUNDS``.
 
     Returns (last accepted point, number of accepted steps, the outer loop's status name)."""
-    k = len(codesign.DESIGN_NAMES)
-    lower = np.append(np.full(k, np.log(codesign.BOUND_FACTORS[0])), LOG_T_SCALE * np.log(bt.T_BOUNDS[0]))
-    upper = np.append(np.full(k, np.log(codesign.BOUND_FACTORS[1])), LOG_T_SCALE * np.log(bt.T_BOUNDS[1]))
-
-    def evaluation(p: _Point) -> Evaluation:
-        return Evaluation(p.cost, np.append(p.g_z, p.g_log_T / LOG_T_SCALE), None, p.solution,
-                          p.status if p.ok else Status.NON_FINITE, p)
-
-    def J(theta, warm: Evaluation) -> Evaluation:
-        return evaluation(_Point(program, theta[:k], theta[k] / LOG_T_SCALE, warm.solution.u, params))
-
-    n = max(s.codesign_iterations, 1)
-    adam = optax.adam(optax.cosine_decay_schedule(s.codesign_lr, n, alpha=0.1))
-    options = OuterOptions(method=OuterMethod.OPTAX, optimizer=adam, max_iter=s.codesign_iterations, tol=1e-7,
-                           max_step=None, backtracks=3)
-    res = minimise(J, np.append(start.z, LOG_T_SCALE * start.log_T), options, lower=lower, upper=upper,
-                   start=evaluation(start), progress=progress.callback("Adam", s.codesign_iterations))
+    adam = optax.adam(optax.cosine_decay_schedule(s.codesign_lr, max(s.codesign_iterations, 1), alpha=0.1))
+    res = dg.design_path(ev, start, adam, s.codesign_iterations, 3, progress, log_T_scale=LOG_T_SCALE)
     accepted = sum(1 for tried in res.history["candidates"] if tried and tried[-1]["accepted"])
     return res.evaluation.data, accepted, status_name(res.status)
 
@@ -551,21 +467,21 @@ def gradients(s: ConstraintsSettings, u_equality, u_limited, progress) -> dict:
     N = s.swing_steps
     out = {}
     with progress.stage("(c) gradient through the grasp equality"):
-        program = cost_and_gradient(N, False, s.gradient_options())
         params = grasp_swing_task(N).params
-        point, checks = gradient_check(program, params, u_equality, s.swing_T, s.fd_rel_step)
+        ev = dg.Evaluator(dg.cost_and_gradient(grasp_swing_task, s.gradient_options(), num_steps=N), params)
+        point, checks = gradient_check(ev, u_equality, s.swing_T, s.fd_rel_step)
         out["equality"] = {"checks": checks, "point": point, "params": params}
     with progress.stage("(c) gradient through the moderate motor limits"):
         name, qm1_max, qm2_max = s.limits[0]
-        program_l = cost_and_gradient(N, True, s.gradient_options(limits=True))
-        params_l = grasp_swing_task(N, True, qm1_max, qm2_max).params
-        point_l, checks_l = gradient_check(program_l, params_l, u_limited, s.swing_T, s.fd_rel_step,
-                                           variables=("kappa_s", "T"))
         limited = grasp_swing_task(N, True, qm1_max, qm2_max)
+        params_l = limited.params
+        program_l = dg.cost_and_gradient(grasp_swing_task, s.gradient_options(limits=True), num_steps=N, limits=True)
+        point_l, checks_l = gradient_check(dg.Evaluator(program_l, params_l), u_limited, s.swing_T, s.fd_rel_step,
+                                           variables=("kappa_s", "T"))
         out["limits"] = {"checks": checks_l, "point": point_l, "params": params_l, "limits": name,
                          "active": active_steps(limited.problem, point_l.solution, params_l)}
     with progress.stage("(c) co-design with the grasp as a constraint"):
-        final, accepted, status = constrained_codesign(program, params, point, s, progress)
+        final, accepted, status = constrained_codesign(ev, point, s, progress)
         out["codesign"] = {"initial": point, "final": final, "accepted_steps": accepted, "status": status,
                            "params": params}
     return out
@@ -654,18 +570,18 @@ def figures(s: ConstraintsSettings, entries: dict) -> dict:
             f"{NAME}_swing_equality.png": swing_png}
 
 
-def codesigned_swing(s: ConstraintsSettings, final: _Point, params, progress) -> Entry:
+def codesigned_swing(s: ConstraintsSettings, final: dg.Point, params, progress) -> Entry:
     """The co-designed robot's constrained swing at its T, re-solved with the swing's
     options from the co-design's controls and the standard starts (the best kept)."""
     task = grasp_swing_task(s.swing_steps)
     # Python floats, as in the thesis' robot: the same compiled program as the other swings
-    p = dict(params, robot=(codesign.robot_with([float(v) for v in final.design], params["robot"][0]),))
+    p = dict(params, robot=(dg.robot_with([float(v) for v in final.design], params["robot"][0]),))
     starts = [("co-design", np.asarray(final.solution.u))] + bt.swing_starts(s.swing_steps, 0, s.seed)
     sol, start, seconds, tried = best_start(task.problem, task.x0, starts, p, jnp.array([final.T]), s.options(True),
                                             progress, "co-designed swing starts")
     return Entry(row("swing, co-designed MACCEPA and T", "equality", "single", sol, seconds, p, start=start,
                      starts=tried,
-                     design=dict(zip(codesign.DESIGN_NAMES, final.design.tolist()))),
+                     design=dict(zip(dg.DESIGN_NAMES, final.design.tolist()))),
                  sol, GRASP_TASKS["swing"], {"num_steps": s.swing_steps}, task.x0, p)
 
 
@@ -689,7 +605,7 @@ def compute(s: ConstraintsSettings, progress) -> framework.ExperimentResult:
                            "limits_set": grad["limits"]["limits"], "limits_active": grad["limits"]["active"],
                            "equality_point": point(grad["equality"]["point"]),
                            "limits_point": point(grad["limits"]["point"])},
-        "codesign": {"design_names": list(codesign.DESIGN_NAMES), "initial": point(cd["initial"]),
+        "codesign": {"design_names": list(dg.DESIGN_NAMES), "initial": point(cd["initial"]),
                      "final": point(cd["final"]), "accepted_steps": cd["accepted_steps"],
                      "outer_status": cd["status"], "resolved": entries["swing_equality_codesigned"].row},
     }
