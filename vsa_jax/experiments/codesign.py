@@ -128,6 +128,7 @@ from .design_gradient import (
     Evaluator,
     Point,
     cost_and_gradient,
+    design_from_z,  # noqa: F401 - part of this module's interface
     design_path,
     evaluation,
     gradient_check,
