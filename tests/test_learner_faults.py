@@ -167,7 +167,8 @@ def test_property_state_stays_finite_and_bad_rows_are_counted(property_start, z,
     assert int(state.n_rejected) - int(start.n_rejected) == int(np.sum(~good))
     assert int(state.n_seen) - int(start.n_seen) == int(np.sum(good))
     assert_finite(state)
-    assert np.all(np.isfinite(np.asarray(lr.predict(state, z, CONFIG))))
+    y_hat, nan_row = np.asarray(lr.predict(state, z, CONFIG)), np.any(np.isnan(z), axis=1)
+    assert np.all(np.isfinite(y_hat[~nan_row])) and np.all(np.isnan(y_hat[nan_row]))
     if not np.any(good):
         assert_same_state_except_counters(state, start)
 
@@ -185,6 +186,20 @@ def test_prediction_far_from_every_field_is_exactly_zero(trained):
     for z in far:  # reverse mode too (0 * inf would be NaN in a derivative)
         grad = jax.grad(lambda z: jnp.sum(lr.predict(trained, z, CONFIG)))(jnp.asarray(z))
         np.testing.assert_array_equal(np.asarray(grad), 0.0)
+
+
+def test_a_nan_input_predicts_nan_with_nan_derivatives(trained):
+    z = np.array([[np.nan, 0.0, 0.0], [0.1, np.nan, np.inf], [0.1, 0.2, 0.3], [np.inf, 0.0, 0.0]])
+    y_hat, jac = lr.predict_with_jacobian(trained, z, CONFIG)
+    y_hat, jac = np.asarray(y_hat), np.asarray(jac)
+    assert np.all(np.isnan(y_hat[:2])) and np.all(np.isnan(jac[:2]))  # every output of a NaN input
+    np.testing.assert_allclose(y_hat[2], reference_predict(trained, z[2:3])[0], rtol=1e-10)  # the others as usual
+    assert np.all(y_hat[3] == 0.0) and np.all(jac[3] == 0.0)  # an infinite input lies in no field: 0
+    np.testing.assert_array_equal(np.asarray(lr.predict(trained, z, CONFIG)), y_hat)
+    assert np.all(np.isnan(np.asarray(lr.predict(trained, z[0], CONFIG))))  # a single input too
+    grad = jax.grad(lambda z: jnp.sum(lr.predict(trained, z, CONFIG)))
+    assert np.isnan(np.asarray(grad(jnp.asarray(z[0])))[0])  # reverse mode: NaN where the input is NaN
+    np.testing.assert_array_equal(np.asarray(grad(jnp.asarray(z[3]))), 0.0)  # but not at an infinite one
 
 
 def test_prediction_near_the_data_is_the_formula(trained):
@@ -342,3 +357,106 @@ def test_a_saved_learner_is_a_vsa_jax_io_file(trained, tmp_path):
     assert meta["config"] == json.loads(CONFIG.to_json())
     for name, value in trained._asdict().items():
         assert np.asarray(value).tobytes() == obj["learner_state"][name].tobytes(), name
+
+
+# --- config fields --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("n_in", 2.5, "must be an int, got 2.5"),
+    ("n_in", "3", "must be an int, got '3'"),
+    ("n_out", 0, r"must be an int in \[1, inf\], got 0"),
+    ("max_fields", True, "must be an int, got True"),
+    ("n_random_features", -1, r"must be an int in \[0, inf\]"),
+    ("n_random_features", 4.0, "must be an int, got 4.0"),
+    ("field_chunk", np.float64(2.0), "must be an int"),
+    ("seed", 1.5, "must be an int"),
+    ("w_gen", "0.2", "must be a real number, got '0.2'"),
+    ("w_prune", 1.0, r"must lie in \(0, 1\), got 1.0"),
+    ("forgetting", 0.0, r"must lie in \(0, 1\]"),
+    ("eps", np.nan, "must be a finite number"),
+    ("init_P", -1.0, r"must lie in \(0, inf\]"),
+    ("feature_warmup", -1.0, "must be >= 0"),
+    ("field_buckets", 1, "must be True or False, got 1"),
+    ("features", "gaussian", "must be a RandomFeatures or one of 'quadratic', 'fourier'"),
+    ("init_D", "big", "must be a real number, got 'big'"),
+    ("init_D", ((1.0, 0.0), (0.0, 1.0)), r"must be a scalar or \(3, 3\), got \(2, 2\)"),
+    ("init_D", ((1.0, 0.0, 0.0), (0.0, 1.0)), r"must be a scalar or \(3, 3\), got ragged rows"),
+    ("norm_in", 2.0, "must be a sequence of real numbers, got 2.0"),
+    ("norm_in", (1.0, 2.0), "must hold 3 positive finite numbers"),
+    ("norm_in", (1.0, "a", 2.0), "must be a real number, got 'a'"),
+])
+def test_a_bad_config_field_is_named(field, value, message):
+    with pytest.raises(ValueError, match=rf"^LocalRegressionConfig\.{field}\S* {message}"):
+        lr.LocalRegressionConfig(**{**CONFIG.__dict__, field: value})
+
+
+def test_config_fields_are_stored_as_plain_python_values():
+    config = lr.LocalRegressionConfig(n_in=np.int64(2), n_out=1, max_fields=np.int32(4), n_random_features=np.uint8(1),
+                                      w_gen=np.float32(0.25), init_D=np.eye(2), norm_in=np.array([1.0, 2.0]),
+                                      features="FOURIER", feature_warmup=np.inf)
+    assert (type(config.n_in), type(config.max_fields), type(config.w_gen)) == (int, int, float)
+    assert config.init_D == ((1.0, 0.0), (0.0, 1.0)) and config.norm_in == (1.0, 2.0)
+    assert config.features is lr.RandomFeatures.FOURIER and config.feature_warmup == np.inf
+    assert lr.LocalRegressionConfig.from_json(config.to_json()) == config  # JSON-safe, hashable
+    assert hash(config) == hash(lr.LocalRegressionConfig.from_json(config.to_json()))
+
+
+# --- save / load: what a file is and what it lacks --------------------------------------------
+
+
+def test_save_names_a_state_of_the_wrong_type(trained, tmp_path):
+    with pytest.raises(ValueError, match=r"^state must be a LocalRegressionState .*got 'state' \(str\)"):
+        lr.save(tmp_path / "x.npz", "state", CONFIG)
+    with pytest.raises(ValueError, match=r"^state must be a LocalRegressionState .*\(dict\)"):
+        lr.save(tmp_path / "x.npz", leaves(trained), CONFIG)
+    with pytest.raises(ValueError, match=r"^save takes \(path, state, config\): state and config are swapped"):
+        lr.save(tmp_path / "x.npz", CONFIG, trained)
+    with pytest.raises(ValueError, match=r"^config must be a LocalRegressionConfig, got \{"):
+        lr.save(tmp_path / "x.npz", trained, json.loads(CONFIG.to_json()))
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_load_of_other_vsa_jax_files_says_what_they_hold(trained, tmp_path):
+    expected = r"; a learner file is written by vsa_jax\.learning\.local_regression\.save\(path, state, config\)$"
+    io.save(tmp_path / "result.npz", {"cost": np.zeros(3), "u": np.ones(2)})
+    io.save(tmp_path / "state.npz", trained)  # the state alone, without its config
+    io.save(tmp_path / "list.npz", [np.zeros(2)])
+    cases = {"result.npz": r"a vsa_jax\.io result file holding a dict with the keys \['cost', 'u'\] and no "
+                           "'learner_state' dict",
+             "state.npz": r"a vsa_jax\.io result file holding a LocalRegressionState written by vsa_jax\.io\.save, "
+                          r"without its config \(save it with local_regression\.save\(path, state, config\)\)",
+             "list.npz": "a vsa_jax\\.io result file holding a list"}
+    for name, holds in cases.items():
+        file = re.escape(str(tmp_path / name))
+        with pytest.raises(ValueError, match=f"^{file}: not a learner file: {holds}{expected}"):
+            lr.load(tmp_path / name)
+    good = lr.save(tmp_path / "good.npz", trained, CONFIG)
+    data = good.read_bytes()
+    (tmp_path / "cut.npz").write_bytes(data[: len(data) // 3])
+    with pytest.raises(ValueError, match=f"^{re.escape(str(tmp_path / 'cut.npz'))}: not a learner file: not a "
+                                         rf"vsa_jax result file \(damaged: .*\){expected}"):
+        lr.load(tmp_path / "cut.npz")
+    no_config = _rewrite(good, tmp_path / "no_config.npz")
+    obj, meta = io.load(no_config)
+    io.save(no_config, obj, metadata={"learner_format_version": meta["learner_format_version"]})
+    with pytest.raises(ValueError, match="not a learner file: its metadata holds no learner config"):
+        lr.load(no_config)
+
+
+def test_a_file_that_lacks_an_array_names_the_file_and_the_array(trained, tmp_path):
+    good = lr.save(tmp_path / "good.npz", trained, CONFIG)
+    missing = _rewrite(good, tmp_path / "missing.npz", drop=("count",))  # the learner state lacks a key
+    with pytest.raises(ValueError, match=f"^{re.escape(str(missing))}: no array 'count' in this learner file "
+                                         r"\(truncated or edited\?\): .* holds the arrays centres, D, active, info"):
+        lr.load(missing)
+    # The archive lacks an array its header lists: io.load names where it belongs.
+    with np.load(good) as f:
+        arrays = {k: f[k] for k in f.files}
+    header = json.loads(bytes(arrays["__header__"]).decode())
+    del arrays[header["structure"]["dict"]["learner_state"]["dict"]["theta"]["array"]]
+    np.savez(tmp_path / "lacking.npz", **arrays)
+    where = re.escape("holding obj['learner_state']['theta'] is missing (truncated or edited?)")
+    with pytest.raises(ValueError, match=f"^{re.escape(str(tmp_path / 'lacking.npz'))}: not a learner file: damaged "
+                                         f"vsa_jax result file: the array 'a\\d+' {where}"):
+        lr.load(tmp_path / "lacking.npz")

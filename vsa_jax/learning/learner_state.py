@@ -2,7 +2,7 @@
 
 :class:`LocalRegressionConfig` (hashable: a static argument of the learner's programs)
 and :class:`LocalRegressionState` (fixed-size arrays, a pytree), with :func:`init_state`,
-the empty learner. The learning and prediction algorithms are
+the empty learner, and the learner's files (:func:`save`, :func:`load`). The learning and prediction algorithms are
 :mod:`vsa_jax.learning.local_regression`, which re-exports every name of this module.
 """
 
@@ -11,6 +11,11 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import math
+import os
+import zipfile
+import zlib
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -19,12 +24,22 @@ import numpy as np
 
 from .. import io
 from ..arraytypes import Array
+from ..checks import (
+    ArgumentTypeError,
+    concrete_real,
+    describe,
+    option_bool,
+    option_enum,
+    option_float,
+    option_int,
+)
 
 __all__ = ["MAX_INPUT", "MAX_TARGET", "DtypeError", "LocalRegressionConfig", "LocalRegressionState", "RandomFeatures",
-           "init_D", "init_state"]
+           "init_D", "init_state", "load", "save"]
 
 MAX_INPUT = 1e50  # largest accepted |z~| entry (normalised input); see the module docstring
 MAX_TARGET = 1e50  # largest accepted |y| entry
+_FORMAT_VERSION = 1  # of the learner metadata in a saved file
 class DtypeError(TypeError, ValueError):
     """An argument's dtype is not accepted. A TypeError, and also a ValueError like the other
     argument checks, so that one ``except ValueError`` catches every bad input."""
@@ -35,6 +50,37 @@ class RandomFeatures(enum.Enum):
 
     QUADRATIC = "quadratic"  # (omega_j' u)^2 / 2, omega_j ~ N(0, feature_scale^2 I)
     FOURIER = "fourier"  # sqrt(2 / m) cos(omega_j' u + b_j), b_j ~ U[0, 2 pi)
+
+
+def _ndim(value) -> int | None:
+    """np.ndim, None for a ragged nesting."""
+    try:
+        return np.ndim(value)
+    except ValueError:
+        return None
+
+
+def _real_tuple(value, name: str) -> tuple[float, ...]:
+    """A sequence of real numbers as a tuple of floats; refuses scalars, strings, bools."""
+    if isinstance(value, (str, bytes)) or _ndim(value) != 1:
+        raise ArgumentTypeError(f"{name} must be a sequence of real numbers, got {describe(value)}")
+    return tuple(concrete_real(v, f"{name}[{i}]") for i, v in enumerate(np.asarray(value, dtype=object)))
+
+
+def _checked_init_D(value, n_in: int, name: str) -> float | tuple[tuple[float, ...], ...]:
+    """init_D as a positive float or an (n_in, n_in) symmetric positive definite nested tuple."""
+    if _ndim(value) == 0:
+        return option_float(name, value, 0.0, lo_open=True)
+    if isinstance(value, (str, bytes)):
+        raise ArgumentTypeError(f"{name} must be a number or an ({n_in}, {n_in}) matrix, got {describe(value)}")
+    rows = [_real_tuple(row, f"{name}[{i}]") for i, row in enumerate(value)]
+    D = np.asarray(rows, dtype=float) if len({len(r) for r in rows}) == 1 else None
+    if D is None or D.shape != (n_in, n_in):
+        raise ValueError(f"{name} must be a scalar or ({n_in}, {n_in}), got "
+                         f"{'ragged rows' if D is None else D.shape}")
+    if not np.all(np.isfinite(D)) or not np.allclose(D, D.T) or np.linalg.eigvalsh(D).min() <= 0.0:
+        raise ValueError(f"{name} must be symmetric positive definite")
+    return tuple(tuple(float(v) for v in row) for row in D)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,41 +139,35 @@ class LocalRegressionConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("n_in", "n_out", "max_fields", "field_chunk"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        if self.n_random_features < 0:
-            raise ValueError(f"n_random_features must be >= 0, got {self.n_random_features}")
+        def put(field, value):
+            object.__setattr__(self, field, value)
+
+        name = "LocalRegressionConfig."
+        for field in ("n_in", "n_out", "max_fields", "field_chunk"):
+            put(field, option_int(name + field, getattr(self, field), 1))
+        put("n_random_features", option_int(name + "n_random_features", self.n_random_features, 0))
+        put("seed", option_int(name + "seed", self.seed, -2**63, 2**64 - 1))
         if self.max_fields % self.field_chunk:
-            raise ValueError(f"max_fields ({self.max_fields}) must be a multiple of field_chunk ({self.field_chunk})")
-        if not isinstance(self.features, RandomFeatures):
-            object.__setattr__(self, "features", RandomFeatures(self.features))
-        for name in ("w_gen", "w_prune"):
-            if not 0.0 < getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
-        if not 0.0 < self.forgetting <= 1.0:
-            raise ValueError(f"forgetting must lie in (0, 1], got {self.forgetting}")
-        for name in ("init_P", "feature_scale", "eps"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if not self.feature_warmup >= 0.0:
-            raise ValueError(f"feature_warmup must be >= 0, got {self.feature_warmup}")
-        init_D = np.asarray(self.init_D, dtype=float)
-        if init_D.ndim == 0:
-            if not init_D > 0.0:
-                raise ValueError(f"init_D must be positive, got {self.init_D}")
-            object.__setattr__(self, "init_D", float(init_D))
-        else:
-            if init_D.shape != (self.n_in, self.n_in):
-                raise ValueError(f"init_D must be a scalar or ({self.n_in}, {self.n_in}), got {init_D.shape}")
-            if not np.allclose(init_D, init_D.T) or np.linalg.eigvalsh(init_D).min() <= 0.0:
-                raise ValueError("init_D must be symmetric positive definite")
-            object.__setattr__(self, "init_D", tuple(tuple(float(v) for v in row) for row in init_D))
+            raise ValueError(f"{name}max_fields ({self.max_fields}) must be a multiple of {name}field_chunk "
+                             f"({self.field_chunk})")
+        put("features", option_enum(name + "features", self.features, RandomFeatures))
+        put("field_buckets", option_bool(name + "field_buckets", self.field_buckets))
+        for field in ("w_gen", "w_prune"):
+            put(field, option_float(name + field, getattr(self, field), 0.0, 1.0, lo_open=True, hi_open=True))
+        put("forgetting", option_float(name + "forgetting", self.forgetting, 0.0, 1.0, lo_open=True))
+        for field in ("init_P", "feature_scale", "eps"):
+            put(field, option_float(name + field, getattr(self, field), 0.0, lo_open=True))
+        warmup = concrete_real(self.feature_warmup, name + "feature_warmup")  # inf: features never enabled
+        if not warmup >= 0.0:
+            raise ValueError(f"{name}feature_warmup must be >= 0 (inf: never), got {warmup!r}")
+        put("feature_warmup", warmup)
+        put("init_D", _checked_init_D(self.init_D, self.n_in, name + "init_D"))
         if self.norm_in is not None:
-            norm_in = tuple(float(v) for v in self.norm_in)
-            if len(norm_in) != self.n_in or min(norm_in) <= 0.0:
-                raise ValueError(f"norm_in must hold {self.n_in} positive numbers, got {self.norm_in!r}")
-            object.__setattr__(self, "norm_in", norm_in)
+            norm_in = _real_tuple(self.norm_in, name + "norm_in")
+            if len(norm_in) != self.n_in or not all(0.0 < v < math.inf for v in norm_in):
+                raise ValueError(f"{name}norm_in must hold {self.n_in} positive finite numbers (one per input), "
+                                 f"got {self.norm_in!r}")
+            put("norm_in", norm_in)
 
     @property
     def n_features(self) -> int:
@@ -219,3 +259,97 @@ def init_D(config: LocalRegressionConfig) -> Array:
     if isinstance(config.init_D, float):
         return config.init_D * jnp.eye(config.n_in)
     return jnp.asarray(config.init_D, dtype=jnp.float64)
+
+
+def _layout(config):
+    """Shape and dtype of every state array that ``config`` implies."""
+    K, n, d, m, o = config.max_fields, config.n_in, config.n_features, config.n_random_features, config.n_out
+    f, i = np.dtype(np.float64), np.dtype(np.int64)
+    return {
+        "centres": ((K, n), f), "D": ((K, n, n), f), "active": ((K,), np.dtype(bool)),
+        "info": ((K, d, d), f), "rhs": ((K, d, o), f), "theta": ((K, d, o), f), "count": ((K,), f),
+        "omega": ((n, m), f), "phase": ((m,), f),
+        "n_seen": ((), i), "n_rejected": ((), i), "n_dropped_allocations": ((), i), "n_pruned": ((), i),
+    }
+
+
+_EXPECTED = "a learner file is written by vsa_jax.learning.local_regression.save(path, state, config)"
+
+
+def _check_arrays(arrays, config, source):
+    """ValueError naming ``source`` and the key unless every array matches ``config``."""
+    for name, (shape, dtype) in _layout(config).items():
+        if name not in arrays:
+            raise ValueError(f"{source}: no array {name!r} in this learner file (truncated or edited?): "
+                             f"{_EXPECTED} and holds the arrays {', '.join(_layout(config))}")
+        a = arrays[name]
+        if a.shape != shape or a.dtype != dtype:
+            raise ValueError(f"{source}: {name!r} has shape {a.shape} and dtype {a.dtype}, but the config "
+                             f"(n_in={config.n_in}, n_out={config.n_out}, max_fields={config.max_fields}, "
+                             f"n_random_features={config.n_random_features}) needs shape {shape} and dtype {dtype}")
+
+
+def save(path: str | os.PathLike, state: LocalRegressionState, config: LocalRegressionConfig) -> Path:
+    """Write the state's arrays and the config to one file at exactly ``path`` through
+    :func:`vsa_jax.io.save` (the argument order of ``io.save(path, obj, metadata)``): lossless
+    and atomic (a crash or a concurrent reader sees the old file or the complete new one, never
+    a partial one). The state must match ``config``. Returns the path."""
+    if isinstance(state, LocalRegressionConfig) and isinstance(config, LocalRegressionState):
+        raise ArgumentTypeError("save takes (path, state, config): state and config are swapped")
+    if not isinstance(state, LocalRegressionState):
+        raise ArgumentTypeError("state must be a LocalRegressionState (from init_state, update or load), got "
+                                f"{describe(state)}")
+    if not isinstance(config, LocalRegressionConfig):
+        raise ArgumentTypeError(f"config must be a LocalRegressionConfig, got {describe(config)}")
+    arrays = {name: np.asarray(value) for name, value in state._asdict().items()}
+    _check_arrays(arrays, config, "state")
+    metadata = {"learner_format_version": _FORMAT_VERSION, "config": json.loads(config.to_json())}
+    return io.save(path, {"learner_state": arrays}, metadata=metadata)
+
+
+def _contents(obj) -> str:
+    """What a vsa_jax.io file that is no learner file holds, in a few words."""
+    if isinstance(obj, LocalRegressionState):
+        return ("a LocalRegressionState written by vsa_jax.io.save, without its config (save it with "
+                "local_regression.save(path, state, config))")
+    if isinstance(obj, dict):
+        keys = sorted(map(str, obj))
+        return f"a dict with the keys {keys[:8]}{' ...' if len(keys) > 8 else ''} and no 'learner_state' dict"
+    return f"a {type(obj).__name__}"
+
+
+def _read(path) -> tuple[dict, LocalRegressionConfig]:
+    """The arrays and config of a learner file; ValueError naming the file otherwise."""
+    def refuse(reason):
+        return ValueError(f"{path}: not a learner file: {reason}; {_EXPECTED}")
+
+    try:
+        obj, metadata = io.load(path)
+    except (ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise refuse(str(e).removeprefix(f"{path}: ")) from e
+    if not (isinstance(obj, dict) and isinstance(obj.get("learner_state"), dict)):
+        raise refuse(f"a vsa_jax.io result file holding {_contents(obj)}")
+    version = metadata.get("learner_format_version")
+    if version != _FORMAT_VERSION:
+        raise refuse(f"learner_format_version {version!r} in its metadata, this vsa_jax reads {_FORMAT_VERSION}")
+    if not isinstance(metadata.get("config"), dict):
+        raise refuse("its metadata holds no learner config")
+    try:
+        config = LocalRegressionConfig.from_json(json.dumps(metadata["config"]))
+    except (ValueError, TypeError, KeyError) as e:
+        raise refuse(f"bad learner config in its metadata ({type(e).__name__}: {e})") from e
+    return obj["learner_state"], config
+
+
+def load(path: str | os.PathLike) -> tuple[LocalRegressionState, LocalRegressionConfig]:
+    """Read a file written by :func:`save`: returns (state, config), bit-identical.
+
+    Raises ValueError naming the file if it is not a learner file (not a ``vsa_jax.io``
+    file, truncated, no or bad learner metadata), or, naming the key too, if an array is
+    missing or its shape or dtype contradicts the stored config; OSError (e.g.
+    FileNotFoundError) as usual if it cannot be opened.
+    """
+    arrays, config = _read(path)
+    _check_arrays(arrays, config, str(path))
+    state = LocalRegressionState(**{name: jnp.asarray(arrays[name]) for name in LocalRegressionState._fields})
+    return state, config

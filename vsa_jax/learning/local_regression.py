@@ -89,12 +89,7 @@ Examples:
 from __future__ import annotations
 
 import functools
-import json
 import math
-import os
-import zipfile
-import zlib
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -103,7 +98,7 @@ import numpy as np
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from .. import compilation, io
+from .. import compilation
 from ..arraytypes import Array, ArrayLike
 from .learner_state import (
     MAX_INPUT,
@@ -113,14 +108,14 @@ from .learner_state import (
     LocalRegressionState,
     RandomFeatures,
     init_state,
+    load,
+    save,
 )
 from .learner_state import init_D as new_field_metric
 
 __all__ = ["MAX_INPUT", "MAX_TARGET", "DtypeError", "LocalRegressionConfig", "LocalRegressionState", "RandomFeatures",
            "compile_count", "init_state", "load", "lower_predict", "lower_update", "predict", "predict_with_jacobian",
            "save", "update"]
-
-_FORMAT_VERSION = 1  # of the learner metadata in a saved file
 
 # In predict, a field is evaluated only where every local coordinate |u_i| <= _REACH: beyond
 # it u' D u >= lambda_min(D) 1e200 > 1500 for any lambda_min(D) > 1e-197, so w = exp(-q / 2)
@@ -494,7 +489,16 @@ def _predict_one(state, z, config):
         psi = jnp.where(on[:, None], jnp.einsum("ki,kio->ko", phi, state.theta[:k]), 0.0)
         return (w @ psi) / (jnp.sum(w) + config.eps)
 
-    return _over_fields_in_use(in_use, config, state.active, state)
+    return _propagate_nan(z, _over_fields_in_use(in_use, config, state.active, state))
+
+
+def _propagate_nan(z, y):
+    """``y``, or NaN in every entry where an entry of ``z`` is NaN; its derivatives there are
+    NaN as well (the tangent 2 z dz of z * z is NaN at a NaN z), in forward and reverse mode."""
+    nan = jnp.isnan(z)
+    z_nan = jnp.where(nan, z, 0.0)  # not z * z itself: at z = inf its cotangent would be inf * 0
+    poison = jnp.sum(z_nan * z_nan)
+    return jnp.where(jnp.any(nan), poison, y)
 
 
 @functools.partial(jax.jit, static_argnames="config")
@@ -524,7 +528,9 @@ def predict(state: LocalRegressionState, z: ArrayLike, config: LocalRegressionCo
     """y_hat(z): (B, n_in) -> (B, n_out), or (n_in,) -> (n_out,); z as in :func:`update`.
 
     Exactly 0 (never NaN) where no field is active, e.g. far from all data, also for huge or
-    infinite inputs; a NaN input lies in no field either, so it predicts 0 as well.
+    infinite inputs. An input with a NaN entry predicts NaN in every output (a NaN state
+    is no point of the model; 0 there would pass for a prediction), and derivatives there
+    are NaN too.
     """
     z, single = _inputs(z, config)
     y_hat = _predict_jit(state, z, config)
@@ -536,7 +542,8 @@ def predict_with_jacobian(state: LocalRegressionState, z: ArrayLike,
     """y_hat(z) and d y_hat / d z (autodiff, jacfwd): (B, n_in) -> (B, n_out), (B, n_out, n_in).
 
     z is unnormalised, so the Jacobian is with respect to the raw inputs (what iLQR needs).
-    A single (n_in,) input gives (n_out,), (n_out, n_in). Where no field is active both are 0.
+    A single (n_in,) input gives (n_out,), (n_out, n_in). Where no field is active both are 0;
+    at an input with a NaN entry both are NaN (as in :func:`predict`).
     """
     z, single = _inputs(z, config)
     y_hat, jac = _predict_with_jacobian_jit(state, z, config)
@@ -562,66 +569,3 @@ def lower_predict(config: LocalRegressionConfig, batch: int) -> jax.stages.Lower
     """The program :func:`predict` runs for a batch of ``batch`` inputs, lowered (as
     :func:`lower_update`)."""
     return _predict_jit.lower(init_state(config), jnp.zeros((batch, config.n_in)), config)
-
-
-def _layout(config):
-    """Shape and dtype of every state array that ``config`` implies."""
-    K, n, d, m, o = config.max_fields, config.n_in, config.n_features, config.n_random_features, config.n_out
-    f, i = np.dtype(np.float64), np.dtype(np.int64)
-    return {
-        "centres": ((K, n), f), "D": ((K, n, n), f), "active": ((K,), np.dtype(bool)),
-        "info": ((K, d, d), f), "rhs": ((K, d, o), f), "theta": ((K, d, o), f), "count": ((K,), f),
-        "omega": ((n, m), f), "phase": ((m,), f),
-        "n_seen": ((), i), "n_rejected": ((), i), "n_dropped_allocations": ((), i), "n_pruned": ((), i),
-    }
-
-
-def _check_arrays(arrays, config, source):
-    """ValueError naming ``source`` and the key unless every array matches ``config``."""
-    for name, (shape, dtype) in _layout(config).items():
-        if name not in arrays:
-            raise ValueError(f"{source}: no array {name!r}")
-        a = arrays[name]
-        if a.shape != shape or a.dtype != dtype:
-            raise ValueError(f"{source}: {name!r} has shape {a.shape} and dtype {a.dtype}, but the config "
-                             f"(n_in={config.n_in}, n_out={config.n_out}, max_fields={config.max_fields}, "
-                             f"n_random_features={config.n_random_features}) needs shape {shape} and dtype {dtype}")
-
-
-def save(path: str | os.PathLike, state: LocalRegressionState, config: LocalRegressionConfig) -> Path:
-    """Write the state's arrays and the config to one file at exactly ``path`` through
-    :func:`vsa_jax.io.save` (the argument order of ``io.save(path, obj, metadata)``): lossless
-    and atomic (a crash or a concurrent reader sees the old file or the complete new one, never
-    a partial one). The state must match ``config``. Returns the path."""
-    arrays = {name: np.asarray(value) for name, value in state._asdict().items()}
-    _check_arrays(arrays, config, "state")
-    metadata = {"learner_format_version": _FORMAT_VERSION, "config": json.loads(config.to_json())}
-    return io.save(path, {"learner_state": arrays}, metadata=metadata)
-
-
-def _read(path) -> tuple[dict, LocalRegressionConfig]:
-    """The arrays and config of a learner file; ValueError naming the file otherwise."""
-    try:
-        obj, metadata = io.load(path)
-        if not (isinstance(obj, dict) and isinstance(obj.get("learner_state"), dict)):
-            raise ValueError("no learner state in it")
-        if metadata.get("learner_format_version") != _FORMAT_VERSION:
-            raise ValueError(f"unsupported learner_format_version {metadata.get('learner_format_version')!r}")
-        config = LocalRegressionConfig.from_json(json.dumps(metadata["config"]))
-    except (ValueError, TypeError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-        raise ValueError(f"{path}: not a learner file ({type(e).__name__}: {e})") from e
-    return obj["learner_state"], config
-
-
-def load(path: str | os.PathLike) -> tuple[LocalRegressionState, LocalRegressionConfig]:
-    """Read a file written by :func:`save`: returns (state, config), bit-identical.
-
-    Raises ValueError naming the file if it is not a learner file (not a ``vsa_jax.io``
-    file, truncated, no or bad learner metadata), or, naming the key too, if an array is
-    missing or its shape or dtype contradicts the stored config; OSError (e.g.
-    FileNotFoundError) as usual if it cannot be opened.
-    """
-    arrays, config = _read(path)
-    _check_arrays(arrays, config, str(path))
-    state = LocalRegressionState(**{name: jnp.asarray(arrays[name]) for name in LocalRegressionState._fields})
-    return state, config
