@@ -280,6 +280,32 @@ def test_truncated_and_damaged_files_are_called_not_result_files(tmp_path):
     _not_result_file(tmp_path / "damaged.npz")
 
 
+@pytest.mark.parametrize(("obj", "where"), [
+    ({"run": {"u": np.zeros(3), "x": np.ones(2)}}, "obj['run']['x']"),
+    ([np.zeros(2), (1.5 + 2j, np.ones(4))], "obj[1][0]"),
+    (History(*[np.full(2, float(i)) for i in range(len(History._fields))]), f"obj.{History._fields[-1]}"),
+])
+def test_an_archive_that_lacks_an_array_names_the_place_of_the_array(tmp_path, obj, where):
+    path = io.save(tmp_path / "full.npz", obj)
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    key = {"obj['run']['x']": "a1", "obj[1][0]": "a1"}.get(where, f"a{len(arrays) - 2}")
+    del arrays[key]
+    np.savez(tmp_path / "lacking.npz", **arrays)
+    with pytest.raises(ValueError, match=f"^{re.escape(str(tmp_path / 'lacking.npz'))}: damaged vsa_jax result file: "
+                                         f"the array '{key}' holding {re.escape(where)} is missing"):
+        io.load(tmp_path / "lacking.npz")
+
+
+def test_a_learner_file_loads_as_a_dict_of_its_arrays_and_its_config(tmp_path):
+    from vsa_jax.learning import local_regression as lr
+
+    config = lr.LocalRegressionConfig(n_in=2, n_out=1, max_fields=4, n_random_features=1)
+    obj, meta = io.load(lr.save(tmp_path / "learner.npz", lr.init_state(config), config))
+    assert sorted(obj) == ["learner_state"] and sorted(obj["learner_state"]) == sorted(LocalRegressionState._fields)
+    assert lr.LocalRegressionConfig.from_json(json.dumps(meta["config"])) == config
+
+
 def test_a_header_that_is_not_ours_is_refused(tmp_path):
     path = tmp_path / "other.npz"
     np.savez(path, __header__=np.frombuffer(b'{"format": "something-else", "structure": {}}', dtype=np.uint8))

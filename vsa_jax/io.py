@@ -220,32 +220,39 @@ def _store(arr: np.ndarray, arrays: dict) -> str:
     return key
 
 
-def _decode(spec, arrays):
+def _decode(spec, arrays, where="obj"):
+    """The object ``spec`` describes; ``where`` is its position (for error messages)."""
     if "namedtuple" in spec:
         cls = _REGISTRY.get(spec["namedtuple"])
         if cls is None:
-            raise ValueError(f"unknown result type {spec['namedtuple']!r}: import the module that "
+            raise ValueError(f"unknown result type {spec['namedtuple']!r} at {where}: import the module that "
                              "defines it (or register() it) first")
-        return cls(**{f: _decode(v, arrays) for f, v in spec["fields"].items()})
+        return cls(**{f: _decode(v, arrays, f"{where}.{f}") for f, v in spec["fields"].items()})
     if "dict" in spec:
-        return {k: _decode(v, arrays) for k, v in spec["dict"].items()}
+        return {k: _decode(v, arrays, f"{where}[{k!r}]") for k, v in spec["dict"].items()}
     if "dict_items" in spec:
-        return {k: _decode(v, arrays) for k, v in spec["dict_items"]}
-    if "list" in spec:
-        return [_decode(v, arrays) for v in spec["list"]]
-    if "tuple" in spec:
-        return tuple(_decode(v, arrays) for v in spec["tuple"])
+        return {k: _decode(v, arrays, f"{where}[{k!r}]") for k, v in spec["dict_items"]}
+    if "list" in spec or "tuple" in spec:
+        kind = "list" if "list" in spec else "tuple"
+        items = [_decode(v, arrays, f"{where}[{i}]") for i, v in enumerate(spec[kind])]
+        return items if kind == "list" else tuple(items)
     if "value" in spec:
         return spec["value"]
+    if spec["array"] not in arrays:
+        raise _MissingArray(f"the array {spec['array']!r} holding {where} is missing (truncated or edited?)")
     arr = arrays[spec["array"]]
     if "scalar" in spec:  # Python complex (and, in version 1 files, int and float)
         return {"int": int, "float": float, "complex": complex}[spec["scalar"]](arr)
     if "dtype" in spec:
         dtype = _dtype_named(spec["dtype"])
         if dtype is None:
-            raise ValueError(f"array of dtype {spec['dtype']!r}, unknown here (is ml_dtypes installed?)")
+            raise ValueError(f"array of dtype {spec['dtype']!r} at {where}, unknown here (is ml_dtypes installed?)")
         arr = arr.view(dtype)
     return arr[()] if spec.get("item") else arr
+
+
+class _MissingArray(LookupError):
+    """An array the header names is not in the archive."""
 
 
 def _metadata_json(value, where: str = "metadata"):
@@ -328,14 +335,20 @@ def load(path: str | os.PathLike) -> tuple[Any, dict]:
     """Read what ``save`` wrote: returns (obj, metadata); arrays come back as numpy.
 
     Raises ``ValueError`` naming the file if it is not such a file (another .npz, a text
-    file, a truncated or damaged file) or was written in a newer format than this vsa_jax
-    reads; ``OSError`` (e.g. FileNotFoundError) as usual if it cannot be opened.
+    file, a truncated or damaged file; an archive that lacks an array its header lists is
+    named with the place of that array, e.g. ``obj['learner_state']['theta']``) or was
+    written in a newer format than this vsa_jax reads; ``OSError`` (e.g.
+    FileNotFoundError) as usual if it cannot be opened. A learner file
+    (:func:`vsa_jax.learning.local_regression.save`) is such a file too: ``load`` returns
+    its ``{"learner_state": {name: array}}`` and the config in the metadata.
     """
     _known()
     path = Path(path)
     header, arrays = _read(path, arrays=True)
     try:
         obj = _decode(header["structure"], arrays)
+    except _MissingArray as err:
+        raise ValueError(f"{path}: damaged vsa_jax result file: {err}") from None
     except (KeyError, TypeError, IndexError, AttributeError) as err:
         raise _not_result_file(path, f"damaged structure: {err!r}") from None
     except ValueError as err:
