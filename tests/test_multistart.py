@@ -66,8 +66,17 @@ def test_batched_targets_and_durations(strategy):
 def test_batch_input_errors():
     with pytest.raises(ValueError, match=r"u_init must have shape \(B, N, m\)"):
         solve_batch(PROBLEM, jnp.zeros(2), np.zeros((60, 1)), {"target": 1.0}, 2.0)
-    with pytest.raises(ValueError, match="every leaf needs a leading axis"):
+    with pytest.raises(ValueError, match=r"^params\['target'\] has shape \(\), but batch_params=True needs a "
+                                         r"leading batch axis of length B = 2"):
         solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), {"target": 1.0}, 2.0, batch_params=True)
+    for x0 in (jnp.zeros(2), jnp.zeros((3, 2))):  # unbatched, or a batch of another size
+        with pytest.raises(ValueError, match=rf"^x0 has shape \({x0.shape[0]},( 2)?\), but batch_x0=True needs a "
+                                             r"leading batch axis of length B = 2 .* pass batch_x0=False"):
+            solve_batch(PROBLEM, x0, np.zeros((2, 60, 1)), {"target": 1.0}, 2.0, batch_x0=True)
+    with pytest.raises(ValueError, match=r"^x_init has shape \(61, 2\), but one guess per member needs a leading "
+                                         r"batch axis of length B = 2"):
+        solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), {"target": 1.0}, 2.0,
+                    options=ILQROptions(shooting="multiple"), x_init=np.zeros((61, 2)))
     with pytest.raises(ValueError, match="strategy must be a BatchStrategy or one of"):
         solve_batch(PROBLEM, jnp.zeros(2), np.zeros((2, 60, 1)), {"target": 1.0}, 2.0, strategy="pmap")
     with pytest.raises(ValueError, match="x0 contains non-finite"):

@@ -194,12 +194,24 @@ def _batch_size(u_init, warm_start) -> tuple[int, Array | None]:
     return u.shape[0], u
 
 
+# The number of axes of a batched argument whose members are arrays of a fixed rank.
+_BATCHED_NDIM = {"x0": 2, "x_init": 3, "x_pre_init": 3}
+
+
 def _check_batched(name: str, tree: PyTree, B: int) -> None:
-    for leaf in jax.tree_util.tree_leaves(tree):
-        if np.ndim(leaf) < 1 or np.shape(leaf)[0] != B:
-            raise ValueError(f"{name} is batched, so {'every leaf needs' if name == 'params' else 'it needs'} a "
-                             f"leading axis B = {B}; got {'a leaf of ' if name == 'params' else ''}shape "
-                             f"{np.shape(leaf)}")
+    """Every leaf of the argument ``name`` has the leading batch axis of length B (and, for
+    x0 and the state guesses, one axis more than a member: an unbatched (n,) x0 whose n
+    happens to equal B is refused as well)."""
+    ndim = _BATCHED_NDIM.get(name)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        shape = np.shape(leaf)
+        if len(shape) < 1 or shape[0] != B or (ndim is not None and len(shape) != ndim):
+            flag = f"batch_{name}=True" if name in ("x0", "params", "durations") else "one guess per member"
+            share = f"; pass batch_{name}=False to share one {name} by every member" if "=" in flag else ""
+            rank = f" and {ndim} axes in all" if ndim is not None else ""
+            raise ValueError(f"{name}{jax.tree_util.keystr(path)} has shape {shape}, but {flag} needs a leading "
+                             f"batch axis of length B = {B} (the number of initial control sequences){rank}, i.e. "
+                             f"shape ({B}, ...){share}")
 
 
 def _prepare_members(problem: HybridProblem, options: ILQROptions, B: int, args: dict, batched: dict) -> dict:
