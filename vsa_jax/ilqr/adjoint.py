@@ -80,6 +80,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..problem import HybridProblem
@@ -92,8 +94,8 @@ from .status import Status
 from .stopping import stationarity
 from .types import Derivatives, Solution
 
-__all__ = ["GradientCheck", "active_bounds", "costates", "gradient_check", "lagrangian_hessians", "solution_vjp",
-           "warn_if_undefined"]
+__all__ = ["SECOND_ORDER_REVERSE", "GradientCheck", "active_bounds", "costates", "gradient_check",
+           "lagrangian_hessians", "reverse_mode_guard", "solution_vjp", "warn_if_undefined"]
 
 
 class GradientCheck(enum.IntEnum):
@@ -427,3 +429,38 @@ def warn_if_undefined(code: Array) -> None:
         reasons = "; ".join(_REASONS[GradientCheck(c)] for c in bad)
         warnings.warn(f"vsa_jax: the implicit gradient of a solve is NaN: {reasons} (vsa_jax.adjoint.gradient_check "
                       "says why for a given solution)", RuntimeWarning, stacklevel=2)
+
+
+SECOND_ORDER_REVERSE = (
+    "solve has no second-order reverse-mode derivative (reverse over reverse: jax.grad of jax.grad, jax.jacrev "
+    "of jax.jacrev or of jax.grad): its gradient is the implicit one, and the solution's derivative inside "
+    "it would have to be transposed through the solver's while loop. Take second derivatives forward over "
+    "reverse instead: jax.hessian(f) or jax.jacfwd(jax.grad(f)) (docs/differentiating.md, Second-order "
+    "derivatives)")
+
+
+def _refuse_transpose(cotangent, x):
+    raise NotImplementedError(SECOND_ORDER_REVERSE)
+
+
+# The identity on an array, linear, whose transpose raises. Applied to the solution the
+# iterations return, it passes their tangent on in forward mode (jax.hessian runs forward
+# through the loop) and stops reverse mode before it reaches the loop (JAX's own error
+# there does not say that solve is the cause).
+_guard_p = Primitive("vsa_jax_reverse_mode_guard")
+_guard_p.def_impl(lambda x: x)
+_guard_p.def_abstract_eval(lambda x: x)
+mlir.register_lowering(_guard_p, mlir.lower_fun(lambda x: x, multiple_results=False))
+batching.primitive_batchers[_guard_p] = lambda args, dims: (_guard_p.bind(*args), dims[0])
+ad.deflinear2(_guard_p, _refuse_transpose)
+
+
+def reverse_mode_guard(tree: PyTree) -> PyTree:
+    """``tree`` unchanged (its inexact leaves marked): differentiated in forward mode the
+    marks pass the tangents on; reverse mode through them raises ``NotImplementedError``
+    (:data:`SECOND_ORDER_REVERSE`)."""
+    def mark(leaf):
+        inexact = hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.inexact)
+        return _guard_p.bind(leaf) if inexact else leaf
+
+    return jax.tree_util.tree_map(mark, tree)

@@ -20,7 +20,7 @@ from .. import compilation, xla_tuning
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..checks import ArgumentTypeError, is_traced
 from ..problem import HybridProblem, require_problem
-from .adjoint import solution_vjp, warn_if_undefined
+from .adjoint import reverse_mode_guard, solution_vjp, warn_if_undefined
 from .augmented_lagrangian import iterate_constrained
 from .constraints import Multipliers, zero_multipliers
 from .loop import iterate
@@ -62,7 +62,10 @@ def implicit_solve(problem: HybridProblem, options: ILQROptions, x0: Array, u_in
 
 
 def _implicit_fwd(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers=None):
-    sol = solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers)
+    # Differentiated itself only by a second derivative: forward mode runs through the
+    # iterations, reverse mode raises a named error (adjoint.SECOND_ORDER_REVERSE).
+    sol = reverse_mode_guard(
+        solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers))
     return sol, (sol, x0, params, durations, x_init, x_pre_init, multipliers)
 
 
