@@ -5,7 +5,8 @@ counts them): at the top level a ``jax.jit`` of the iterations with the XLA:CPU
 compiler options of :mod:`vsa_jax.xla_tuning`; inside a caller's ``jit``, ``vmap`` or
 ``grad`` a plain ``jax.jit`` of the same iterations wrapped in a ``jax.custom_vjp`` whose
 reverse-mode derivative is the implicit one of :mod:`.adjoint` (no differentiation
-through the iterations).
+through the iterations; a second derivative, forward over reverse, differentiates them
+in forward mode).
 """
 
 from __future__ import annotations
@@ -186,6 +187,9 @@ def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, param
     value checks cannot, so an input that fails them gives ``Status.INVALID_INPUT``
     (see :class:`Status`) instead of an exception, never ``CONVERGED``. Derivatives are
     reverse-mode (``jax.grad``/``vjp``/``jacrev``); forward mode raises a named error.
+    Second derivatives are forward over reverse (``jax.hessian``, ``jax.jacfwd(jax.grad(f))``:
+    forward mode through the iterations and the adjoint); reverse over reverse
+    (``jax.grad(jax.grad(f))``) raises ``NotImplementedError`` naming them.
     The state guess gets a zero derivative, like ``u_init``.
 
     Examples:
