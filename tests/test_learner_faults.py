@@ -189,11 +189,14 @@ def test_prediction_far_from_every_field_is_exactly_zero(trained):
 
 
 def test_a_nan_input_predicts_nan_with_nan_derivatives(trained):
-    z = np.array([[np.nan, 0.0, 0.0], [0.1, np.nan, np.inf], [0.1, 0.2, 0.3], [np.inf, 0.0, 0.0]])
+    # Six rows and single inputs: the programs of the test above, already compiled.
+    z = np.array([[np.nan, 0.0, 0.0], [0.1, np.nan, np.inf], [0.1, 0.2, 0.3], [np.inf, 0.0, 0.0],
+                  [-0.5, 0.3, 1.0], [0.0, 0.0, np.nan]])
     y_hat, jac = lr.predict_with_jacobian(trained, z, CONFIG)
     y_hat, jac = np.asarray(y_hat), np.asarray(jac)
-    assert np.all(np.isnan(y_hat[:2])) and np.all(np.isnan(jac[:2]))  # every output of a NaN input
-    np.testing.assert_allclose(y_hat[2], reference_predict(trained, z[2:3])[0], rtol=1e-10)  # the others as usual
+    nan = [0, 1, 5]
+    assert np.all(np.isnan(y_hat[nan])) and np.all(np.isnan(jac[nan]))  # every output of a NaN input
+    np.testing.assert_allclose(y_hat[[2, 4]], reference_predict(trained, z[[2, 4]]), rtol=1e-10)  # the others as usual
     assert np.all(y_hat[3] == 0.0) and np.all(jac[3] == 0.0)  # an infinite input lies in no field: 0
     np.testing.assert_array_equal(np.asarray(lr.predict(trained, z, CONFIG)), y_hat)
     assert np.all(np.isnan(np.asarray(lr.predict(trained, z[0], CONFIG))))  # a single input too
