@@ -5,7 +5,8 @@ counts them): at the top level a ``jax.jit`` of the iterations with the XLA:CPU
 compiler options of :mod:`vsa_jax.xla_tuning`; inside a caller's ``jit``, ``vmap`` or
 ``grad`` a plain ``jax.jit`` of the same iterations wrapped in a ``jax.custom_vjp`` whose
 reverse-mode derivative is the implicit one of :mod:`.adjoint` (no differentiation
-through the iterations).
+through the iterations; a second derivative, forward over reverse, differentiates them
+in forward mode).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from .. import compilation, xla_tuning
 from ..arraytypes import Array, ArrayLike, PyTree
 from ..checks import ArgumentTypeError, is_traced
 from ..problem import HybridProblem, require_problem
-from .adjoint import solution_vjp, warn_if_undefined
+from .adjoint import reverse_mode_guard, solution_vjp, warn_if_undefined
 from .augmented_lagrangian import iterate_constrained
 from .constraints import Multipliers, zero_multipliers
 from .loop import iterate
@@ -62,7 +63,10 @@ def implicit_solve(problem: HybridProblem, options: ILQROptions, x0: Array, u_in
 
 
 def _implicit_fwd(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers=None):
-    sol = solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers)
+    # Differentiated itself only by a second derivative: forward mode runs through the
+    # iterations, reverse mode raises a named error (adjoint.SECOND_ORDER_REVERSE).
+    sol = reverse_mode_guard(
+        solve_iterations(problem, options, x0, u_init, params, durations, x_init, x_pre_init, multipliers))
     return sol, (sol, x0, params, durations, x_init, x_pre_init, multipliers)
 
 
@@ -193,6 +197,9 @@ def solve(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike | None, param
     value checks cannot, so an input that fails them gives ``Status.INVALID_INPUT``
     (see :class:`Status`) instead of an exception, never ``CONVERGED``. Derivatives are
     reverse-mode (``jax.grad``/``vjp``/``jacrev``); forward mode raises a named error.
+    Second derivatives are forward over reverse (``jax.hessian``, ``jax.jacfwd(jax.grad(f))``:
+    forward mode through the iterations and the adjoint); reverse over reverse
+    (``jax.grad(jax.grad(f))``) raises ``NotImplementedError`` naming them.
     The state guess gets a zero derivative, like ``u_init``.
 
     Examples:
