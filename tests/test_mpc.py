@@ -215,9 +215,10 @@ def _fake_rows_and_data(s):
                           "fall_time": 2.0 if name == "ilqr_gains" else None,
                           **({"replan_ms": np.full(300, 3.0)} if name == "mpc" else {})}
                    for name in ("periodic_gains", "ilqr_gains", "mpc")} for case in s.hopper_cases}
-    hop_rows = [{"controller": name, "case": case, "success": name != "ilqr_gains", "hops": 6,
-                 "compute_ms_per_step": 0.3, "real_time_factor": 3.3, "fallen": name == "ilqr_gains",
-                 "fall_time": 2.0 if name == "ilqr_gains" else None}
+    hop_rows = [mx.with_success_rate({"controller": name, "case": case, "success": name != "ilqr_gains", "hops": 6,
+                                      "compute_ms_per_step": 0.3, "real_time_factor": 3.3,
+                                      "fallen": name == "ilqr_gains", "fall_time": 2.0 if name == "ilqr_gains" else None},
+                                     [{"success": name == "mpc"}] * 2)
                 for case in s.hopper_cases for name in ("periodic_gains", "ilqr_gains", "mpc")]
     hop = {"runs": runs, "nominal_speed": 2.0, "nominal_cost": 1.69, "periodic_gains_converged": True,
            "replan_every": 10, "dt": 1e-3}
@@ -225,9 +226,9 @@ def _fake_rows_and_data(s):
     xs[:, 0], xs[:, 1] = np.linspace(-1.5, 0.8, 101), np.linspace(-2.0, 1.2, 101)
     paths = {case: {"open_loop": xs, "ilqr_gains": xs, "mpc": xs, "replan_ms": np.full(25, 2.0)}
              for case in s.swing_cases}
-    swing_rows = [{"controller": name, "case": case, "success": True, "miss_m": 0.02, "compute_ms_per_step": 0.1,
-                   "real_time_factor": 80.0} for case in s.swing_cases for name in ("open_loop", "ilqr_gains",
-                                                                                        "mpc")]
+    swing_rows = [mx.with_success_rate({"controller": name, "case": case, "success": True, "miss_m": 0.02,
+                                        "compute_ms_per_step": 0.1, "real_time_factor": 80.0}, [])
+                  for case in s.swing_cases for name in ("open_loop", "ilqr_gains", "mpc")]
     swing = {"paths": paths, "robot": mx.tb.task_params((0.46,))["robot"][0], "nominal_cost": 2.96, "dt": 0.008,
              "replan_every": 4}
     return (hop_rows, hop), (swing_rows, swing)
@@ -252,7 +253,43 @@ def test_run_writes_the_result_file_and_figures(tmp_path, monkeypatch):
         assert {"controller", "case", "success", "compute_ms_per_step", "real_time_factor"} <= set(row)
         assert ("hops" in row) != ("miss_m" in row)
         assert isinstance(row["success"], bool)
+    rates = {(r["controller"], "hops" in r): r["success_rate"] for r in data["rows"]}
+    assert rates == {("periodic_gains", True): 1 / 3, ("ilqr_gains", True): 0.0, ("mpc", True): 1.0,
+                     ("open_loop", False): 1.0, ("ilqr_gains", False): 1.0, ("mpc", False): 1.0}
+    assert "mpc_hopper_success_rates.png" in data["figures"]
     assert data["settings"]["swing_tolerance_m"] == mx.SWING_TOLERANCE
     for name in data["figures"]:
         assert (tmp_path / name).stat().st_size > 10_000
     assert (tmp_path / "mpc_solutions.npz").exists()
+
+
+def test_each_push_case_runs_its_family_of_perturbed_pushes(monkeypatch):
+    """run_hopper with the runs replaced by a rule on the push (the hopper survives pushes
+    below 410 N starting before 1.003 s): the perturbed pushes each controller gets, the
+    rates and the outcomes of the perturbed runs."""
+    s = mx.MPCSettings(0, hopper_cases={"no push": [], "push": [[1.0, 0.05, 400.0]]})
+    seen = []
+
+    def runs(s, setup, case, push, feedback_s, names=("periodic_gains", "mpc")):
+        seen.append((case, [list(p) for p in push]))
+        ok = all(abs(f) < 410.0 and t < 1.003 for t, _, f in push)
+        rows = [{"controller": n, "case": case, "success": ok, "hops": 9 if ok else 3, "fallen": not ok,
+                 "fall_time": None if ok else 2.0, "recovered": ok} for n in names]
+        return rows, {n: {} for n in names}
+
+    monkeypatch.setattr(mx, "_hopper_gain_runs", lambda *a: runs(*a, names=("periodic_gains",)))
+    monkeypatch.setattr(mx, "_hopper_mpc_runs", lambda *a: runs(*a, names=("mpc",)))
+    rows, data = mx.run_hopper(s, SimpleNamespace(nominal_speed=2.0, nominal=SimpleNamespace(cost=1.7),
+                                                  gains=SimpleNamespace(converged=True)))
+    assert mx.perturbed_pushes([], s.hopper_push_perturbations) == []
+    pushes = sorted(p[0] for c, p in seen if c == "push")
+    assert pushes == sorted(2 * [[1.0, 0.05, 400.0], [0.995, 0.05, 400.0], [1.005, 0.05, 400.0],
+                                 [1.0, 0.05, 380.0], [1.0, 0.05, 420.0]])  # once for each runner
+    by = {(r["case"], r["controller"]): r for r in rows}
+    assert by["no push", "mpc"]["success_rate"] == 1.0 and by["no push", "mpc"]["perturbations"] == []
+    row = by["push", "periodic_gains"]
+    assert row["success"] and row["success_rate"] == 3 / 5
+    assert [(p["time_shift_s"], p["force_scale"], p["success"]) for p in row["perturbations"]] == [
+        (-0.005, 1.0, True), (0.005, 1.0, False), (0.0, 0.95, True), (0.0, 1.05, False)]
+    assert row["perturbations"][1]["fall_time"] == 2.0 and row["perturbations"][1]["hops"] == 3
+    assert set(data["runs"]["push"]) == {"periodic_gains", "mpc"}

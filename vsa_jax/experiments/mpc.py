@@ -109,6 +109,9 @@ SWING_TOLERANCE = 0.04
 HOPPER_DURATIONS = (0.409, 0.090)
 HOPPER_DT = 1e-3
 PUSH_DURATION = 0.05
+#: The perturbed members of every pushed hopper case's family: (shift of each push's start
+#: (s), scale of its force); the case itself is the family's first member.
+PUSH_PERTURBATIONS = ((-0.005, 1.0), (0.005, 1.0), (0.0, 0.95), (0.0, 1.05))
 
 
 def _push_cases(forces, times) -> dict:
@@ -142,6 +145,9 @@ class MPCSettings:
         hopper_t_final: length of each hopper run (s).
         hopper_mpc_without_cost_to_go: also run the MPC without its cost-to-go.
         hopper_cases: case name -> push rows [t_start (s), duration (s), force (N)].
+        hopper_push_perturbations: (time shift (s), force scale) of the perturbed runs of
+            every pushed case (:func:`perturbed_pushes`); the success rate is over the
+            case and these.
     """
 
     seed: int
@@ -161,13 +167,16 @@ class MPCSettings:
     hopper_t_final: float = 8.0
     hopper_mpc_without_cost_to_go: bool = True
     hopper_cases: dict = dataclasses.field(default_factory=_full_hopper_cases)
+    hopper_push_perturbations: tuple[tuple[float, float], ...] = PUSH_PERTURBATIONS
 
 
 def settings(quick: bool, seed: int) -> MPCSettings:
-    """The full settings, or the quick ones (one swing case, one push, 3 s of hopping)."""
+    """The full settings, or the quick ones (one swing case, one push, 3 s of hopping, its
+    family the push and the push 5 ms earlier and later)."""
     if quick:
         return MPCSettings(seed, swing_steps=100, swing_cases=("link1_mass+20%",), hopper_t_final=3.0,
-                           hopper_mpc_without_cost_to_go=False, hopper_cases=_push_cases((-400.0,), (1.0,)))
+                           hopper_mpc_without_cost_to_go=False, hopper_cases=_push_cases((-400.0,), (1.0,)),
+                           hopper_push_perturbations=PUSH_PERTURBATIONS[:2])
     return MPCSettings(seed)
 
 
@@ -304,7 +313,7 @@ def run_swing(s: MPCSettings, setup: SwingSetup, say=None) -> tuple[list, dict]:
             say("  swing " + case + ": " + ", ".join(f"{r_['controller']} miss {100 * r_['miss_m']:.1f} cm"
                                                      for r_ in rows if r_["case"] == case))
     data = {"paths": paths, "robot": robot, "nominal_cost": float(nominal.cost), "dt": dt, "replan_every": r}
-    return rows, data
+    return [with_success_rate(row, []) for row in rows], data
 
 
 # --------------------------------------------------------------------------------------
@@ -445,19 +454,60 @@ def _hopper_mpc_runs(s: MPCSettings, setup: HopperSetup, case: str, push, feedba
     return rows, runs
 
 
+def perturbed_pushes(push, perturbations) -> list:
+    """The push rows of a case's perturbed runs: for each (shift, scale) of
+    ``perturbations``, every push of ``push`` (rows t_start, duration, force) starting
+    ``shift`` s later with its force times ``scale``. None for a case without pushes."""
+    if not len(push):
+        return []
+    return [[[t + shift, d, f * scale] for t, d, f in push] for shift, scale in perturbations]
+
+
+_FAMILY_KEYS = ("success", "hops", "fall_time", "recovered")
+
+
+def _family_outcomes(s: MPCSettings, setup: HopperSetup, case: str, push, feedback_s: dict) -> dict:
+    """controller -> the outcomes of one case's perturbed runs (untimed: their compute time
+    is not recorded)."""
+    out = {}
+    for (shift, scale), pushed in zip(s.hopper_push_perturbations,
+                                      perturbed_pushes(push, s.hopper_push_perturbations)):
+        rows = (_hopper_gain_runs(s, setup, case, pushed, feedback_s)[0]
+                + _hopper_mpc_runs(s, setup, case, pushed, feedback_s)[0])
+        for row in rows:
+            out.setdefault(row["controller"], []).append(
+                {"time_shift_s": shift, "force_scale": scale, **{k: row[k] for k in _FAMILY_KEYS}})
+    return out
+
+
+def with_success_rate(row: dict, perturbed: list) -> dict:
+    """``row`` with ``perturbations`` (the outcomes of its perturbed runs, each with a
+    ``success``) and ``success_rate``: the share of successes over the row's run and those."""
+    wins = int(bool(row["success"])) + sum(int(bool(p["success"])) for p in perturbed)
+    return {**row, "success_rate": wins / (1 + len(perturbed)), "perturbations": list(perturbed)}
+
+
+def _rate_text(row: dict) -> str:
+    n = 1 + len(row["perturbations"])
+    return f"{round(row['success_rate'] * n)}/{n}"
+
+
 def run_hopper(s: MPCSettings, setup: HopperSetup, say=None) -> tuple[list, dict]:
-    """The hopper cases: (rows, data for the figures)."""
+    """The hopper cases, each with its perturbed runs: (rows, data for the figures; the
+    figures' runs are the unperturbed ones)."""
     rows, runs, feedback_s = [], {}, {}
     for case, push in s.hopper_cases.items():
         gain_rows, gain_runs = _hopper_gain_runs(s, setup, case, push, feedback_s)
         mpc_rows, mpc_runs = _hopper_mpc_runs(s, setup, case, push, feedback_s)
-        rows += gain_rows + mpc_rows
+        family = _family_outcomes(s, setup, case, push, feedback_s)
+        case_rows = [with_success_rate(row, family.get(row["controller"], [])) for row in gain_rows + mpc_rows]
+        rows += case_rows
         runs[case] = {**gain_runs, **mpc_runs}
         if say is not None:
             say(f"  hopper {case}: " + ", ".join(
                 f"{row['controller']} {row['hops']} hops"
                 + (f" (fell at {row['fall_time']:.2f} s)" if row["fallen"] else "")
-                for row in gain_rows + mpc_rows))
+                + f", success {_rate_text(row)}" for row in case_rows))
     data = {"runs": runs, "nominal_speed": setup.nominal_speed, "nominal_cost": float(setup.nominal.cost),
             "periodic_gains_converged": bool(setup.gains.converged), "replan_every": s.hopper_replan_every,
             "dt": s.hopper_dt}
@@ -484,12 +534,13 @@ def _prepare(s: MPCSettings) -> tuple[HopperSetup, SwingSetup]:
         return hop_setup, swing_job.result()
 
 
-def _figures(s: MPCSettings, hop: dict, swing: dict, swing_rows: list) -> dict:
+def _figures(s: MPCSettings, hop: dict, hop_rows: list, swing: dict, swing_rows: list) -> dict:
     from ..plotting import mpc as plots
 
     case = s.hopper_figure_case
     figures = {"mpc_hopper_push.png": _drawing(plots.plot_hopper_runs, hop["runs"][case], s.hopper_cases[case],
-                                               title=f"hopper, {case}")}
+                                               title=f"hopper, {case}"),
+               "mpc_hopper_success_rates.png": _drawing(plots.plot_success_rates, hop_rows, title=_family_title(s))}
     for c in s.swing_cases:
         runs = {k: v for k, v in swing["paths"][c].items() if k != "replan_ms"}
         misses = {r_["controller"]: r_["miss_m"] for r_ in swing_rows if r_["case"] == c}
@@ -500,6 +551,13 @@ def _figures(s: MPCSettings, hop: dict, swing: dict, swing_rows: list) -> dict:
         "hopper": (hop["runs"][case]["mpc"]["replan_ms"], hop["replan_every"] * hop["dt"]),
         "swing": (swing["paths"][s.swing_cases[0]]["replan_ms"], swing["replan_every"] * swing["dt"])})
     return figures
+
+
+def _family_title(s: MPCSettings) -> str:
+    members = ", ".join(" and ".join(([f"start {1e3 * shift:+g} ms"] if shift else [])
+                                     + ([f"force x{scale:g}"] if scale != 1.0 else [])) or "again"
+                        for shift, scale in s.hopper_push_perturbations)
+    return f"hopper: runs without a fall, of the push and its perturbed copies ({members})"
 
 
 def _drawing(plot, *args, **kwargs):
@@ -514,10 +572,10 @@ def _table(rows: list) -> str:
             outcome = f"{r_['hops']} hops" + (f", fell at {r_['fall_time']:.2f} s" if r_.get("fallen") else "")
         else:
             outcome = f"miss {100 * r_['miss_m']:.2f} cm"
-        table.append((f"{r_['case']}: {r_['controller']}", r_["success"], outcome, r_["compute_ms_per_step"],
-                      r_["real_time_factor"]))
-    return comparison_table(table, header=("case: controller", "success", "outcome", "compute (ms/step)",
-                                           "real-time factor"))
+        table.append((f"{r_['case']}: {r_['controller']}", r_["success"], _rate_text(r_), outcome,
+                      r_["compute_ms_per_step"], r_["real_time_factor"]))
+    return comparison_table(table, header=("case: controller", "success", "success rate", "outcome",
+                                           "compute (ms/step)", "real-time factor"))
 
 
 def compute(s: MPCSettings, progress) -> framework.ExperimentResult:
@@ -551,7 +609,7 @@ def compute(s: MPCSettings, progress) -> framework.ExperimentResult:
               **{f"swing_{_slug(c)}_{k}_x": v for c, d in swing["paths"].items() for k, v in d.items()
                  if k != "replan_ms"}}
     return framework.ExperimentResult(summary={"rows": rows}, arrays=arrays,
-                                      figures=_figures(s, hop, swing, swing_rows), tables=(_table(rows),),
+                                      figures=_figures(s, hop, hop_rows, swing, swing_rows), tables=(_table(rows),),
                                       records=records)
 
 

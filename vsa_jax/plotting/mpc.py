@@ -7,6 +7,8 @@
   mass, the bars, the target with the success tolerance, and a close-up of the arrival;
 - ``plot_replan_times``: the wall time of every re-plan against the time between
   re-plans (below it: the controller keeps up with real time).
+- ``plot_success_rates``: each controller's success rate over every hopper case's family
+  of perturbed pushes.
 """
 
 from __future__ import annotations
@@ -117,4 +119,28 @@ def plot_replan_times(path: Path, cases: dict) -> Path:
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def plot_success_rates(path: Path, rows: list, title: str = "") -> Path:
+    """rows: the hopper's rows of ``mpc.json`` (``case``, ``controller``, ``success_rate``,
+    ``perturbations``): one cell per case and controller, its share of the case's runs
+    (the push and its perturbed copies) without a fall."""
+    cases = list(dict.fromkeys(r["case"] for r in rows))
+    names = list(dict.fromkeys(r["controller"] for r in rows))
+    rate = np.full((len(cases), len(names)), np.nan)
+    text = {}
+    for r in rows:
+        i, j = cases.index(r["case"]), names.index(r["controller"])
+        n = 1 + len(r["perturbations"])
+        rate[i, j] = r["success_rate"]
+        text[i, j] = f"{round(r['success_rate'] * n)}/{n}"
+    fig, ax = plt.subplots(figsize=(2.0 * len(names) + 4.0, 0.45 * len(cases) + 1.8))
+    image = ax.imshow(rate, cmap="RdYlGn", vmin=0.0, vmax=1.0, aspect="auto")
+    for (i, j), label in text.items():
+        ax.text(j, i, label, ha="center", va="center", fontsize=9)
+    ax.set_xticks(range(len(names)), names, rotation=20, ha="right")
+    ax.set_yticks(range(len(cases)), cases)
+    ax.set_title(title or "hopper: share of each case's runs (the push and its perturbed copies) without a fall")
+    fig.colorbar(image, ax=ax, label="success rate")
     return save_figure(fig, path)
