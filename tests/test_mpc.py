@@ -4,8 +4,10 @@ feedback law, the closed loop on a disturbed double integrator (better than open
 no recompiles), a small swing run and the result file."""
 
 import json
+import os
 from types import SimpleNamespace
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -217,7 +219,8 @@ def _fake_rows_and_data(s):
                    for name in ("periodic_gains", "ilqr_gains", "mpc")} for case in s.hopper_cases}
     hop_rows = [mx.with_success_rate({"controller": name, "case": case, "success": name != "ilqr_gains", "hops": 6,
                                       "compute_ms_per_step": 0.3, "real_time_factor": 3.3,
-                                      "fallen": name == "ilqr_gains", "fall_time": 2.0 if name == "ilqr_gains" else None},
+                                      "fallen": name == "ilqr_gains",
+                                      "fall_time": 2.0 if name == "ilqr_gains" else None},
                                      [{"success": name == "mpc"}] * 2)
                 for case in s.hopper_cases for name in ("periodic_gains", "ilqr_gains", "mpc")]
     hop = {"runs": runs, "nominal_speed": 2.0, "nominal_cost": 1.69, "periodic_gains_converged": True,
@@ -258,6 +261,9 @@ def test_run_writes_the_result_file_and_figures(tmp_path, monkeypatch):
                      ("open_loop", False): 1.0, ("ilqr_gains", False): 1.0, ("mpc", False): 1.0}
     assert "mpc_hopper_success_rates.png" in data["figures"]
     assert data["settings"]["swing_tolerance_m"] == mx.SWING_TOLERANCE
+    machine = data["settings"]["machine"]
+    assert machine["jax"] == jax.__version__ and machine["cpu_count"] == os.cpu_count()
+    assert machine["xla_tuning"]["enabled"] in (True, False)
     for name in data["figures"]:
         assert (tmp_path / name).stat().st_size > 10_000
     assert (tmp_path / "mpc_solutions.npz").exists()

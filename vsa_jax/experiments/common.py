@@ -1,15 +1,20 @@
-"""Shared plumbing of the experiments: JSON result files and comparison tables."""
+"""Shared plumbing of the experiments: JSON result files, comparison tables and the record
+of the machine a run ran on."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import math
+import os
+import platform
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .. import xla_tuning
 from ..io import write_text
 
 
@@ -54,3 +59,20 @@ def comparison_table(rows: Sequence[Sequence], header: Sequence[str] = ("quantit
     line = lambda r: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
     sep = "  ".join("-" * w for w in widths)
     return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]])
+
+
+def machine_record() -> dict:
+    """What a run's compiled programs depend on besides the code: the JAX version, the CPU
+    (model, cores and vector extensions, from /proc/cpuinfo where there is one) and the XLA
+    flags and options in effect."""
+    cpuinfo = Path("/proc/cpuinfo")
+    lines = cpuinfo.read_text().splitlines() if cpuinfo.exists() else []
+
+    def field(key: str) -> str:
+        return next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith(key)), "")
+
+    flags = field("flags").split()
+    return {"jax": importlib.metadata.version("jax"), "jaxlib": importlib.metadata.version("jaxlib"),
+            "cpu": field("model name") or platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+            "cpu_vector_extensions": [f for f in ("avx", "avx2", "fma", "avx512f") if f in flags],
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "xla_tuning": xla_tuning.status()}

@@ -45,7 +45,10 @@ periodic-gain controller survived fewer of these pushes than on this one, not mo
 Hops = lift-offs before a fall (``models.hopper.FallLimits``) or the end of the run (a
 robot about to fall may bounce several short hops first); success = no fall during the
 run; recovered = success and the mean forward speed of the last three cycles within 10 %
-of the nominal cycle's.
+of the nominal cycle's. One run says little about a case near the edge of what a
+controller survives, so every pushed case also runs a family of perturbed copies
+(``hopper_push_perturbations``: each push 5 ms earlier and later, its force 5 % smaller
+and larger); ``success_rate`` is the share of the case and its copies without a fall.
 
 Swing
 -----
@@ -67,7 +70,11 @@ Rows
 ``real_time_factor`` and ``cost``: for the swing the executed cost (4.42) on the plant,
 for the hopper the effort integral of u' R u (R9's running cost) up to the end of the
 run or the fall. MPC rows add the re-plan count, their mean and largest wall time, the
-mean iterations and the share of re-plans that converged within the budget.
+mean iterations and the share of re-plans that converged within the budget. Every row
+has ``success_rate`` and ``perturbations``: the outcomes (``time_shift_s``,
+``force_scale``, ``success``, ``hops``, ``fall_time``, ``recovered``) of its perturbed runs,
+which are not timed; the other keys are the unperturbed run's. The swing and the
+unpushed hopper have no perturbed runs (rate 0 or 1).
 
 Compute time
 ------------
@@ -100,7 +107,7 @@ from ..problem import HybridProblem
 from ..tasks import brachiation as tb
 from ..tasks import hopper as ht
 from . import framework
-from .common import comparison_table
+from .common import comparison_table, machine_record
 
 NAME = "mpc"
 SWING_T = 0.806
@@ -603,6 +610,7 @@ def compute(s: MPCSettings, progress) -> framework.ExperimentResult:
                "swing_nominal_cost": swing["nominal_cost"], "swing_dt": swing["dt"],
                "outer_loop": "Python loop over re-plans; each re-plan and each plant segment one jitted call",
                "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+               "machine": machine_record(),
                "seconds": {"compile_and_nominal_plans": t_prepare, "hopper": t_hop,
                            "swing": time.perf_counter() - t0}}
     arrays = {**{f"hopper_{_slug(c)}_{k}_x": v["x"] for c, d in hop["runs"].items() for k, v in d.items()},
