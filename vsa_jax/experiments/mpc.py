@@ -49,6 +49,10 @@ of the nominal cycle's. One run says little about a case near the edge of what a
 controller survives, so every pushed case also runs a family of perturbed copies
 (``hopper_push_perturbations``: each push 5 ms earlier and later, its force 5 % smaller
 and larger); ``success_rate`` is the share of the case and its copies without a fall.
+The closed loop does not read the clock (the budget is iterations), and on one machine it
+is bitwise repeatable, whatever the load, the cores or the number of CPU devices; another
+CPU or XLA build changes the last bits, and a case near the edge can then fall where it
+hopped on (docs/mpc.md; ``settings.machine`` records what the programs were built for).
 
 Swing
 -----
