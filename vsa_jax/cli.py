@@ -49,7 +49,7 @@ EXPERIMENTS = {
                    "10 min; --quick 1 min"),
     "mpc": Entry("vsa_jax.experiments.mpc",
                  "receding-horizon iLQR: hopper under 400 N pushes, swing with a 20 % link-1 mass error",
-                 "5 min; --quick 30 s"),
+                 "11 min; --quick 30 s"),
 }
 DEFAULT = "swing"
 #: Experiments whose sweep is split over processes: ``--processes N`` local ones, or the

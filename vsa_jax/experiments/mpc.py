@@ -26,8 +26,8 @@ stance the rest of the stance (the done flight drops out), each up to the next l
 A window that ends at the next lift-off is myopic: it would buy a low periodicity cost
 at that lift-off with a state that ruins the next cycle (the full run's
 ``mpc_without_cost_to_go`` falls after 5 of its 9 pushed runs, the MPC with the term
-after 1). Its terminal cost therefore adds
-the value of the cycles after it, the quadratic cost-to-go 1/2 dx' Xi' S0 Xi dx of the
+after 1; with the perturbed copies 26 and 7 of 45). Its terminal cost therefore adds the
+value of the cycles after it, the quadratic cost-to-go 1/2 dx' Xi' S0 Xi dx of the
 periodic Riccati solution (``PeriodicGains.S0``, Xi the saltation matrix of the lift-off,
 dx the deviation from the nominal end of the cycle): the MPC's window is one cycle, its
 tail the LQR of the repeated cycle (``tasks.hopper.cost_to_go_problem``). The simulator's
