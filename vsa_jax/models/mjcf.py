@@ -1,0 +1,398 @@
+"""Robots from MJCF files: MuJoCo MJX rigid-body dynamics under vsa_jax's actuator models.
+
+:func:`from_mjcf` reads a MuJoCo model (an MJCF file or string), and returns an
+:class:`MJCFModel`: the continuous dynamics ``f(x, u, params) -> x'`` a
+:class:`vsa_jax.Phase` takes, the state and control sizes and bounds, a semi-implicit
+Euler integrator, default parameters and names. MJX (``mujoco.mjx``, the optional extra
+``pip install vsa_jax[mjx]``, Python >= 3.11) computes the joint accelerations of the
+rigid-body tree; each joint is driven by one of the library's actuator models from
+:mod:`vsa_jax.actuators`, chosen per joint:
+
+- :class:`MaccepaServo`: a MACCEPA (4.34) whose two motors (equilibrium angle qm1 and
+  pre-tension qm2) follow critically damped servos (4.7); optionally a variable damper
+  (3.11) on the same joint. Controls (u1, u2) or (u1, u2, u3); four motor states.
+- :class:`VariableDamping`: a passive joint with a variable damper, tau = -b(u3) q'.
+  Control u3 in [0, 1].
+- :class:`Torque`: a torque source, control tau in [-limit, limit] N m.
+
+A joint not named in ``actuators`` is passive (only the MJCF's own joint damping,
+stiffness and armature act on it).
+
+Layout. x = (qpos (n), qvel (n), qm (2 k), qm' (2 k)) for n joints of which k carry a
+:class:`MaccepaServo`, the motor angles in joint order (qm1, qm2 per MACCEPA joint);
+u = the controls of the actuated joints in joint order. ``MJCFModel.state_names`` and
+``control_names`` spell the layout out.
+
+Parameters. ``MJCFModel.params`` is an :class:`MJCFParams`: the body masses and
+principal inertias, written into the MJX model inside the dynamics, and the actuator
+parameters per joint name. All are traced: a new mass or spring constant never
+recompiles, and the solver's implicit gradients reach them.
+
+Limits (each refused with an :class:`MJCFError` subclass naming the cause)
+--------------------------------------------------------------------------
+- Hinge and slide joints only (nq = nv; :class:`UnsupportedJointError` for free and
+  ball joints, which need a quaternion-aware integrator).
+- Contact-free models: no joint limits, equality constraints, friction loss, tendons,
+  MuJoCo actuators, or geom pairs that could collide (:class:`MJCFConstraintError`).
+  Geoms for display take ``contype="0" conaffinity="0"``, or the model disables
+  contacts with ``<option><flag contact="disable"/></option>``.
+- float64 on the CPU only: :class:`MJCFBackendError` when JAX's default backend is not
+  the CPU (the accuracy of MJX in float64 has been checked on the CPU only; run with
+  ``JAX_PLATFORMS=cpu``).
+- A new body mass or inertia in ``params`` changes the mass matrix and the gravity
+  forces (MJX recomputes them from ``body_mass`` and ``body_inertia`` at every call), but
+  not MuJoCo's precomputed constants (``body_subtreemass``, ``dof_invweight0``,
+  ``body_invweight0``, ``stat.meanmass``): those scale constraint softness and
+  visualisation only, and this contact-free model uses neither. The COM positions
+  (``body_ipos``) and inertia frames stay those of the file.
+- The MJCF's ``timestep`` and integrator are not used: the step is the phase's duration
+  over its steps, the integrator :class:`vsa_jax.integrators.SemiImplicitEuler`.
+
+Units: SI (rad or m, kg, kg m^2, N m or N), as in MuJoCo and :mod:`vsa_jax.actuators`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsa_jax.actuators import DampingParams, MaccepaParams, damping_torque, maccepa_torque, servo_acceleration
+from vsa_jax.arraytypes import Array, ArrayLike
+from vsa_jax.checks import ArgumentTypeError, describe
+from vsa_jax.integrators import SemiImplicitEuler
+
+__all__ = [
+    "ARM2_XML", "MJCFBackendError", "MJCFConstraintError", "MJCFError", "MJCFModel", "MJCFParams", "MaccepaServo",
+    "Torque", "UnknownJointError", "UnsupportedJointError", "VariableDamping", "from_mjcf",
+]
+
+#: The planar two-link arm shipped with the package (hanging in the x-z plane, two hinges).
+ARM2_XML = str(Path(__file__).resolve().parent / "data" / "arm2.xml")
+
+_INSTALL = "pip install vsa_jax[mjx]"
+
+
+class MJCFError(ValueError):
+    """An MJCF model or an ``actuators`` choice that :func:`from_mjcf` cannot take."""
+
+
+class UnsupportedJointError(MJCFError):
+    """A joint other than a hinge or a slide (free, ball): nq != nv."""
+
+
+class UnknownJointError(MJCFError):
+    """A name in ``actuators`` that is no joint of the model."""
+
+
+class MJCFConstraintError(MJCFError):
+    """The model has constraints (contacts, joint limits, ...) or its own MuJoCo actuators."""
+
+
+class MJCFBackendError(MJCFError):
+    """JAX's default backend is not the CPU (float64 MJX is supported on the CPU only)."""
+
+
+class MaccepaServo(NamedTuple):
+    """A MACCEPA joint (4.34) with two servo motors (4.7), optionally variable damping (3.11).
+
+    Attributes:
+        maccepa: MaccepaParams (traced).
+        servo_a: servo bandwidth (rad/s), scalar or (2,) for (qm1, qm2) (traced).
+        damping: DampingParams for a variable damper on the joint (adds the control u3),
+            or None for none (a structural choice).
+    """
+
+    maccepa: MaccepaParams = MaccepaParams()
+    servo_a: float = 20.0
+    damping: DampingParams | None = None
+
+
+class VariableDamping(NamedTuple):
+    """A passive joint with a variable damper tau = -b(u3) q' (3.11); control u3 in [0, 1].
+
+    Attributes:
+        damping: DampingParams (traced).
+    """
+
+    damping: DampingParams = DampingParams()
+
+
+class Torque(NamedTuple):
+    """A torque (or, on a slide joint, force) source; control tau in [-limit, limit].
+
+    Attributes:
+        limit: the control bound (N m or N); it sets ``MJCFModel.u_min``/``u_max`` only.
+    """
+
+    limit: float = 1.0
+
+
+ActuatorSpec = MaccepaServo | VariableDamping | Torque
+
+# Control bounds and names per actuator kind (the one-link MACCEPA-VD's bounds).
+_MACCEPA_BOUNDS = ((-np.pi / 2, np.pi / 2), (0.0, np.pi / 2))
+_DAMPING_BOUNDS = (0.0, 1.0)
+
+
+class MJCFParams(NamedTuple):
+    """The traced parameters of an :class:`MJCFModel`.
+
+    Attributes:
+        body_mass: (nbody,) masses (kg), index 0 the world body (unused).
+        body_inertia: (nbody, 3) principal inertias about the COM (kg m^2).
+        actuators: dict joint name -> its actuator spec (MaccepaServo, VariableDamping,
+            Torque) holding that joint's actuator parameters.
+    """
+
+    body_mass: Array
+    body_inertia: Array
+    actuators: dict
+
+
+class MJCFModel(NamedTuple):
+    """What :func:`from_mjcf` returns: everything a :class:`vsa_jax.Phase` needs.
+
+    Attributes:
+        dynamics: ``f(x, u, params: MJCFParams) -> x'`` (state_dim,).
+        state_dim, control_dim: n = 2 nq + 4 k and the number of controls.
+        integrator: SemiImplicitEuler over the joint and motor (position, velocity) pairs.
+        params: the default MJCFParams (from the file and the actuator specs).
+        u_min, u_max: (control_dim,) control bounds.
+        state_names, control_names: labels of the state and control entries.
+        joint_names: the model's joints in qpos order.
+        body_names: the model's bodies (index 0 the world), matching ``body_mass``.
+        nq: the number of joint coordinates (= nv).
+        mj_model: the MuJoCo ``MjModel`` (for rendering or MuJoCo's own tools).
+    """
+
+    dynamics: Callable
+    state_dim: int
+    control_dim: int
+    integrator: SemiImplicitEuler
+    params: MJCFParams
+    u_min: np.ndarray
+    u_max: np.ndarray
+    state_names: tuple[str, ...]
+    control_names: tuple[str, ...]
+    joint_names: tuple[str, ...]
+    body_names: tuple[str, ...]
+    nq: int
+    mj_model: object
+
+    def state(self, qpos: ArrayLike, qvel: ArrayLike | None = None) -> Array:
+        """A state (state_dim,) at joint positions ``qpos`` (nq,), velocities ``qvel``
+        (zero if None), every MACCEPA motor at rest with qm1 = the joint angle
+        (clipped to the u1 bounds) and qm2 = 0."""
+        qpos = jnp.asarray(qpos, dtype=jnp.float64)
+        qvel = jnp.zeros(self.nq) if qvel is None else jnp.asarray(qvel, dtype=jnp.float64)
+        joints = [i for i, name in enumerate(self.joint_names)
+                  if isinstance(self.params.actuators.get(name), MaccepaServo)]
+        lo, hi = _MACCEPA_BOUNDS[0]
+        qm = [v for i in joints for v in (jnp.clip(qpos[i], lo, hi), jnp.zeros(()))]
+        motors = jnp.stack(qm) if qm else jnp.zeros(0)
+        return jnp.concatenate([qpos, qvel, motors, jnp.zeros_like(motors)])
+
+
+def _import_mjx():
+    try:
+        mujoco = importlib.import_module("mujoco")
+        mjx = importlib.import_module("mujoco.mjx")
+    except ImportError as err:
+        raise ImportError(f"vsa_jax.models.mjcf needs MuJoCo MJX (Python >= 3.11): {_INSTALL}") from err
+    return mujoco, mjx
+
+
+def _load(mujoco, xml_or_path) -> object:
+    """The MjModel of an MJCF string (it contains '<mujoco') or file path."""
+    if isinstance(xml_or_path, os.PathLike) or (isinstance(xml_or_path, str) and "<mujoco" not in xml_or_path):
+        path = Path(xml_or_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"from_mjcf: xml_or_path {str(path)!r} is no file (and no MJCF string)")
+        try:
+            return mujoco.MjModel.from_xml_path(str(path))
+        except ValueError as err:
+            raise MJCFError(f"from_mjcf: MuJoCo cannot load {str(path)!r}: {err}") from err
+    if not isinstance(xml_or_path, str):
+        raise ArgumentTypeError(f"from_mjcf: xml_or_path must be an MJCF string or a file path, "
+                                f"got {describe(xml_or_path)}")
+    try:
+        return mujoco.MjModel.from_xml_string(xml_or_path)
+    except ValueError as err:
+        raise MJCFError(f"from_mjcf: MuJoCo cannot load the MJCF string xml_or_path: {err}") from err
+
+
+def _names(mujoco, m, obj, count) -> tuple[str, ...]:
+    return tuple(mujoco.mj_id2name(m, obj, i) or f"{obj.name.removeprefix('mjOBJ_').lower()}{i}"
+                 for i in range(count))
+
+
+def _check_joints(mujoco, m, joint_names) -> None:
+    allowed = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+    bad = [f"{joint_names[i]!r} ({mujoco.mjtJoint(int(t)).name.removeprefix('mjJNT_').lower()})"
+           for i, t in enumerate(m.jnt_type) if int(t) not in allowed]
+    if bad:
+        raise UnsupportedJointError(
+            f"from_mjcf: hinge and slide joints only (nq = nv), the model has {', '.join(bad)}")
+
+
+def _collision_pairs(mujoco, m) -> list[tuple[int, int]]:
+    """Geom pairs MuJoCo's default filter would test for contact (conservative)."""
+    flags = int(m.opt.disableflags)
+    if flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT) or flags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT):
+        return []
+    weld, parent = m.body_weldid, m.body_parentid
+    filter_parent = not flags & int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
+    pairs = []
+    for i in range(m.ngeom):
+        for j in range(i + 1, m.ngeom):
+            bi, bj = weld[m.geom_bodyid[i]], weld[m.geom_bodyid[j]]
+            if bi == bj or not (m.geom_contype[i] & m.geom_conaffinity[j] or m.geom_contype[j] & m.geom_conaffinity[i]):
+                continue
+            related = weld[parent[bi]] == bj or weld[parent[bj]] == bi
+            if filter_parent and related and bi != 0 and bj != 0:
+                continue
+            pairs.append((i, j))
+    return pairs
+
+
+def _check_constraint_free(mujoco, m, joint_names) -> None:
+    found = [f"joint limits on {joint_names[i]!r}" for i in np.flatnonzero(m.jnt_limited)]
+    found += [f"friction loss on joint {joint_names[m.dof_jntid[i]]!r}" for i in np.flatnonzero(m.dof_frictionloss)]
+    found += [f"{n} {what}" for n, what in ((m.neq, "equality constraints"), (m.ntendon, "tendons"),
+                                             (m.nu, "MuJoCo actuators (remove the <actuator> section)"),
+                                             (m.npair, "explicit contact pairs")) if n]
+    pairs = _collision_pairs(mujoco, m)
+    if pairs:
+        geoms = _names(mujoco, m, mujoco.mjtObj.mjOBJ_GEOM, m.ngeom)
+        found.append(f"{len(pairs)} geom pairs that can collide (e.g. {geoms[pairs[0][0]]!r} and "
+                     f"{geoms[pairs[0][1]]!r}; give display geoms contype=\"0\" conaffinity=\"0\")")
+    if found:
+        raise MJCFConstraintError(f"from_mjcf: contact- and constraint-free models only, the model has "
+                                  f"{'; '.join(found)}")
+
+
+def _check_actuators(actuators, joint_names) -> dict:
+    if not isinstance(actuators, Mapping):
+        raise ArgumentTypeError(f"from_mjcf: actuators must be a mapping joint name -> MaccepaServo, "
+                                f"VariableDamping or Torque, got {describe(actuators)}")
+    for name, spec in actuators.items():
+        if name not in joint_names:
+            raise UnknownJointError(f"from_mjcf: actuators[{name!r}]: the model has no joint {name!r} "
+                                    f"(joints: {', '.join(joint_names)})")
+        if not isinstance(spec, (MaccepaServo, VariableDamping, Torque)):
+            raise ArgumentTypeError(f"from_mjcf: actuators[{name!r}] must be a MaccepaServo, VariableDamping "
+                                    f"or Torque, got {describe(spec)}")
+        if isinstance(spec, Torque) and not float(spec.limit) > 0.0:
+            raise ValueError(f"from_mjcf: actuators[{name!r}].limit must be > 0, got {spec.limit!r}")
+    return {name: actuators[name] for name in joint_names if name in actuators}
+
+
+def _layout(joint_names, actuators) -> tuple[tuple[str, ...], tuple[str, ...], list, list]:
+    """State names, control names and the control bounds (lists of (lo, hi))."""
+    motors = [f"{j}.qm{i}" for j in joint_names if isinstance(actuators.get(j), MaccepaServo) for i in (1, 2)]
+    states = (tuple(joint_names) + tuple(f"{j}'" for j in joint_names) + tuple(motors)
+              + tuple(f"{m}'" for m in motors))
+    controls, bounds = [], []
+    for name in joint_names:
+        spec = actuators.get(name)
+        if isinstance(spec, MaccepaServo):
+            controls += [f"{name}.u1", f"{name}.u2"]
+            bounds += list(_MACCEPA_BOUNDS)
+        if isinstance(spec, VariableDamping) or (isinstance(spec, MaccepaServo) and spec.damping is not None):
+            controls.append(f"{name}.u3")
+            bounds.append(_DAMPING_BOUNDS)
+        if isinstance(spec, Torque):
+            controls.append(f"{name}.tau")
+            bounds.append((-float(spec.limit), float(spec.limit)))
+    return states, tuple(controls), [b[0] for b in bounds], [b[1] for b in bounds]
+
+
+
+def _joint_forces(q, qd, qm, qm_d, u, p: MJCFParams, joint_names) -> tuple[Array, Array]:
+    """Joint torques (nq,) of the actuators and the motor accelerations (2 k,)."""
+    taus, motor_acc = [], []
+    c = k = 0  # next control, next MACCEPA joint
+    for i, name in enumerate(joint_names):
+        spec = p.actuators.get(name)
+        tau = jnp.zeros(())
+        if isinstance(spec, MaccepaServo):
+            pair = slice(2 * k, 2 * k + 2)
+            tau = maccepa_torque(q[i], qm[2 * k], qm[2 * k + 1], spec.maccepa)
+            motor_acc.append(servo_acceleration(qm[pair], qm_d[pair], u[c:c + 2], spec.servo_a))
+            c, k = c + 2, k + 1
+            if spec.damping is not None:
+                tau = tau + damping_torque(qd[i], u[c], spec.damping)
+                c += 1
+        elif isinstance(spec, VariableDamping):
+            tau = damping_torque(qd[i], u[c], spec.damping)
+            c += 1
+        elif isinstance(spec, Torque):
+            tau = u[c]
+            c += 1
+        taus.append(tau)
+    return jnp.stack(taus), (jnp.concatenate(motor_acc) if motor_acc else jnp.zeros(0))
+
+
+def _make_dynamics(mjx, mx, data0, nq: int, n_motor: int, joint_names) -> Callable:
+    def dynamics(x: ArrayLike, u: ArrayLike, p: MJCFParams) -> Array:
+        """x' (state_dim,) of x = (qpos, qvel, qm, qm'), u the controls, p an MJCFParams."""
+        q, qd = x[:nq], x[nq:2 * nq]
+        qm, qm_d = x[2 * nq:2 * nq + n_motor], x[2 * nq + n_motor:]
+        tau, qm_dd = _joint_forces(q, qd, qm, qm_d, u, p, joint_names)
+        model = mx.replace(body_mass=p.body_mass, body_inertia=p.body_inertia)
+        data = mjx.forward(model, data0.replace(qpos=q, qvel=qd, qfrc_applied=tau))
+        return jnp.concatenate([qd, data.qacc, qm_d, qm_dd])
+
+    return dynamics
+
+
+def from_mjcf(xml_or_path: str | os.PathLike, actuators: Mapping[str, ActuatorSpec] | None = None) -> MJCFModel:
+    """Build an :class:`MJCFModel` from an MJCF file path or string (see the module docstring).
+
+    Args:
+        xml_or_path: an MJCF document (a str containing ``<mujoco``) or the path of an
+            MJCF file (relative mesh and include paths resolve against the file).
+        actuators: joint name -> :class:`MaccepaServo`, :class:`VariableDamping` or
+            :class:`Torque`; joints left out are passive. None: every joint passive.
+
+    Raises:
+        ImportError: MuJoCo MJX is not installed (``pip install vsa_jax[mjx]``).
+        FileNotFoundError: ``xml_or_path`` is neither a file nor an MJCF string.
+        MJCFError: MuJoCo cannot load the model; its subclasses
+            UnsupportedJointError (free or ball joints), UnknownJointError (a name in
+            ``actuators`` that is no joint), MJCFConstraintError (contacts, limits,
+            equality constraints, tendons, MuJoCo actuators), MJCFBackendError (JAX's
+            default backend is not the CPU).
+        ArgumentTypeError: ``actuators`` is not a mapping of actuator specs.
+    """
+    mujoco, mjx = _import_mjx()
+    if jax.default_backend() != "cpu":
+        raise MJCFBackendError(f"from_mjcf: JAX's default backend is {jax.default_backend()!r}; MJCF models run "
+                               "in float64 on the CPU only (set JAX_PLATFORMS=cpu)")
+    m = _load(mujoco, xml_or_path)
+    joint_names = _names(mujoco, m, mujoco.mjtObj.mjOBJ_JOINT, m.njnt)
+    _check_joints(mujoco, m, joint_names)
+    _check_constraint_free(mujoco, m, joint_names)
+    specs = _check_actuators({} if actuators is None else actuators, joint_names)
+    nq = int(m.nq)
+    n_motor = 2 * sum(isinstance(s, MaccepaServo) for s in specs.values())
+    states, controls, u_min, u_max = _layout(joint_names, specs)
+    mx = mjx.put_model(m, device=jax.devices("cpu")[0])
+    dynamics = _make_dynamics(mjx, mx, mjx.make_data(mx), nq, n_motor, joint_names)
+    positions = tuple(range(nq)) + tuple(range(2 * nq, 2 * nq + n_motor))
+    integrator = SemiImplicitEuler(position_index=positions,
+                                   velocity_index=tuple(i + nq if i < nq else i + n_motor for i in positions))
+    params = MJCFParams(body_mass=np.array(m.body_mass, dtype=np.float64),
+                        body_inertia=np.array(m.body_inertia, dtype=np.float64), actuators=specs)
+    return MJCFModel(dynamics=dynamics, state_dim=2 * nq + 2 * n_motor, control_dim=len(controls),
+                     integrator=integrator, params=params, u_min=np.array(u_min, dtype=np.float64),
+                     u_max=np.array(u_max, dtype=np.float64), state_names=states, control_names=controls,
+                     joint_names=joint_names, body_names=_names(mujoco, m, mujoco.mjtObj.mjOBJ_BODY, m.nbody),
+                     nq=nq, mj_model=m)
