@@ -346,8 +346,10 @@ def _make_dynamics(mjx, mx, data0, nq: int, n_motor: int, joint_names) -> Callab
         q, qd = x[:nq], x[nq:2 * nq]
         qm, qm_d = x[2 * nq:2 * nq + n_motor], x[2 * nq + n_motor:]
         tau, qm_dd = _joint_forces(q, qd, qm, qm_d, u, p, joint_names)
-        model = mx.replace(body_mass=p.body_mass, body_inertia=p.body_inertia)
-        data = mjx.forward(model, data0.replace(qpos=q, qvel=qd, qfrc_applied=tau))
+        # MJX mixes bool and float arrays; a caller's strict dtype promotion must not reach it.
+        with jax.numpy_dtype_promotion("standard"):
+            model = mx.replace(body_mass=p.body_mass, body_inertia=p.body_inertia)
+            data = mjx.forward(model, data0.replace(qpos=q, qvel=qd, qfrc_applied=tau))
         return jnp.concatenate([qd, data.qacc, qm_d, qm_dd])
 
     return dynamics
