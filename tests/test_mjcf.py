@@ -158,12 +158,12 @@ def test_reaching_converges_to_the_hand_written_optimum(reaching):
 @pytest.mark.slow
 def test_a_new_mass_does_not_recompile_and_moves_the_optimum_as_by_hand(arm, reaching):
     problems, x0, u0, sols = reaching
-    before = compile_count("solve")
+    before = compile_count()
     heavy = solve(problems["mjx"], x0, u0, {"robot": with_forearm_mass(arm, 0.45), "target": TARGET}, T,
                   options=OPTIONS)
     hand = solve(problems["hand"], x0, u0, {"robot": HAND._replace(links=LINKS._replace(m=np.array([0.6, 0.45]))),
                                             "target": TARGET}, T, options=OPTIONS)
-    assert compile_count("solve") == before
+    assert compile_count() == before
     assert status_name(heavy.status) == "converged"
     assert float(jnp.max(jnp.abs(heavy.u - sols["mjx"].u))) > 1e-3
     np.testing.assert_allclose(heavy.u, hand.u, rtol=0, atol=1e-6)
