@@ -17,40 +17,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsa_jax import ILQROptions, compile_count, rollout, single_phase_problem, solve, status_name
-from vsa_jax.actuators import DampingParams, MaccepaParams, damping_torque, maccepa_torque, servo_acceleration
+from vsa_jax import compile_count, solve, status_name
+from vsa_jax.actuators import DampingParams, damping_torque
+from vsa_jax.experiments import mjcf as ex
 from vsa_jax.models import brachiation as br
 from vsa_jax.models import mjcf
 
 needs_mjx = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
                                reason="MuJoCo MJX is not installed: pip install vsa_jax[mjx] (Python >= 3.11)")
 
-SPRING = MaccepaParams(kappa_s=771.0, B=0.03, C=0.125, r_d=0.01)
-# arm2.xml's links and joint damping, as the hand-written model's parameters
-LINKS = br.LinkParams(m=np.array([0.6, 0.3]), I=np.array([0.006, 0.002]), l=np.array([0.3, 0.25]),
-                      lc=np.array([0.15, 0.12]), d=np.array([0.02, 0.01]))
-HAND = br.BrachiationParams(links=LINKS, maccepa=SPRING, servo_a=np.array([20.0, 25.0]))
-N, T = 60, jnp.array([0.6])
-TARGET = jnp.array([0.4, 0.3])
-OPTIONS = ILQROptions(max_iter=200, tol=1e-9)
+SPRING, HAND = ex.SPRING, ex.HAND
+LINKS = HAND.links
+SETTINGS = ex.settings(quick=True, seed=0)
+TARGET = jnp.asarray(SETTINGS.target)
 FOREARM = 2  # body index of the forearm in arm2.xml (0: world, 1: upper arm)
-
-
-def hand_dynamics(x, u, p: br.BrachiationParams):
-    """The arm by hand: x = (q (2,), q' (2,), qm (4,), qm' (4,)), u = (u1, u2) per joint."""
-    q, qd, qm, qm_d = x[0:2], x[2:4], x[4:8], x[8:12]
-    tau = jnp.stack([maccepa_torque(q[0], qm[0], qm[1], p.maccepa), maccepa_torque(q[1], qm[2], qm[3], p.maccepa)])
-    qdd = br.joint_acceleration(q, qd, tau, p)
-    return jnp.concatenate([qd, qdd, qm_d, servo_acceleration(qm, qm_d, u, jnp.repeat(p.servo_a, 2))])
-
-
-def running_cost(x, u, prm):
-    return 1e-2 * u @ u
-
-
-def terminal_cost(x, prm):
-    e = x[0:2] - prm["target"]
-    return 100.0 * (e @ e + 0.1 * x[2:4] @ x[2:4])
 
 
 def with_forearm_mass(model, mass):
@@ -59,35 +39,19 @@ def with_forearm_mass(model, mass):
     return model.params._replace(body_mass=masses)
 
 
-def with_kappa(params, kappa):
-    acts = {k: v._replace(maccepa=v.maccepa._replace(kappa_s=kappa)) for k, v in params.actuators.items()}
-    return params._replace(actuators=acts)
-
-
 @pytest.fixture(scope="module")
 def arm():
-    return mjcf.from_mjcf(mjcf.ARM2_XML, {"shoulder": mjcf.MaccepaServo(SPRING, 20.0),
-                                          "elbow": mjcf.MaccepaServo(SPRING, 25.0)})
+    return ex.arm_model()
 
 
 @pytest.fixture(scope="module")
 def reaching(arm):
-    """Both problems, the start, the initial controls and the solutions at the defaults."""
-    def mjx_dyn(x, u, prm):
-        return arm.dynamics(x, u, prm["robot"])
-
-    def hand_dyn(x, u, prm):
-        return hand_dynamics(x, u, prm["robot"])
-
-    problems = {name: single_phase_problem(f, N, running_cost, terminal_cost, arm.state_dim, arm.control_dim,
-                                           arm.u_min, arm.u_max, integrator=arm.integrator)
-                for name, f in (("mjx", mjx_dyn), ("hand", hand_dyn))}
-    x0 = arm.state(jnp.zeros(2))
-    u0 = jnp.broadcast_to(jnp.array([0.0, 0.8, 0.0, 0.8]), (N, 4))
-    robot = {"mjx": arm.params, "hand": HAND}
-    sols = {name: solve(problems[name], x0, u0, {"robot": robot[name], "target": TARGET}, T, options=OPTIONS)
-            for name in problems}
-    return problems, x0, u0, sols
+    """The solutions of both backends at the defaults (compiles the two solve programs)."""
+    sols = {}
+    for backend in ex.BACKENDS:
+        case = ex.reaching_case(SETTINGS, backend)
+        sols[backend] = solve(*case[:5], options=case[5])
+    return sols
 
 
 def test_missing_mujoco_names_the_extra(monkeypatch):
@@ -117,15 +81,15 @@ def test_dynamics_match_the_hand_written_arm_also_at_new_masses(arm):
     xs = jnp.asarray(rng.uniform(-1.0, 1.0, (8, 12)))
     us = jnp.asarray(rng.uniform(-1.0, 1.0, (8, 4)))
     f = jax.jit(jax.vmap(arm.dynamics, in_axes=(0, 0, None)))
-    np.testing.assert_allclose(f(xs, us, arm.params), jax.vmap(hand_dynamics, in_axes=(0, 0, None))(xs, us, HAND),
+    np.testing.assert_allclose(f(xs, us, arm.params), jax.vmap(ex.hand_dynamics, in_axes=(0, 0, None))(xs, us, HAND),
                                rtol=0, atol=1e-10)
     # a new forearm mass and inertia, and a new spring: traced values, written into the MJX model
     inertia = arm.params.body_inertia.copy()
     inertia[FOREARM] = [0.004, 0.004, 0.0002]
-    params = with_kappa(with_forearm_mass(arm, 0.45), 600.0)._replace(body_inertia=inertia)
+    params = ex.with_kappa(with_forearm_mass(arm, 0.45), 600.0)._replace(body_inertia=inertia)
     hand = HAND._replace(links=LINKS._replace(m=np.array([0.6, 0.45]), I=np.array([0.006, 0.004])),
                          maccepa=SPRING._replace(kappa_s=600.0))
-    np.testing.assert_allclose(f(xs, us, params), jax.vmap(hand_dynamics, in_axes=(0, 0, None))(xs, us, hand),
+    np.testing.assert_allclose(f(xs, us, params), jax.vmap(ex.hand_dynamics, in_axes=(0, 0, None))(xs, us, hand),
                                rtol=0, atol=1e-10)
 
 
@@ -145,47 +109,49 @@ def test_torque_and_variable_damping_joints():
 @needs_mjx
 @pytest.mark.slow
 def test_reaching_converges_to_the_hand_written_optimum(reaching):
-    _, _, _, sols = reaching
-    for name, sol in sols.items():
+    for name, sol in reaching.items():
         assert status_name(sol.status) == "converged", name
-    np.testing.assert_allclose(sols["mjx"].u, sols["hand"].u, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(sols["mjx"].x, sols["hand"].x, rtol=0, atol=1e-6)
-    assert abs(float(sols["mjx"].cost - sols["hand"].cost)) < 1e-6
-    np.testing.assert_allclose(sols["mjx"].x[-1, :2], TARGET, atol=2e-3)
+    np.testing.assert_allclose(reaching["mjx"].u, reaching["hand"].u, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(reaching["mjx"].x, reaching["hand"].x, rtol=0, atol=1e-6)
+    assert abs(float(reaching["mjx"].cost - reaching["hand"].cost)) < 1e-6
+    np.testing.assert_allclose(reaching["mjx"].x[-1, :2], TARGET, atol=2e-3)
 
 
 @needs_mjx
 @pytest.mark.slow
 def test_a_new_mass_does_not_recompile_and_moves_the_optimum_as_by_hand(arm, reaching):
-    problems, x0, u0, sols = reaching
     before = compile_count()
-    heavy = solve(problems["mjx"], x0, u0, {"robot": with_forearm_mass(arm, 0.45), "target": TARGET}, T,
-                  options=OPTIONS)
-    hand = solve(problems["hand"], x0, u0, {"robot": HAND._replace(links=LINKS._replace(m=np.array([0.6, 0.45]))),
-                                            "target": TARGET}, T, options=OPTIONS)
+    heavy = ex.reaching_case(SETTINGS, "mjx", with_forearm_mass(arm, 0.45))
+    heavy = solve(*heavy[:5], options=heavy[5])
+    hand = ex.reaching_case(SETTINGS, "hand", HAND._replace(links=LINKS._replace(m=np.array([0.6, 0.45]))))
+    hand = solve(*hand[:5], options=hand[5])
     assert compile_count() == before
     assert status_name(heavy.status) == "converged"
-    assert float(jnp.max(jnp.abs(heavy.u - sols["mjx"].u))) > 1e-3
+    assert float(jnp.max(jnp.abs(heavy.u - reaching["mjx"].u))) > 1e-3
     np.testing.assert_allclose(heavy.u, hand.u, rtol=0, atol=1e-6)
 
 
 @needs_mjx
 @pytest.mark.slow
-def test_optimal_cost_gradient_in_the_spring_constant_matches_re_solves(arm, reaching):
-    """dJ*/d kappa_s: by the envelope theorem the rollout gradient at the optimal controls
-    (reverse mode through MJX), against central differences of converged re-solves."""
-    problems, x0, u0, sols = reaching
-
-    def cost_at(kappa, u):
-        return rollout(problems["mjx"], x0, u, {"robot": with_kappa(arm.params, kappa), "target": TARGET}, T)[2]
-
-    grad = jax.grad(cost_at)(jnp.asarray(771.0), sols["mjx"].u)
-    h = 2.0
-    costs = [solve(problems["mjx"], x0, u0, {"robot": with_kappa(arm.params, k), "target": TARGET}, T,
-                   options=OPTIONS).cost for k in (771.0 - h, 771.0 + h)]
-    fd = (costs[1] - costs[0]) / (2 * h)
-    assert abs(float(grad)) > 1e-7
-    np.testing.assert_allclose(grad, fd, rtol=1e-4)
+def test_experiment_rows_and_the_spring_gradient_against_re_solves(reaching, tmp_path):
+    """dJ*/d kappa_s through MJX (the envelope theorem's rollout gradient at the optimal
+    controls) against central differences of converged re-solves, in the experiment's run."""
+    before = compile_count()
+    summary = ex.run(tmp_path, quick=True)
+    assert compile_count() == before  # the solves reuse the fixture's programs
+    rows = {r["backend"]: r for r in summary["rows"]}
+    assert set(rows) == {"mjx", "hand"}
+    for r in rows.values():
+        assert set(r) == {"model", "backend", "iterations", "solve_s", "per_iteration_ms", "compile_s", "cost",
+                          "status"}
+        assert r["status"] == "converged" and r["model"] == "arm2" and r["iterations"] > 1
+        assert r["per_iteration_ms"] > 0.0
+    assert abs(rows["mjx"]["cost"] - rows["hand"]["cost"]) < 1e-6
+    assert summary["max_control_difference"] < 1e-6
+    grad = summary["spring_gradient"]
+    assert abs(grad["central_difference"]) > 1e-7 and grad["implicit"] is None
+    np.testing.assert_allclose(grad["envelope"], grad["central_difference"], rtol=1e-4)
+    assert (tmp_path / "mjcf.json").is_file() and (tmp_path / "mjcf_reach.png").is_file()
 
 
 ARM_BODY = '<body name="{name}" pos="0 0 -0.3"><joint name="{joint}" {joint_attrs}/>' \

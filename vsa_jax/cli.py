@@ -51,6 +51,9 @@ EXPERIMENTS = {
     "mpc": Entry("vsa_jax.experiments.mpc",
                  "receding-horizon iLQR: hopper under 400 N pushes, swing with a 20 % link-1 mass error",
                  "5 min; --quick 30 s"),
+    "mjcf": Entry("vsa_jax.experiments.mjcf",
+                  "MJCF arm through MuJoCo MJX vs the same arm by hand (needs vsa_jax[mjx])",
+                  "5 min; --quick 1.5 min"),
 }
 DEFAULT = "swing"
 #: Experiments whose sweep is split over processes: ``--processes N`` local ones, or the

@@ -1,0 +1,214 @@
+"""`vsa-bench mjcf`: a robot from an MJCF file through MuJoCo MJX, against the same robot by hand.
+
+What it shows. The planar two-link arm shipped as ``vsa_jax/models/data/arm2.xml``
+(:data:`vsa_jax.models.mjcf.ARM2_XML`), a MACCEPA with two servo motors on each joint
+(:class:`vsa_jax.models.mjcf.MaccepaServo`), reaches a joint-space target at rest. The
+same task is solved twice from the same start: with the MJX rigid-body dynamics
+(``backend="mjx"``) and with the arm written by hand (``backend="hand"``: the library's
+two-link rigid body :func:`vsa_jax.models.brachiation.joint_acceleration` with the same
+masses, inertias, lengths and joint damping). Both must converge to the same optimum
+(controls within 1e-6). Each row reports the compile time (first solve minus a compiled
+solve), the wall time of a compiled solve (median of ``repeats``), the iterations and the
+time per iteration.
+
+Co-design gradient. The derivative of the optimal cost with respect to the MACCEPA
+spring constant kappa_s (both joints), through the MJX model, against central
+differences of converged re-solves: by the envelope theorem the reverse-mode gradient of
+the rollout cost at the optimal controls (always), and the solver's implicit gradient
+``jax.grad`` of ``solve(...).cost`` (full run only: its program compiles for minutes).
+
+Assumptions. The task: N steps over T seconds, running cost 1e-2 |u|^2, terminal cost
+100 (|q - q*|^2 + 0.1 |q'|^2), start at rest hanging down with the motors at qm = 0
+and the initial controls holding the pre-tension at 0.8 rad (at zero pre-tension the
+MACCEPA has no stiffness and iLQR stops at once, docs/adding_a_robot.md). Semi-implicit
+Euler for both backends. Times are of this machine's CPU and vary with its load.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..actuators import MaccepaParams, maccepa_torque, servo_acceleration
+from ..ilqr import ILQROptions, rollout, solve, status_name
+from ..models import brachiation as br
+from ..models import mjcf
+from ..problem import HybridProblem, single_phase_problem
+from . import framework
+from .common import comparison_table
+
+SPRING = MaccepaParams(kappa_s=771.0, B=0.03, C=0.125, r_d=0.01)
+SERVO_A = (20.0, 25.0)
+#: arm2.xml's links and joint damping as the hand-written model's parameters.
+HAND = br.BrachiationParams(
+    links=br.LinkParams(m=np.array([0.6, 0.3]), I=np.array([0.006, 0.002]), l=np.array([0.3, 0.25]),
+                        lc=np.array([0.15, 0.12]), d=np.array([0.02, 0.01])),
+    maccepa=SPRING, servo_a=np.array(SERVO_A))
+BACKENDS = ("mjx", "hand")
+HEADER = ("model", "backend", "status", "iterations", "solve_s", "per_iteration_ms", "compile_s", "cost")
+
+
+@dataclasses.dataclass(frozen=True)
+class MJCFSettings:
+    """The settings of the comparison (:func:`settings`).
+
+    Attributes:
+        num_steps: time steps N of the reach.
+        duration: T (s).
+        target: the joint target q* (rad), (shoulder, elbow).
+        max_iter: iLQR iteration limit.
+        tol: iLQR's stationarity tolerance.
+        repeats: compiled solves timed per backend (the median is reported).
+        fd_step: the kappa_s step of the central differences (N/m).
+        implicit_gradient: also differentiate through ``solve`` (compiles for minutes).
+        seed: unused (the experiment has no random choice); kept for the CLI.
+    """
+
+    num_steps: int = 60
+    duration: float = 0.6
+    target: tuple[float, float] = (0.4, 0.3)
+    max_iter: int = 200
+    tol: float = 1e-9
+    repeats: int = 5
+    fd_step: float = 2.0
+    implicit_gradient: bool = True
+    seed: int = 0
+
+
+def settings(quick: bool, seed: int) -> MJCFSettings:
+    """The full settings, or the quick ones (one timed repeat, no implicit gradient)."""
+    if quick:
+        return MJCFSettings(repeats=1, implicit_gradient=False, seed=seed)
+    return MJCFSettings(seed=seed)
+
+
+def hand_dynamics(x, u, p: br.BrachiationParams):
+    """The arm by hand: x = (q (2,), q' (2,), qm (4,), qm' (4,)), u = (u1, u2) per joint -> x'."""
+    q, qd, qm, qm_d = x[0:2], x[2:4], x[4:8], x[8:12]
+    tau = jnp.stack([maccepa_torque(q[0], qm[0], qm[1], p.maccepa), maccepa_torque(q[1], qm[2], qm[3], p.maccepa)])
+    qdd = br.joint_acceleration(q, qd, tau, p)
+    return jnp.concatenate([qd, qdd, qm_d, servo_acceleration(qm, qm_d, u, jnp.repeat(p.servo_a, 2))])
+
+
+@functools.cache
+def arm_model() -> mjcf.MJCFModel:
+    """arm2.xml with a MACCEPA and servos on both joints (built once per process)."""
+    return mjcf.from_mjcf(mjcf.ARM2_XML, {"shoulder": mjcf.MaccepaServo(SPRING, SERVO_A[0]),
+                                          "elbow": mjcf.MaccepaServo(SPRING, SERVO_A[1])})
+
+
+def _running_cost(x, u, prm):
+    return 1e-2 * u @ u
+
+
+def _terminal_cost(x, prm):
+    e = x[0:2] - prm["target"]
+    return 100.0 * (e @ e + 0.1 * x[2:4] @ x[2:4])
+
+
+@functools.cache
+def reaching_problem(backend: str, num_steps: int) -> HybridProblem:
+    """The reach for ``backend`` ("mjx" or "hand"); params = {"robot": ..., "target": (2,)}."""
+    model = arm_model()
+    robot = model.dynamics if backend == "mjx" else hand_dynamics
+
+    def dynamics(x, u, prm):
+        return robot(x, u, prm["robot"])
+
+    return single_phase_problem(dynamics, num_steps, _running_cost, _terminal_cost, model.state_dim,
+                                model.control_dim, model.u_min, model.u_max, integrator=model.integrator)
+
+
+def reaching_case(s: MJCFSettings, backend: str, robot=None):
+    """(problem, x0, u_init, params, durations, options) of the reach; ``robot`` replaces
+    the default robot parameters of ``backend``."""
+    model = arm_model()
+    robot = (model.params if backend == "mjx" else HAND) if robot is None else robot
+    u0 = jnp.broadcast_to(jnp.array([0.0, 0.8, 0.0, 0.8]), (s.num_steps, model.control_dim))
+    params = {"robot": robot, "target": jnp.asarray(s.target, dtype=jnp.float64)}
+    return (reaching_problem(backend, s.num_steps), model.state(jnp.zeros(model.nq)), u0, params,
+            jnp.array([s.duration]), ILQROptions(max_iter=s.max_iter, tol=s.tol))
+
+
+def with_kappa(robot, kappa):
+    """Robot parameters (MJCFParams or BrachiationParams) with the spring constant kappa."""
+    if isinstance(robot, br.BrachiationParams):
+        return robot._replace(maccepa=robot.maccepa._replace(kappa_s=kappa))
+    acts = {k: v._replace(maccepa=v.maccepa._replace(kappa_s=kappa)) for k, v in robot.actuators.items()}
+    return robot._replace(actuators=acts)
+
+
+def time_backend(s: MJCFSettings, backend: str) -> tuple[dict, object]:
+    """One JSON row and the solution of ``backend``."""
+    case = reaching_case(s, backend)
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(solve(*case[:5], options=case[5]))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(s.repeats):
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(solve(*case[:5], options=case[5]))
+        times.append(time.perf_counter() - t0)
+    solve_s = float(np.median(times))
+    iterations = int(sol.iterations)
+    return {"model": "arm2", "backend": backend, "iterations": iterations, "solve_s": solve_s,
+            "per_iteration_ms": 1e3 * solve_s / max(iterations, 1), "compile_s": max(first - solve_s, 0.0),
+            "cost": float(sol.cost), "status": status_name(sol.status)}, sol
+
+
+def spring_gradient(s: MJCFSettings, sol) -> dict:
+    """dJ*/d kappa_s through the MJX model: envelope (rollout) and, if asked, implicit."""
+    problem, x0, u0, params, T, options = reaching_case(s, "mjx")
+    kappa = SPRING.kappa_s
+
+    def with_k(k):
+        return dict(params, robot=with_kappa(params["robot"], k))
+
+    envelope = jax.grad(lambda k: rollout(problem, x0, sol.u, with_k(k), T)[2])(jnp.asarray(kappa))
+    costs = [solve(problem, x0, u0, with_k(k), T, options=options).cost for k in (kappa - s.fd_step, kappa + s.fd_step)]
+    out = {"kappa_s": kappa, "central_difference": float((costs[1] - costs[0]) / (2 * s.fd_step)),
+           "envelope": float(envelope), "implicit": None, "implicit_s": None}
+    if s.implicit_gradient:
+        t0 = time.perf_counter()
+        implicit = jax.grad(lambda k: solve(problem, x0, u0, with_k(k), T, options=options).cost)(jnp.asarray(kappa))
+        out["implicit"], out["implicit_s"] = float(implicit), time.perf_counter() - t0
+    return out
+
+
+def compute(s: MJCFSettings, progress) -> framework.ExperimentResult:
+    from ..plotting import mjcf as plots
+
+    rows, sols = [], {}
+    for backend in progress.bar(BACKENDS, "mjcf solves"):
+        row, sols[backend] = time_backend(s, backend)
+        rows.append(row)
+    du = float(jnp.max(jnp.abs(sols["mjx"].u - sols["hand"].u)))
+    with progress.stage("mjcf spring gradient"):
+        grad = spring_gradient(s, sols["mjx"])
+    rel = {k: abs(grad[k] - grad["central_difference"]) / abs(grad["central_difference"])
+           for k in ("envelope", "implicit") if grad[k] is not None}
+    t = np.linspace(0.0, s.duration, s.num_steps + 1)
+    trajectories = {b: {"t": t, "x": np.asarray(sols[b].x), "u": np.asarray(sols[b].u)} for b in BACKENDS}
+    comparison = (framework.Quantity("max |u_mjx - u_hand|", du, None, "rad"),
+                  *(framework.Quantity(f"dJ*/dkappa_s {k}, relative error vs re-solves", v, None, "")
+                    for k, v in rel.items()))
+    summary = {"rows": rows, "max_control_difference": du, "spring_gradient": grad, "gradient_relative_error": rel,
+               "target": list(s.target)}
+    return framework.ExperimentResult(
+        summary=summary, comparison=comparison,
+        arrays={f"{b}_{k}": v for b, tr in trajectories.items() for k, v in tr.items()},
+        figures={"mjcf_reach.png": lambda path: plots.reach_figure(trajectories, s.target, path)},
+        tables=(comparison_table([[r[k] for k in HEADER] for r in rows], header=HEADER),),
+        records={"solve_s": {r["backend"]: r["solve_s"] for r in rows}})
+
+
+EXPERIMENT = framework.Experiment(name="mjcf", settings=settings, compute=compute)
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
