@@ -53,7 +53,7 @@ EXPERIMENTS = {
                  "5 min; --quick 30 s"),
     "mjcf": Entry("vsa_jax.experiments.mjcf",
                   "MJCF arm through MuJoCo MJX vs the same arm by hand (needs vsa_jax[mjx])",
-                  "5 min; --quick 1.5 min"),
+                  "3.5 min; --quick 1 min"),
 }
 DEFAULT = "swing"
 #: Experiments whose sweep is split over processes: ``--processes N`` local ones, or the

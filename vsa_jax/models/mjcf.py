@@ -53,7 +53,9 @@ Units: SI (rad or m, kg, kg m^2, N m or N), as in MuJoCo and :mod:`vsa_jax.actua
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import io
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -203,7 +205,9 @@ class MJCFModel(NamedTuple):
 def _import_mjx():
     try:
         mujoco = importlib.import_module("mujoco")
-        mjx = importlib.import_module("mujoco.mjx")
+        # MJX prints a line when its optional Warp backend is absent; only its JAX backend is used here.
+        with contextlib.redirect_stdout(io.StringIO()):
+            mjx = importlib.import_module("mujoco.mjx")
     except ImportError as err:
         raise ImportError(f"vsa_jax.models.mjcf needs MuJoCo MJX (Python >= 3.11): {_INSTALL}") from err
     return mujoco, mjx

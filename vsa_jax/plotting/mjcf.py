@@ -20,9 +20,10 @@ def reach_figure(trajectories: dict, target, path):
     for backend, tr in trajectories.items():
         style = _STYLE.get(backend, {})
         for j, joint in enumerate(("shoulder", "elbow")):
-            axes[0].plot(tr["t"], tr["x"][:, j], label=f"{joint} ({backend})", **style)
-            axes[1].plot(tr["t"][:-1], tr["u"][:, 2 * j], label=f"{joint} u1 ({backend})", **style)
-            axes[1].plot(tr["t"][:-1], tr["u"][:, 2 * j + 1], label=f"{joint} u2 ({backend})", **style)
+            axes[0].plot(tr["t"], tr["x"][:, j], color=f"C{j}", label=f"{joint} ({backend})", **style)
+            for i in (0, 1):
+                axes[1].plot(tr["t"][:-1], tr["u"][:, 2 * j + i], color=f"C{2 * j + i}",
+                             label=f"{joint} u{i + 1} ({backend})", **style)
     for q in target:
         axes[0].axhline(q, color="k", lw=0.5, ls=":")
     for ax, label in zip(axes, ("joint angle (rad)", "servo command (rad)")):
