@@ -3,7 +3,7 @@
 The hand-written arm is the library's own two-link rigid body
 (``brachiation.joint_acceleration``) with a MACCEPA and servos on both joints. The tests
 that build an MJX model need the optional extra (``pip install vsa_jax[mjx]``) and skip
-without it. The MJX solve compiles slowly (about 45 s on two CPU cores), so one module
+without it. The MJX solve compiles slowly (about 40 s on two CPU cores), so one module
 fixture solves once and the other solve tests reuse its program.
 """
 
