@@ -154,6 +154,31 @@ def test_experiment_rows_and_the_spring_gradient_against_re_solves(reaching, tmp
     assert (tmp_path / "mjcf.json").is_file() and (tmp_path / "mjcf_reach.png").is_file()
 
 
+CART_POLE = """<mujoco><option gravity="0 0 -9.81"/><worldbody>
+  <body name="cart"><joint name="slider" type="slide" axis="1 0 0" damping="0.1"/>
+    <inertial pos="0 0 0" mass="1.0" diaginertia="0.01 0.01 0.01"/>
+    <body name="pole"><joint name="hinge" type="hinge" axis="0 1 0" armature="0.001"/>
+      <inertial pos="0 0 0.3" mass="0.2" diaginertia="0.006 0.006 0.0001"/></body></body>
+</worldbody></mujoco>"""
+
+
+@needs_mjx
+def test_slide_joint_and_passive_hinge_match_mujocos_c_code():
+    import mujoco
+
+    model = mjcf.from_mjcf(CART_POLE, {"slider": mjcf.Torque(limit=10.0)})
+    assert model.state_dim == 4 and model.control_names == ("slider.tau",)
+    assert model.integrator.position_index == (0, 1) and model.integrator.velocity_index == (2, 3)
+    x, u = np.array([0.2, 0.7, -0.3, 1.1]), np.array([2.5])
+    data = mujoco.MjData(model.mj_model)
+    data.qpos[:], data.qvel[:], data.qfrc_applied[:] = x[:2], x[2:], [u[0], 0.0]
+    mujoco.mj_forward(model.mj_model, data)
+    np.testing.assert_allclose(jax.jit(model.dynamics)(jnp.asarray(x), jnp.asarray(u), model.params),
+                               np.concatenate([x[2:], data.qacc]), rtol=0, atol=1e-12)
+    with pytest.raises(mjcf.UnsupportedJointError, match=r"actuators\['slider'\]: a MaccepaServo drives a hinge"):
+        mjcf.from_mjcf(CART_POLE, {"slider": mjcf.MaccepaServo()})
+
+
 ARM_BODY = '<body name="{name}" pos="0 0 -0.3"><joint name="{joint}" {joint_attrs}/>' \
            '<inertial pos="0 0 -0.1" mass="0.2" diaginertia="1e-3 1e-3 1e-3"/>{geom}{inner}</body>'
 

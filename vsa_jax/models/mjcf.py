@@ -282,7 +282,8 @@ def _check_constraint_free(mujoco, m, joint_names) -> None:
                                   f"{'; '.join(found)}")
 
 
-def _check_actuators(actuators, joint_names) -> dict:
+def _check_actuators(actuators, joint_names, hinge) -> dict:
+    """The specs in joint order; ``hinge[i]``: joint i is a hinge (else a slide)."""
     if not isinstance(actuators, Mapping):
         raise ArgumentTypeError(f"from_mjcf: actuators must be a mapping joint name -> MaccepaServo, "
                                 f"VariableDamping or Torque, got {describe(actuators)}")
@@ -295,7 +296,16 @@ def _check_actuators(actuators, joint_names) -> dict:
                                     f"or Torque, got {describe(spec)}")
         if isinstance(spec, Torque) and not float(spec.limit) > 0.0:
             raise ValueError(f"from_mjcf: actuators[{name!r}].limit must be > 0, got {spec.limit!r}")
-    return {name: actuators[name] for name in joint_names if name in actuators}
+        if isinstance(spec, MaccepaServo):
+            if not hinge[joint_names.index(name)]:
+                raise UnsupportedJointError(f"from_mjcf: actuators[{name!r}]: a MaccepaServo drives a hinge "
+                                            f"joint, {name!r} is a slide")
+            if np.shape(spec.servo_a) not in ((), (2,)):
+                raise ValueError(f"from_mjcf: actuators[{name!r}].servo_a must be a scalar or (2,), "
+                                 f"got shape {np.shape(spec.servo_a)}")
+    return {name: (actuators[name]._replace(servo_a=np.asarray(actuators[name].servo_a, dtype=np.float64))
+                   if isinstance(actuators[name], MaccepaServo) else actuators[name])
+            for name in joint_names if name in actuators}
 
 
 def _layout(joint_names, actuators) -> tuple[tuple[str, ...], tuple[str, ...], list, list]:
@@ -386,7 +396,8 @@ def from_mjcf(xml_or_path: str | os.PathLike, actuators: Mapping[str, ActuatorSp
     joint_names = _names(mujoco, m, mujoco.mjtObj.mjOBJ_JOINT, m.njnt)
     _check_joints(mujoco, m, joint_names)
     _check_constraint_free(mujoco, m, joint_names)
-    specs = _check_actuators({} if actuators is None else actuators, joint_names)
+    hinge = [int(t) == int(mujoco.mjtJoint.mjJNT_HINGE) for t in m.jnt_type]
+    specs = _check_actuators({} if actuators is None else actuators, joint_names, hinge)
     nq = int(m.nq)
     n_motor = 2 * sum(isinstance(s, MaccepaServo) for s in specs.values())
     states, controls, u_min, u_max = _layout(joint_names, specs)
