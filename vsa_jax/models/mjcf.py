@@ -31,7 +31,8 @@ recompiles, and the solver's implicit gradients reach them.
 Limits (each refused with an :class:`MJCFError` subclass naming the cause)
 --------------------------------------------------------------------------
 - Hinge and slide joints only (nq = nv; :class:`UnsupportedJointError` for free and
-  ball joints, which need a quaternion-aware integrator).
+  ball joints, which need a quaternion-aware integrator); a :class:`MaccepaServo` on a
+  hinge only.
 - Contact-free models: no joint limits, equality constraints, friction loss, tendons,
   MuJoCo actuators, or geom pairs that could collide (:class:`MJCFConstraintError`).
   Geoms for display take ``contype="0" conaffinity="0"``, or the model disables
