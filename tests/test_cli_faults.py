@@ -200,3 +200,14 @@ def test_a_failed_worker_of_processes_is_named_in_one_line_with_exit_1(tmp_path,
     assert cli.main(["reach-range", "--quick", "--processes", "2", "--out", str(tmp_path)]) == 1
     assert one_line(capsys.readouterr().err) == ("vsa-bench: process 1 of 2 exited with code 3 (process 0 was "
                                                  "killed by the launcher)")
+
+
+def test_an_experiment_whose_extra_is_missing_is_named_alone_and_skipped_in_all(tmp_path, capsys, fake_runs,
+                                                                                monkeypatch):
+    calls, _ = fake_runs
+    monkeypatch.setitem(cli.EXTRAS, "mjx", "vsa_jax_no_such_package.mjx")
+    assert cli.main(["mjcf", "--out", str(tmp_path)]) == 2
+    assert one_line(capsys.readouterr().err) == "vsa-bench: mjcf needs the mjx extra: python -m pip install 'vsa_jax[mjx]'"
+    assert cli.main(["all", "--quick", "--out", str(tmp_path)]) == 0
+    assert "== mjcf skipped: it needs the mjx extra" in capsys.readouterr().out
+    assert "mjcf" not in [name for name, *_ in calls] and len(calls) == len(cli.EXPERIMENTS) - 1

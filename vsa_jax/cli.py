@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import importlib.util
 import math
 import os
 import sys
@@ -26,6 +27,22 @@ class Entry(NamedTuple):
     module: str  # has run(out_dir, quick=False, seed=0) -> dict
     description: str
     run_time: str  # full run, then --quick, on two CPU cores
+    extra: str | None = None  # the optional extra it needs (a key of EXTRAS)
+
+
+#: Optional extras: the module whose presence says the extra is installed.
+EXTRAS = {"mjx": "mujoco.mjx"}
+
+
+def _missing_extra(entry: Entry) -> str | None:
+    """The extra ``entry`` needs if it is not installed (looked up without importing it)."""
+    if entry.extra is None:
+        return None
+    try:
+        found = importlib.util.find_spec(EXTRAS[entry.extra]) is not None
+    except ModuleNotFoundError:  # its parent package is missing
+        found = False
+    return None if found else entry.extra
 
 
 EXPERIMENTS = {
@@ -51,6 +68,9 @@ EXPERIMENTS = {
     "mpc": Entry("vsa_jax.experiments.mpc",
                  "receding-horizon iLQR: hopper under 400 N pushes, swing with a 20 % link-1 mass error",
                  "11 min; --quick 30 s"),
+    "mjcf": Entry("vsa_jax.experiments.mjcf",
+                  "MJCF arm through MuJoCo MJX vs the same arm by hand (needs vsa_jax[mjx])",
+                  "3.5 min; --quick 1 min", extra="mjx"),
 }
 DEFAULT = "swing"
 #: Experiments whose sweep is split over processes: ``--processes N`` local ones, or the
@@ -190,6 +210,12 @@ def main(argv=None) -> int:
     if args.list:
         print("\n".join(listing))
         return 0
+    missing = {n: _missing_extra(EXPERIMENTS[n]) for n in names if _missing_extra(EXPERIMENTS[n])}
+    if missing and len(names) == 1:
+        extra = missing[names[0]]
+        print(f"vsa-bench: {names[0]} needs the {extra} extra: python -m pip install 'vsa_jax[{extra}]'",
+              file=sys.stderr)
+        return 2
     out = Path(args.out)
     try:
         problem = _unwritable(out)
@@ -205,7 +231,11 @@ def main(argv=None) -> int:
 
             initialize()  # an srun job step: join its processes (nothing to do otherwise)
         for name in names:
-            module, desc, _ = EXPERIMENTS[name]
+            module, desc = EXPERIMENTS[name].module, EXPERIMENTS[name].description
+            if name in missing:
+                print(f"== {name} skipped: it needs the {missing[name]} extra "
+                      f"(python -m pip install 'vsa_jax[{missing[name]}]')", flush=True)
+                continue
             print(f"== {name}: {desc}{' (quick)' if args.quick else ''}", flush=True)
             t0 = time.perf_counter()
             if args.processes > 1:

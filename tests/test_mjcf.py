@@ -1,0 +1,224 @@
+"""MJCF models through MuJoCo MJX (vsa_jax.models.mjcf) against the same arm written by hand.
+
+The hand-written arm is the library's own two-link rigid body
+(``brachiation.joint_acceleration``) with a MACCEPA and servos on both joints. The tests
+that build an MJX model need the optional extra (``pip install vsa_jax[mjx]``) and skip
+without it. The MJX solve compiles slowly (about 40 s on two CPU cores), so one module
+fixture solves once and the other solve tests reuse its program.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsa_jax import compile_count, solve, status_name
+from vsa_jax.actuators import DampingParams, damping_torque
+from vsa_jax.experiments import mjcf as ex
+from vsa_jax.models import brachiation as br
+from vsa_jax.models import mjcf
+
+needs_mjx = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
+                               reason="MuJoCo MJX is not installed: pip install vsa_jax[mjx] (Python >= 3.11)")
+
+SPRING, HAND = ex.SPRING, ex.HAND
+LINKS = HAND.links
+SETTINGS = ex.settings(quick=True, seed=0)
+TARGET = jnp.asarray(SETTINGS.target)
+FOREARM = 2  # body index of the forearm in arm2.xml (0: world, 1: upper arm)
+
+
+def with_forearm_mass(model, mass):
+    masses = np.array(model.params.body_mass)
+    masses[FOREARM] = mass
+    return model.params._replace(body_mass=masses)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return ex.arm_model()
+
+
+@pytest.fixture(scope="module")
+def reaching(arm):
+    """The solutions of both backends at the defaults (compiles the two solve programs)."""
+    sols = {}
+    for backend in ex.BACKENDS:
+        case = ex.reaching_case(SETTINGS, backend)
+        sols[backend] = solve(*case[:5], options=case[5])
+    return sols
+
+
+def test_missing_mujoco_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "mujoco", None)
+    monkeypatch.setitem(sys.modules, "mujoco.mjx", None)
+    with pytest.raises(ImportError, match=r"pip install vsa_jax\[mjx\]"):
+        mjcf.from_mjcf(mjcf.ARM2_XML)
+
+
+@needs_mjx
+def test_layout_names_bounds_and_integrator(arm):
+    assert arm.state_dim == 12 and arm.control_dim == 4 and arm.nq == 2
+    assert arm.joint_names == ("shoulder", "elbow") and arm.body_names == ("world", "upper_arm", "forearm")
+    assert arm.state_names[:4] == ("shoulder", "elbow", "shoulder'", "elbow'")
+    assert arm.state_names[4:8] == ("shoulder.qm1", "shoulder.qm2", "elbow.qm1", "elbow.qm2")
+    assert arm.control_names == ("shoulder.u1", "shoulder.u2", "elbow.u1", "elbow.u2")
+    np.testing.assert_array_equal(arm.u_min, [-np.pi / 2, 0.0, -np.pi / 2, 0.0])
+    assert arm.integrator.position_index == (0, 1, 4, 5, 6, 7)
+    assert arm.integrator.velocity_index == (2, 3, 8, 9, 10, 11)
+    np.testing.assert_array_equal(arm.params.body_mass, [0.0, 0.6, 0.3])
+    np.testing.assert_array_equal(arm.state(jnp.array([0.3, 2.0])), [0.3, 2.0, 0, 0, 0.3, 0, np.pi / 2, 0, 0, 0, 0, 0])
+
+
+@needs_mjx
+def test_dynamics_match_the_hand_written_arm_also_at_new_masses(arm):
+    rng = np.random.default_rng(3)
+    xs = jnp.asarray(rng.uniform(-1.0, 1.0, (8, 12)))
+    us = jnp.asarray(rng.uniform(-1.0, 1.0, (8, 4)))
+    f = jax.jit(jax.vmap(arm.dynamics, in_axes=(0, 0, None)))
+    np.testing.assert_allclose(f(xs, us, arm.params), jax.vmap(ex.hand_dynamics, in_axes=(0, 0, None))(xs, us, HAND),
+                               rtol=0, atol=1e-10)
+    # a new forearm mass and inertia, and a new spring: traced values, written into the MJX model
+    inertia = arm.params.body_inertia.copy()
+    inertia[FOREARM] = [0.004, 0.004, 0.0002]
+    params = ex.with_kappa(with_forearm_mass(arm, 0.45), 600.0)._replace(body_inertia=inertia)
+    hand = HAND._replace(links=LINKS._replace(m=np.array([0.6, 0.45]), I=np.array([0.006, 0.004])),
+                         maccepa=SPRING._replace(kappa_s=600.0))
+    np.testing.assert_allclose(f(xs, us, params), jax.vmap(ex.hand_dynamics, in_axes=(0, 0, None))(xs, us, hand),
+                               rtol=0, atol=1e-10)
+
+
+@needs_mjx
+def test_torque_and_variable_damping_joints():
+    model = mjcf.from_mjcf(mjcf.ARM2_XML, {"shoulder": mjcf.Torque(limit=2.0),
+                                           "elbow": mjcf.VariableDamping(DampingParams(0.0, 0.1))})
+    assert model.state_dim == 4 and model.control_names == ("shoulder.tau", "elbow.u3")
+    np.testing.assert_array_equal(model.u_min, [-2.0, 0.0])
+    np.testing.assert_array_equal(model.u_max, [2.0, 1.0])
+    x, u = jnp.array([0.3, -0.4, 0.7, -1.1]), jnp.array([0.5, 0.6])
+    tau = jnp.stack([u[0], damping_torque(x[3], u[1], DampingParams(0.0, 0.1))])
+    expected = jnp.concatenate([x[2:], br.joint_acceleration(x[:2], x[2:], tau, HAND)])
+    np.testing.assert_allclose(jax.jit(model.dynamics)(x, u, model.params), expected, rtol=0, atol=1e-10)
+
+
+@needs_mjx
+@pytest.mark.slow
+def test_reaching_converges_to_the_hand_written_optimum(reaching):
+    for name, sol in reaching.items():
+        assert status_name(sol.status) == "converged", name
+    np.testing.assert_allclose(reaching["mjx"].u, reaching["hand"].u, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(reaching["mjx"].x, reaching["hand"].x, rtol=0, atol=1e-6)
+    assert abs(float(reaching["mjx"].cost - reaching["hand"].cost)) < 1e-6
+    np.testing.assert_allclose(reaching["mjx"].x[-1, :2], TARGET, atol=2e-3)
+
+
+@needs_mjx
+@pytest.mark.slow
+def test_a_new_mass_does_not_recompile_and_moves_the_optimum_as_by_hand(arm, reaching):
+    before = compile_count()
+    heavy = ex.reaching_case(SETTINGS, "mjx", with_forearm_mass(arm, 0.45))
+    heavy = solve(*heavy[:5], options=heavy[5])
+    hand = ex.reaching_case(SETTINGS, "hand", HAND._replace(links=LINKS._replace(m=np.array([0.6, 0.45]))))
+    hand = solve(*hand[:5], options=hand[5])
+    assert compile_count() == before
+    assert status_name(heavy.status) == "converged"
+    assert float(jnp.max(jnp.abs(heavy.u - reaching["mjx"].u))) > 1e-3
+    np.testing.assert_allclose(heavy.u, hand.u, rtol=0, atol=1e-6)
+
+
+@needs_mjx
+@pytest.mark.slow
+def test_experiment_rows_and_the_spring_gradient_against_re_solves(reaching, tmp_path):
+    """dJ*/d kappa_s through MJX (the envelope theorem's rollout gradient at the optimal
+    controls) against central differences of converged re-solves, in the experiment's run."""
+    before = compile_count()
+    summary = ex.run(tmp_path, quick=True)
+    assert compile_count() == before  # the solves reuse the fixture's programs
+    rows = {r["backend"]: r for r in summary["rows"]}
+    assert set(rows) == {"mjx", "hand"}
+    for r in rows.values():
+        assert set(r) == {"model", "backend", "iterations", "solve_s", "per_iteration_ms", "compile_s", "cost",
+                          "status"}
+        assert r["status"] == "converged" and r["model"] == "arm2" and r["iterations"] > 1
+        assert r["per_iteration_ms"] > 0.0
+    assert abs(rows["mjx"]["cost"] - rows["hand"]["cost"]) < 1e-6
+    assert summary["max_control_difference"] < 1e-6
+    grad = summary["spring_gradient"]
+    assert abs(grad["central_difference"]) > 1e-7 and grad["implicit"] is None
+    np.testing.assert_allclose(grad["envelope"], grad["central_difference"], rtol=1e-4)
+    assert (tmp_path / "mjcf.json").is_file() and (tmp_path / "mjcf_reach.png").is_file()
+
+
+CART_POLE = """<mujoco><option gravity="0 0 -9.81"/><worldbody>
+  <body name="cart"><joint name="slider" type="slide" axis="1 0 0" damping="0.1"/>
+    <inertial pos="0 0 0" mass="1.0" diaginertia="0.01 0.01 0.01"/>
+    <body name="pole"><joint name="hinge" type="hinge" axis="0 1 0" armature="0.001"/>
+      <inertial pos="0 0 0.3" mass="0.2" diaginertia="0.006 0.006 0.0001"/></body></body>
+</worldbody></mujoco>"""
+
+
+@needs_mjx
+def test_slide_joint_and_passive_hinge_match_mujocos_c_code():
+    import mujoco
+
+    model = mjcf.from_mjcf(CART_POLE, {"slider": mjcf.Torque(limit=10.0)})
+    assert model.state_dim == 4 and model.control_names == ("slider.tau",)
+    assert model.integrator.position_index == (0, 1) and model.integrator.velocity_index == (2, 3)
+    x, u = np.array([0.2, 0.7, -0.3, 1.1]), np.array([2.5])
+    data = mujoco.MjData(model.mj_model)
+    data.qpos[:], data.qvel[:], data.qfrc_applied[:] = x[:2], x[2:], [u[0], 0.0]
+    mujoco.mj_forward(model.mj_model, data)
+    np.testing.assert_allclose(jax.jit(model.dynamics)(jnp.asarray(x), jnp.asarray(u), model.params),
+                               np.concatenate([x[2:], data.qacc]), rtol=0, atol=1e-12)
+    with pytest.raises(mjcf.UnsupportedJointError, match=r"actuators\['slider'\]: a MaccepaServo drives a hinge"):
+        mjcf.from_mjcf(CART_POLE, {"slider": mjcf.MaccepaServo()})
+
+
+ARM_BODY = '<body name="{name}" pos="0 0 -0.3"><joint name="{joint}" {joint_attrs}/>' \
+           '<inertial pos="0 0 -0.1" mass="0.2" diaginertia="1e-3 1e-3 1e-3"/>{geom}{inner}</body>'
+
+
+def one_body(joint_attrs='type="hinge" axis="0 -1 0"', geom="", extra=""):
+    body = ARM_BODY.format(name="link", joint="j", joint_attrs=joint_attrs, geom=geom, inner="")
+    return f"<mujoco><worldbody>{extra}{body}</worldbody></mujoco>"
+
+
+@needs_mjx
+def test_named_errors():
+    with pytest.raises(mjcf.UnknownJointError, match=r"actuators\['wrist'\].*joints: shoulder, elbow"):
+        mjcf.from_mjcf(mjcf.ARM2_XML, {"wrist": mjcf.Torque()})
+    with pytest.raises(mjcf.UnsupportedJointError, match=r"hinge and slide joints only.*'j' \(ball\)"):
+        mjcf.from_mjcf(one_body('type="ball"'))
+    with pytest.raises(mjcf.UnsupportedJointError, match=r"'j' \(free\)"):
+        mjcf.from_mjcf(one_body('type="free"'))
+    with pytest.raises(mjcf.MJCFConstraintError, match=r"joint limits on 'j'"):
+        mjcf.from_mjcf(one_body('type="hinge" axis="0 1 0" limited="true" range="-1 1"'))
+    floor = '<geom name="floor" type="plane" size="1 1 0.1"/>'
+    with pytest.raises(mjcf.MJCFConstraintError, match=r"1 geom pairs that can collide.*'floor' and 'ball'"):
+        mjcf.from_mjcf(one_body(geom='<geom name="ball" type="sphere" size="0.05"/>', extra=floor))
+    # the same model with contacts disabled is accepted
+    no_contact = one_body(geom='<geom name="ball" type="sphere" size="0.05"/>', extra=floor).replace(
+        "<mujoco>", '<mujoco><option><flag contact="disable"/></option>')
+    assert mjcf.from_mjcf(no_contact).state_dim == 2
+    with pytest.raises(mjcf.MJCFConstraintError, match="MuJoCo actuators"):
+        mjcf.from_mjcf(one_body().replace("</mujoco>", '<actuator><motor joint="j"/></actuator></mujoco>'))
+    with pytest.raises(FileNotFoundError, match="xml_or_path 'no/such/arm.xml'"):
+        mjcf.from_mjcf("no/such/arm.xml")
+    with pytest.raises(mjcf.MJCFError, match="cannot load the MJCF string"):
+        mjcf.from_mjcf("<mujoco><worldbody><body></mujoco>")
+    with pytest.raises(TypeError, match="actuators must be a mapping"):
+        mjcf.from_mjcf(mjcf.ARM2_XML, [mjcf.Torque()])
+    with pytest.raises(ValueError, match=r"actuators\['elbow'\].limit must be > 0"):
+        mjcf.from_mjcf(mjcf.ARM2_XML, {"elbow": mjcf.Torque(limit=0.0)})
+
+
+@needs_mjx
+def test_refuses_a_non_cpu_backend(monkeypatch):
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    with pytest.raises(mjcf.MJCFBackendError, match="default backend is 'gpu'.*JAX_PLATFORMS=cpu"):
+        mjcf.from_mjcf(mjcf.ARM2_XML)
