@@ -207,7 +207,8 @@ def test_an_experiment_whose_extra_is_missing_is_named_alone_and_skipped_in_all(
     calls, _ = fake_runs
     monkeypatch.setitem(cli.EXTRAS, "mjx", "vsa_jax_no_such_package.mjx")
     assert cli.main(["mjcf", "--out", str(tmp_path)]) == 2
-    assert one_line(capsys.readouterr().err) == "vsa-bench: mjcf needs the mjx extra: python -m pip install 'vsa_jax[mjx]'"
+    assert one_line(capsys.readouterr().err) == ("vsa-bench: mjcf needs the mjx extra: "
+                                                 "python -m pip install 'vsa_jax[mjx]'")
     assert cli.main(["all", "--quick", "--out", str(tmp_path)]) == 0
     assert "== mjcf skipped: it needs the mjx extra" in capsys.readouterr().out
     assert "mjcf" not in [name for name, *_ in calls] and len(calls) == len(cli.EXPERIMENTS) - 1
