@@ -147,8 +147,9 @@ def test_wheel_contains_py_typed_every_module_and_the_metadata(tmp_path):
         names = set(zf.namelist())
         (metadata,) = [n for n in names if n.endswith(".dist-info/METADATA")]
         meta = zf.read(metadata).decode()
-    expected = {p.relative_to(ROOT).as_posix() for p in (ROOT / "vsa_jax").rglob("*.py")
-                if "__pycache__" not in p.parts}
+    # every module and the shipped MJCF models
+    expected = {p.relative_to(ROOT).as_posix() for pattern in ("*.py", "*.xml")
+                for p in (ROOT / "vsa_jax").rglob(pattern) if "__pycache__" not in p.parts}
     assert "vsa_jax/py.typed" in names
     assert {f"{p}/__init__.py" for p in ("vsa_jax", "vsa_jax/models", "vsa_jax/learning", "vsa_jax/experiments",
                                          "vsa_jax/plotting")} <= names
