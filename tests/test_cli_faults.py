@@ -129,10 +129,17 @@ sys.exit(cli.main(["swing", "--out", sys.argv[1]]))
 """
 
 
+def _interactive_sigint():
+    """In the child before it starts: SIGINT as in an interactive shell. A test run started in
+    the background (``cmd &``) inherits SIGINT ignored, and Python then installs no
+    KeyboardInterrupt handler."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_a_real_sigint_exits_130_with_one_line(tmp_path):
     env = {**os.environ, "VSA_JAX_CACHE": ""}
     child = subprocess.Popen([sys.executable, "-c", _INTERRUPTED, str(tmp_path)], env=env, text=True,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_interactive_sigint)
     try:
         assert child.stdout.readline().strip().startswith("== swing")
         assert child.stdout.readline().strip() == "running"
@@ -168,7 +175,7 @@ def test_the_command_exits_130_at_once_on_sigint_with_background_work_running(tm
     the interpreter's shutdown, which would wait for (or tear down beneath) that work."""
     env = {**os.environ, "VSA_JAX_CACHE": ""}
     child = subprocess.Popen([sys.executable, "-c", _INTERRUPTED_WITH_BACKGROUND_WORK, str(tmp_path)], env=env,
-                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_interactive_sigint)
     try:
         assert child.stdout.readline().strip().startswith("== swing")
         assert child.stdout.readline().strip() == "running"
