@@ -199,8 +199,17 @@ def test_named_errors():
     with pytest.raises(mjcf.MJCFConstraintError, match=r"joint limits on 'j'"):
         mjcf.from_mjcf(one_body('type="hinge" axis="0 1 0" limited="true" range="-1 1"'))
     floor = '<geom name="floor" type="plane" size="1 1 0.1"/>'
-    with pytest.raises(mjcf.MJCFConstraintError, match=r"1 geom pairs that can collide.*'floor' and 'ball'"):
-        mjcf.from_mjcf(one_body(geom='<geom name="ball" type="sphere" size="0.05"/>', extra=floor))
+    ball = one_body(geom='<geom name="ball" type="sphere" size="0.05"/>', extra=floor)
+    with pytest.raises(mjcf.MJCFConstraintError,
+                       match=r"1 geom pairs that can collide.*'floor' and 'ball'; pass contacts=True"):
+        mjcf.from_mjcf(ball)
+    # contacts on request: one solver iteration; the other constraints stay refused
+    assert mjcf.from_mjcf(ball, contacts=True).mj_model.opt.iterations == 1
+    with pytest.raises(mjcf.MJCFConstraintError, match=r"constraint-free models .*joint limits on 'j'"):
+        mjcf.from_mjcf(one_body('type="hinge" axis="0 1 0" limited="true" range="-1 1"', extra=floor),
+                       contacts=True)
+    with pytest.raises(TypeError, match="from_mjcf: contacts must be True or False, got 'yes'"):
+        mjcf.from_mjcf(ball, contacts="yes")
     # the same model with contacts disabled is accepted
     no_contact = one_body(geom='<geom name="ball" type="sphere" size="0.05"/>', extra=floor).replace(
         "<mujoco>", '<mujoco><option><flag contact="disable"/></option>')
@@ -222,3 +231,39 @@ def test_refuses_a_non_cpu_backend(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     with pytest.raises(mjcf.MJCFBackendError, match="default backend is 'gpu'.*JAX_PLATFORMS=cpu"):
         mjcf.from_mjcf(mjcf.ARM2_XML)
+
+
+@needs_mjx
+@pytest.mark.slow
+def test_leg_contact_dynamics_and_gradients_in_and_out_of_contact():
+    """leg2.xml with contacts: MuJoCo's C accelerations, reverse mode = forward mode, no
+    gradient of the contact before touchdown. One program (about 40 s to compile here)."""
+    import mujoco
+
+    leg = mjcf.from_mjcf(mjcf.LEG2_XML, {"hip": mjcf.Torque(5.0), "knee": mjcf.Torque(5.0)}, contacts=True)
+    u, direction = jnp.array([0.3, -0.4]), jnp.array([1.0, -0.5, 0.3, 0.2, 0.1, -0.4])
+
+    def hip_acc(x):
+        return leg.dynamics(x, u, leg.params)[3]
+
+    @jax.jit
+    def evaluate(x):
+        tangent = jax.jvp(hip_acc, (x,), (direction,))[1]
+        return leg.dynamics(x, u, leg.params), jax.grad(hip_acc)(x), tangent
+
+    reference = mujoco.MjModel.from_xml_path(mjcf.LEG2_XML)  # MuJoCo's default solver iterations
+    qvel = np.array([-0.3, 0.2, -0.1])
+    for hip_z, touching in ((-0.025, True), (0.01, False)):  # the foot 5 mm in, 10 mm above
+        x = leg.state(jnp.array([hip_z, 0.1, -0.2]), jnp.asarray(qvel))
+        xdot, grad, tangent = evaluate(x)
+        data = mujoco.MjData(reference)
+        data.qpos[:], data.qvel[:], data.qfrc_applied[:] = x[:3], qvel, [0.0, *np.asarray(u)]
+        mujoco.mj_forward(reference, data)
+        assert data.ncon == int(touching)
+        np.testing.assert_allclose(xdot[3:], data.qacc, rtol=0, atol=1e-10)
+        assert np.all(np.isfinite(grad))
+        np.testing.assert_allclose(grad @ direction, tangent, rtol=1e-10)
+        if touching:  # the contact pushes back harder the deeper the foot
+            assert grad[0] < -100.0
+        else:  # zero up to rounding in the rigid-body terms (hip_z enters them only as an offset)
+            assert abs(grad[0]) < 1e-12

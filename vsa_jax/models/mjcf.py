@@ -33,10 +33,13 @@ Limits (each refused with an :class:`MJCFError` subclass naming the cause)
 - Hinge and slide joints only (nq = nv; :class:`UnsupportedJointError` for free and
   ball joints, which need a quaternion-aware integrator); a :class:`MaccepaServo` on a
   hinge only.
-- Contact-free models: no joint limits, equality constraints, friction loss, tendons,
-  MuJoCo actuators, or geom pairs that could collide (:class:`MJCFConstraintError`).
-  Geoms for display take ``contype="0" conaffinity="0"``, or the model disables
-  contacts with ``<option><flag contact="disable"/></option>``.
+- Constraint-free models: no joint limits, equality constraints, friction loss, tendons
+  or MuJoCo actuators (:class:`MJCFConstraintError`). Contacts (geom pairs that could
+  collide, explicit pairs) are refused too unless ``from_mjcf(..., contacts=True)``:
+  then MuJoCo's soft contacts act inside a phase, its constraint solver at one iteration
+  so that reverse mode works (:data:`LEG2_XML` is such a model). Geoms for display take
+  ``contype="0" conaffinity="0"``, or the model disables contacts with
+  ``<option><flag contact="disable"/></option>``.
 - float64 on the CPU only: :class:`MJCFBackendError` when JAX's default backend is not
   the CPU (the accuracy of MJX in float64 has been checked on the CPU only; run with
   ``JAX_PLATFORMS=cpu``).
@@ -44,7 +47,8 @@ Limits (each refused with an :class:`MJCFError` subclass naming the cause)
   forces (MJX recomputes them from ``body_mass`` and ``body_inertia`` at every call), but
   not MuJoCo's precomputed constants (``body_subtreemass``, ``dof_invweight0``,
   ``body_invweight0``, ``stat.meanmass``): those scale constraint softness and
-  visualisation only, and this contact-free model uses neither. The COM positions
+  visualisation only; a contact-free model uses neither, a model with contacts keeps
+  the file's constraint softness scaling. The COM positions
   (``body_ipos``) and inertia frames stay those of the file.
 - The MJCF's ``timestep`` and integrator are not used: the step is the phase's duration
   over its steps, the integrator :class:`vsa_jax.integrators.SemiImplicitEuler`.
@@ -68,16 +72,19 @@ import numpy as np
 
 from vsa_jax.actuators import DampingParams, MaccepaParams, damping_torque, maccepa_torque, servo_acceleration
 from vsa_jax.arraytypes import Array, ArrayLike
-from vsa_jax.checks import ArgumentTypeError, describe
+from vsa_jax.checks import ArgumentTypeError, describe, option_bool
 from vsa_jax.integrators import SemiImplicitEuler
 
 __all__ = [
-    "ARM2_XML", "MJCFBackendError", "MJCFConstraintError", "MJCFError", "MJCFModel", "MJCFParams", "MaccepaServo",
-    "Torque", "UnknownJointError", "UnsupportedJointError", "VariableDamping", "from_mjcf",
+    "ARM2_XML", "LEG2_XML", "MJCFBackendError", "MJCFConstraintError", "MJCFError", "MJCFModel", "MJCFParams",
+    "MaccepaServo", "Torque", "UnknownJointError", "UnsupportedJointError", "VariableDamping", "from_mjcf",
 ]
 
 #: The planar two-link arm shipped with the package (hanging in the x-z plane, two hinges).
 ARM2_XML = str(Path(__file__).resolve().parent / "data" / "arm2.xml")
+#: A planar leg with a sphere foot over a ground plane (slide hip_z, hinges hip and knee):
+#: build it with ``contacts=True``.
+LEG2_XML = str(Path(__file__).resolve().parent / "data" / "leg2.xml")
 
 _INSTALL = "pip install vsa_jax[mjx]"
 
@@ -267,20 +274,24 @@ def _collision_pairs(mujoco, m) -> list[tuple[int, int]]:
     return pairs
 
 
-def _check_constraint_free(mujoco, m, joint_names) -> None:
+def _check_constraint_free(mujoco, m, joint_names, contacts: bool) -> None:
+    """Refuse every constraint but contacts, and contacts too unless ``contacts``."""
     found = [f"joint limits on {joint_names[i]!r}" for i in np.flatnonzero(m.jnt_limited)]
     found += [f"friction loss on joint {joint_names[m.dof_jntid[i]]!r}" for i in np.flatnonzero(m.dof_frictionloss)]
     found += [f"{n} {what}" for n, what in ((m.neq, "equality constraints"), (m.ntendon, "tendons"),
-                                             (m.nu, "MuJoCo actuators (remove the <actuator> section)"),
-                                             (m.npair, "explicit contact pairs")) if n]
-    pairs = _collision_pairs(mujoco, m)
+                                             (m.nu, "MuJoCo actuators (remove the <actuator> section)")) if n]
+    pairs = [] if contacts else _collision_pairs(mujoco, m)
+    if m.npair and not contacts:
+        found.append(f"{m.npair} explicit contact pairs (pass contacts=True to keep them)")
     if pairs:
         geoms = _names(mujoco, m, mujoco.mjtObj.mjOBJ_GEOM, m.ngeom)
         found.append(f"{len(pairs)} geom pairs that can collide (e.g. {geoms[pairs[0][0]]!r} and "
-                     f"{geoms[pairs[0][1]]!r}; give display geoms contype=\"0\" conaffinity=\"0\")")
+                     f"{geoms[pairs[0][1]]!r}; pass contacts=True to keep the contacts, or give display "
+                     f"geoms contype=\"0\" conaffinity=\"0\")")
     if found:
-        raise MJCFConstraintError(f"from_mjcf: contact- and constraint-free models only, the model has "
-                                  f"{'; '.join(found)}")
+        what = "constraint-free models (contacts with contacts=True)" if contacts else \
+            "contact- and constraint-free models (contacts with contacts=True)"
+        raise MJCFConstraintError(f"from_mjcf: {what} only, the model has {'; '.join(found)}")
 
 
 def _check_actuators(actuators, joint_names, hinge) -> dict:
@@ -370,7 +381,8 @@ def _make_dynamics(mjx, mx, data0, nq: int, n_motor: int, joint_names) -> Callab
     return dynamics
 
 
-def from_mjcf(xml_or_path: str | os.PathLike, actuators: Mapping[str, ActuatorSpec] | None = None) -> MJCFModel:
+def from_mjcf(xml_or_path: str | os.PathLike, actuators: Mapping[str, ActuatorSpec] | None = None,
+              contacts: bool = False) -> MJCFModel:
     """Build an :class:`MJCFModel` from an MJCF file path or string (see the module docstring).
 
     Args:
@@ -378,14 +390,22 @@ def from_mjcf(xml_or_path: str | os.PathLike, actuators: Mapping[str, ActuatorSp
             MJCF file (relative mesh and include paths resolve against the file).
         actuators: joint name -> :class:`MaccepaServo`, :class:`VariableDamping` or
             :class:`Torque`; joints left out are passive. None: every joint passive.
+        contacts: keep the model's contacts (soft contacts inside a phase, MuJoCo's
+            constraint solver). This sets the solver to one iteration
+            (``opt.iterations = 1``, also on the returned ``mj_model``): MJX runs more
+            iterations in a ``lax.while_loop``, which reverse mode cannot differentiate.
+            One Newton iteration with its line search solves a contact whose active set
+            does not change within the step (checked against MuJoCo's C solver). False
+            (the default): contacts are refused like the other constraints.
 
     Raises:
         ImportError: MuJoCo MJX is not installed (``pip install vsa_jax[mjx]``).
         FileNotFoundError: ``xml_or_path`` is neither a file nor an MJCF string.
         MJCFError: MuJoCo cannot load the model; its subclasses
             UnsupportedJointError (free or ball joints), UnknownJointError (a name in
-            ``actuators`` that is no joint), MJCFConstraintError (contacts, limits,
-            equality constraints, tendons, MuJoCo actuators), MJCFBackendError (JAX's
+            ``actuators`` that is no joint), MJCFConstraintError (contacts without
+            ``contacts=True``, limits, equality constraints, tendons, MuJoCo actuators),
+            MJCFBackendError (JAX's
             default backend is not the CPU).
         ArgumentTypeError: ``actuators`` is not a mapping of actuator specs.
     """
@@ -396,7 +416,10 @@ def from_mjcf(xml_or_path: str | os.PathLike, actuators: Mapping[str, ActuatorSp
     m = _load(mujoco, xml_or_path)
     joint_names = _names(mujoco, m, mujoco.mjtObj.mjOBJ_JOINT, m.njnt)
     _check_joints(mujoco, m, joint_names)
-    _check_constraint_free(mujoco, m, joint_names)
+    contacts = option_bool("from_mjcf: contacts", contacts)
+    _check_constraint_free(mujoco, m, joint_names, contacts)
+    if contacts:
+        m.opt.iterations = 1  # MJX's solver is a while_loop (no reverse mode) for more than one
     hinge = [int(t) == int(mujoco.mjtJoint.mjJNT_HINGE) for t in m.jnt_type]
     specs = _check_actuators({} if actuators is None else actuators, joint_names, hinge)
     nq = int(m.nq)
