@@ -253,7 +253,7 @@ def test_leg_contact_dynamics_and_gradients_in_and_out_of_contact():
 
     reference = mujoco.MjModel.from_xml_path(mjcf.LEG2_XML)  # MuJoCo's default solver iterations
     qvel = np.array([-0.3, 0.2, -0.1])
-    for hip_z, touching in ((-0.025, True), (0.01, False)):  # the foot 5 mm in, 10 mm above
+    for hip_z, touching in ((-0.025, True), (0.01, False)):  # the foot 2 mm in, 33 mm above
         x = leg.state(jnp.array([hip_z, 0.1, -0.2]), jnp.asarray(qvel))
         xdot, grad, tangent = evaluate(x)
         data = mujoco.MjData(reference)
