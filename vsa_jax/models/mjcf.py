@@ -394,9 +394,10 @@ def from_mjcf(xml_or_path: str | os.PathLike, actuators: Mapping[str, ActuatorSp
             constraint solver). This sets the solver to one iteration
             (``opt.iterations = 1``, also on the returned ``mj_model``): MJX runs more
             iterations in a ``lax.while_loop``, which reverse mode cannot differentiate.
-            One Newton iteration with its line search solves a contact whose active set
-            does not change within the step (checked against MuJoCo's C solver). False
-            (the default): contacts are refused like the other constraints.
+            One Newton iteration with its line search is exact when the constraint rows
+            active at the unconstrained acceleration stay active (one foot pressing on
+            a plane, as in :data:`LEG2_XML`), an approximation otherwise. The other
+            constraints stay refused. False (the default): contacts are refused too.
 
     Raises:
         ImportError: MuJoCo MJX is not installed (``pip install vsa_jax[mjx]``).
