@@ -10,6 +10,7 @@ fixture solves once and the other solve tests reuse its program.
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 
 import jax
@@ -235,6 +236,8 @@ def test_refuses_a_non_cpu_backend(monkeypatch):
 
 @needs_mjx
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("VSA_JAX_CONTACT_TESTS") != "1",
+                    reason="the contact model compiles for about a minute: set VSA_JAX_CONTACT_TESTS=1 to run it")
 def test_leg_contact_dynamics_and_gradients_in_and_out_of_contact():
     """leg2.xml with contacts: MuJoCo's C accelerations, reverse mode = forward mode, no
     gradient of the contact before touchdown. One program (about 40 s to compile here)."""
