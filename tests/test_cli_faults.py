@@ -115,8 +115,11 @@ def test_all_runs_every_experiment_and_list_still_lists(tmp_path, capsys, fake_r
     assert [line.split()[0] for line in capsys.readouterr().out.splitlines()] == list(cli.EXPERIMENTS)
 
 
+# Each child first takes SIGINT as in an interactive shell: a test run started in the
+# background (``cmd &``) passes SIGINT on ignored, and Python then raises no KeyboardInterrupt.
 _INTERRUPTED = """
-import sys, time, types
+import signal, sys, time, types
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from vsa_jax import cli
 
 def run(out_dir, quick=False, seed=0):
@@ -129,17 +132,10 @@ sys.exit(cli.main(["swing", "--out", sys.argv[1]]))
 """
 
 
-def _interactive_sigint():
-    """In the child before it starts: SIGINT as in an interactive shell. A test run started in
-    the background (``cmd &``) inherits SIGINT ignored, and Python then installs no
-    KeyboardInterrupt handler."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def test_a_real_sigint_exits_130_with_one_line(tmp_path):
     env = {**os.environ, "VSA_JAX_CACHE": ""}
     child = subprocess.Popen([sys.executable, "-c", _INTERRUPTED, str(tmp_path)], env=env, text=True,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_interactive_sigint)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         assert child.stdout.readline().strip().startswith("== swing")
         assert child.stdout.readline().strip() == "running"
@@ -154,7 +150,8 @@ def test_a_real_sigint_exits_130_with_one_line(tmp_path):
 
 
 _INTERRUPTED_WITH_BACKGROUND_WORK = """
-import sys, threading, time, types
+import signal, sys, threading, time, types
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from vsa_jax import cli
 
 def run(out_dir, quick=False, seed=0):
@@ -175,7 +172,7 @@ def test_the_command_exits_130_at_once_on_sigint_with_background_work_running(tm
     the interpreter's shutdown, which would wait for (or tear down beneath) that work."""
     env = {**os.environ, "VSA_JAX_CACHE": ""}
     child = subprocess.Popen([sys.executable, "-c", _INTERRUPTED_WITH_BACKGROUND_WORK, str(tmp_path)], env=env,
-                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_interactive_sigint)
+                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         assert child.stdout.readline().strip().startswith("== swing")
         assert child.stdout.readline().strip() == "running"
