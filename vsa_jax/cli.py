@@ -210,7 +210,7 @@ def main(argv=None) -> int:
     if args.list:
         print("\n".join(listing))
         return 0
-    missing = {n: _missing_extra(EXPERIMENTS[n]) for n in names if _missing_extra(EXPERIMENTS[n])}
+    missing = {n: extra for n in names if (extra := _missing_extra(EXPERIMENTS[n]))}
     if missing and len(names) == 1:
         extra = missing[names[0]]
         print(f"vsa-bench: {names[0]} needs the {extra} extra: python -m pip install 'vsa_jax[{extra}]'",

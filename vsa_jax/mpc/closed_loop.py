@@ -15,11 +15,11 @@ from .. import xla_tuning
 from ..arraytypes import PyTree
 from ..checks import ArgumentTypeError, describe, option_float, option_int
 from ..ilqr import phase_step, transition_of
-from ..problem import HybridProblem
+from ..problem import HybridProblem, require_problem
 from .feedback import feedback
 from .replan import checked_replan, replan, start_plan
 from .types import INDEX_SLACK, Measurement, MPCOptions, MPCRun, Plan, Reference, TimedPlantState, as_plan
-from .validation import check_options, check_plant_state, check_problem
+from .validation import check_options, check_plant_state
 
 __all__ = ["execute", "run", "segment", "time_based_plant"]
 
@@ -89,7 +89,7 @@ def run(problem: HybridProblem, reference: Reference, measurement: Measurement, 
             callable, ``options`` not an :class:`MPCOptions`, and every check of
             :func:`replan` (the reference, the measurement, the plan).
     """
-    problem, options = check_problem(problem), check_options(options)
+    problem, options = require_problem(problem), check_options(options)
     num_replans = option_int("num_replans", num_replans, 1)
     if not callable(plant):
         raise ArgumentTypeError(f"plant must be a function (plant_state, plan, plant_params) -> (plant_state, "
@@ -175,7 +175,7 @@ def time_based_plant(problem: HybridProblem, replan_every: int, dt: float) -> Ca
             concrete positive number (it is static: part of the compiled segment); the
             plant, when called, for a state of the wrong size (``plant_state.x``).
     """
-    check_problem(problem)
+    require_problem(problem)
     return _time_based_plant(problem, option_int("replan_every", replan_every, 1),
                              option_float("dt", dt, 0.0, lo_open=True))
 

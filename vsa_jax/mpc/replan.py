@@ -12,14 +12,13 @@ from ..ilqr import Status, solve
 from ..ilqr.constraints import zero_multipliers
 from ..ilqr.program import under_transformation
 from ..ilqr.status import code_of
-from ..problem import HybridProblem
+from ..problem import HybridProblem, require_problem
 from .types import Measurement, MPCOptions, Plan, Reference, as_measurement, as_plan, as_reference
 from .validation import (
     check_measurement,
     check_options,
     check_phase_time,
     check_plan,
-    check_problem,
     check_reference,
     measurement_valid,
 )
@@ -52,7 +51,7 @@ def start_plan(problem: HybridProblem, reference: Reference, phase: ArrayLike = 
             cover the window or has non-positive durations, a phase out of range, a
             negative time, wrong options.
     """
-    problem, options = check_problem(problem), check_options(options)
+    problem, options = require_problem(problem), check_options(options)
     check_reference(problem, reference)
     check_phase_time(problem, options, phase, elapsed, "")
     return _start_plan_jit(problem, options, as_reference(reference), jnp.asarray(phase, jnp.int32),
@@ -109,7 +108,7 @@ def replan(problem: HybridProblem, plan: Plan, reference: Reference, measurement
             or non-finite time, a state of the wrong size, wrong options. Values traced by
             a caller's ``jit`` that fail these checks give ``Status.INVALID_INPUT``.
     """
-    problem, options = check_problem(problem), check_options(options)
+    problem, options = require_problem(problem), check_options(options)
     check_plan(problem, plan)
     check_reference(problem, reference)
     check_measurement(problem, options, measurement)

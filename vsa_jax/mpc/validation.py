@@ -20,13 +20,7 @@ from ..problem import HybridProblem
 from .types import Measurement, MPCOptions, Plan, Reference, TimedPlantState
 
 __all__ = ["check_measurement", "check_options", "check_phase_time", "check_plan", "check_plant_state",
-           "check_problem", "check_reference", "measurement_valid"]
-
-
-def check_problem(problem: object) -> HybridProblem:
-    if not isinstance(problem, HybridProblem):
-        raise ArgumentTypeError(f"problem must be a HybridProblem, got {describe(problem)}")
-    return problem
+           "check_reference", "measurement_valid"]
 
 
 def check_options(options: object, name: str = "options") -> MPCOptions:

@@ -9,8 +9,7 @@ import weakref
 import jax.numpy as jnp
 
 from ..arraytypes import Array, ArrayLike, PyTree
-from ..checks import ArgumentTypeError
-from ..problem import HybridProblem, Phase
+from ..problem import HybridProblem, Phase, require_problem
 from .types import MPCOptions
 
 __all__ = ["DONE_DURATION", "phase_schedule", "window_params", "window_position", "windowed"]
@@ -65,9 +64,7 @@ def windowed(problem: HybridProblem) -> HybridProblem:
     what ``problem`` computes. Built once per problem (problems compare by identity, and the
     solver compiles one program per windowed problem).
     """
-    if not isinstance(problem, HybridProblem):
-        raise ArgumentTypeError(f"problem must be a HybridProblem, got {type(problem).__name__}")
-    win = _WINDOWS.get(problem)
+    win = _WINDOWS.get(require_problem(problem))
     if win is None:
         duration_cost = None
         if problem.duration_cost is not None:
