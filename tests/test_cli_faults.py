@@ -132,9 +132,11 @@ sys.exit(cli.main(["swing", "--out", sys.argv[1]]))
 """
 
 
-def test_a_real_sigint_exits_130_with_one_line(tmp_path):
+def _interrupted(script: str, out) -> tuple[int, str]:
+    """Run ``script`` (a fake run that prints "running") in a child, send it SIGINT once it
+    runs, and return its exit status and stderr."""
     env = {**os.environ, "VSA_JAX_CACHE": ""}
-    child = subprocess.Popen([sys.executable, "-c", _INTERRUPTED, str(tmp_path)], env=env, text=True,
+    child = subprocess.Popen([sys.executable, "-c", script, str(out)], env=env, text=True,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         assert child.stdout.readline().strip().startswith("== swing")
@@ -144,7 +146,12 @@ def test_a_real_sigint_exits_130_with_one_line(tmp_path):
     finally:
         child.kill()
         child.wait()
-    assert child.returncode == 130
+    return child.returncode, err
+
+
+def test_a_real_sigint_exits_130_with_one_line(tmp_path):
+    returncode, err = _interrupted(_INTERRUPTED, tmp_path)
+    assert returncode == 130
     assert one_line(err) == "vsa-bench: interrupted"
     assert list(tmp_path.iterdir()) == []
 
@@ -170,18 +177,8 @@ sys.exit(cli.main())
 def test_the_command_exits_130_at_once_on_sigint_with_background_work_running(tmp_path):
     """As the command (no argv), an interrupted run ends the process at once, without
     the interpreter's shutdown, which would wait for (or tear down beneath) that work."""
-    env = {**os.environ, "VSA_JAX_CACHE": ""}
-    child = subprocess.Popen([sys.executable, "-c", _INTERRUPTED_WITH_BACKGROUND_WORK, str(tmp_path)], env=env,
-                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        assert child.stdout.readline().strip().startswith("== swing")
-        assert child.stdout.readline().strip() == "running"
-        child.send_signal(signal.SIGINT)
-        _, err = child.communicate(timeout=30)
-    finally:
-        child.kill()
-        child.wait()
-    assert child.returncode == 130
+    returncode, err = _interrupted(_INTERRUPTED_WITH_BACKGROUND_WORK, tmp_path)
+    assert returncode == 130
     assert one_line(err) == "vsa-bench: interrupted"
 
 
