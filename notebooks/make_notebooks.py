@@ -936,6 +936,356 @@ print(f"dJ*/dkappa_s through the grasp constraint: {g:.6g} per N/m (central diff
 '''),
 ]
 
+# --------------------------------------------------------------------------------------
+# 08 MJCF models through MuJoCo MJX
+# --------------------------------------------------------------------------------------
+
+#: What a cell prints when it skips an optional section (tests/test_notebooks.py then expects no figure from it).
+SKIPPED_SECTION = "this section is skipped"
+
+MJX_MD = """**MuJoCo MJX.** This notebook needs the optional extra `vsa_jax[mjx]` (MuJoCo and its JAX
+implementation MJX; Python 3.11 or newer). If `mujoco` is not importable, the next cell installs
+it into this kernel's Python with `pip install "vsa_jax[mjx]"` (pip takes the extra's
+requirements from the installed `vsa_jax`), or stops and says what to do. MJCF models run in
+float64 on the CPU only, so the cell also makes the CPU JAX's default device (before JAX starts)."""
+
+MJX_INSTALL = r'''
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")  # from_mjcf refuses a GPU or TPU default backend
+if importlib.util.find_spec("mujoco") is None:
+    if sys.version_info < (3, 11):
+        raise RuntimeError(f"MuJoCo MJX (vsa_jax[mjx]) needs Python >= 3.11; this kernel runs Python "
+                           f"{sys.version.split()[0]}. Run this notebook in a newer Python.")
+    error = pip_install("vsa_jax[mjx]")
+    importlib.invalidate_caches()
+    if error or importlib.util.find_spec("mujoco") is None:
+        print(error[-2000:] or "pip succeeded, but mujoco is still not importable", file=sys.stderr)
+        raise ModuleNotFoundError('Installing MuJoCo MJX failed (see above): run pip install "vsa_jax[mjx]" '
+                                  "for this kernel's Python yourself, then run this cell again.") from None
+'''
+
+_MJCF_HEADER = header(
+    "08 — Bring your own robot: MJCF models through MuJoCo MJX",
+    """A robot that already exists as an MJCF model (MuJoCo's XML format) need not be written by
+hand: `vsa_jax.models.mjcf.from_mjcf` reads the file, lets **MuJoCo MJX** (MuJoCo's JAX
+implementation) compute the joint accelerations of its rigid-body tree, and drives each joint
+with one of the library's actuator models — a MACCEPA with two servo motors (`MaccepaServo`), a
+variable damper (`VariableDamping`) or a torque source (`Torque`). The result plugs into
+`single_phase_problem` and `solve` like any hand-written model, and its masses and spring
+constants are traced parameters: new values never recompile, and gradients reach them.
+
+1. The package's two-link arm (`mjcf.ARM2_XML`) with a MACCEPA on both joints reaches a target.
+2. A heavier forearm and a softer spring re-solve without compiling again; the gradient of the
+   optimal cost with respect to the spring constant, checked against re-solves.
+3. Gymnasium's reacher (if `gymnasium` is installed): a model written for simulation, edited
+   with `mujoco.MjSpec` into one `from_mjcf` takes, and a fingertip reach.
+
+More: `docs/adding_a_robot.md`, section 9 (what `from_mjcf` accepts and returns, and its
+limits), and `vsa-bench mjcf` (this arm against the same arm written by hand).""")
+
+MJCF = _MJCF_HEADER[:4] + [("md", MJX_MD), ("code", MJX_INSTALL)] + _MJCF_HEADER[4:] + [
+    ("md", """## 1. The shipped two-link arm with two MACCEPA joints
+
+`mjcf.ARM2_XML` is the path of `arm2.xml`, a planar arm hanging in the x-z plane (joint angles
+from the downward vertical). Each joint gets a MACCEPA whose equilibrium angle (motor qm1) and
+spring pre-tension (motor qm2) follow critically damped servos with commands u1 and u2.
+`state_names` and `control_names` spell out the layout of x and u."""),
+    ("code", r'''
+import contextlib
+import io
+
+from vsa_jax.actuators import MaccepaParams
+from vsa_jax.models import mjcf
+
+with contextlib.redirect_stdout(io.StringIO()):
+    import mujoco.mjx  # noqa: F401  (on import MJX prints that its optional GPU backend, warp, is absent)
+
+spring = MaccepaParams(kappa_s=771.0, B=0.03, C=0.125, r_d=0.01)  # N/m, m, m, m
+arm = mjcf.from_mjcf(mjcf.ARM2_XML, actuators={
+    "shoulder": mjcf.MaccepaServo(spring, servo_a=20.0),   # servo bandwidth (rad/s)
+    "elbow": mjcf.MaccepaServo(spring, servo_a=25.0),
+})
+print(f"joints {arm.joint_names}, bodies {arm.body_names}, masses {arm.params.body_mass} kg")
+print(f"state x ({arm.state_dim}):")
+for i, name in enumerate(arm.state_names):
+    print(f"  x[{i:2d}] {name}")
+print(f"controls u ({arm.control_dim}):")
+for i, name in enumerate(arm.control_names):
+    print(f"  u[{i}] {name:12s} in [{arm.u_min[i]:+.3f}, {arm.u_max[i]:+.3f}] rad")
+print("arm.state(zeros(2)) =", np.asarray(arm.state(jnp.zeros(2))))
+'''),
+    ("md", """The reach: from hanging at rest to the joint angles q* = (0.4, 0.3) rad at rest after
+0.6 s, N = 60 steps; running cost `1e-2 |u|^2`, terminal cost `100 (|q - q*|^2 + 0.1 |q'|^2)`.
+The initial commands hold the pre-tension at 0.8 rad (at zero pre-tension the MACCEPA has no
+stiffness and iLQR has no gradient to follow). The first solve compiles the MJX dynamics and
+their derivatives (tens of seconds on a CPU); every later solve of the same problem reuses
+that program."""),
+    ("code", r'''
+import time
+
+N, T = 60, jnp.array([0.6])
+
+
+def running_cost(x, u, prm):
+    return 1e-2 * u @ u
+
+
+def terminal_cost(x, prm):
+    e = x[0:2] - prm["target"]
+    return 100.0 * (e @ e + 0.1 * x[2:4] @ x[2:4])
+
+
+problem = vj.single_phase_problem(lambda x, u, prm: arm.dynamics(x, u, prm["robot"]), N, running_cost,
+                                  terminal_cost, arm.state_dim, arm.control_dim, arm.u_min, arm.u_max,
+                                  integrator=arm.integrator)
+params = {"robot": arm.params, "target": jnp.array([0.4, 0.3])}
+x0 = arm.state(jnp.zeros(2))
+u_init = jnp.broadcast_to(jnp.array([0.0, 0.8, 0.0, 0.8]), (N, 4))
+options = vj.ILQROptions(max_iter=200, tol=1e-9)
+
+t0 = time.perf_counter()
+sol = jax.block_until_ready(vj.solve(problem, x0, u_init, params, T, options=options))
+print(f"status {vj.status_name(sol.status)} after {int(sol.iterations)} iterations, J = {float(sol.cost):.6f} "
+      f"(first solve, compile included: {time.perf_counter() - t0:.0f} s)")
+print(f"final q = {np.round(np.asarray(sol.x[-1, :2]), 4)} rad (target {np.asarray(params['target'])}), "
+      f"q' = {np.round(np.asarray(sol.x[-1, 2:4]), 4)} rad/s")
+assert vj.status_name(sol.status) == "converged"
+'''),
+    ("code", r'''
+t = problem.time_grid(T)
+index = {name: i for i, name in enumerate(arm.state_names)}
+fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+for j, joint in enumerate(arm.joint_names):
+    axes[0].plot(t, sol.x[:, index[joint]], color=f"C{j}", label=joint)
+    axes[0].axhline(float(params["target"][j]), color=f"C{j}", ls=":", lw=0.8)
+    for motor, ls, what in (("qm1", "-", "equilibrium"), ("qm2", "--", "pre-tension")):
+        axes[1].plot(t, sol.x[:, index[f"{joint}.{motor}"]], color=f"C{j}", ls=ls, label=f"{joint}.{motor} ({what})")
+for i, name in enumerate(arm.control_names):
+    axes[2].step(t[:-1], sol.u[:, i], where="post", color=f"C{i // 2}", ls="-" if name.endswith("u1") else "--",
+                 label=name)
+axes[0].set(title="Joint angles (dotted: target)", ylabel="q (rad)")
+axes[1].set(title="Motor positions", ylabel="qm (rad)")
+axes[2].set(title="Servo commands", ylabel="u (rad)")
+for ax in axes:
+    ax.set_xlabel("time (s)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+fig.tight_layout()
+'''),
+    ("md", """## 2. Traced parameters: new masses and springs, no new program
+
+`arm.params` is an `MJCFParams` pytree: `body_mass` (one per body, the world first),
+`body_inertia` and `actuators` (joint name -> actuator spec). Each is traced data: MJX recomputes
+the mass matrix and the gravity forces from the new masses at every call. Below the forearm
+gets 0.45 kg instead of 0.3 kg, and both springs get kappa_s = 600 N/m instead of 771 N/m;
+`vj.compile_count()` (the solver programs built so far in this process) does not change."""),
+    ("code", r'''
+def with_kappa(robot, kappa):
+    """The robot's parameters with spring constant kappa (N/m) on every MACCEPA joint."""
+    springs = {name: a._replace(maccepa=a.maccepa._replace(kappa_s=kappa)) for name, a in robot.actuators.items()}
+    return robot._replace(actuators=springs)
+
+
+masses = np.array(arm.params.body_mass)
+masses[arm.body_names.index("forearm")] = 0.45
+variants = {"forearm 0.45 kg": arm.params._replace(body_mass=masses), "kappa_s 600 N/m": with_kappa(arm.params, 600.0)}
+
+before = vj.compile_count()
+solutions = {"as in arm2.xml": sol}
+for label, robot in variants.items():
+    t0 = time.perf_counter()
+    s = jax.block_until_ready(vj.solve(problem, x0, u_init, {**params, "robot": robot}, T, options=options))
+    solutions[label] = s
+    print(f"{label:16s} {vj.status_name(s.status)} after {int(s.iterations):3d} iterations, J = {float(s.cost):.6f}, "
+          f"{1e3 * (time.perf_counter() - t0):.0f} ms")
+print(f"compile_count: {before} before, {vj.compile_count()} after")
+assert vj.compile_count() == before
+'''),
+    ("code", r'''
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
+for label, s in solutions.items():
+    for j, joint in enumerate(arm.joint_names):
+        axes[j].plot(t, s.x[:, j], label=label)
+for j, joint in enumerate(arm.joint_names):
+    axes[j].axhline(float(params["target"][j]), color="k", ls=":", lw=0.8)
+    axes[j].set(title=f"{joint} angle", xlabel="time (s)", ylabel="q (rad)")
+    axes[j].grid(alpha=0.3)
+axes[0].legend(fontsize=8)
+fig.tight_layout()
+'''),
+    ("md", """**The gradient of the optimal cost with respect to kappa_s.** By the envelope theorem,
+dJ*/dkappa_s is the partial derivative of the cost at the optimal controls: the controls' own
+change does not count to first order, because J is stationary in them at the optimum (and the
+control bounds do not depend on kappa_s). So `jax.grad` of `vj.rollout` — which returns the
+states, the pre-impact states and the cost — at `sol.u` gives it, through MJX. The check: a
+central difference of two re-solves at kappa_s +- 2 N/m (the compiled program again). The
+gradient through `solve` itself (`jax.grad` of `solve(...).cost`, notebook 06) gives the same
+number, but its program compiles for minutes through MJX."""),
+    ("code", r'''
+kappa, h = 771.0, 2.0
+
+
+def cost_at_optimal_controls(k):
+    return vj.rollout(problem, x0, sol.u, {**params, "robot": with_kappa(arm.params, k)}, T)[2]
+
+
+envelope = float(jax.grad(cost_at_optimal_controls)(jnp.asarray(kappa)))
+resolved = [float(vj.solve(problem, x0, u_init, {**params, "robot": with_kappa(arm.params, k)}, T,
+                           options=options).cost) for k in (kappa - h, kappa + h)]
+central = (resolved[1] - resolved[0]) / (2 * h)
+print(f"dJ*/dkappa_s: envelope (jax.grad of the rollout) {envelope:.8e} per N/m")
+print(f"              central difference of re-solves   {central:.8e} per N/m "
+      f"(relative difference {abs(envelope - central) / abs(central):.1e})")
+assert abs(envelope - central) < 1e-3 * abs(central)
+assert vj.compile_count() == before
+'''),
+    ("md", """## 3. A model from elsewhere: Gymnasium's reacher
+
+Gymnasium ships the MJCF of its `Reacher` environment inside the package
+(`gymnasium/envs/mujoco/assets/reacher.xml`): a two-link arm in the horizontal plane (hinges
+`joint0`, `joint1`), a fingertip, and a target on two slide joints that the environment moves at
+random. It was written for simulation: `joint1` and the target's slides have joint limits, and
+MuJoCo `<motor>`s drive the joints. `from_mjcf` takes contact- and constraint-free models whose
+joints are driven by the library's actuator models only, so it refuses the file and names each
+cause. (This section needs `pip install gymnasium`; without it, it is skipped.)"""),
+    ("code", r'''
+SKIP = "gymnasium is not installed: pip install gymnasium; this section is skipped"
+try:
+    import gymnasium
+except ImportError:
+    REACHER_XML = None
+    print(SKIP)
+else:
+    REACHER_XML = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets" / "reacher.xml"
+    print(f"gymnasium {gymnasium.__version__}: {REACHER_XML.name}")
+    try:
+        mjcf.from_mjcf(REACHER_XML)
+    except mjcf.MJCFConstraintError as error:
+        print(f"MJCFConstraintError: {error}")
+'''),
+    ("md", """**Editing the model with `mujoco.MjSpec`.** `MjSpec.from_file` parses the MJCF into an
+editable tree; `to_xml()` writes it back. The edit: keep the motors' torque limits (gear x
+control range) for `mjcf.Torque`, delete the motors, delete the target's slide joints (the
+target body stays, welded to the world, as the marker of the goal, moved to the goal), and make
+every joint unlimited. Gravity acts along the hinge axes, so it does no work in this plane; the
+joints' armature (1 kg m^2) and damping (1 N m s/rad) stay as in the file."""),
+    ("code", r'''
+GOAL = (-0.05, 0.15)  # m, in the arena's x-y plane
+
+
+def edit_reacher(path, goal):
+    """reacher.xml as from_mjcf takes it: (the MJCF string, joint name -> motor torque limit in N m)."""
+    spec = mujoco.MjSpec.from_file(str(path))
+    limits = {motor.target: float(motor.gear[0] * motor.ctrlrange[1]) for motor in spec.actuators}
+    for motor in list(spec.actuators):
+        spec.delete(motor)
+    target = spec.body("target")
+    for joint in list(target.joints):
+        spec.delete(joint)
+    target.pos = [goal[0], goal[1], target.pos[2]]
+    for joint in spec.joints:
+        joint.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+    return spec.to_xml(), limits
+
+
+if REACHER_XML is None:
+    print(SKIP)
+else:
+    reacher_xml, limits = edit_reacher(REACHER_XML, GOAL)
+    reacher = mjcf.from_mjcf(reacher_xml, {joint: mjcf.Torque(limit) for joint, limit in limits.items()})
+    m = reacher.mj_model
+    print(f"joints {reacher.joint_names}, torque limits {limits} N m")
+    print(f"state {reacher.state_names}, controls {reacher.control_names}")
+    print(f"bodies {reacher.body_names}, masses {np.round(reacher.params.body_mass, 4)} kg (from the geoms)")
+'''),
+    ("md", """**A fingertip reach.** The fingertip's position by forward kinematics in `jnp`: the
+link lengths are the offsets of the bodies in the XML (`body1` sits 0.1 m along `body0`'s x axis,
+the `fingertip` 0.11 m along `body1`'s), the hinges turn about z. The task: from the arm
+stretched along x at rest, put the fingertip on the target in 0.4 s and stop there (terminal
+cost `1e4 |p - p*|^2 + |q'|^2`, running cost `1e-3 |u|^2`). The last line checks the
+forward kinematics against MuJoCo's own (`mj_kinematics` on the edited model)."""),
+    ("code", r'''
+if REACHER_XML is None:
+    print(SKIP)
+else:
+    L0, L1 = float(m.body("body1").pos[0]), float(m.body("fingertip").pos[0])
+    goal = jnp.asarray(m.body("target").pos[:2])
+
+    def fingertip(q):
+        return jnp.array([L0 * jnp.cos(q[0]) + L1 * jnp.cos(q[0] + q[1]),
+                          L0 * jnp.sin(q[0]) + L1 * jnp.sin(q[0] + q[1])])
+
+    def reach_cost(x, prm):
+        e = fingertip(x[:2]) - prm["goal"]
+        return 1e4 * e @ e + x[2:4] @ x[2:4]
+
+    Nr, Tr = 50, jnp.array([0.4])
+    reach = vj.single_phase_problem(lambda x, u, prm: reacher.dynamics(x, u, prm["robot"]), Nr,
+                                    lambda x, u, prm: 1e-3 * u @ u, reach_cost, reacher.state_dim,
+                                    reacher.control_dim, reacher.u_min, reacher.u_max, integrator=reacher.integrator)
+    rsol = vj.solve(reach, reacher.state(jnp.zeros(2)), jnp.zeros((Nr, 2)), {"robot": reacher.params, "goal": goal},
+                    Tr, options=vj.ILQROptions(max_iter=200, tol=1e-9))
+    tip = np.asarray(jax.vmap(fingertip)(rsol.x[:, :2]))
+    print(f"status {vj.status_name(rsol.status)} after {int(rsol.iterations)} iterations, J = {float(rsol.cost):.4f}")
+    print(f"fingertip misses the target by {1e3 * np.linalg.norm(tip[-1] - np.asarray(goal)):.2f} mm, "
+          f"peak torque {float(jnp.max(jnp.abs(rsol.u))):.1f} N m")
+    data = mujoco.MjData(m)
+    data.qpos[:] = np.asarray(rsol.x[-1, :2])
+    mujoco.mj_kinematics(m, data)
+    print(f"|fingertip - MuJoCo's fingertip| = {np.linalg.norm(tip[-1] - data.body('fingertip').xpos[:2]):.1e} m")
+    assert vj.status_name(rsol.status) == "converged"
+
+    tr = reach.time_grid(Tr)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for k in np.linspace(0, Nr, 6).astype(int):
+        q = np.asarray(rsol.x[k, :2])
+        elbow = L0 * np.array([np.cos(q[0]), np.sin(q[0])])
+        axes[0].plot([0, elbow[0], tip[k, 0]], [0, elbow[1], tip[k, 1]], "o-", color="C0",
+                     alpha=0.25 + 0.75 * k / Nr, ms=3)
+    axes[0].plot(tip[:, 0], tip[:, 1], "C1", label="fingertip")
+    axes[0].plot(*np.asarray(goal), "rx", ms=10, label="target")
+    axes[0].set(title="Arm every 0.08 s (top view)", xlabel="x (m)", ylabel="y (m)", aspect="equal")
+    axes[0].legend(fontsize=8)
+    for j, joint in enumerate(reacher.joint_names):
+        axes[1].plot(tr, rsol.x[:, j], label=joint)
+        axes[2].step(tr[:-1], rsol.u[:, j], where="post", label=reacher.control_names[j])
+    axes[1].set(title="Joint angles", xlabel="time (s)", ylabel="q (rad)")
+    axes[2].set(title="Joint torques", xlabel="time (s)", ylabel="tau (N m)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    axes[2].legend(fontsize=8)
+    fig.tight_layout()
+'''),
+    ("md", """## 4. Contacts inside a phase
+
+`from_mjcf(..., contacts=True)` keeps a model's contacts: MuJoCo's soft contact model acts inside
+a phase, as part of the continuous dynamics (its constraint solver at one iteration, so that
+reverse mode works). The package ships a model for it, `mjcf.LEG2_XML`: a planar leg whose hip
+slides vertically above a ground plane. `docs/adding_a_robot.md` (section 9, *Contacts inside a
+phase*) explains the settings, what one solver iteration means and when the library's hybrid
+phases (a touchdown as a transition between phases) are the better choice. Its push-off
+compiles for about a minute on a CPU, so it runs only in the full run (not in quick mode):
+raise the hip by 3 cm in 0.25 s and leave it rising at 1 m/s, the foot pressing on the plane."""),
+    ("code", r'''
+if QUICK:
+    print("quick mode: the contact push-off is skipped (it compiles for about a minute)")
+else:
+    leg = mjcf.from_mjcf(mjcf.LEG2_XML, actuators={"hip": mjcf.Torque(8.0), "knee": mjcf.Torque(8.0)},
+                         contacts=True)
+    print(f"state {leg.state_names}, solver iterations {leg.mj_model.opt.iterations}")
+    push = vj.single_phase_problem(lambda x, u, prm: leg.dynamics(x, u, prm["robot"]), 50,
+                                   lambda x, u, prm: 1e-3 * u @ u,
+                                   lambda x, prm: 1000.0 * (x[0] + 0.07) ** 2 + 10.0 * (x[3] - 1.0) ** 2,
+                                   leg.state_dim, leg.control_dim, leg.u_min, leg.u_max, integrator=leg.integrator)
+    lsol = vj.solve(push, leg.state(jnp.array([-0.0995, 0.5, -1.0])), jnp.zeros((50, 2)), {"robot": leg.params},
+                    jnp.array([0.25]), options=vj.ILQROptions(max_iter=200, tol=1e-9))
+    print(f"status {vj.status_name(lsol.status)} after {int(lsol.iterations)} iterations: the hip ends at "
+          f"{float(lsol.x[-1, 0]):.4f} m rising at {float(lsol.x[-1, 3]):.4f} m/s (target -0.07 m, 1 m/s)")
+'''),
+]
+
 
 NOTEBOOKS = {
     "01_quickstart.ipynb": QUICKSTART,
@@ -945,6 +1295,7 @@ NOTEBOOKS = {
     "05_batch_multistart.ipynb": BATCH,
     "06_differentiable.ipynb": DIFFERENTIABLE,
     "07_constraints.ipynb": CONSTRAINTS,
+    "08_mjcf.ipynb": MJCF,
 }
 
 

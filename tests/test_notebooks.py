@@ -5,7 +5,9 @@ a quick-mode run (``--execute``). The tests check that the stored cells are the 
 that every stored notebook carries the outputs of a complete run (an image for each cell that
 plots), and execute each notebook again in quick mode (``VSA_QUICK=1``) in a fresh ``python3``
 kernel (ipykernel, from the dev extra) with ``notebooks/`` as its working directory; any cell
-error fails the test.
+error fails the test. ``08_mjcf`` runs where MuJoCo MJX is installed (the ``mjx`` extra) and
+skips otherwise; its Gymnasium section prints that it is skipped where ``gymnasium`` is
+missing, and such a cell then need not draw its figure.
 """
 
 import importlib.util
@@ -34,6 +36,13 @@ def _load_generator():
 mk = _load_generator()
 
 
+# Executing a notebook needs what its cells import; the stored-file checks need nothing more.
+NEEDS = {"08_mjcf.ipynb": pytest.mark.skipif(
+    importlib.util.find_spec("mujoco") is None,
+    reason="08_mjcf needs MuJoCo MJX: pip install vsa_jax[mjx] (Python >= 3.11)")}
+RUNNABLE = [pytest.param(name, marks=NEEDS[name]) if name in NEEDS else name for name in NOTEBOOKS]
+
+
 def images(cell) -> int:
     return sum("image/png" in o.get("data", {}) for o in cell.get("outputs", []))
 
@@ -41,7 +50,7 @@ def images(cell) -> int:
 def test_all_notebooks_are_present():
     assert NOTEBOOKS == ["01_quickstart.ipynb", "02_brachiation.ipynb", "03_hopper.ipynb",
                          "04_learned_dynamics.ipynb", "05_batch_multistart.ipynb",
-                         "06_differentiable.ipynb", "07_constraints.ipynb"]
+                         "06_differentiable.ipynb", "07_constraints.ipynb", "08_mjcf.ipynb"]
     assert sorted(mk.NOTEBOOKS) == NOTEBOOKS
 
 
@@ -96,8 +105,13 @@ def test_outputs_survive_regenerating_unchanged_code():
     assert all(not c.get("outputs") for c in changed.cells if c.cell_type == "code")
 
 
+def skipped(cell) -> bool:
+    """Whether a cell reported that its optional section is skipped (a missing optional package)."""
+    return any(mk.SKIPPED_SECTION in o.get("text", "") for o in cell.get("outputs", []))
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", NOTEBOOKS)
+@pytest.mark.parametrize("name", RUNNABLE)
 def test_notebook_runs_in_quick_mode(name, tmp_path_factory):
     # Quick mode is dominated by compiles: XLA's cheaper optimisation level takes roughly a
     # third less time on a 2-core CPU. The kernel shares the run's persistent compilation
@@ -112,4 +126,4 @@ def test_notebook_runs_in_quick_mode(name, tmp_path_factory):
     mk.execute(nb, env, timeout=CELL_TIMEOUT_S)  # raises CellExecutionError (with the traceback)
     code = [c for c in nb.cells if c.cell_type == "code"]
     assert not [o for c in code for o in c.outputs if o.output_type == "error"]
-    assert all(images(c) >= 1 for c in code if mk.plots(c.source))
+    assert all(images(c) >= 1 for c in code if mk.plots(c.source) and not skipped(c))
