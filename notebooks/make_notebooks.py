@@ -947,7 +947,8 @@ MJX_MD = """**MuJoCo MJX.** This notebook needs the optional extra `vsa_jax[mjx]
 implementation MJX; Python 3.11 or newer). If `mujoco` is not importable, the next cell installs
 it into this kernel's Python with `pip install "vsa_jax[mjx]"` (pip takes the extra's
 requirements from the installed `vsa_jax`), or stops and says what to do. MJCF models run in
-float64 on the CPU only, so the cell also makes the CPU JAX's default device (before JAX starts)."""
+float64 on the CPU only, so the cell also selects JAX's CPU backend before JAX starts
+(`JAX_PLATFORMS=cpu`, unless the variable is set already)."""
 
 MJX_INSTALL = r'''
 import os
@@ -980,6 +981,7 @@ constants are traced parameters: new values never recompile, and gradients reach
    optimal cost with respect to the spring constant, checked against re-solves.
 3. Gymnasium's reacher (if `gymnasium` is installed): a model written for simulation, edited
    with `mujoco.MjSpec` into one `from_mjcf` takes, and a fingertip reach.
+4. Contacts inside a phase: the planar leg `mjcf.LEG2_XML` pushes off the ground (full run only).
 
 More: `docs/adding_a_robot.md`, section 9 (what `from_mjcf` accepts and returns, and its
 limits), and `vsa-bench mjcf` (this arm against the same arm written by hand).""")
