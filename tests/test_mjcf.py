@@ -20,14 +20,16 @@ import pytest
 
 from vsa_jax import compile_count, solve, status_name
 from vsa_jax.actuators import DampingParams, damping_torque
+from vsa_jax.experiments import framework
 from vsa_jax.experiments import mjcf as ex
 from vsa_jax.models import brachiation as br
 from vsa_jax.models import mjcf
+from vsa_jax.tasks import mjcf as tm
 
 needs_mjx = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
                                reason="MuJoCo MJX is not installed: pip install vsa_jax[mjx] (Python >= 3.11)")
 
-SPRING, HAND = ex.SPRING, ex.HAND
+SPRING, HAND = tm.SPRING, tm.HAND
 LINKS = HAND.links
 SETTINGS = ex.settings(quick=True, seed=0)
 TARGET = jnp.asarray(SETTINGS.target)
@@ -42,14 +44,14 @@ def with_forearm_mass(model, mass):
 
 @pytest.fixture(scope="module")
 def arm():
-    return ex.arm_model()
+    return tm.arm_model()
 
 
 @pytest.fixture(scope="module")
 def reaching(arm):
     """The solutions of both backends at the defaults (compiles the two solve programs)."""
     sols = {}
-    for backend in ex.BACKENDS:
+    for backend in tm.ARM_BACKENDS:
         case = ex.reaching_case(SETTINGS, backend)
         sols[backend] = solve(*case[:5], options=case[5])
     return sols
@@ -82,15 +84,15 @@ def test_dynamics_match_the_hand_written_arm_also_at_new_masses(arm):
     xs = jnp.asarray(rng.uniform(-1.0, 1.0, (8, 12)))
     us = jnp.asarray(rng.uniform(-1.0, 1.0, (8, 4)))
     f = jax.jit(jax.vmap(arm.dynamics, in_axes=(0, 0, None)))
-    np.testing.assert_allclose(f(xs, us, arm.params), jax.vmap(ex.hand_dynamics, in_axes=(0, 0, None))(xs, us, HAND),
+    np.testing.assert_allclose(f(xs, us, arm.params), jax.vmap(tm.hand_dynamics, in_axes=(0, 0, None))(xs, us, HAND),
                                rtol=0, atol=1e-10)
     # a new forearm mass and inertia, and a new spring: traced values, written into the MJX model
     inertia = arm.params.body_inertia.copy()
     inertia[FOREARM] = [0.004, 0.004, 0.0002]
-    params = ex.with_kappa(with_forearm_mass(arm, 0.45), 600.0)._replace(body_inertia=inertia)
+    params = tm.with_spring_constant(with_forearm_mass(arm, 0.45), 600.0)._replace(body_inertia=inertia)
     hand = HAND._replace(links=LINKS._replace(m=np.array([0.6, 0.45]), I=np.array([0.006, 0.004])),
                          maccepa=SPRING._replace(kappa_s=600.0))
-    np.testing.assert_allclose(f(xs, us, params), jax.vmap(ex.hand_dynamics, in_axes=(0, 0, None))(xs, us, hand),
+    np.testing.assert_allclose(f(xs, us, params), jax.vmap(tm.hand_dynamics, in_axes=(0, 0, None))(xs, us, hand),
                                rtol=0, atol=1e-10)
 
 
@@ -153,6 +155,10 @@ def test_experiment_rows_and_the_spring_gradient_against_re_solves(reaching, tmp
     assert abs(grad["central_difference"]) > 1e-7 and grad["implicit"] is None
     np.testing.assert_allclose(grad["envelope"], grad["central_difference"], rtol=1e-4)
     assert (tmp_path / "mjcf.json").is_file() and (tmp_path / "mjcf_reach.png").is_file()
+    # The saved solutions replay, open loop through the rebuilt tasks, to the reported costs.
+    for backend, (replayed, reported) in framework.replay(tmp_path, "mjcf").items():
+        assert reported == rows[backend]["cost"]
+        np.testing.assert_allclose(replayed, reported, rtol=1e-12)
 
 
 CART_POLE = """<mujoco><option gravity="0 0 -9.81"/><worldbody>
@@ -270,3 +276,45 @@ def test_leg_contact_dynamics_and_gradients_in_and_out_of_contact():
             assert grad[0] < -100.0
         else:  # zero up to rounding in the rigid-body terms (hip_z enters them only as an offset)
             assert abs(grad[0]) < 1e-12
+
+
+@needs_mjx
+def test_leg_tasks_kinematics_and_flight_model_match_mujoco():
+    """The leg tasks' foot clearance is MuJoCo's (the foot geom's height minus its radius),
+    and the flight phase's leg (contacts off) has MuJoCo's contact-free accelerations."""
+    import mujoco
+
+    reference = mujoco.MjModel.from_xml_path(mjcf.LEG2_XML)
+    data = mujoco.MjData(reference)
+    foot = mujoco.mj_name2id(reference, mujoco.mjtObj.mjOBJ_GEOM, "foot")
+    flight = tm.leg_model(False)
+    assert flight.mj_model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    step = jax.jit(lambda x, u: flight.dynamics(x, u, flight.params))
+    for qpos in (tm.LEG_START, (0.05, -0.4, 0.9), (0.2, 1.2, -2.0)):
+        data.qpos[:], data.qvel[:], data.qfrc_applied[:] = qpos, (0.3, -1.0, 2.0), (0.0, 1.5, -2.5)
+        mujoco.mj_forward(reference, data)
+        x = flight.state(jnp.asarray(qpos), jnp.asarray(data.qvel))
+        np.testing.assert_allclose(tm.foot_clearance(x), data.geom_xpos[foot, 2] - tm.LEG_FOOT_RADIUS, atol=1e-14)
+        if data.ncon == 0:  # in the air: the same accelerations with or without contacts
+            np.testing.assert_allclose(step(x, jnp.array([1.5, -2.5]))[3:], data.qacc, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(tm.foot_clearance(tm.leg_model(True).state(jnp.asarray(tm.LEG_START))), -0.006,
+                               atol=1e-4)  # the start stands 6 mm in the plane
+
+
+@needs_mjx
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("VSA_JAX_CONTACT_TESTS") != "1",
+                    reason="the contact tasks compile for minutes: set VSA_JAX_CONTACT_TESTS=1 to run them")
+def test_contact_experiment_push_off_converges_and_everything_replays(tmp_path):
+    from vsa_jax.experiments import mjcf_contact
+
+    summary = mjcf_contact.run(tmp_path, quick=True)
+    rows = {r["task"]: r for r in summary["rows"]}
+    assert set(rows) == {"push-off", "jump-1-phase", "jump-2-phases"}
+    assert rows["push-off"]["status"] == "converged"
+    assert rows["push-off"]["final_clearance_mm"] < 0.0  # the foot stays in the plane
+    for r in rows.values():
+        assert r["qacc_difference_vs_mujoco"] < 1e-8
+    assert (tmp_path / "mjcf_contact.png").is_file()
+    for key, (replayed, reported) in framework.replay(tmp_path, "mjcf_contact").items():
+        np.testing.assert_allclose(replayed, reported, rtol=1e-10, err_msg=key)

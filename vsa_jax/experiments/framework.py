@@ -391,7 +391,8 @@ def saved_solution(task: str, task_kwargs: Mapping[str, Any], x0: ArrayLike, sol
 #: rebuilds a problem only with one of these or with a builder given to :func:`register_task`.
 PROJECT_TASKS = ("vsa_jax.tasks.brachiation:swing_task", "vsa_jax.tasks.brachiation:multiphase_swing_task",
                  "vsa_jax.tasks.grasp:grasp_swing_task", "vsa_jax.tasks.grasp:grasp_multiphase_task",
-                 "vsa_jax.tasks.hopper:cycle", "vsa_jax.tasks.one_link:reaching_task")
+                 "vsa_jax.tasks.hopper:cycle", "vsa_jax.tasks.one_link:reaching_task",
+                 "vsa_jax.tasks.mjcf:reach_task", "vsa_jax.tasks.mjcf:push_off_task", "vsa_jax.tasks.mjcf:jump_task")
 _REGISTERED_TASKS: dict[str, Callable[..., Any]] = {}
 
 

@@ -27,29 +27,19 @@ Euler for both backends. Times are of this machine's CPU and vary with its load.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..actuators import MaccepaParams, maccepa_torque, servo_acceleration
 from ..ilqr import ILQROptions, rollout, solve, status_name
-from ..models import brachiation as br
-from ..models import mjcf
-from ..problem import HybridProblem, single_phase_problem
+from ..tasks import mjcf as tasks
 from . import framework
 from .common import comparison_table
 
-SPRING = MaccepaParams(kappa_s=771.0, B=0.03, C=0.125, r_d=0.01)
-SERVO_A = (20.0, 25.0)
-#: arm2.xml's links and joint damping as the hand-written model's parameters.
-HAND = br.BrachiationParams(
-    links=br.LinkParams(m=np.array([0.6, 0.3]), I=np.array([0.006, 0.002]), l=np.array([0.3, 0.25]),
-                        lc=np.array([0.15, 0.12]), d=np.array([0.02, 0.01])),
-    maccepa=SPRING, servo_a=np.array(SERVO_A))
-BACKENDS = ("mjx", "hand")
+TASK = "vsa_jax.tasks.mjcf:reach_task"
+BACKENDS = tasks.ARM_BACKENDS
 HEADER = ("model", "backend", "status", "iterations", "solve_s", "per_iteration_ms", "compile_s", "cost")
 
 
@@ -87,60 +77,18 @@ def settings(quick: bool, seed: int) -> MJCFSettings:
     return MJCFSettings(seed=seed)
 
 
-def hand_dynamics(x, u, p: br.BrachiationParams):
-    """The arm by hand: x = (q (2,), q' (2,), qm (4,), qm' (4,)), u = (u1, u2) per joint -> x'."""
-    q, qd, qm, qm_d = x[0:2], x[2:4], x[4:8], x[8:12]
-    tau = jnp.stack([maccepa_torque(q[0], qm[0], qm[1], p.maccepa), maccepa_torque(q[1], qm[2], qm[3], p.maccepa)])
-    qdd = br.joint_acceleration(q, qd, tau, p)
-    return jnp.concatenate([qd, qdd, qm_d, servo_acceleration(qm, qm_d, u, jnp.repeat(p.servo_a, 2))])
-
-
-@functools.cache
-def arm_model() -> mjcf.MJCFModel:
-    """arm2.xml with a MACCEPA and servos on both joints (built once per process)."""
-    return mjcf.from_mjcf(mjcf.ARM2_XML, {"shoulder": mjcf.MaccepaServo(SPRING, SERVO_A[0]),
-                                          "elbow": mjcf.MaccepaServo(SPRING, SERVO_A[1])})
-
-
-def _running_cost(x, u, prm):
-    return 1e-2 * u @ u
-
-
-def _terminal_cost(x, prm):
-    e = x[0:2] - prm["target"]
-    return 100.0 * (e @ e + 0.1 * x[2:4] @ x[2:4])
-
-
-@functools.cache
-def reaching_problem(backend: str, num_steps: int) -> HybridProblem:
-    """The reach for ``backend`` ("mjx" or "hand"); params = {"robot": ..., "target": (2,)}."""
-    model = arm_model()
-    robot = model.dynamics if backend == "mjx" else hand_dynamics
-
-    def dynamics(x, u, prm):
-        return robot(x, u, prm["robot"])
-
-    return single_phase_problem(dynamics, num_steps, _running_cost, _terminal_cost, model.state_dim,
-                                model.control_dim, model.u_min, model.u_max, integrator=model.integrator)
+def task_kwargs(s: MJCFSettings, backend: str) -> dict:
+    """The keyword arguments of :func:`vsa_jax.tasks.mjcf.reach_task` for ``backend``."""
+    return {"backend": backend, "num_steps": s.num_steps, "duration": s.duration, "target": list(s.target)}
 
 
 def reaching_case(s: MJCFSettings, backend: str, robot=None):
     """(problem, x0, u_init, params, durations, options) of the reach; ``robot`` replaces
     the default robot parameters of ``backend``."""
-    model = arm_model()
-    robot = (model.params if backend == "mjx" else HAND) if robot is None else robot
-    u0 = jnp.broadcast_to(jnp.array([0.0, 0.8, 0.0, 0.8]), (s.num_steps, model.control_dim))
-    params = {"robot": robot, "target": jnp.asarray(s.target, dtype=jnp.float64)}
-    return (reaching_problem(backend, s.num_steps), model.state(jnp.zeros(model.nq)), u0, params,
-            jnp.array([s.duration]), ILQROptions(max_iter=s.max_iter, tol=s.tol))
-
-
-def with_kappa(robot, kappa):
-    """Robot parameters (MJCFParams or BrachiationParams) with the spring constant kappa."""
-    if isinstance(robot, br.BrachiationParams):
-        return robot._replace(maccepa=robot.maccepa._replace(kappa_s=kappa))
-    acts = {k: v._replace(maccepa=v.maccepa._replace(kappa_s=kappa)) for k, v in robot.actuators.items()}
-    return robot._replace(actuators=acts)
+    task = tasks.reach_task(**task_kwargs(s, backend))
+    params = task.params if robot is None else dict(task.params, robot=robot)
+    return (task.problem, task.x0, tasks.arm_u_init(s.num_steps), params, task.durations,
+            ILQROptions(max_iter=s.max_iter, tol=s.tol))
 
 
 def time_backend(s: MJCFSettings, backend: str) -> tuple[dict, object]:
@@ -164,10 +112,10 @@ def time_backend(s: MJCFSettings, backend: str) -> tuple[dict, object]:
 def spring_gradient(s: MJCFSettings, sol) -> dict:
     """dJ*/d kappa_s through the MJX model: envelope (rollout) and, if asked, implicit."""
     problem, x0, u0, params, T, options = reaching_case(s, "mjx")
-    kappa = SPRING.kappa_s
+    kappa = tasks.SPRING.kappa_s
 
     def with_k(k):
-        return dict(params, robot=with_kappa(params["robot"], k))
+        return dict(params, robot=tasks.with_spring_constant(params["robot"], k))
 
     envelope = jax.grad(lambda k: rollout(problem, x0, sol.u, with_k(k), T)[2])(jnp.asarray(kappa))
     costs = [solve(problem, x0, u0, with_k(k), T, options=options).cost for k in (kappa - s.fd_step, kappa + s.fd_step)]
@@ -197,10 +145,12 @@ def compute(s: MJCFSettings, progress) -> framework.ExperimentResult:
     comparison = (framework.Quantity("max |u_mjx - u_hand|", du, None, "rad"),
                   *(framework.Quantity(f"dJ*/dkappa_s {k}, relative error vs re-solves", v, None, "")
                     for k, v in rel.items()))
+    solutions = {b: framework.saved_solution(TASK, task_kwargs(s, b), reaching_case(s, b)[1], sols[b],
+                                             reaching_case(s, b)[3]) for b in BACKENDS}
     summary = {"rows": rows, "max_control_difference": du, "spring_gradient": grad, "gradient_relative_error": rel,
                "target": list(s.target)}
     return framework.ExperimentResult(
-        summary=summary, comparison=comparison,
+        summary=summary, comparison=comparison, solutions=solutions,
         arrays={f"{b}_{k}": v for b, tr in trajectories.items() for k, v in tr.items()},
         figures={"mjcf_reach.png": lambda path: plots.reach_figure(trajectories, s.target, path)},
         tables=(comparison_table([[r[k] for k in HEADER] for r in rows], header=HEADER),),
