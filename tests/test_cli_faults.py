@@ -211,5 +211,10 @@ def test_an_experiment_whose_extra_is_missing_is_named_alone_and_skipped_in_all(
     assert one_line(capsys.readouterr().err) == ("vsa-bench: mjcf needs the mjx extra: "
                                                  "python -m pip install 'vsa_jax[mjx]'")
     assert cli.main(["all", "--quick", "--out", str(tmp_path)]) == 0
-    assert "== mjcf skipped: it needs the mjx extra" in capsys.readouterr().out
-    assert "mjcf" not in [name for name, *_ in calls] and len(calls) == len(cli.EXPERIMENTS) - 1
+    out = capsys.readouterr().out
+    needs_mjx = [name for name, entry in cli.EXPERIMENTS.items() if entry.extra == "mjx"]
+    assert needs_mjx == ["mjcf", "mjcf-contact"]
+    for name in needs_mjx:
+        assert f"== {name} skipped: it needs the mjx extra" in out
+    ran = [name for name, *_ in calls]
+    assert not set(needs_mjx) & set(ran) and len(calls) == len(cli.EXPERIMENTS) - len(needs_mjx)

@@ -1,0 +1,183 @@
+"""`vsa-bench mjcf-contact`: a planar leg in MuJoCo's soft contact, inside one phase and as hybrid phases.
+
+What it shows. The planar leg shipped as ``vsa_jax/models/data/leg2.xml``
+(:data:`vsa_jax.models.mjcf.LEG2_XML`, torque sources on hip and knee, MJX's contact
+solver at one iteration) solves three tasks from the same standing start
+(:mod:`vsa_jax.tasks.mjcf`):
+
+- ``push-off``: raise the hip and leave it rising, the foot in contact throughout: a
+  soft contact inside one phase, the contact forces found by MJX at every step.
+- ``jump-1-phase``: reach a hip height at rest (the apex of a jump) that needs the foot to
+  leave the plane, still in that one phase. A linearisation about a trajectory in contact
+  does not see the flight that lift-off starts.
+- ``jump-2-phases``: the same jump as the library's hybrid problem: a stance phase with
+  the contact, then a flight phase of the leg without contacts; the foot off the plane at
+  the switch (a via inequality) and above it throughout the flight (a path inequality).
+
+Every solution is checked against MuJoCo's C code at its default 100 solver iterations:
+the joint accelerations along the trajectory (the one-iteration contact solve of MJX
+against the converged one), and the normal contact force and the foot's clearance per
+step, which the figure draws.
+
+Assumptions. Costs, start and leg: :mod:`vsa_jax.tasks.mjcf`. Fixed phase durations.
+Zero initial torques. Times are of this machine's CPU and vary with its load; each
+problem compiles once (a minute on two cores), the compile time being the first solve
+minus the median of the timed re-solves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..ilqr import ILQROptions, solve, status_name
+from ..tasks import mjcf as tasks
+from . import framework
+from .common import comparison_table
+
+NAME = "mjcf_contact"
+HEADER = ("task", "phases", "status", "iterations", "solve_s", "per_iteration_ms", "compile_s", "cost",
+          "hip_height_m", "hip_speed_m_s", "min_clearance_mm", "final_clearance_mm")
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactSettings:
+    """The settings of the contact tasks (:func:`settings`).
+
+    Attributes:
+        push_off_steps, push_off_duration: N and T (s) of the push-off.
+        push_off_rise, push_off_speed: its hip rise (m) and final hip speed (m/s).
+        jump_steps, jump_durations: N and T (s) of stance and flight; the one-phase jump
+            has their sums.
+        jump_rise: the hip's rise (m) at the jump's end, reached at rest (its apex).
+        max_iter, tol: iLQR's iteration limit (of all augmented-Lagrangian subproblems
+            together) and its stationarity tolerance.
+        repeats: compiled solves timed per task (the median is reported).
+        seed: unused (the experiment has no random choice); kept for the CLI.
+    """
+
+    push_off_steps: int = 50
+    push_off_duration: float = 0.25
+    push_off_rise: float = 0.0295
+    push_off_speed: float = 1.0
+    jump_steps: tuple[int, int] = (50, 20)
+    jump_durations: tuple[float, float] = (0.25, 0.10)
+    jump_rise: float = 0.10
+    max_iter: int = 400
+    tol: float = 1e-9
+    repeats: int = 3
+    seed: int = 0
+
+
+def settings(quick: bool, seed: int) -> ContactSettings:
+    """The full settings, or the quick ones (one timed repeat; compiling dominates either way)."""
+    return ContactSettings(repeats=1 if quick else 3, seed=seed)
+
+
+def task_cases(s: ContactSettings) -> dict[str, tuple[str, dict]]:
+    """Task name -> (task builder, its keyword arguments)."""
+    return {
+        "push-off": ("vsa_jax.tasks.mjcf:push_off_task",
+                     {"num_steps": s.push_off_steps, "duration": s.push_off_duration, "rise": s.push_off_rise,
+                      "speed": s.push_off_speed}),
+        "jump-1-phase": ("vsa_jax.tasks.mjcf:jump_task",
+                         {"phases": 1, "num_steps": [sum(s.jump_steps)], "durations": [sum(s.jump_durations)],
+                          "rise": s.jump_rise, "speed": 0.0}),
+        "jump-2-phases": ("vsa_jax.tasks.mjcf:jump_task",
+                          {"phases": 2, "num_steps": list(s.jump_steps), "durations": list(s.jump_durations),
+                           "rise": s.jump_rise, "speed": 0.0}),
+    }
+
+
+def _build(name: str, kwargs: dict):
+    builder = tasks.push_off_task if name.endswith("push_off_task") else tasks.jump_task
+    return builder(**kwargs)
+
+
+def check_with_mujoco(x: np.ndarray, u: np.ndarray) -> dict:
+    """Along states x (N+1, 6) under torques u (N, 2): MuJoCo's C code (default solver
+    iterations) on leg2.xml: the normal contact force (N) and the foot's clearance (m) per
+    step, and its joint accelerations next to those of the MJX dynamics."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(tasks.mjcf.LEG2_XML)
+    d = mujoco.MjData(m)
+    leg = tasks.leg_model(True)
+    mjx_qacc = np.asarray(jax.vmap(lambda xk, uk: leg.dynamics(xk, uk, leg.params)[3:6])(x[:-1], u))
+    force, qacc = np.zeros(len(u)), np.zeros((len(u), 3))
+    wrench = np.zeros(6)
+    for k in range(len(u)):
+        d.qpos[:], d.qvel[:] = x[k, :3], x[k, 3:]
+        d.qfrc_applied[:] = (0.0, *u[k])
+        mujoco.mj_forward(m, d)
+        for i in range(d.ncon):
+            mujoco.mj_contactForce(m, d, i, wrench)
+            force[k] += wrench[0]
+        qacc[k] = d.qacc
+    clearance = np.asarray(jax.vmap(tasks.foot_clearance)(jnp.asarray(x)))
+    return {"force": force, "clearance": clearance, "qacc_difference": float(np.max(np.abs(qacc - mjx_qacc)))}
+
+
+def solve_case(s: ContactSettings, name: str, kwargs: dict) -> tuple[dict, object, object]:
+    """One JSON row, the solution and the task of one case."""
+    task = _build(name, kwargs)
+    num_steps = sum(p.num_steps for p in task.problem.phases)
+    args = (task.problem, task.x0, jnp.zeros((num_steps, 2)), task.params, task.durations)
+    options = ILQROptions(max_iter=s.max_iter, tol=s.tol)
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(solve(*args, options=options))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(s.repeats):
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(solve(*args, options=options))
+        times.append(time.perf_counter() - t0)
+    solve_s, iterations = float(np.median(times)), int(sol.iterations)
+    x = np.asarray(sol.x)
+    clearance = np.asarray(jax.vmap(tasks.foot_clearance)(sol.x))
+    row = {"model": "leg2", "backend": "mjx", "phases": len(task.problem.phases), "iterations": iterations,
+           "solve_s": solve_s, "per_iteration_ms": 1e3 * solve_s / max(iterations, 1),
+           "compile_s": max(first - solve_s, 0.0), "cost": float(sol.cost), "status": status_name(sol.status),
+           "constraint_violation": float(sol.constraint_violation), "hip_height_m": float(x[-1, 0]),
+           "hip_speed_m_s": float(x[-1, 3]), "target_height_m": float(task.params["height"]),
+           "min_clearance_mm": 1e3 * float(clearance.min()), "final_clearance_mm": 1e3 * float(clearance[-1])}
+    return row, sol, task
+
+
+def compute(s: ContactSettings, progress) -> framework.ExperimentResult:
+    from ..plotting import mjcf as plots
+
+    rows, curves, solutions = {}, {}, {}
+    for case, (builder, kwargs) in progress.bar(task_cases(s).items(), "contact solves"):
+        row, sol, task = solve_case(s, builder, kwargs)
+        check = check_with_mujoco(np.asarray(sol.x), np.asarray(sol.u))
+        row["qacc_difference_vs_mujoco"] = check["qacc_difference"]
+        rows[case] = {"task": case, **row}
+        edges = np.concatenate([[0.0], np.cumsum(np.asarray(sol.durations))])
+        t = np.concatenate([np.linspace(edges[j], edges[j + 1], p.num_steps, endpoint=False)
+                            for j, p in enumerate(task.problem.phases)] + [edges[-1:]])
+        curves[case] = {"t": t, "x": np.asarray(sol.x), "u": np.asarray(sol.u), "force": check["force"],
+                        "clearance": check["clearance"], "switches": edges[1:-1], "target": row["target_height_m"]}
+        solutions[case] = framework.saved_solution(builder, kwargs, task.x0, sol, task.params)
+    comparison = tuple(framework.Quantity(f"{case}: status, iterations", f"{r['status']}, {r['iterations']}")
+                       for case, r in rows.items())
+    comparison += (framework.Quantity("max |qacc_mjx - qacc_mujoco| along the solutions",
+                                      max(r["qacc_difference_vs_mujoco"] for r in rows.values()), None, "rad/s^2"),)
+    summary = {"rows": list(rows.values())}
+    return framework.ExperimentResult(
+        summary=summary, comparison=comparison, solutions=solutions,
+        arrays={f"{case}_{k}": v for case, c in curves.items() for k, v in c.items() if k != "target"},
+        figures={"mjcf_contact.png": lambda path: plots.contact_figure(curves, path)},
+        tables=(comparison_table([[r[k] for k in HEADER] for r in rows.values()], header=HEADER),),
+        records={"solve_s": {case: r["solve_s"] for case, r in rows.items()}})
+
+
+EXPERIMENT = framework.Experiment(name=NAME, settings=settings, compute=compute)
+
+
+def run(out_dir, quick: bool = False, seed: int = 0) -> dict:
+    return framework.run(EXPERIMENT, out_dir, quick=quick, seed=seed)
