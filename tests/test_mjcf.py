@@ -314,7 +314,9 @@ def test_contact_experiment_push_off_converges_and_everything_replays(tmp_path):
     assert rows["push-off"]["status"] == "converged"
     assert rows["push-off"]["final_clearance_mm"] < 0.0  # the foot stays in the plane
     for r in rows.values():
-        assert r["qacc_difference_vs_mujoco"] < 1e-8
+        assert r["qacc_vs_mujoco_one_iteration"] < 1e-8
+    for task in ("push-off", "jump-2-phases"):  # the foot presses without sliding: one iteration is exact
+        assert rows[task]["qacc_vs_mujoco_converged"] < 1e-8
     assert (tmp_path / "mjcf_contact.png").is_file()
     for key, (replayed, reported) in framework.replay(tmp_path, "mjcf_contact").items():
         np.testing.assert_allclose(replayed, reported, rtol=1e-10, err_msg=key)

@@ -14,10 +14,11 @@ solver at one iteration) solves three tasks from the same standing start
   the contact, then a flight phase of the leg without contacts; the foot off the plane at
   the switch (a via inequality) and above it throughout the flight (a path inequality).
 
-Every solution is checked against MuJoCo's C code at its default 100 solver iterations:
-the joint accelerations along the trajectory (the one-iteration contact solve of MJX
-against the converged one), and the normal contact force and the foot's clearance per
-step, which the figure draws.
+Every solution is checked against MuJoCo's C code along its trajectory: the joint
+accelerations of MJX against C's with the contact solver at one iteration (the same
+model) and at its default 100 (the converged contact forces: where they differ, the
+solution relies on the one-iteration approximation, as when the foot slides), and the
+normal contact force and the foot's clearance per step, which the figure draws.
 
 Assumptions. Costs, start and leg: :mod:`vsa_jax.tasks.mjcf`. Fixed phase durations.
 Zero initial torques. Times are of this machine's CPU and vary with its load; each
@@ -99,27 +100,34 @@ def _build(name: str, kwargs: dict):
 
 
 def check_with_mujoco(x: np.ndarray, u: np.ndarray) -> dict:
-    """Along states x (N+1, 6) under torques u (N, 2): MuJoCo's C code (default solver
-    iterations) on leg2.xml: the normal contact force (N) and the foot's clearance (m) per
-    step, and its joint accelerations next to those of the MJX dynamics."""
+    """Along states x (N+1, 6) under torques u (N, 2), MuJoCo's C code on leg2.xml: the
+    largest difference of its joint accelerations from those of the MJX dynamics (rad/s^2),
+    with the contact solver at one iteration as in the MJX model (``"one_iteration"``) and
+    at MuJoCo's default 100 (``"converged"``); the normal contact force (N) per step of the
+    one-iteration model, the one the solver optimised, and the foot's clearance (m)."""
     import mujoco
 
-    m = mujoco.MjModel.from_xml_path(tasks.mjcf.LEG2_XML)
-    d = mujoco.MjData(m)
     leg = tasks.leg_model(True)
     mjx_qacc = np.asarray(jax.vmap(lambda xk, uk: leg.dynamics(xk, uk, leg.params)[3:6])(x[:-1], u))
-    force, qacc = np.zeros(len(u)), np.zeros((len(u), 3))
+    out = {"force": np.zeros(len(u)), "clearance": np.asarray(jax.vmap(tasks.foot_clearance)(jnp.asarray(x)))}
     wrench = np.zeros(6)
-    for k in range(len(u)):
-        d.qpos[:], d.qvel[:] = x[k, :3], x[k, 3:]
-        d.qfrc_applied[:] = (0.0, *u[k])
-        mujoco.mj_forward(m, d)
-        for i in range(d.ncon):
-            mujoco.mj_contactForce(m, d, i, wrench)
-            force[k] += wrench[0]
-        qacc[k] = d.qacc
-    clearance = np.asarray(jax.vmap(tasks.foot_clearance)(jnp.asarray(x)))
-    return {"force": force, "clearance": clearance, "qacc_difference": float(np.max(np.abs(qacc - mjx_qacc)))}
+    for solver, iterations in (("one_iteration", 1), ("converged", None)):
+        m = mujoco.MjModel.from_xml_path(tasks.mjcf.LEG2_XML)
+        if iterations is not None:
+            m.opt.iterations = iterations
+        d = mujoco.MjData(m)
+        qacc = np.zeros((len(u), 3))
+        for k in range(len(u)):
+            d.qpos[:], d.qvel[:] = x[k, :3], x[k, 3:]
+            d.qfrc_applied[:] = (0.0, *u[k])
+            mujoco.mj_forward(m, d)
+            qacc[k] = d.qacc
+            if iterations == 1:
+                for i in range(d.ncon):
+                    mujoco.mj_contactForce(m, d, i, wrench)
+                    out["force"][k] += wrench[0]
+        out[solver] = float(np.max(np.abs(qacc - mjx_qacc)))
+    return out
 
 
 def solve_case(s: ContactSettings, name: str, kwargs: dict) -> tuple[dict, object, object]:
@@ -155,7 +163,8 @@ def compute(s: ContactSettings, progress) -> framework.ExperimentResult:
     for case, (builder, kwargs) in progress.bar(task_cases(s).items(), "contact solves"):
         row, sol, task = solve_case(s, builder, kwargs)
         check = check_with_mujoco(np.asarray(sol.x), np.asarray(sol.u))
-        row["qacc_difference_vs_mujoco"] = check["qacc_difference"]
+        row["qacc_vs_mujoco_one_iteration"] = check["one_iteration"]
+        row["qacc_vs_mujoco_converged"] = check["converged"]
         rows[case] = {"task": case, **row}
         edges = np.concatenate([[0.0], np.cumsum(np.asarray(sol.durations))])
         t = np.concatenate([np.linspace(edges[j], edges[j + 1], p.num_steps, endpoint=False)
@@ -165,8 +174,10 @@ def compute(s: ContactSettings, progress) -> framework.ExperimentResult:
         solutions[case] = framework.saved_solution(builder, kwargs, task.x0, sol, task.params)
     comparison = tuple(framework.Quantity(f"{case}: status, iterations", f"{r['status']}, {r['iterations']}")
                        for case, r in rows.items())
-    comparison += (framework.Quantity("max |qacc_mjx - qacc_mujoco| along the solutions",
-                                      max(r["qacc_difference_vs_mujoco"] for r in rows.values()), None, "rad/s^2"),)
+    comparison += tuple(
+        framework.Quantity(f"{case}: max |qacc_mjx - qacc_mujoco|, 1 / 100 solver iterations",
+                           f"{r['qacc_vs_mujoco_one_iteration']:.2g} / {r['qacc_vs_mujoco_converged']:.2g}", None,
+                           "rad/s^2") for case, r in rows.items())
     summary = {"rows": list(rows.values())}
     return framework.ExperimentResult(
         summary=summary, comparison=comparison, solutions=solutions,

@@ -55,8 +55,10 @@ def contact_figure(curves: dict, path):
             for t_switch in c["switches"]:
                 ax.axvline(t_switch, color=color, lw=0.6, ls="-.")
     clearance.axhline(0.0, color="k", lw=0.6)
-    titles = (("hip height (dotted: targets)", "hip_z (m)"), ("foot clearance (< 0: in the plane)", "clearance (mm)"),
-              ("normal contact force (MuJoCo C)", "force (N)"), ("joint torques (dashed: knee)", "torque (N m)"))
+    titles = (("hip height (dotted: targets)", "hip_z (m)"),
+              ("foot clearance (< 0: in the plane)", "clearance (mm)"),
+              ("normal contact force (MuJoCo C, 1 solver iteration)", "force (N)"),
+              ("joint torques (dashed: knee)", "torque (N m)"))
     for ax, (title, label) in zip(axes.flat, titles):
         ax.set_title(title, fontsize=10)
         ax.set_ylabel(label)
