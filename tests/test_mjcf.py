@@ -193,10 +193,14 @@ def one_body(joint_attrs='type="hinge" axis="0 -1 0"', geom="", extra=""):
 def test_named_errors():
     with pytest.raises(mjcf.UnknownJointError, match=r"actuators\['wrist'\].*joints: shoulder, elbow"):
         mjcf.from_mjcf(mjcf.ARM2_XML, {"wrist": mjcf.Torque()})
-    with pytest.raises(mjcf.UnsupportedJointError, match=r"hinge and slide joints only.*'j' \(ball\)"):
-        mjcf.from_mjcf(one_body('type="ball"'))
-    with pytest.raises(mjcf.UnsupportedJointError, match=r"'j' \(free\)"):
-        mjcf.from_mjcf(one_body('type="free"'))
+    # ball and free joints are taken (tests/test_mjcf_quaternion.py); what they cannot carry is refused
+    assert (mjcf.from_mjcf(one_body('type="ball"')).state_dim, mjcf.from_mjcf(one_body('type="free"')).state_dim) \
+        == (7, 13)
+    with pytest.raises(mjcf.UnsupportedJointError, match=r"actuators\['j'\]: a MaccepaServo drives a hinge joint, "
+                                                         r"'j' is a ball"):
+        mjcf.from_mjcf(one_body('type="ball"'), {"j": mjcf.MaccepaServo()})
+    with pytest.raises(mjcf.UnsupportedJointError, match=r"actuators\['j'\]: 'j' is a free joint \(a floating base\)"):
+        mjcf.from_mjcf(one_body('type="free"'), {"j": mjcf.Torque()})
     with pytest.raises(mjcf.MJCFConstraintError, match=r"joint limits on 'j'"):
         mjcf.from_mjcf(one_body('type="hinge" axis="0 1 0" limited="true" range="-1 1"'))
     floor = '<geom name="floor" type="plane" size="1 1 0.1"/>'
