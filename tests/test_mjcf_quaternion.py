@@ -206,6 +206,9 @@ def test_layout_names_and_integrator(floating, pendulum):
     with pytest.raises(ValueError, match=r"state: qvel must have shape \(4,\) \(ball.rx', .*elbow'\), got "
                                          r"shape \(5,\)"):
         pendulum.state(jnp.array([1.0, 0, 0, 0, 0.3]), jnp.zeros(5))
+    with pytest.raises(ValueError, match=r"dynamics: x must have shape \(9,\) = qpos \(5\), qvel \(4\) and 0 motor "
+                                         r"states, got shape \(10,\)"):
+        pendulum.dynamics(jnp.zeros(10), jnp.zeros(4), pendulum.params)
 
 
 @needs_mjx

@@ -15,6 +15,8 @@ from collections.abc import Callable
 
 import jax.numpy as jnp
 
+from .arraytypes import Array, ArrayLike
+
 Dynamics = Callable  # f(x, u, params) -> xdot
 
 
@@ -105,16 +107,18 @@ class SemiImplicitEuler:
         return jnp.concatenate(parts)
 
 
-def quaternion_multiply(a, b):
+def quaternion_multiply(a: ArrayLike, b: ArrayLike) -> Array:
     """The Hamilton product a ⊗ b of quaternions (w, x, y, z), shape (4,)."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
     aw, av = a[0], a[1:]
     bw, bv = b[0], b[1:]
     return jnp.concatenate([jnp.reshape(aw * bw - av @ bv, (1,)), aw * bv + bw * av + jnp.cross(av, bv)])
 
 
-def quaternion_rate(q, omega):
+def quaternion_rate(q: ArrayLike, omega: ArrayLike) -> Array:
     """dq/dt = q ⊗ (0, ω) / 2 of a quaternion q (4,) turning at the angular velocity ω (3,)
     in its rotated (local) frame: MuJoCo's convention for ball and free joints."""
+    q, omega = jnp.asarray(q), jnp.asarray(omega)
     return 0.5 * quaternion_multiply(q, jnp.concatenate([jnp.zeros(1, dtype=jnp.result_type(q, omega)), omega]))
 
 
@@ -122,13 +126,14 @@ def quaternion_rate(q, omega):
 _SMALL_ANGLE_SQ = 1e-8
 
 
-def quaternion_exp(v):
+def quaternion_exp(v: ArrayLike) -> Array:
     """exp((0, v)) = (cos|v|, sin|v| v / |v|) for v (3,), a unit quaternion.
 
     Smooth at v = 0, its derivatives included: below |v| = 1e-4 it is the Taylor series
     in |v|^2, and the square root of the other branch never sees a zero (the double
     ``where`` keeps a NaN out of the gradient).
     """
+    v = jnp.asarray(v)
     nn = v @ v
     small = nn < _SMALL_ANGLE_SQ
     n = jnp.sqrt(jnp.where(small, 1.0, nn))
@@ -137,11 +142,11 @@ def quaternion_exp(v):
     return jnp.concatenate([jnp.reshape(cos, (1,)), sinc * v])
 
 
-def quaternion_integrate(q, omega, dt):
+def quaternion_integrate(q: ArrayLike, omega: ArrayLike, dt: ArrayLike) -> Array:
     """normalize(q ⊗ exp(dt ω / 2)): the unit quaternion q (4,) turned for dt at the constant
     local angular velocity ω (3,) (MuJoCo's ``mju_quatIntegrate``). The result has unit norm
     whatever the norm of q (exp gives a unit quaternion, so this is normalize(q) ⊗ exp)."""
-    turned = quaternion_multiply(q, quaternion_exp(0.5 * dt * omega))
+    turned = quaternion_multiply(q, quaternion_exp(0.5 * dt * jnp.asarray(omega)))
     return turned / jnp.sqrt(turned @ turned)
 
 

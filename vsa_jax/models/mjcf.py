@@ -42,7 +42,9 @@ when no joint damping is integrated implicitly. Explicit :class:`~vsa_jax.integr
 or :class:`~vsa_jax.integrators.RK4` also step such a model consistently (they integrate
 the quaternion rate) but let the quaternion's norm drift from 1; MJX normalises the
 quaternion before use, so the dynamics do not depend on its norm, but a cost on the raw
-quaternion does.
+quaternion does. A cost on an orientation: write the distance to a target q* as
+|q|^2 - (q·q*)^2, which equals 1 - (q·q*)^2 on the unit sphere but is convex in R^4 (the
+Hessian of 1 - (q·q*)^2 there, -2 q* q*^T, is not, and iLQR uses it).
 
 Parameters. ``MJCFModel.params`` is an :class:`MJCFParams`: the body masses and
 principal inertias, written into the MJX model inside the dynamics, and the actuator
@@ -464,8 +466,13 @@ def _position_rate(q, qd, joints) -> Array:
 
 
 def _make_dynamics(mjx, mx, data0, joints, nq: int, nv: int, n_motor: int) -> Callable:
+    state_dim = nq + nv + 2 * n_motor
+
     def dynamics(x: ArrayLike, u: ArrayLike, p: MJCFParams) -> Array:
         """x' (state_dim,) of x = (qpos, qvel, qm, qm'), u the controls, p an MJCFParams."""
+        if jnp.shape(x) != (state_dim,):
+            raise ValueError(f"MJCFModel.dynamics: x must have shape ({state_dim},) = qpos ({nq}), qvel ({nv}) "
+                             f"and {2 * n_motor} motor states, got shape {jnp.shape(x)}")
         q, qd = x[:nq], x[nq:nq + nv]
         qm, qm_d = x[nq + nv:nq + nv + n_motor], x[nq + nv + n_motor:]
         tau, qm_dd = _joint_forces(q, qd, qm, qm_d, u, p, joints)
