@@ -324,3 +324,21 @@ def test_contact_experiment_push_off_converges_and_everything_replays(tmp_path):
     assert (tmp_path / "mjcf_contact.png").is_file()
     for key, (replayed, reported) in framework.replay(tmp_path, "mjcf_contact").items():
         np.testing.assert_allclose(replayed, reported, rtol=1e-10, err_msg=key)
+
+
+@needs_mjx
+def test_a_model_built_while_a_caller_traces_holds_no_tracer():
+    """from_mjcf called inside a jit (as by a problem function that builds its model
+    lazily) returns a model whose dynamics work in later traces too."""
+    built = {}
+
+    @jax.jit
+    def inside(x):
+        built["model"] = mjcf.from_mjcf(mjcf.ARM2_XML, {"elbow": mjcf.Torque(1.0)})
+        return built["model"].dynamics(x, jnp.ones(1), built["model"].params)
+
+    x = jnp.array([0.2, -0.3, 0.5, 0.1])
+    first = inside(x)
+    model = built["model"]
+    again = jax.jit(lambda x: model.dynamics(x, jnp.ones(1), model.params))(x)
+    np.testing.assert_allclose(again, first, rtol=0, atol=1e-12)

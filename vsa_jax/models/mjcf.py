@@ -551,8 +551,13 @@ def from_mjcf(xml_or_path: str | os.PathLike, actuators: Mapping[str, ActuatorSp
     nq, nv = int(m.nq), int(m.nv)
     n_motor = 2 * sum(isinstance(s, MaccepaServo) for s in specs.values())
     states, controls, u_min, u_max = _layout(joints, specs)
-    mx = mjx.put_model(m, device=jax.devices("cpu")[0])
-    dynamics = _make_dynamics(mjx, mx, mjx.make_data(mx), joints, nq, nv, n_motor)
+    # Concrete device arrays even when called while a caller traces (inside a jit, or a
+    # model built lazily by a problem function): the model's arrays are constants of the
+    # dynamics, and tracers kept in them would leak out of that trace.
+    with jax.ensure_compile_time_eval():
+        mx = mjx.put_model(m, device=jax.devices("cpu")[0])
+        data0 = mjx.make_data(mx)
+    dynamics = _make_dynamics(mjx, mx, data0, joints, nq, nv, n_motor)
     params = MJCFParams(body_mass=np.array(m.body_mass, dtype=np.float64),
                         body_inertia=np.array(m.body_inertia, dtype=np.float64), actuators=specs)
     return MJCFModel(dynamics=dynamics, state_dim=nq + nv + 2 * n_motor, control_dim=len(controls),
