@@ -1267,9 +1267,11 @@ a phase, as part of the continuous dynamics (its constraint solver at one iterat
 reverse mode works). The package ships a model for it, `mjcf.LEG2_XML`: a planar leg whose hip
 slides vertically above a ground plane. `docs/adding_a_robot.md` (section 9, *Contacts inside a
 phase*) explains the settings, what one solver iteration means and when the library's hybrid
-phases (a touchdown as a transition between phases) are the better choice. Its push-off
-compiles for about a minute on a CPU, so it runs only in the full run (not in quick mode):
-raise the hip by 3 cm in 0.25 s and leave it rising at 1 m/s, the foot pressing on the plane."""),
+phases (a touchdown as a transition between phases) are the better choice, and
+`vsa-bench mjcf-contact` solves this push-off with a jump, in one phase and as stance + flight
+phases. The push-off compiles for about a minute on a CPU, so it runs only in the full run (not
+in quick mode): raise the hip by 3 cm in 0.25 s and leave it rising at 1 m/s, the foot pressing
+on the plane."""),
     ("code", r'''
 if QUICK:
     print("quick mode: the contact push-off is skipped (it compiles for about a minute)")

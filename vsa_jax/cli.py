@@ -73,7 +73,7 @@ EXPERIMENTS = {
                   "3.5 min; --quick 1 min", extra="mjx"),
     "mjcf-contact": Entry("vsa_jax.experiments.mjcf_contact",
                           "MJCF leg in MuJoCo's soft contact: push-off, jump in one phase vs stance + flight "
-                          "(needs vsa_jax[mjx])", "5 min; --quick 4 min", extra="mjx"),
+                          "(needs vsa_jax[mjx])", "5.5 min; --quick 5 min, nearly all compiling", extra="mjx"),
 }
 DEFAULT = "swing"
 #: Experiments whose sweep is split over processes: ``--processes N`` local ones, or the
