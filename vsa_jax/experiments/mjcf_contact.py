@@ -94,11 +94,6 @@ def task_cases(s: ContactSettings) -> dict[str, tuple[str, dict]]:
     }
 
 
-def _build(name: str, kwargs: dict):
-    builder = tasks.push_off_task if name.endswith("push_off_task") else tasks.jump_task
-    return builder(**kwargs)
-
-
 def check_with_mujoco(x: np.ndarray, u: np.ndarray) -> dict:
     """Along states x (N+1, 6) under torques u (N, 2), MuJoCo's C code on leg2.xml: the
     largest difference of its joint accelerations from those of the MJX dynamics (rad/s^2),
@@ -130,9 +125,9 @@ def check_with_mujoco(x: np.ndarray, u: np.ndarray) -> dict:
     return out
 
 
-def solve_case(s: ContactSettings, name: str, kwargs: dict) -> tuple[dict, object, object]:
-    """One JSON row, the solution and the task of one case."""
-    task = _build(name, kwargs)
+def solve_case(s: ContactSettings, builder: str, kwargs: dict) -> tuple[dict, object, object]:
+    """One JSON row, the solution and the task of one case (``builder(**kwargs)``)."""
+    task = framework.task_builder(builder)(**kwargs)
     num_steps = sum(p.num_steps for p in task.problem.phases)
     args = (task.problem, task.x0, jnp.zeros((num_steps, 2)), task.params, task.durations)
     options = ILQROptions(max_iter=s.max_iter, tol=s.tol)
