@@ -188,7 +188,7 @@ def _lift_off(x, prm):
 
 
 def _above_ground(x, u, prm):
-    return -foot_clearance(x)[None]
+    return _lift_off(x, prm)
 
 
 @functools.cache
@@ -237,7 +237,8 @@ def jump_task(phases: int = 1, num_steps: tuple[int, ...] = (70,), durations: tu
     """From :data:`LEG_START`, have the hip ``rise`` m higher and rising at ``speed`` m/s
     after ``sum(durations)`` s, which needs the foot to leave the plane: in one phase with
     the soft contact (``phases=1``), or as stance then flight (``phases=2``, one entry of
-    ``num_steps`` and ``durations`` per phase)."""
+    ``num_steps`` and ``durations`` per phase). ``w_posture`` weighs the return to the start
+    posture at rest at the end (ready to land)."""
     steps = tuple(int(n) for n in num_steps)
     if len(steps) != phases or len(durations) != phases:
         raise ValueError(f"jump_task: num_steps {num_steps!r} and durations {durations!r} need {phases} entries")
