@@ -8,6 +8,7 @@ import sys
 import types
 
 import pytest
+from output_dirs import unwritable_outs
 
 from vsa_jax import cli, io
 from vsa_jax.experiments.common import write_json
@@ -39,17 +40,6 @@ def one_line(text):
     lines = text.splitlines()
     assert len(lines) == 1, lines
     return lines[0]
-
-
-def unwritable_outs(tmp_path):
-    blocker = tmp_path / "a_file"
-    blocker.write_text("not a directory")
-    outs = [blocker, blocker / "sub"]
-    if os.geteuid() != 0:  # root writes into read-only directories anyway
-        locked = tmp_path / "locked"
-        locked.mkdir(mode=0o500)
-        outs += [locked, locked / "sub"]
-    return outs
 
 
 def test_an_unwritable_out_fails_at_once_with_one_line(tmp_path, capsys, fake_runs):

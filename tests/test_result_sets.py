@@ -16,6 +16,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from output_dirs import unwritable_outs
 
 from vsa_jax import HybridProblem, Phase, io
 from vsa_jax.experiments import common
@@ -269,14 +270,7 @@ def test_a_set_written_before_run_ids_still_loads_and_replays(fresh):
 
 def test_run_checks_its_output_directory_before_computing(tmp_path):
     calls = []
-    blocker = tmp_path / "a_file"
-    blocker.write_text("not a directory")
-    outs = [blocker, blocker / "sub"]
-    if os.geteuid() != 0:  # root writes into read-only directories anyway
-        locked = tmp_path / "locked"
-        locked.mkdir(mode=0o500)
-        outs.append(locked)
-    for out in outs:
+    for out in unwritable_outs(tmp_path):
         with pytest.raises(OSError, match=f"cannot write the results of 'line' to {re.escape(str(out))}: "):
             run(out, "never", calls=calls)
     assert calls == []
