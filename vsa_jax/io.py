@@ -88,8 +88,14 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    with contextlib.suppress(OSError):  # make the rename itself durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
+    sync_directory(path.parent)  # make the rename itself durable
+
+
+def sync_directory(path: str | os.PathLike) -> None:
+    """fsync the directory ``path``, so that renames into it survive a crash; a file system
+    that cannot sync directories is left as it is."""
+    with contextlib.suppress(OSError):
+        dir_fd = os.open(path, os.O_RDONLY)
         try:
             os.fsync(dir_fd)
         finally:
@@ -239,7 +245,8 @@ def _decode(spec, arrays, where="obj"):
     if "value" in spec:
         return spec["value"]
     if spec["array"] not in arrays:
-        raise _MissingArray(f"the array {spec['array']!r} holding {where} is missing (truncated or edited?)")
+        raise ValueError(f"damaged vsa_jax result file: the array {spec['array']!r} holding {where} is missing "
+                         "(truncated or edited?)")
     arr = arrays[spec["array"]]
     if "scalar" in spec:  # Python complex (and, in version 1 files, int and float)
         return {"int": int, "float": float, "complex": complex}[spec["scalar"]](arr)
@@ -249,10 +256,6 @@ def _decode(spec, arrays, where="obj"):
             raise ValueError(f"array of dtype {spec['dtype']!r} at {where}, unknown here (is ml_dtypes installed?)")
         arr = arr.view(dtype)
     return arr[()] if spec.get("item") else arr
-
-
-class _MissingArray(LookupError):
-    """An array the header names is not in the archive."""
 
 
 def _metadata_json(value, where: str = "metadata"):
@@ -347,8 +350,6 @@ def load(path: str | os.PathLike) -> tuple[Any, dict]:
     header, arrays = _read(path, arrays=True)
     try:
         obj = _decode(header["structure"], arrays)
-    except _MissingArray as err:
-        raise ValueError(f"{path}: damaged vsa_jax result file: {err}") from None
     except (KeyError, TypeError, IndexError, AttributeError) as err:
         raise _not_result_file(path, f"damaged structure: {err!r}") from None
     except ValueError as err:
