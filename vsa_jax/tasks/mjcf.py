@@ -32,7 +32,6 @@ the same MJCFParams).
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -155,11 +154,11 @@ def leg_model(contacts: bool = True) -> mjcf.MJCFModel:
     with MuJoCo's contacts switched off (for a flight phase). Built once per process."""
     xml = mjcf.LEG2_XML
     if not contacts:
-        option = '<option timestep="0.002" gravity="0 0 -9.81"/>'
-        text = Path(mjcf.LEG2_XML).read_text()
-        if option not in text:
-            raise RuntimeError(f"leg_model: {mjcf.LEG2_XML} has no line {option!r} to add the contact flag to")
-        xml = text.replace(option, option[:-2] + '><flag contact="disable"/></option>')
+        import mujoco
+
+        spec = mujoco.MjSpec.from_file(mjcf.LEG2_XML)
+        spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+        xml = spec.to_xml()
     return mjcf.from_mjcf(xml, {"hip": mjcf.Torque(LEG_TORQUE), "knee": mjcf.Torque(LEG_TORQUE)},
                           contacts=contacts)
 
