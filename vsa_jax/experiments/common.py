@@ -11,15 +11,20 @@ import os
 import platform
 import shutil
 import tempfile
+import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 from .. import xla_tuning
-from ..io import atomic_open, write_text
+from ..arraytypes import ArrayLike, PyTree
+from ..ilqr import ILQROptions, Solution, solve, status_name
+from ..io import atomic_open, sync_directory, write_text
+from ..problem import HybridProblem
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -107,12 +112,7 @@ def write_result_set(out_dir: str | os.PathLike, name: str, write: Callable[[Pat
             os.replace(folder / fname, out_dir / fname)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
-    with contextlib.suppress(OSError):  # make the renames durable
-        dir_fd = os.open(out_dir, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+    sync_directory(out_dir)  # make the renames durable
     return files + [summary]
 
 
@@ -225,6 +225,27 @@ def _fmt(v) -> str:
             return f"{float(v):.3e}"
         return f"{float(v):.4g}"
     return str(v)
+
+
+def timed_solves(problem: HybridProblem, x0: ArrayLike, u_init: ArrayLike, params: PyTree, durations: ArrayLike,
+                 options: ILQROptions, repeats: int) -> tuple[Solution, dict]:
+    """A first solve (it compiles) and ``repeats`` timed re-solves of the same problem: the
+    last :class:`~vsa_jax.Solution` and the row fields ``iterations``, ``solve_s`` (the
+    median re-solve, s), ``per_iteration_ms``, ``compile_s`` (the first solve minus that
+    median: compiling and first-call overhead), ``cost`` and ``status``."""
+    def once():
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(solve(problem, x0, u_init, params, durations, options=options))
+        return sol, time.perf_counter() - t0
+
+    sol, first = once()
+    times = []
+    for _ in range(repeats):
+        sol, seconds = once()
+        times.append(seconds)
+    solve_s, iterations = float(np.median(times)), int(sol.iterations)
+    return sol, {"iterations": iterations, "solve_s": solve_s, "per_iteration_ms": 1e3 * solve_s / max(iterations, 1),
+                 "compile_s": max(first - solve_s, 0.0), "cost": float(sol.cost), "status": status_name(sol.status)}
 
 
 def comparison_table(rows: Sequence[Sequence], header: Sequence[str] = ("quantity", "ours", "thesis")) -> str:

@@ -33,10 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..ilqr import ILQROptions, rollout, solve, status_name
+from ..ilqr import ILQROptions, rollout, solve
 from ..tasks import mjcf as tasks
 from . import framework
-from .common import comparison_table
+from .common import comparison_table, timed_solves
 
 TASK = "vsa_jax.tasks.mjcf:reach_task"
 BACKENDS = tasks.ARM_BACKENDS
@@ -91,27 +91,17 @@ def reaching_case(s: MJCFSettings, backend: str, robot=None):
             ILQROptions(max_iter=s.max_iter, tol=s.tol))
 
 
-def time_backend(s: MJCFSettings, backend: str) -> tuple[dict, object]:
-    """One JSON row and the solution of ``backend``."""
+def time_backend(s: MJCFSettings, backend: str) -> tuple[dict, object, tuple]:
+    """One JSON row, the solution and the case (:func:`reaching_case`) of ``backend``."""
     case = reaching_case(s, backend)
-    t0 = time.perf_counter()
-    sol = jax.block_until_ready(solve(*case[:5], options=case[5]))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(s.repeats):
-        t0 = time.perf_counter()
-        sol = jax.block_until_ready(solve(*case[:5], options=case[5]))
-        times.append(time.perf_counter() - t0)
-    solve_s = float(np.median(times))
-    iterations = int(sol.iterations)
-    return {"model": "arm2", "backend": backend, "iterations": iterations, "solve_s": solve_s,
-            "per_iteration_ms": 1e3 * solve_s / max(iterations, 1), "compile_s": max(first - solve_s, 0.0),
-            "cost": float(sol.cost), "status": status_name(sol.status)}, sol
+    sol, fields = timed_solves(*case, s.repeats)
+    return {"model": "arm2", "backend": backend, **fields}, sol, case
 
 
-def spring_gradient(s: MJCFSettings, sol) -> dict:
-    """dJ*/d kappa_s through the MJX model: envelope (rollout) and, if asked, implicit."""
-    problem, x0, u0, params, T, options = reaching_case(s, "mjx")
+def spring_gradient(s: MJCFSettings, case: tuple, sol) -> dict:
+    """dJ*/d kappa_s through the MJX model (``case``, its solution ``sol``): envelope
+    (rollout) and, if asked, implicit."""
+    problem, x0, u0, params, T, options = case
     kappa = tasks.SPRING.kappa_s
 
     def with_k(k):
@@ -131,22 +121,22 @@ def spring_gradient(s: MJCFSettings, sol) -> dict:
 def compute(s: MJCFSettings, progress) -> framework.ExperimentResult:
     from ..plotting import mjcf as plots
 
-    rows, sols = [], {}
+    rows, sols, cases = [], {}, {}
     for backend in progress.bar(BACKENDS, "mjcf solves"):
-        row, sols[backend] = time_backend(s, backend)
+        row, sols[backend], cases[backend] = time_backend(s, backend)
         rows.append(row)
     du = float(jnp.max(jnp.abs(sols["mjx"].u - sols["hand"].u)))
     with progress.stage("mjcf spring gradient"):
-        grad = spring_gradient(s, sols["mjx"])
+        grad = spring_gradient(s, cases["mjx"], sols["mjx"])
     rel = {k: abs(grad[k] - grad["central_difference"]) / abs(grad["central_difference"])
            for k in ("envelope", "implicit") if grad[k] is not None}
-    t = np.linspace(0.0, s.duration, s.num_steps + 1)
+    t = cases["mjx"][0].time_grid(cases["mjx"][4])
     trajectories = {b: {"t": t, "x": np.asarray(sols[b].x), "u": np.asarray(sols[b].u)} for b in BACKENDS}
     comparison = (framework.Quantity("max |u_mjx - u_hand|", du, None, "rad"),
                   *(framework.Quantity(f"dJ*/dkappa_s {k}, relative error vs re-solves", v, None, "")
                     for k, v in rel.items()))
-    solutions = {b: framework.saved_solution(TASK, task_kwargs(s, b), reaching_case(s, b)[1], sols[b],
-                                             reaching_case(s, b)[3]) for b in BACKENDS}
+    solutions = {b: framework.saved_solution(TASK, task_kwargs(s, b), cases[b][1], sols[b], cases[b][3])
+                 for b in BACKENDS}
     summary = {"rows": rows, "max_control_difference": du, "spring_gradient": grad, "gradient_relative_error": rel,
                "target": list(s.target)}
     return framework.ExperimentResult(

@@ -29,16 +29,15 @@ minus the median of the timed re-solves.
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..ilqr import ILQROptions, solve, status_name
+from ..ilqr import ILQROptions
 from ..tasks import mjcf as tasks
 from . import framework
-from .common import comparison_table
+from .common import comparison_table, timed_solves
 
 NAME = "mjcf_contact"
 HEADER = ("task", "phases", "status", "iterations", "solve_s", "per_iteration_ms", "compile_s", "cost",
@@ -97,19 +96,17 @@ def task_cases(s: ContactSettings) -> dict[str, tuple[str, dict]]:
 def check_with_mujoco(x: np.ndarray, u: np.ndarray) -> dict:
     """Along states x (N+1, 6) under torques u (N, 2), MuJoCo's C code on leg2.xml: the
     largest difference of its joint accelerations from those of the MJX dynamics (rad/s^2),
-    with the contact solver at one iteration as in the MJX model (``"one_iteration"``) and
-    at MuJoCo's default 100 (``"converged"``); the normal contact force (N) per step of the
-    one-iteration model, the one the solver optimised, and the foot's clearance (m)."""
+    with the contact solver at one iteration, the MJX model's own ``mj_model``
+    (``"one_iteration"``), and at MuJoCo's default 100 (``"converged"``); and the normal
+    contact force (N) per step of the one-iteration model, the one the solver optimised."""
     import mujoco
 
     leg = tasks.leg_model(True)
     mjx_qacc = np.asarray(jax.vmap(lambda xk, uk: leg.dynamics(xk, uk, leg.params)[3:6])(x[:-1], u))
-    out = {"force": np.zeros(len(u)), "clearance": np.asarray(jax.vmap(tasks.foot_clearance)(jnp.asarray(x)))}
+    out = {"force": np.zeros(len(u))}
     wrench = np.zeros(6)
-    for solver, iterations in (("one_iteration", 1), ("converged", None)):
-        m = mujoco.MjModel.from_xml_path(tasks.mjcf.LEG2_XML)
-        if iterations is not None:
-            m.opt.iterations = iterations
+    converged = mujoco.MjModel.from_xml_path(tasks.mjcf.LEG2_XML)  # MuJoCo's default solver iterations
+    for solver, m in (("one_iteration", leg.mj_model), ("converged", converged)):
         d = mujoco.MjData(m)
         qacc = np.zeros((len(u), 3))
         for k in range(len(u)):
@@ -117,7 +114,7 @@ def check_with_mujoco(x: np.ndarray, u: np.ndarray) -> dict:
             d.qfrc_applied[:] = (0.0, *u[k])
             mujoco.mj_forward(m, d)
             qacc[k] = d.qacc
-            if iterations == 1:
+            if m is leg.mj_model:
                 for i in range(d.ncon):
                     mujoco.mj_contactForce(m, d, i, wrench)
                     out["force"][k] += wrench[0]
@@ -125,30 +122,20 @@ def check_with_mujoco(x: np.ndarray, u: np.ndarray) -> dict:
     return out
 
 
-def solve_case(s: ContactSettings, builder: str, kwargs: dict) -> tuple[dict, object, object]:
-    """One JSON row, the solution and the task of one case (``builder(**kwargs)``)."""
+def solve_case(s: ContactSettings, builder: str, kwargs: dict) -> tuple[dict, object, object, np.ndarray]:
+    """One JSON row, the solution, the task of one case (``builder(**kwargs)``) and the
+    foot's clearance (m) along the solution."""
     task = framework.task_builder(builder)(**kwargs)
-    num_steps = sum(p.num_steps for p in task.problem.phases)
-    args = (task.problem, task.x0, jnp.zeros((num_steps, 2)), task.params, task.durations)
-    options = ILQROptions(max_iter=s.max_iter, tol=s.tol)
-    t0 = time.perf_counter()
-    sol = jax.block_until_ready(solve(*args, options=options))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(s.repeats):
-        t0 = time.perf_counter()
-        sol = jax.block_until_ready(solve(*args, options=options))
-        times.append(time.perf_counter() - t0)
-    solve_s, iterations = float(np.median(times)), int(sol.iterations)
+    problem = task.problem
+    sol, fields = timed_solves(problem, task.x0, jnp.zeros((problem.num_steps, 2)), task.params, task.durations,
+                               ILQROptions(max_iter=s.max_iter, tol=s.tol), s.repeats)
     x = np.asarray(sol.x)
     clearance = np.asarray(jax.vmap(tasks.foot_clearance)(sol.x))
-    row = {"model": "leg2", "backend": "mjx", "phases": len(task.problem.phases), "iterations": iterations,
-           "solve_s": solve_s, "per_iteration_ms": 1e3 * solve_s / max(iterations, 1),
-           "compile_s": max(first - solve_s, 0.0), "cost": float(sol.cost), "status": status_name(sol.status),
+    row = {"model": "leg2", "backend": "mjx", "phases": problem.num_phases, **fields,
            "constraint_violation": float(sol.constraint_violation), "hip_height_m": float(x[-1, 0]),
            "hip_speed_m_s": float(x[-1, 3]), "target_height_m": float(task.params["height"]),
            "min_clearance_mm": 1e3 * float(clearance.min()), "final_clearance_mm": 1e3 * float(clearance[-1])}
-    return row, sol, task
+    return row, sol, task, clearance
 
 
 def compute(s: ContactSettings, progress) -> framework.ExperimentResult:
@@ -156,16 +143,15 @@ def compute(s: ContactSettings, progress) -> framework.ExperimentResult:
 
     rows, curves, solutions = {}, {}, {}
     for case, (builder, kwargs) in progress.bar(task_cases(s).items(), "contact solves"):
-        row, sol, task = solve_case(s, builder, kwargs)
+        row, sol, task, clearance = solve_case(s, builder, kwargs)
         check = check_with_mujoco(np.asarray(sol.x), np.asarray(sol.u))
         row["qacc_vs_mujoco_one_iteration"] = check["one_iteration"]
         row["qacc_vs_mujoco_converged"] = check["converged"]
         rows[case] = {"task": case, **row}
-        edges = np.concatenate([[0.0], np.cumsum(np.asarray(sol.durations))])
-        t = np.concatenate([np.linspace(edges[j], edges[j + 1], p.num_steps, endpoint=False)
-                            for j, p in enumerate(task.problem.phases)] + [edges[-1:]])
-        curves[case] = {"t": t, "x": np.asarray(sol.x), "u": np.asarray(sol.u), "force": check["force"],
-                        "clearance": check["clearance"], "switches": edges[1:-1], "target": row["target_height_m"]}
+        curves[case] = {"t": task.problem.time_grid(sol.durations), "x": np.asarray(sol.x), "u": np.asarray(sol.u),
+                        "force": check["force"], "clearance": clearance,
+                        "switches": task.problem.switching_times(sol.durations)[:-1],
+                        "target": row["target_height_m"]}
         solutions[case] = framework.saved_solution(builder, kwargs, task.x0, sol, task.params)
     comparison = tuple(framework.Quantity(f"{case}: status, iterations", f"{r['status']}, {r['iterations']}")
                        for case, r in rows.items())
