@@ -206,8 +206,9 @@ def _check_batched(name: str, tree: PyTree, B: int) -> None:
     for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
         shape = np.shape(leaf)
         if len(shape) < 1 or shape[0] != B or (ndim is not None and len(shape) != ndim):
-            flag = f"batch_{name}=True" if name in ("x0", "params", "durations") else "one guess per member"
-            share = f"; pass batch_{name}=False to share one {name} by every member" if "=" in flag else ""
+            flagged = name in ("x0", "params", "durations")  # batched by a batch_* flag, not always
+            flag = f"batch_{name}=True" if flagged else "one guess per member"
+            share = f"; pass batch_{name}=False to share one {name} by every member" if flagged else ""
             rank = f" and {ndim} axes in all" if ndim is not None else ""
             raise ValueError(f"{name}{jax.tree_util.keystr(path)} has shape {shape}, but {flag} needs a leading "
                              f"batch axis of length B = {B} (the number of initial control sequences){rank}, i.e. "
