@@ -45,6 +45,11 @@ def _missing_extra(entry: Entry) -> str | None:
     return None if found else entry.extra
 
 
+def _install_command(extra: str) -> str:
+    """The command that installs the optional extra ``extra``."""
+    return f"python -m pip install 'vsa_jax[{extra}]'"
+
+
 EXPERIMENTS = {
     "swing": Entry("vsa_jax.experiments.swing", "R3, R4, R6: single brachiation swing, temporal optimisation",
                    "1 min; --quick 25 s"),
@@ -216,8 +221,7 @@ def main(argv=None) -> int:
     missing = {n: extra for n in names if (extra := _missing_extra(EXPERIMENTS[n]))}
     if missing and len(names) == 1:
         extra = missing[names[0]]
-        print(f"vsa-bench: {names[0]} needs the {extra} extra: python -m pip install 'vsa_jax[{extra}]'",
-              file=sys.stderr)
+        print(f"vsa-bench: {names[0]} needs the {extra} extra: {_install_command(extra)}", file=sys.stderr)
         return 2
     out = Path(args.out)
     try:
@@ -236,8 +240,8 @@ def main(argv=None) -> int:
         for name in names:
             module, desc = EXPERIMENTS[name].module, EXPERIMENTS[name].description
             if name in missing:
-                print(f"== {name} skipped: it needs the {missing[name]} extra "
-                      f"(python -m pip install 'vsa_jax[{missing[name]}]')", flush=True)
+                print(f"== {name} skipped: it needs the {missing[name]} extra ({_install_command(missing[name])})",
+                      flush=True)
                 continue
             print(f"== {name}: {desc}{' (quick)' if args.quick else ''}", flush=True)
             t0 = time.perf_counter()
